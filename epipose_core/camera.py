@@ -1,0 +1,176 @@
+"""A pinhole camera with OpenCV distortion: projection and undistortion, batched.
+
+Conventions: ``R``, ``t`` map world points into the camera's optical frame (x right, y down,
+z forward), ``x_cam = R @ x_world + t``. Pixel coordinates follow OpenCV (origin at the centre of
+the top-left pixel). Missing points are NaN in and NaN out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+
+__all__ = ["Camera", "as_cameras"]
+
+# OpenCV 4 has undistortPointsIter; OpenCV 5 folded its criteria into undistortPoints.
+_UNDISTORT_ITERATIVE = getattr(cv2, "undistortPointsIter", cv2.undistortPoints)
+
+
+def _as_matrix(value, shape: tuple[int, ...], name: str) -> np.ndarray:
+    array = np.asarray(value, dtype=float)
+    if array.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} holds NaN or infinite values: {array.tolist()}")
+    return array
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Intrinsics, OpenCV distortion and the world-to-camera pose of one camera.
+
+    Attributes:
+        K: (3, 3) intrinsic matrix in pixels.
+        dist: (n,) OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]), n may be 0.
+        R: (3, 3) world-to-camera rotation.
+        t: (3,) world-to-camera translation.
+        width, height: image size in pixels, 0 when unknown.
+        name: the camera's name (its topic namespace in ROS).
+    """
+
+    K: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    width: int = 0
+    height: int = 0
+    name: str = ""
+
+    def __post_init__(self):
+        object.__setattr__(self, "K", _as_matrix(self.K, (3, 3), "K"))
+        dist = np.asarray(self.dist, dtype=float).reshape(-1)
+        if dist.size not in (0, 4, 5, 8, 12, 14):
+            raise ValueError(f"dist must hold 0, 4, 5, 8, 12 or 14 coefficients, got {dist.size}")
+        if not np.all(np.isfinite(dist)):
+            raise ValueError(f"dist holds NaN or infinite values: {dist.tolist()}")
+        object.__setattr__(self, "dist", dist)
+        rotation = _as_matrix(self.R, (3, 3), "R")
+        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6):
+            raise ValueError("R is not a rotation matrix (R @ R.T != I)")
+        object.__setattr__(self, "R", rotation)
+        object.__setattr__(self, "t", _as_matrix(np.reshape(self.t, -1), (3,), "t"))
+
+    @property
+    def focal_length(self) -> float:
+        """Mean focal length in pixels, the scale between normalized and pixel errors."""
+        return float(0.5 * (self.K[0, 0] + self.K[1, 1]))
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) the camera's position in world coordinates."""
+        return -self.R.T @ self.t
+
+    @property
+    def extrinsic_matrix(self) -> np.ndarray:
+        """(3, 4) [R | t], the projection in normalized coordinates."""
+        return np.hstack([self.R, self.t[:, None]])
+
+    @property
+    def projection_matrix(self) -> np.ndarray:
+        """(3, 4) K [R | t] for undistorted pixels."""
+        return self.K @ self.extrinsic_matrix
+
+    def with_pose(self, R: np.ndarray, t: np.ndarray) -> Camera:
+        return replace(self, R=R, t=t)
+
+    def to_camera_frame(self, points3d: np.ndarray) -> np.ndarray:
+        """(*, 3) world points -> (*, 3) points in this camera's optical frame."""
+        return np.asarray(points3d, dtype=float) @ self.R.T + self.t
+
+    def project(self, points3d: np.ndarray) -> np.ndarray:
+        """Project world points to distorted pixels.
+
+        Args:
+            points3d: (*, 3) world points, NaN for missing.
+
+        Returns:
+            (*, 2) pixels; NaN for missing points and for points at or behind the camera.
+        """
+        points3d = np.asarray(points3d, dtype=float)
+        if points3d.shape[-1] != 3:
+            raise ValueError(f"project expects (*, 3) points, got {points3d.shape}")
+        flat = points3d.reshape(-1, 3)
+        pixels = np.full((flat.shape[0], 2), np.nan)
+        depth = self.to_camera_frame(flat)[:, 2]
+        visible = np.isfinite(depth) & (depth > 1e-9)
+        if visible.any():
+            rvec, _ = cv2.Rodrigues(self.R)
+            projected, _ = cv2.projectPoints(flat[visible], rvec, self.t, self.K, self.dist)
+            pixels[visible] = projected.reshape(-1, 2)
+        return pixels.reshape(points3d.shape[:-1] + (2,))
+
+    def undistort(self, pixels: np.ndarray) -> np.ndarray:
+        """Distorted pixels -> normalized image coordinates (x/z, y/z).
+
+        Args:
+            pixels: (*, 2), NaN for missing.
+
+        Returns:
+            (*, 2) normalized coordinates, NaN where the input was missing.
+        """
+        pixels = np.asarray(pixels, dtype=float)
+        if pixels.shape[-1] != 2:
+            raise ValueError(f"undistort expects (*, 2) pixels, got {pixels.shape}")
+        flat = pixels.reshape(-1, 2)
+        normalized = np.full_like(flat, np.nan)
+        valid = np.isfinite(flat).all(axis=1)
+        if valid.any():
+            if self.dist.size == 0 or not np.any(self.dist):
+                homogeneous = np.column_stack([flat[valid], np.ones(valid.sum())])
+                normalized[valid] = (homogeneous @ np.linalg.inv(self.K).T)[:, :2]
+            else:
+                # The iterative solver converges where plain undistortPoints stops early for
+                # strong distortion near the image border.
+                criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+                normalized[valid] = _UNDISTORT_ITERATIVE(
+                    flat[valid].reshape(-1, 1, 2), self.K, self.dist, R=None, P=None, criteria=criteria
+                ).reshape(-1, 2)
+        return normalized.reshape(pixels.shape)
+
+    def normalized_to_pixels(self, normalized: np.ndarray) -> np.ndarray:
+        """(*, 2) normalized coordinates -> (*, 2) undistorted pixels."""
+        normalized = np.asarray(normalized, dtype=float)
+        return normalized @ self.K[:2, :2].T + self.K[:2, 2]
+
+
+def as_cameras(cameras) -> list[Camera]:
+    """Accept a calibration result, Camera objects or (K, dist[, R, t]) tuples.
+
+    Returns:
+        A list of :class:`Camera`.
+    """
+    if hasattr(cameras, "cameras"):
+        cameras = cameras.cameras
+    result = []
+    for index, camera in enumerate(cameras):
+        if isinstance(camera, Camera):
+            result.append(camera)
+            continue
+        try:
+            parts = tuple(camera)
+        except TypeError as error:
+            raise TypeError(
+                f"camera {index} must be a Camera or a (K, dist[, R, t]) tuple, got {type(camera)}"
+            ) from error
+        if len(parts) == 2:
+            result.append(Camera(K=parts[0], dist=parts[1]))
+        elif len(parts) == 4:
+            result.append(Camera(K=parts[0], dist=parts[1], R=parts[2], t=parts[3]))
+        else:
+            raise ValueError(
+                f"camera {index} must be a (K, dist) or (K, dist, R, t) tuple, "
+                f"got {len(parts)} items"
+            )
+    return result

@@ -1,0 +1,360 @@
+"""Triangulation of many points at once: linear (DLT), optimal two-view, vector median, robust.
+
+The functions below work in normalized image coordinates (undistorted, divided by K) with
+(C, 3, 4) extrinsic matrices [R | t]; :func:`triangulate` in ``__init__`` wraps them for pixels.
+Everything is batched over points with numpy: there is no Python loop per point.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import numpy as np
+
+__all__ = [
+    "project_normalized",
+    "reprojection_errors",
+    "triangulate_dlt",
+    "triangulate_polynomial",
+    "triangulate_median",
+    "triangulate_robust",
+]
+
+
+def _check(extrinsics: np.ndarray, normalized: np.ndarray, weights: np.ndarray | None):
+    extrinsics = np.asarray(extrinsics, dtype=float)
+    normalized = np.asarray(normalized, dtype=float)
+    if extrinsics.ndim != 3 or extrinsics.shape[1:] != (3, 4):
+        raise ValueError(f"extrinsics must be (C, 3, 4), got {extrinsics.shape}")
+    if normalized.ndim != 3 or normalized.shape[0] != extrinsics.shape[0]:
+        raise ValueError(
+            f"points must be (C, N, 2) with C = {extrinsics.shape[0]} cameras, "
+            f"got {normalized.shape}"
+        )
+    valid = np.isfinite(normalized).all(axis=-1)
+    if weights is None:
+        weights = valid.astype(float)
+    else:
+        weights = np.asarray(weights, dtype=float)
+        if weights.shape != normalized.shape[:2]:
+            raise ValueError(f"weights must be {normalized.shape[:2]}, got {weights.shape}")
+        weights = np.where(valid & np.isfinite(weights), np.clip(weights, 0.0, None), 0.0)
+    return extrinsics, normalized, weights
+
+
+def project_normalized(extrinsics: np.ndarray, points3d: np.ndarray) -> np.ndarray:
+    """Project world points into every camera.
+
+    Args:
+        extrinsics: (C, 3, 4) [R | t].
+        points3d: (N, 3).
+
+    Returns:
+        (C, N, 2) normalized coordinates, NaN behind a camera or for missing points.
+    """
+    homogeneous = np.concatenate([points3d, np.ones(points3d.shape[:-1] + (1,))], axis=-1)
+    in_camera = np.einsum("cij,nj->cni", extrinsics, homogeneous)
+    depth = in_camera[..., 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        projected = in_camera[..., :2] / depth
+    return np.where(depth > 1e-12, projected, np.nan)
+
+
+def reprojection_errors(
+    extrinsics: np.ndarray, normalized: np.ndarray, points3d: np.ndarray
+) -> np.ndarray:
+    """(C, N) distance between observed and reprojected points, in normalized units."""
+    return np.linalg.norm(project_normalized(extrinsics, points3d) - normalized, axis=-1)
+
+
+def triangulate_dlt(
+    extrinsics: np.ndarray, normalized: np.ndarray, weights: np.ndarray | None = None
+) -> np.ndarray:
+    """Confidence-weighted linear triangulation from any number of views.
+
+    Each view contributes the two rows of x P3 - P1, y P3 - P2 scaled by its weight; the point is
+    the smallest eigenvector of A^T A, solved for all points in one batched eigh.
+
+    Args:
+        extrinsics: (C, 3, 4).
+        normalized: (C, N, 2), NaN where a camera does not see the point.
+        weights: (C, N) confidences or None for equal weights.
+
+    Returns:
+        (N, 3), NaN where fewer than two views have positive weight.
+    """
+    extrinsics, normalized, weights = _check(extrinsics, normalized, weights)
+    observed = np.nan_to_num(normalized)
+    # rows: (C, N, 2, 4)
+    rows = (
+        observed[..., :, None] * extrinsics[:, None, 2:3, :] - extrinsics[:, None, :2, :]
+    ) * weights[..., None, None]
+    normal_matrix = np.einsum("cnri,cnrj->nij", rows, rows)
+    _, eigenvectors = np.linalg.eigh(normal_matrix)
+    homogeneous = eigenvectors[..., :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        points = homogeneous[:, :3] / homogeneous[:, 3:4]
+    n_views = (weights > 0).sum(axis=0)
+    points[(n_views < 2) | ~np.isfinite(points).all(axis=1)] = np.nan
+    return points
+
+
+def _skew(vector: np.ndarray) -> np.ndarray:
+    x, y, z = vector
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def _essential_between(extrinsic1: np.ndarray, extrinsic2: np.ndarray) -> np.ndarray:
+    """(3, 3) E with x2^T E x1 = 0 for normalized points of two cameras."""
+    rotation = extrinsic2[:, :3] @ extrinsic1[:, :3].T
+    translation = extrinsic2[:, 3] - rotation @ extrinsic1[:, 3]
+    return _skew(translation) @ rotation
+
+
+def _polymul(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Batched product of polynomials with coefficients in increasing powers: (N, a), (N, b)."""
+    result = np.zeros((first.shape[0], first.shape[1] + second.shape[1] - 1))
+    for power in range(second.shape[1]):
+        result[:, power : power + first.shape[1]] += first * second[:, power : power + 1]
+    return result
+
+
+def _optimal_correction(
+    fundamental: np.ndarray, points1: np.ndarray, points2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hartley-Sturm: the closest point pairs that satisfy the epipolar constraint exactly.
+
+    Minimises the summed squared image distances through the degree-6 polynomial of
+    Hartley & Zisserman, Multiple View Geometry, algorithm 12.1, for all points at once.
+
+    Args:
+        fundamental: (3, 3) with x2^T F x1 = 0.
+        points1, points2: (N, 2) in the coordinates F is expressed in.
+
+    Returns:
+        Corrected (N, 2) points for both views.
+    """
+    n_points = points1.shape[0]
+    translate1 = np.tile(np.eye(3), (n_points, 1, 1))
+    translate1[:, :2, 2] = -points1
+    translate2 = np.tile(np.eye(3), (n_points, 1, 1))
+    translate2[:, :2, 2] = -points2
+    inverse1, inverse2 = np.linalg.inv(translate1), np.linalg.inv(translate2)
+    moved = np.transpose(inverse2, (0, 2, 1)) @ fundamental @ inverse1
+
+    _, _, vt = np.linalg.svd(moved)
+    epipole1 = vt[:, 2, :]
+    _, _, vt_t = np.linalg.svd(np.transpose(moved, (0, 2, 1)))
+    epipole2 = vt_t[:, 2, :]
+    epipole1 = epipole1 / np.linalg.norm(epipole1[:, :2], axis=1, keepdims=True)
+    epipole2 = epipole2 / np.linalg.norm(epipole2[:, :2], axis=1, keepdims=True)
+
+    def rotation_to_axis(epipole):
+        rotation = np.zeros((n_points, 3, 3))
+        rotation[:, 0, 0], rotation[:, 0, 1] = epipole[:, 0], epipole[:, 1]
+        rotation[:, 1, 0], rotation[:, 1, 1] = -epipole[:, 1], epipole[:, 0]
+        rotation[:, 2, 2] = 1.0
+        return rotation
+
+    rotation1, rotation2 = rotation_to_axis(epipole1), rotation_to_axis(epipole2)
+    rotated = rotation2 @ moved @ np.transpose(rotation1, (0, 2, 1))
+    f1, f2 = epipole1[:, 2], epipole2[:, 2]
+    a, b = rotated[:, 1, 1], rotated[:, 1, 2]
+    c, d = rotated[:, 2, 1], rotated[:, 2, 2]
+
+    line_a = np.stack([b, a], axis=1)  # a t + b
+    line_c = np.stack([d, c], axis=1)  # c t + d
+    quadratic = _polymul(line_a, line_a) + (f2**2)[:, None] * _polymul(line_c, line_c)
+    term1 = _polymul(np.tile([[0.0, 1.0]], (n_points, 1)), _polymul(quadratic, quadratic))
+    one_plus = np.stack([np.ones(n_points), np.zeros(n_points), f1**2], axis=1)
+    term2 = (a * d - b * c)[:, None] * _polymul(
+        _polymul(one_plus, one_plus), _polymul(line_a, line_c)
+    )
+    polynomial = np.zeros((n_points, 7))
+    polynomial[:, : term1.shape[1]] += term1
+    polynomial -= term2
+
+    # Roots as eigenvalues of the batched companion matrix; a vanishing leading coefficient
+    # sends a root to infinity, which the t = inf candidate below covers.
+    scale = np.abs(polynomial).max(axis=1, keepdims=True) + 1e-300
+    leading = polynomial[:, 6:7]
+    leading = np.where(np.abs(leading) < 1e-12 * scale, 1e-12 * scale, leading)
+    companion = np.zeros((n_points, 6, 6))
+    companion[:, 1:, :-1] = np.eye(5)
+    companion[:, :, -1] = -polynomial[:, :6] / leading
+    candidates = np.real(np.linalg.eigvals(companion))  # (N, 6)
+
+    def cost(t):
+        return t**2 / (1 + (f1[:, None] * t) ** 2) + (c[:, None] * t + d[:, None]) ** 2 / (
+            (a[:, None] * t + b[:, None]) ** 2 + (f2[:, None] * (c[:, None] * t + d[:, None])) ** 2
+        )
+
+    costs = cost(candidates)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cost_infinity = 1.0 / f1**2 + c**2 / (a**2 + f2**2 * c**2)
+    best = np.argmin(np.nan_to_num(costs, nan=np.inf), axis=1)
+    t_best = candidates[np.arange(n_points), best]
+    use_infinity = cost_infinity < costs[np.arange(n_points), best]
+
+    line1 = np.stack([t_best * f1, np.ones(n_points), -t_best], axis=1)
+    line2 = np.stack([-f2 * (c * t_best + d), a * t_best + b, c * t_best + d], axis=1)
+    line1[use_infinity] = np.stack([f1, np.zeros(n_points), -np.ones(n_points)], 1)[use_infinity]
+    line2[use_infinity] = np.stack([-f2 * c, a, c], axis=1)[use_infinity]
+
+    def closest_to_origin(line):
+        lam, mu, nu = line[:, 0], line[:, 1], line[:, 2]
+        return np.stack([-lam * nu, -mu * nu, lam**2 + mu**2], axis=1)
+
+    corrected1 = inverse1 @ np.transpose(rotation1, (0, 2, 1)) @ closest_to_origin(line1)[..., None]
+    corrected2 = inverse2 @ np.transpose(rotation2, (0, 2, 1)) @ closest_to_origin(line2)[..., None]
+    corrected1, corrected2 = corrected1[..., 0], corrected2[..., 0]
+    return corrected1[:, :2] / corrected1[:, 2:3], corrected2[:, :2] / corrected2[:, 2:3]
+
+
+def triangulate_polynomial(
+    extrinsics: np.ndarray,
+    normalized: np.ndarray,
+    intrinsics: np.ndarray | None = None,
+) -> np.ndarray:
+    """The paper's optimal two-view triangulation (Hartley & Sturm 1997).
+
+    The image points are first moved to the nearest pair that satisfies the epipolar constraint,
+    minimising the squared distance in pixels when ``intrinsics`` are given, then intersected.
+
+    Args:
+        extrinsics: (2, 3, 4).
+        normalized: (2, N, 2), NaN where missing.
+        intrinsics: (2, 3, 3) K matrices, or None to measure distance in normalized units.
+
+    Returns:
+        (N, 3), NaN where either view is missing.
+    """
+    extrinsics, normalized, weights = _check(extrinsics, normalized, None)
+    if extrinsics.shape[0] != 2:
+        raise ValueError(f"polynomial triangulation takes exactly 2 views, got {len(extrinsics)}")
+    points = np.full((normalized.shape[1], 3), np.nan)
+    both = (weights > 0).all(axis=0)
+    if not both.any():
+        return points
+    if intrinsics is None:
+        intrinsics = np.tile(np.eye(3), (2, 1, 1))
+    intrinsics = np.asarray(intrinsics, dtype=float)
+    essential = _essential_between(extrinsics[0], extrinsics[1])
+    fundamental = np.linalg.inv(intrinsics[1]).T @ essential @ np.linalg.inv(intrinsics[0])
+    pixels = [normalized[view, both] @ intrinsics[view, :2, :2].T + intrinsics[view, :2, 2]
+              for view in range(2)]  # fmt: skip
+    corrected = _optimal_correction(fundamental, pixels[0], pixels[1])
+    corrected_normalized = np.stack(
+        [(corrected[view] - intrinsics[view, :2, 2]) @ np.linalg.inv(intrinsics[view, :2, :2]).T
+         for view in range(2)]  # fmt: skip
+    )
+    points[both] = triangulate_dlt(extrinsics, corrected_normalized)
+    return points
+
+
+def _vector_median(candidates: np.ndarray) -> np.ndarray:
+    """(M, N, 3) candidates with NaN -> (N, 3): per point, the candidate with the least summed
+    distance to the other candidates (the vector median of Astola et al. 1990)."""
+    distances = np.linalg.norm(candidates[:, None] - candidates[None, :], axis=-1)  # (M, M, N)
+    valid = np.isfinite(candidates).all(axis=-1)  # (M, N)
+    summed = np.nansum(np.where(valid[None] & valid[:, None], distances, 0.0), axis=1)
+    summed = np.where(valid, summed, np.inf)
+    best = np.argmin(summed, axis=0)
+    result = candidates[best, np.arange(candidates.shape[1])]
+    result[~valid.any(axis=0)] = np.nan
+    return result
+
+
+def triangulate_median(
+    extrinsics: np.ndarray,
+    normalized: np.ndarray,
+    intrinsics: np.ndarray | None = None,
+) -> np.ndarray:
+    """The paper's route for more than two views: the vector median of the optimal two-view
+    triangulations of every camera pair.
+
+    Args:
+        extrinsics: (C, 3, 4); normalized: (C, N, 2); intrinsics: (C, 3, 3) or None.
+
+    Returns:
+        (N, 3), NaN where fewer than two views see the point.
+    """
+    extrinsics, normalized, _ = _check(extrinsics, normalized, None)
+    n_cameras = extrinsics.shape[0]
+    if intrinsics is None:
+        intrinsics = np.tile(np.eye(3), (n_cameras, 1, 1))
+    intrinsics = np.asarray(intrinsics, dtype=float)
+    pairs = list(combinations(range(n_cameras), 2))
+    candidates = np.stack([
+        triangulate_polynomial(extrinsics[[i, j]], normalized[[i, j]], intrinsics[[i, j]])
+        for i, j in pairs
+    ])  # fmt: skip
+    return _vector_median(candidates)
+
+
+def triangulate_robust(
+    extrinsics: np.ndarray,
+    normalized: np.ndarray,
+    weights: np.ndarray | None = None,
+    focal_lengths: np.ndarray | None = None,
+    threshold_px: float = 8.0,
+    chunk_size: int = 4096,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulation that drops the views that disagree.
+
+    Every camera pair proposes a point; the proposal that the most confident views agree with
+    (reprojection within ``threshold_px``) wins, and the agreeing views give the final weighted
+    DLT. One wrong detection therefore cannot drag the point, as long as two views agree.
+
+    Args:
+        extrinsics: (C, 3, 4); normalized: (C, N, 2); weights: (C, N) or None.
+        focal_lengths: (C,) pixels per normalized unit, to apply the threshold in pixels.
+        threshold_px: the reprojection error above which a view counts as disagreeing.
+
+    Returns:
+        points (N, 3) (NaN where no two views agree) and the inlier mask (C, N).
+    """
+    extrinsics, normalized, weights = _check(extrinsics, normalized, weights)
+    n_cameras, n_points = normalized.shape[:2]
+    if focal_lengths is None:
+        focal_lengths = np.ones(n_cameras)
+    focal_lengths = np.asarray(focal_lengths, dtype=float)[:, None]
+    points = np.full((n_points, 3), np.nan)
+    inliers = np.zeros((n_cameras, n_points), dtype=bool)
+    if n_cameras == 2:
+        points = triangulate_dlt(extrinsics, normalized, weights)
+        errors = reprojection_errors(extrinsics, normalized, points) * focal_lengths
+        inliers = (weights > 0) & (errors < threshold_px)
+        points[~inliers.all(axis=0)] = np.nan
+        return points, inliers
+    pairs = list(combinations(range(n_cameras), 2))
+    for start in range(0, n_points, chunk_size):
+        span = slice(start, min(start + chunk_size, n_points))
+        chunk_points, chunk_weights = normalized[:, span], weights[:, span]
+        best_score = np.full(chunk_points.shape[1], -np.inf)
+        best_inliers = np.zeros((n_cameras, chunk_points.shape[1]), dtype=bool)
+        for i, j in pairs:
+            pair_weights = np.zeros_like(chunk_weights)
+            pair_weights[[i, j]] = chunk_weights[[i, j]]
+            proposal = triangulate_dlt(extrinsics, chunk_points, pair_weights)
+            errors = reprojection_errors(extrinsics, chunk_points, proposal) * focal_lengths
+            agree = (chunk_weights > 0) & (errors < threshold_px)
+            # Ties in summed confidence go to the proposal with the smaller residuals.
+            score = (chunk_weights * agree).sum(axis=0) - 1e-3 * np.where(
+                agree, errors / threshold_px, 0.0
+            ).sum(axis=0)
+            score = np.where(agree[i] & agree[j], score, -np.inf)
+            better = score > best_score
+            best_score[better] = score[better]
+            best_inliers[:, better] = agree[:, better]
+        chunk_result = triangulate_dlt(extrinsics, chunk_points, chunk_weights * best_inliers)
+        # A second pass lets the refined point admit views the pair proposal just missed.
+        errors = reprojection_errors(extrinsics, chunk_points, chunk_result) * focal_lengths
+        refined_inliers = (chunk_weights > 0) & (errors < threshold_px)
+        enough = refined_inliers.sum(axis=0) >= 2
+        refined = triangulate_dlt(extrinsics, chunk_points, chunk_weights * refined_inliers)
+        chunk_result[enough] = refined[enough]
+        best_inliers[:, enough] = refined_inliers[:, enough]
+        chunk_result[best_inliers.sum(axis=0) < 2] = np.nan
+        points[span], inliers[:, span] = chunk_result, best_inliers
+    return points, inliers

@@ -1,0 +1,279 @@
+"""Synthetic multi-camera scenes: a walking, gesturing person seen by a rig, for tests and
+benchmarks.
+
+The world frame of a scene has z up and the floor at z = 0, in metres. The person is built from
+the anthropometric proportions in :mod:`epipose_core.skeleton` and moved by a simple gait model
+(leg and arm swing, knee bend) plus slowly varying gestures (raised arms, squats, torso twist),
+which gives the variety of poses that self-calibration and learning need.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera
+from .skeleton import HUMAN_PROPORTIONS
+
+__all__ = [
+    "look_at",
+    "ring_of_cameras",
+    "cameras_at",
+    "walking_person",
+    "SyntheticScene",
+    "make_scene",
+    "observe",
+]
+
+
+def look_at(position, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera (R (3, 3), t (3,)) of a camera at ``position`` looking at ``target``,
+    with the image's y axis pointing away from ``up``."""
+    position, target, up = (np.asarray(v, dtype=float) for v in (position, target, up))
+    forward = target - position
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    if np.linalg.norm(right) < 1e-9:
+        raise ValueError("the viewing direction is parallel to 'up'; choose another up vector")
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    rotation = np.stack([right, down, forward])
+    return rotation, -rotation @ position
+
+
+def cameras_at(
+    positions,
+    target=(0.0, 0.0, 1.0),
+    image_size: tuple[int, int] = (640, 480),
+    focal_px: float = 550.0,
+    distortion=(-0.05, 0.01, 0.0, 0.0, 0.0),
+    names: list[str] | None = None,
+) -> list[Camera]:
+    """Cameras at arbitrary positions, all looking at ``target``.
+
+    Args:
+        positions: (C, 3) camera centres in the world frame.
+        image_size: (width, height) in pixels.
+    """
+    width, height = image_size
+    intrinsics = np.array(
+        [[focal_px, 0.0, (width - 1) / 2], [0.0, focal_px, (height - 1) / 2], [0.0, 0.0, 1.0]]
+    )
+    cameras = []
+    for index, position in enumerate(np.asarray(positions, dtype=float)):
+        rotation, translation = look_at(position, target)
+        name = names[index] if names else f"cam{index}"
+        cameras.append(Camera(intrinsics, distortion, rotation, translation, width, height, name))
+    return cameras
+
+
+def ring_of_cameras(
+    n_cameras: int,
+    radius: float = 4.0,
+    height: float = 1.8,
+    target=(0.0, 0.0, 1.0),
+    jitter: float = 0.0,
+    seed: int = 0,
+    **camera_options,
+) -> list[Camera]:
+    """``n_cameras`` evenly spaced on a circle around ``target``, optionally jittered (metres)."""
+    rng = np.random.default_rng(seed)
+    angles = np.linspace(0.0, 2 * np.pi, n_cameras, endpoint=False) + 0.3
+    positions = np.column_stack(
+        [radius * np.cos(angles), radius * np.sin(angles), np.full(n_cameras, height)]
+    )
+    positions += rng.normal(scale=jitter, size=positions.shape)
+    return cameras_at(positions, target=target, **camera_options)
+
+
+def _rotation_z(angle: np.ndarray) -> np.ndarray:
+    cos, sin = np.cos(angle), np.sin(angle)
+    zeros, ones = np.zeros_like(angle), np.ones_like(angle)
+    return np.stack(
+        [np.stack([cos, -sin, zeros], -1), np.stack([sin, cos, zeros], -1),
+         np.stack([zeros, zeros, ones], -1)], -2,
+    )  # fmt: skip
+
+
+def _limb_direction(swing: np.ndarray, abduction: np.ndarray, side: float) -> np.ndarray:
+    """(F, 3) unit vector in the body frame (x forward, y left, z up) of a limb hanging down,
+    swung forward by ``swing`` and lifted sideways by ``abduction`` (radians)."""
+    return np.stack(
+        [np.sin(swing) * np.cos(abduction),
+         side * np.sin(abduction),
+         -np.cos(swing) * np.cos(abduction)], axis=-1,
+    )  # fmt: skip
+
+
+def _slow_noise(rng: np.random.Generator, n_frames: int, n_knots: int, low: float, high: float):
+    """A smooth random curve in [low, high] over the frames (cosine-interpolated knots)."""
+    knots = rng.uniform(low, high, size=n_knots + 1)
+    position = np.linspace(0, n_knots, n_frames)
+    index = np.minimum(position.astype(int), n_knots - 1)
+    fraction = 0.5 - 0.5 * np.cos(np.pi * (position - index))
+    return knots[index] * (1 - fraction) + knots[index + 1] * fraction
+
+
+def walking_person(
+    n_frames: int,
+    stature: float = 1.75,
+    area_radius: float = 1.5,
+    fps: float = 30.0,
+    seed: int = 0,
+) -> np.ndarray:
+    """3D joints of a person walking a smooth random path and gesturing.
+
+    Args:
+        n_frames: number of frames.
+        stature: body height in metres.
+        area_radius: the person stays within this distance of the origin.
+
+    Returns:
+        (F, 17, 3) H36M joints in metres, z up.
+    """
+    rng = np.random.default_rng(seed)
+    frames = np.arange(n_frames)
+    seconds = frames / fps
+    segment = {bone: fraction * stature for bone, fraction in HUMAN_PROPORTIONS.items()}
+    # Path: a wandering loop, never leaving the capture area.
+    n_knots = max(2, n_frames // 45)
+    path_angle = 2 * np.pi * seconds / rng.uniform(12, 20) + rng.uniform(0, 2 * np.pi)
+    path_radius = _slow_noise(rng, n_frames, n_knots, 0.2, area_radius)
+    root_xy = np.column_stack([path_radius * np.cos(path_angle), path_radius * np.sin(path_angle)])
+    velocity = np.gradient(root_xy, axis=0)
+    heading = np.unwrap(np.arctan2(velocity[:, 1], velocity[:, 0]))
+    heading += _slow_noise(rng, n_frames, n_knots, -0.6, 0.6)  # looking around, side steps
+
+    phase = 2 * np.pi * seconds / rng.uniform(0.9, 1.2)
+    squat = _slow_noise(rng, n_frames, n_knots, -0.6, 1.0).clip(0, None)  # 0 standing, 1 deep
+    thigh_amplitude = np.radians(25) * (1 - 0.6 * squat)
+    arm_raise = [_slow_noise(rng, n_frames, n_knots, -0.5, 2.6).clip(0, None) for _ in range(2)]
+    arm_forward = [_slow_noise(rng, n_frames, n_knots, -0.4, 1.4) for _ in range(2)]
+    elbow_bend = [_slow_noise(rng, n_frames, n_knots, 0.1, 1.8) for _ in range(2)]
+    twist = _slow_noise(rng, n_frames, n_knots, -0.5, 0.5)
+    lean = _slow_noise(rng, n_frames, n_knots, -0.1, 0.5)
+
+    joints = np.zeros((n_frames, 17, 3))
+    for side, (hip, knee, foot), offset in ((-1.0, (1, 2, 3), 0.0), (1.0, (4, 5, 6), np.pi)):
+        joints[:, hip] = [0.0, side * segment[(0, hip)], 0.0]
+        thigh = thigh_amplitude * np.sin(phase + offset) + np.radians(70) * squat
+        knee_flexion = np.radians(35) * np.clip(np.sin(phase + offset + 1.2), 0, None)
+        knee_flexion += np.radians(5) + np.radians(120) * squat
+        joints[:, knee] = joints[:, hip] + segment[(hip, knee)] * _limb_direction(
+            thigh, np.zeros(n_frames), side
+        )
+        joints[:, foot] = joints[:, knee] + segment[(knee, foot)] * _limb_direction(
+            thigh - knee_flexion, np.zeros(n_frames), side
+        )
+    # Torso: lean forward (rotation about the body's y axis) and twist about z.
+    up = np.stack([np.sin(lean), np.zeros(n_frames), np.cos(lean)], axis=-1)
+    joints[:, 7] = segment[(0, 7)] * up
+    joints[:, 8] = joints[:, 7] + segment[(7, 8)] * up
+    twist_rotation = _rotation_z(twist)
+    forward = np.einsum("fij,j->fi", twist_rotation, [1.0, 0.0, 0.0])
+    left = np.einsum("fij,j->fi", twist_rotation, [0.0, 1.0, 0.0])
+    joints[:, 9] = joints[:, 8] + segment[(8, 9)] * (0.9 * up + 0.45 * forward)
+    joints[:, 10] = joints[:, 9] + segment[(9, 10)] * (up - 0.3 * forward)
+    for arm, (side, shoulder, elbow, wrist), offset in (
+        (0, (1.0, 11, 12, 13), 0.0), (1, (-1.0, 14, 15, 16), np.pi),
+    ):  # fmt: skip
+        joints[:, shoulder] = joints[:, 8] + segment[(8, shoulder)] * side * left - 0.02 * up
+        swing = np.radians(20) * np.sin(phase + offset) * (1 - squat) + arm_forward[arm]
+        upper = _limb_direction(swing, arm_raise[arm], side)
+        upper = np.einsum("fij,fj->fi", twist_rotation, upper)
+        joints[:, elbow] = joints[:, shoulder] + segment[(shoulder, elbow)] * upper
+        lower = _limb_direction(swing + elbow_bend[arm], arm_raise[arm], side)
+        lower = np.einsum("fij,fj->fi", twist_rotation, lower)
+        joints[:, wrist] = joints[:, elbow] + segment[(elbow, wrist)] * lower
+
+    # Root height: hips at 0.53 of stature, lowered as the knees bend so that feet stay down.
+    lowest_foot = joints[:, [3, 6], 2].min(axis=1)
+    root_height = -lowest_foot + 0.039 * stature
+    world = np.einsum("fij,fkj->fki", _rotation_z(heading), joints)
+    world[..., :2] += root_xy[:, None, :]
+    world[..., 2] += root_height[:, None]
+    return world
+
+
+def observe(
+    cameras: list[Camera],
+    points3d: np.ndarray,
+    noise_px: float = 0.0,
+    outlier_ratio: float = 0.0,
+    occlusion_ratio: float = 0.0,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Project 3D points into the cameras the way a 2D detector would report them.
+
+    Args:
+        cameras: C cameras.
+        points3d: (*, J, 3) world points.
+        noise_px: standard deviation of Gaussian pixel noise.
+        outlier_ratio: fraction of detections replaced by a random point in the image.
+        occlusion_ratio: fraction of detections dropped (NaN).
+
+    Returns:
+        points2d (C, *, J, 2) pixels with NaN outside the image or occluded, confidence
+        (C, *, J), and the outlier mask (C, *, J).
+    """
+    rng = np.random.default_rng(seed)
+    points2d = np.stack([camera.project(points3d) for camera in cameras])
+    points2d = points2d + rng.normal(scale=noise_px, size=points2d.shape)
+    shape = points2d.shape[:-1]
+    sizes = np.array([[camera.width, camera.height] for camera in cameras], dtype=float)
+    sizes = sizes.reshape((len(cameras),) + (1,) * (points2d.ndim - 2) + (2,))
+    outliers = rng.random(shape) < outlier_ratio
+    random_points = rng.random(points2d.shape) * sizes
+    points2d = np.where(outliers[..., None], random_points, points2d)
+    inside = np.isfinite(points2d).all(-1) & (points2d >= 0).all(-1) & (points2d < sizes).all(-1)
+    occluded = rng.random(shape) < occlusion_ratio
+    points2d[~inside | occluded] = np.nan
+    confidence = np.where(outliers, rng.uniform(0.3, 0.9, shape), rng.uniform(0.6, 1.0, shape))
+    confidence[~inside | occluded] = 0.0
+    return points2d, confidence, outliers & inside & ~occluded
+
+
+@dataclass(frozen=True)
+class SyntheticScene:
+    """A generated recording with its ground truth.
+
+    Attributes:
+        cameras: C cameras with their true poses in the scene's world frame (z up, metres).
+        points3d: (F, 17, 3) true joints.
+        points2d: (C, F, 17, 2) detections in pixels, NaN where missing.
+        confidence: (C, F, 17).
+        outliers: (C, F, 17) True where a detection was replaced by a gross outlier.
+    """
+
+    cameras: list[Camera]
+    points3d: np.ndarray
+    points2d: np.ndarray
+    confidence: np.ndarray
+    outliers: np.ndarray
+
+    @property
+    def intrinsics(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [(camera.K, camera.dist) for camera in self.cameras]
+
+
+def make_scene(
+    n_cameras: int = 4,
+    n_frames: int = 300,
+    noise_px: float = 1.0,
+    outlier_ratio: float = 0.0,
+    occlusion_ratio: float = 0.0,
+    cameras: list[Camera] | None = None,
+    stature: float = 1.75,
+    seed: int = 0,
+    **ring_options,
+) -> SyntheticScene:
+    """A person walking inside a ring of cameras (or the ``cameras`` given), observed with noise,
+    gross outliers and occlusion."""
+    if cameras is None:
+        cameras = ring_of_cameras(n_cameras, seed=seed, **ring_options)
+    points3d = walking_person(n_frames, stature=stature, seed=seed)
+    points2d, confidence, outliers = observe(
+        cameras, points3d, noise_px, outlier_ratio, occlusion_ratio, seed=seed + 1
+    )
+    return SyntheticScene(cameras, points3d, points2d, confidence, outliers)
