@@ -85,6 +85,11 @@ class Camera:
     def with_pose(self, R: np.ndarray, t: np.ndarray) -> Camera:
         return replace(self, R=R, t=t)
 
+    def transformed(self, scale: float, rotation: np.ndarray, translation) -> Camera:
+        """The same camera after the world moves by X' = scale * rotation @ X + translation."""
+        new_rotation = self.R @ np.asarray(rotation, dtype=float).T
+        return replace(self, R=new_rotation, t=scale * self.t - new_rotation @ translation)
+
     def to_camera_frame(self, points3d: np.ndarray) -> np.ndarray:
         """(*, 3) world points -> (*, 3) points in this camera's optical frame."""
         return np.asarray(points3d, dtype=float) @ self.R.T + self.t
@@ -135,7 +140,12 @@ class Camera:
                 # strong distortion near the image border.
                 criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
                 normalized[valid] = _UNDISTORT_ITERATIVE(
-                    flat[valid].reshape(-1, 1, 2), self.K, self.dist, R=None, P=None, criteria=criteria
+                    flat[valid].reshape(-1, 1, 2),
+                    self.K,
+                    self.dist,
+                    R=None,
+                    P=None,
+                    criteria=criteria,
                 ).reshape(-1, 2)
         return normalized.reshape(pixels.shape)
 

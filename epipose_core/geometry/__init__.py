@@ -110,5 +110,7 @@ def triangulate(
         points = triangulate_median(extrinsics, normalized, intrinsics)
     else:
         focal_lengths = np.array([camera.focal_length for camera in camera_list])
-        points, _ = triangulate_robust(extrinsics, normalized, weights, focal_lengths, threshold_px)
+        points, _ = triangulate_robust(
+            extrinsics, normalized, weights, focal_lengths, threshold_px
+        )
     return points.reshape(batch_shape + (3,))

@@ -95,7 +95,10 @@ def bundle_adjust(
         rotations = np.empty((n_cameras, 3, 3))
         translations = np.empty((n_cameras, 3))
         for camera in held:
-            rotations[camera], translations[camera] = held_rotations[camera], held_translations[camera]
+            rotations[camera], translations[camera] = (
+                held_rotations[camera],
+                held_translations[camera],
+            )
         if free_cameras:
             rotations[free_cameras] = Rotation.from_rotvec(camera_params[:, :3]).as_matrix()
             translations[free_cameras] = camera_params[:, 3:]
@@ -164,10 +167,8 @@ def bundle_adjust(
         camera_params, _ = _unpack(params, len(free_cameras), len(point_index))
         return scale_residual(*rotations_and_translations(camera_params))
 
-    start_cameras = np.array([
-        np.concatenate([Rotation.from_matrix(extrinsics[c, :, :3]).as_rotvec(), extrinsics[c, :, 3]])
-        for c in free_cameras
-    ]).reshape(-1, 6)  # fmt: skip
+    start_rotations = Rotation.from_matrix(extrinsics[free_cameras, :, :3]).as_rotvec()
+    start_cameras = np.hstack([start_rotations, extrinsics[free_cameras, :, 3]]).reshape(-1, 6)
     start = np.concatenate([start_cameras.reshape(-1), points3d[point_index].reshape(-1)])
     solution = least_squares(
         residuals,
@@ -205,9 +206,7 @@ def _jacobian_layout(
     free = np.flatnonzero(observed_slot >= 0)
     axis = np.arange(2)
     camera_rows = np.repeat((2 * free[:, None] + axis).reshape(-1), 6)
-    camera_columns = np.tile(
-        (6 * observed_slot[free][:, None] + np.arange(6)), (1, 2)
-    ).reshape(-1)
+    camera_columns = np.tile((6 * observed_slot[free][:, None] + np.arange(6)), (1, 2)).reshape(-1)
     point_rows = np.repeat((2 * np.arange(n_observations)[:, None] + axis).reshape(-1), 3)
     point_columns = np.tile(
         6 * n_free_cameras + 3 * observed_point[:, None] + np.arange(3), (1, 2)

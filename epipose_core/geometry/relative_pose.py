@@ -103,7 +103,9 @@ def _sampson_residuals(params, points1, points2, sqrt_weights):
     line2 = homogeneous1 @ essential.T  # E x1
     line1 = homogeneous2 @ essential  # E^T x2
     numerator = np.einsum("ni,ni->n", homogeneous2, line2)
-    denominator = np.sqrt(line2[:, 0] ** 2 + line2[:, 1] ** 2 + line1[:, 0] ** 2 + line1[:, 1] ** 2)
+    denominator = np.sqrt(
+        line2[:, 0] ** 2 + line2[:, 1] ** 2 + line1[:, 0] ** 2 + line1[:, 1] ** 2
+    )
     return sqrt_weights * numerator / np.maximum(denominator, 1e-15)
 
 
@@ -182,7 +184,10 @@ def estimate_relative_pose(
     best = None
     for candidate in essential.reshape(-1, 3, 3):
         rotation, translation, fraction = choose_by_cheirality(
-            candidate, first[inliers_usable], second[inliers_usable], usable_weights[inliers_usable]
+            candidate,
+            first[inliers_usable],
+            second[inliers_usable],
+            usable_weights[inliers_usable],
         )
         if best is None or fraction > best[2]:
             best = (rotation, translation, fraction)

@@ -264,7 +264,9 @@ def _to_camera0_frame(extrinsics: np.ndarray) -> np.ndarray:
     result = np.empty_like(extrinsics)
     for camera, extrinsic in enumerate(extrinsics):
         rotation = extrinsic[:, :3] @ rotation0.T
-        result[camera] = np.hstack([rotation, (extrinsic[:, 3] - rotation @ translation0)[:, None]])
+        result[camera] = np.hstack(
+            [rotation, (extrinsic[:, 3] - rotation @ translation0)[:, None]]
+        )
     return result
 
 
@@ -290,7 +292,9 @@ def _metric_scale(points3d, extrinsics, baseline, bone_length_reference, height)
         if np.isfinite(length) and length > 0:
             ratios.append(height * HUMAN_PROPORTIONS[bone] / length)
     if not ratios:
-        raise InsufficientDataError("no limb was triangulated, so person_height cannot set a scale")
+        raise InsufficientDataError(
+            "no limb was triangulated, so person_height cannot set a scale"
+        )
     return float(np.median(ratios)), "height"
 
 

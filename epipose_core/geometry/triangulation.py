@@ -205,8 +205,12 @@ def _optimal_correction(
         lam, mu, nu = line[:, 0], line[:, 1], line[:, 2]
         return np.stack([-lam * nu, -mu * nu, lam**2 + mu**2], axis=1)
 
-    corrected1 = inverse1 @ np.transpose(rotation1, (0, 2, 1)) @ closest_to_origin(line1)[..., None]
-    corrected2 = inverse2 @ np.transpose(rotation2, (0, 2, 1)) @ closest_to_origin(line2)[..., None]
+    corrected1 = (
+        inverse1 @ np.transpose(rotation1, (0, 2, 1)) @ closest_to_origin(line1)[..., None]
+    )
+    corrected2 = (
+        inverse2 @ np.transpose(rotation2, (0, 2, 1)) @ closest_to_origin(line2)[..., None]
+    )
     corrected1, corrected2 = corrected1[..., 0], corrected2[..., 0]
     return corrected1[:, :2] / corrected1[:, 2:3], corrected2[:, :2] / corrected2[:, 2:3]
 
@@ -245,8 +249,10 @@ def triangulate_polynomial(
               for view in range(2)]  # fmt: skip
     corrected = _optimal_correction(fundamental, pixels[0], pixels[1])
     corrected_normalized = np.stack(
-        [(corrected[view] - intrinsics[view, :2, 2]) @ np.linalg.inv(intrinsics[view, :2, :2]).T
-         for view in range(2)]  # fmt: skip
+        [
+            (corrected[view] - intrinsics[view, :2, 2]) @ np.linalg.inv(intrinsics[view, :2, :2]).T
+            for view in range(2)
+        ]  # fmt: skip
     )
     points[both] = triangulate_dlt(extrinsics, corrected_normalized)
     return points

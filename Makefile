@@ -1,0 +1,29 @@
+# The two commands of the README: `make demo` (the main job) and `make test` (the whole suite).
+# Both create .venv in this checkout when it is missing.
+VENV := .venv
+PYTHON := $(VENV)/bin/python
+INSTALLED := $(VENV)/.installed
+# This machine keeps these torch builds on disk; elsewhere set TORCH_SPEC (e.g. TORCH_SPEC=torch).
+TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
+EXTRAS ?= ros,learn,mediapipe,dev,bench
+DEMO_OUT ?= out/demo
+
+.PHONY: demo test venv clean
+
+venv: $(INSTALLED)
+
+$(INSTALLED): setup.py setup.cfg
+	test -x $(PYTHON) || python3 -m venv $(VENV)
+	$(PYTHON) -m pip install --quiet --upgrade pip
+	$(PYTHON) -m pip install --quiet $(TORCH_SPEC)
+	$(PYTHON) -m pip install --quiet -e '.[$(EXTRAS)]'
+	touch $(INSTALLED)
+
+demo: $(INSTALLED)
+	$(VENV)/bin/epipose demo --out $(DEMO_OUT)
+
+test: $(INSTALLED)
+	$(PYTHON) -m pytest -q
+
+clean:
+	rm -rf $(VENV) out build *.egg-info

@@ -1,0 +1,383 @@
+"""Calibration files: the project's JSON, and import/export of the formats users bring.
+
+Read: epipose JSON, ROS camera_info YAML (camera_calibration_parsers), OpenCV FileStorage YAML,
+Pose2Sim TOML and Qualisys .qca.txt. Write: epipose JSON, Pose2Sim TOML, camera_info YAML.
+Every reader returns a list of :class:`Camera` with world-to-camera poses (identity where a
+format holds intrinsics only).
+
+The epipose JSON format (``"format": "epipose.calibration"``, version 1)::
+
+    {
+      "format": "epipose.calibration", "version": 1,
+      "units": "unit_baseline" | "m" | ...,   # what one unit of t is
+      "world_frame": "cam0",                  # the camera whose frame is the world
+      "cameras": [
+        {"name": "cam0", "width": 640, "height": 480,
+         "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+         "dist": [k1, k2, p1, p2, k3],          # OpenCV order, any of 0/4/5/8/12/14 values
+         "R": [[...], [...], [...]], "t": [tx, ty, tz]}   # world to camera
+      ]
+    }
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import tomllib
+import xml.etree.ElementTree as ElementTree
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from .camera import Camera
+
+__all__ = [
+    "CalibrationFileError",
+    "load_calibration",
+    "save_calibration",
+    "read_epipose_json",
+    "write_epipose_json",
+    "read_camera_info_yaml",
+    "write_camera_info_yaml",
+    "read_opencv_yaml",
+    "read_pose2sim_toml",
+    "write_pose2sim_toml",
+    "read_qualisys",
+]
+
+FORMAT_NAME = "epipose.calibration"
+FORMAT_VERSION = 1
+
+
+class CalibrationFileError(ValueError):
+    """A calibration file that cannot be read, with the file and the reason."""
+
+
+def _fail(path, reason: str):
+    raise CalibrationFileError(f"{path}: {reason}")
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    """Write through a temporary file and rename, so a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(handle, "w") as stream:
+            stream.write(text)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def read_epipose_json(path) -> list[Camera]:
+    try:
+        document = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as error:
+        _fail(path, f"not valid JSON ({error})")
+    if document.get("format") != FORMAT_NAME:
+        _fail(path, f"'format' is {document.get('format')!r}, expected {FORMAT_NAME!r}")
+    if document.get("version", 0) > FORMAT_VERSION:
+        _fail(path, f"version {document['version']} is newer than this epipose reads")
+    cameras = []
+    for index, entry in enumerate(document.get("cameras", [])):
+        try:
+            cameras.append(
+                Camera(
+                    K=entry["K"],
+                    dist=entry.get("dist", []),
+                    R=entry.get("R", np.eye(3)),
+                    t=entry.get("t", np.zeros(3)),
+                    width=int(entry.get("width", 0)),
+                    height=int(entry.get("height", 0)),
+                    name=entry.get("name", f"cam{index}"),
+                )  # fmt: skip
+            )
+        except (KeyError, ValueError) as error:
+            _fail(path, f"camera {index}: {error}")
+    if not cameras:
+        _fail(path, "holds no cameras")
+    return cameras
+
+
+def write_epipose_json(path, cameras: list[Camera], units: str = "unit_baseline") -> None:
+    document = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "units": units,
+        "world_frame": cameras[0].name,
+        "cameras": [
+            {
+                "name": camera.name,
+                "width": camera.width,
+                "height": camera.height,
+                "K": camera.K.tolist(),
+                "dist": camera.dist.tolist(),
+                "R": camera.R.tolist(),
+                "t": camera.t.tolist(),
+            }  # fmt: skip
+            for camera in cameras
+        ],
+    }
+    _atomic_write(path, json.dumps(document, indent=2) + "\n")
+
+
+def _matrix_entry(node, rows: int, cols: int, path, key: str) -> np.ndarray:
+    if not isinstance(node, dict) or "data" not in node:
+        _fail(path, f"'{key}' must be a mapping with rows, cols and data")
+    data = np.asarray(node["data"], dtype=float)
+    if data.size != rows * cols and rows * cols > 0:
+        _fail(path, f"'{key}' holds {data.size} values, expected {rows * cols}")
+    return data.reshape(rows, cols) if rows * cols > 0 else data
+
+
+def read_camera_info_yaml(path) -> list[Camera]:
+    """A ROS camera_info YAML (the camera_calibration_parsers layout): intrinsics only."""
+    try:
+        document = yaml.safe_load(Path(path).read_text())
+    except yaml.YAMLError as error:
+        _fail(path, f"not valid YAML ({error})")
+    if not isinstance(document, dict) or "camera_matrix" not in document:
+        _fail(path, "no 'camera_matrix': not a ROS camera_info YAML")
+    matrix = _matrix_entry(document["camera_matrix"], 3, 3, path, "camera_matrix")
+    distortion = document.get("distortion_coefficients", {"data": []})
+    dist = np.asarray(distortion.get("data", []), dtype=float)
+    model = document.get("distortion_model", "plumb_bob")
+    if model not in ("plumb_bob", "rational_polynomial", "") and dist.any():
+        _fail(path, f"distortion_model {model!r} is not an OpenCV pinhole model")
+    return [
+        Camera(
+            K=matrix,
+            dist=dist,
+            width=int(document.get("image_width", 0)),
+            height=int(document.get("image_height", 0)),
+            name=str(document.get("camera_name", Path(path).stem)),
+        )  # fmt: skip
+    ]
+
+
+def write_camera_info_yaml(path, camera: Camera) -> None:
+    """Intrinsics as the camera_info YAML that ROS camera drivers load."""
+    dist = camera.dist if camera.dist.size else np.zeros(5)
+    model = "rational_polynomial" if dist.size == 8 else "plumb_bob"
+    projection = np.hstack([camera.K, np.zeros((3, 1))])
+    document = {
+        "image_width": int(camera.width),
+        "image_height": int(camera.height),
+        "camera_name": camera.name,
+        "camera_matrix": {"rows": 3, "cols": 3, "data": camera.K.reshape(-1).tolist()},
+        "distortion_model": model,
+        "distortion_coefficients": {"rows": 1, "cols": int(dist.size), "data": dist.tolist()},
+        "rectification_matrix": {"rows": 3, "cols": 3, "data": np.eye(3).reshape(-1).tolist()},
+        "projection_matrix": {"rows": 3, "cols": 4, "data": projection.reshape(-1).tolist()},
+    }
+    _atomic_write(path, yaml.safe_dump(document, sort_keys=False))
+
+
+_OPENCV_KEYS = {
+    "K": ("camera_matrix", "cameraMatrix", "K", "intrinsic_matrix", "M"),
+    "dist": ("distortion_coefficients", "dist_coeffs", "distCoeffs", "D", "dist"),
+    "R": ("R", "rotation_matrix", "rotation"),
+    "rvec": ("rvec", "rvecs"),
+    "t": ("T", "t", "tvec", "translation"),
+    "width": ("image_width", "width"),
+    "height": ("image_height", "height"),
+}
+
+
+def read_opencv_yaml(path) -> list[Camera]:
+    """An OpenCV FileStorage YAML/XML (as written by the calibration samples)."""
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    if not storage.isOpened():
+        _fail(path, "OpenCV cannot open it as a FileStorage YAML/XML file")
+    try:
+        found = {}
+        for role, keys in _OPENCV_KEYS.items():
+            for key in keys:
+                node = storage.getNode(key)
+                if node.empty():
+                    continue
+                found[role] = node.real() if node.isReal() or node.isInt() else node.mat()
+                break
+        if found.get("K") is None:
+            _fail(path, f"no camera matrix under any of {_OPENCV_KEYS['K']}")
+        rotation = found.get("R")
+        if rotation is not None and np.asarray(rotation).size == 3:
+            found["rvec"], rotation = rotation, None
+        if rotation is None and found.get("rvec") is not None:
+            rotation, _ = cv2.Rodrigues(np.asarray(found["rvec"], dtype=float).reshape(3))
+        return [
+            Camera(
+                K=found["K"],
+                dist=np.zeros(0) if found.get("dist") is None else found["dist"],
+                R=np.eye(3) if rotation is None else rotation,
+                t=np.zeros(3) if found.get("t") is None else np.reshape(found["t"], 3),
+                width=int(found.get("width") or 0),
+                height=int(found.get("height") or 0),
+                name=Path(path).stem,
+            )  # fmt: skip
+        ]
+    finally:
+        storage.release()
+
+
+def read_pose2sim_toml(path) -> list[Camera]:
+    """Pose2Sim's Calib.toml: one table per camera, rvec and translation in metres."""
+    try:
+        document = tomllib.loads(Path(path).read_text())
+    except tomllib.TOMLDecodeError as error:
+        _fail(path, f"not valid TOML ({error})")
+    cameras = []
+    for key, table in document.items():
+        if key == "metadata" or not isinstance(table, dict):
+            continue
+        try:
+            if table.get("fisheye", False):
+                _fail(path, f"camera {key} is a fisheye model, which epipose does not support")
+            rotation, _ = cv2.Rodrigues(np.asarray(table["rotation"], dtype=float))
+            width, height = (int(round(v)) for v in table.get("size", (0, 0)))
+            cameras.append(
+                Camera(
+                    K=table["matrix"],
+                    dist=table.get("distortions", []),
+                    R=rotation,
+                    t=table["translation"],
+                    width=width,
+                    height=height,
+                    name=str(table.get("name", key)),
+                )  # fmt: skip
+            )
+        except KeyError as error:
+            _fail(path, f"camera {key} lacks {error}")
+    if not cameras:
+        _fail(path, "holds no camera tables")
+    return cameras
+
+
+def _toml_list(values) -> str:
+    return "[ " + ", ".join(repr(float(v)) for v in values) + "]"
+
+
+def write_pose2sim_toml(path, cameras: list[Camera]) -> None:
+    """Export for Pose2Sim; its translations are in metres, so give metric cameras."""
+    blocks = []
+    for camera in cameras:
+        rotation_vector, _ = cv2.Rodrigues(camera.R)
+        dist = np.zeros(4) if camera.dist.size == 0 else camera.dist[:4]
+        matrix = "[ " + ", ".join(_toml_list(row) for row in camera.K) + "]"
+        blocks.append(
+            f'[{camera.name}]\nname = "{camera.name}"\n'
+            f"size = {_toml_list([camera.width, camera.height])}\nmatrix = {matrix}\n"
+            f"distortions = {_toml_list(dist)}\n"
+            f"rotation = {_toml_list(rotation_vector.reshape(3))}\n"
+            f"translation = {_toml_list(camera.t)}\nfisheye = false\n"
+        )
+    blocks.append("[metadata]\nadjusted = false\nerror = 0.0\n")
+    _atomic_write(path, "\n".join(blocks))
+
+
+def read_qualisys(path) -> list[Camera]:
+    """Qualisys .qca.txt: intrinsics in 1/64 pixel, camera position in mm and a rotation
+    matrix M read row-wise; OpenCV's pose is R = diag(1, -1, -1) M, t = diag(1, -1, -1)(-M p)
+    with p in metres (the conversion documented with the Pose2Sim demo data)."""
+    try:
+        root = ElementTree.parse(path).getroot()
+    except ElementTree.ParseError as error:
+        _fail(path, f"not valid XML ({error})")
+    flip = np.diag([1.0, -1.0, -1.0])
+    cameras = []
+    for element in root.iter("camera"):
+        if element.get("active", "1") != "1":
+            continue
+        transform, intrinsic = element.find("transform"), element.find("intrinsic")
+        video = element.find("fov_video")
+        if transform is None or intrinsic is None:
+            _fail(path, f"camera {element.get('serial')} lacks transform or intrinsic")
+        try:
+            matrix = np.array(
+                [[float(transform.get(f"r{row}{col}")) for col in (1, 2, 3)] for row in (1, 2, 3)]
+            )
+            position = np.array([float(transform.get(axis)) for axis in "xyz"]) / 1000.0
+            value = {key: float(intrinsic.get(key)) for key in (
+                "focalLengthU", "focalLengthV", "centerPointU", "centerPointV",
+                "radialDistortion1", "radialDistortion2", "radialDistortion3",
+                "tangentalDistortion1", "tangentalDistortion2",
+            )}  # fmt: skip
+        except (TypeError, ValueError) as error:
+            _fail(path, f"camera {element.get('serial')}: missing or bad number ({error})")
+        left = float(video.get("left", 0)) if video is not None else 0.0
+        top = float(video.get("top", 0)) if video is not None else 0.0
+        intrinsics = np.array([
+            [value["focalLengthU"] / 64, 0.0, value["centerPointU"] / 64 - left],
+            [0.0, value["focalLengthV"] / 64, value["centerPointV"] / 64 - top],
+            [0.0, 0.0, 1.0],
+        ])  # fmt: skip
+        dist = [value["radialDistortion1"], value["radialDistortion2"],
+                value["tangentalDistortion1"], value["tangentalDistortion2"],
+                value["radialDistortion3"]]  # fmt: skip
+        width = int(float(video.get("right")) - left + 1) if video is not None else 0
+        height = int(float(video.get("bottom")) - top + 1) if video is not None else 0
+        rotation = flip @ matrix
+        # Qualisys rotations are orthonormal only to the digits printed; re-orthonormalise.
+        u, _, vt = np.linalg.svd(rotation)
+        rotation = u @ vt
+        cameras.append(
+            Camera(
+                intrinsics,
+                dist,
+                rotation,
+                flip @ (-matrix @ position),
+                width,
+                height,
+                element.get("serial", f"cam{len(cameras)}"),
+            )
+        )
+    if not cameras:
+        _fail(path, "holds no active cameras")
+    return cameras
+
+
+def load_calibration(path) -> list[Camera]:
+    """Read any supported calibration file, choosing the reader by name and content."""
+    path = Path(path)
+    if not path.is_file():
+        raise CalibrationFileError(f"{path}: no such file")
+    name = path.name.lower()
+    if name.endswith(".json"):
+        return read_epipose_json(path)
+    if name.endswith(".toml"):
+        return read_pose2sim_toml(path)
+    if name.endswith(".qca.txt") or name.endswith(".qca") or name.endswith(".xml"):
+        text_start = path.read_text(errors="replace")[:2000]
+        if "<calibration" in text_start:
+            return read_qualisys(path)
+        return read_opencv_yaml(path)
+    if name.endswith((".yaml", ".yml")):
+        head = path.read_text(errors="replace")[:200]
+        if head.lstrip().startswith("%YAML"):
+            return read_opencv_yaml(path)
+        return read_camera_info_yaml(path)
+    raise CalibrationFileError(
+        f"{path}: unknown calibration format; expected .json (epipose), .toml (Pose2Sim), "
+        ".qca.txt (Qualisys), or .yaml (ROS camera_info or OpenCV)"
+    )
+
+
+def save_calibration(path, cameras: list[Camera], units: str = "unit_baseline") -> None:
+    """Write by extension: .json (epipose), .toml (Pose2Sim) or .yaml (one camera_info)."""
+    name = str(path).lower()
+    if name.endswith(".json"):
+        write_epipose_json(path, cameras, units)
+    elif name.endswith(".toml"):
+        write_pose2sim_toml(path, cameras)
+    elif name.endswith((".yaml", ".yml")):
+        if len(cameras) != 1:
+            raise ValueError("a camera_info YAML holds one camera; write one file per camera")
+        write_camera_info_yaml(path, cameras[0])
+    else:
+        raise ValueError(f"{path}: write .json, .toml or .yaml")

@@ -1,0 +1,40 @@
+"""ament_python package: the pure library epipose_core and the ROS 2 adapter epipose_ros."""
+
+from setuptools import find_packages, setup
+
+PACKAGE = "epipose_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    description="Self-supervised 3D human pose from uncalibrated cameras (EpipolarPose), ROS 2",
+    license="Apache-2.0",
+    python_requires=">=3.11",
+    packages=find_packages(
+        include=["epipose_core", "epipose_core.*", "epipose_ros", "epipose_ros.*"]
+    ),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+    ],
+    install_requires=[
+        "numpy>=1.24",
+        "scipy>=1.10",
+        "opencv-python-headless>=4.8",
+        "matplotlib>=3.7",
+        "pyyaml>=6",
+        "tqdm>=4.60",
+        "mcap>=1.1",
+        "mcap-ros2-support>=0.5",
+    ],
+    extras_require={
+        # Users with an apt ROS 2 Jazzy install leave this out and use the system rclpy.
+        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
+        "learn": ["torch>=2.1", "torchvision>=0.16"],
+        "mediapipe": ["mediapipe==0.10.14"],
+        "dev": ["pytest>=7", "hypothesis>=6", "ruff>=0.5", "rosbags>=0.9"],
+        "bench": ["aniposelib>=0.5"],
+    },
+    entry_points={"console_scripts": ["epipose = epipose_ros.cli:main"]},
+    zip_safe=True,
+)
