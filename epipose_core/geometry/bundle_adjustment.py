@@ -167,8 +167,10 @@ def bundle_adjust(
         camera_params, _ = _unpack(params, len(free_cameras), len(point_index))
         return scale_residual(*rotations_and_translations(camera_params))
 
-    start_rotations = Rotation.from_matrix(extrinsics[free_cameras, :, :3]).as_rotvec()
-    start_cameras = np.hstack([start_rotations, extrinsics[free_cameras, :, 3]]).reshape(-1, 6)
+    start_cameras = np.zeros((0, 6))
+    if free_cameras:
+        start_rotations = Rotation.from_matrix(extrinsics[free_cameras, :, :3]).as_rotvec()
+        start_cameras = np.hstack([start_rotations, extrinsics[free_cameras, :, 3]])
     start = np.concatenate([start_cameras.reshape(-1), points3d[point_index].reshape(-1)])
     solution = least_squares(
         residuals,
