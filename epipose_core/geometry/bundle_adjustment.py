@@ -115,10 +115,8 @@ def bundle_adjust(
     def project(params):
         camera_params, points = _unpack(params, len(free_cameras), len(point_index))
         rotations, translations = rotations_and_translations(camera_params)
-        in_camera = (
-            np.einsum("nij,nj->ni", rotations[observed_camera], points[observed_point])
-            + translations[observed_camera]
-        )
+        in_camera = (rotations[observed_camera] @ points[observed_point][:, :, None])[:, :, 0]
+        in_camera += translations[observed_camera]
         # Points that slip behind a camera get a large but finite residual instead of a flip.
         depth = np.maximum(in_camera[:, 2], 1e-6)
         return camera_params, points, rotations, translations, in_camera, depth
@@ -148,10 +146,11 @@ def bundle_adjust(
             right_jacobians = _right_jacobians(camera_params[:, :3])  # (free cameras, 3, 3)
             rotation_free = rotations[observed_camera[free]]
             # d(R X)/d(omega) = -R [X]x J_r(omega), exact for the rotation-vector parameters.
-            d_rotation = -np.einsum(
-                "nij,njk,nkl->nil", rotation_free, _skew_batch(points[observed_point[free]]),
-                right_jacobians[observed_slot[free]],
-            )  # fmt: skip
+            d_rotation = -(
+                rotation_free
+                @ _skew_batch(points[observed_point[free]])
+                @ right_jacobians[observed_slot[free]]
+            )
             camera_block = np.concatenate(
                 [d_projection[free] @ d_rotation, d_projection[free]], axis=2
             )  # (n free, 2, 6)

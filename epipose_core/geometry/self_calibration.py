@@ -46,6 +46,9 @@ class CalibrationOptions:
             random; the rest are triangulated afterwards with the refined cameras.
         outlier_factor: observations beyond this many robust sigmas of the refined residuals
             (and beyond ``threshold_px``) are dropped before the last refinement.
+        max_seed_pairs: camera pairs (those sharing the most joints) whose relative pose is
+            estimated to choose the seed pair.
+        min_pnp_points: triangulated joints a camera must see to be registered by PnP.
         max_pair_points: correspondences a camera pair's RANSAC sees at most, sampled at
             random; the bundle adjustment uses the rest.
         bundle_adjustment: False stops after the pairwise and PnP initialisation.
@@ -63,6 +66,8 @@ class CalibrationOptions:
     max_bundle_points: int = 4000
     outlier_factor: float = 4.0
     max_pair_points: int = 3000
+    max_seed_pairs: int = 12
+    min_pnp_points: int = 12
     bundle_adjustment: bool = True
     seed: int = 0
 
@@ -118,30 +123,35 @@ def _options(overrides: dict) -> CalibrationOptions:
 
 
 def _pairwise_poses(normalized, weights, shared, focal_lengths, cameras, options):
+    """Relative poses of the camera pairs that share the most joints (the seed candidates)."""
     poses: dict[tuple[int, int], RelativePose] = {}
     n_cameras = len(cameras)
-    for i in range(n_cameras):
-        for j in range(i + 1, n_cameras):
-            if shared[i, j] < options.min_shared:
-                continue
-            pair_weights = np.minimum(weights[i], weights[j])
-            both = np.flatnonzero(pair_weights > 0)
-            if len(both) > options.max_pair_points:
-                keep = np.random.default_rng(options.seed).choice(
-                    both, options.max_pair_points, replace=False
-                )
-                pair_weights = np.zeros_like(pair_weights)
-                pair_weights[keep] = np.minimum(weights[i, keep], weights[j, keep])
-            threshold = options.threshold_px / np.sqrt(focal_lengths[i] * focal_lengths[j])
-            try:
-                poses[(i, j)] = estimate_relative_pose(
-                    normalized[i], normalized[j], pair_weights,
-                    threshold=threshold, method=options.method,
-                    robust_method=options.robust_method,
-                    intrinsics1=cameras[i].K, intrinsics2=cameras[j].K,
-                )  # fmt: skip
-            except (InsufficientDataError, ValueError) as error:
-                logger.info("pair %s-%s skipped: %s", cameras[i].name, cameras[j].name, error)
+    candidates = [
+        (shared[i, j], i, j)
+        for i in range(n_cameras)
+        for j in range(i + 1, n_cameras)
+        if shared[i, j] >= options.min_shared
+    ]
+    # Only the seed comes from a pair; the rest register by PnP, so a few good pairs suffice.
+    for _, i, j in sorted(candidates, reverse=True)[: options.max_seed_pairs]:
+        pair_weights = np.minimum(weights[i], weights[j])
+        both = np.flatnonzero(pair_weights > 0)
+        if len(both) > options.max_pair_points:
+            keep = np.random.default_rng(options.seed).choice(
+                both, options.max_pair_points, replace=False
+            )
+            pair_weights = np.zeros_like(pair_weights)
+            pair_weights[keep] = np.minimum(weights[i, keep], weights[j, keep])
+        threshold = options.threshold_px / np.sqrt(focal_lengths[i] * focal_lengths[j])
+        try:
+            poses[(i, j)] = estimate_relative_pose(
+                normalized[i], normalized[j], pair_weights,
+                threshold=threshold, method=options.method,
+                robust_method=options.robust_method,
+                intrinsics1=cameras[i].K, intrinsics2=cameras[j].K,
+            )  # fmt: skip
+        except (InsufficientDataError, ValueError) as error:
+            logger.info("pair %s-%s skipped: %s", cameras[i].name, cameras[j].name, error)
     return poses
 
 
@@ -189,23 +199,25 @@ def _initialise(normalized, weights, focal_lengths, poses, cameras, options):
             extrinsics[registered], normalized[registered], weights[registered],
             focal_lengths[registered], options.threshold_px,
         )  # fmt: skip
-        candidates = [c for c in range(n_cameras) if c not in registered]
-        seen = {
-            c: int((np.isfinite(points3d).all(1) & (weights[c] > 0)).sum()) for c in candidates
-        }
-        camera = max(seen, key=seen.get)
-        pose, support = _register_by_pnp(
-            points3d, normalized[camera], weights[camera], threshold, options.seed
-        )
-        if pose is None:
-            names = [cameras[c].name for c in candidates]
+        # Register, in one round, every camera that sees enough of the triangulated joints;
+        # then one bundle adjustment before the next round.
+        added, best_support = [], 0
+        for camera in [c for c in range(n_cameras) if c not in registered]:
+            pose, support = _register_by_pnp(
+                points3d, normalized[camera], weights[camera], threshold, options.seed
+            )
+            best_support = max(best_support, support)
+            if pose is not None and support >= options.min_pnp_points:
+                extrinsics[camera] = pose
+                added.append(camera)
+        if not added:
+            names = [cameras[c].name for c in range(n_cameras) if c not in registered]
             raise DisconnectedCamerasError(
                 f"cameras {names} share too few triangulated joints with the others "
-                f"(best {support}); they need to see the person at the same time as the rest"
+                f"(best {best_support}); they need to see the person at the same time as the rest"
             )
-        extrinsics[camera] = pose
-        registered.append(camera)
-        if options.bundle_adjustment:
+        registered += added
+        if options.bundle_adjustment and len(registered) < n_cameras:
             points3d, _ = triangulate_robust(
                 extrinsics[registered], normalized[registered], weights[registered],
                 focal_lengths[registered], options.threshold_px,

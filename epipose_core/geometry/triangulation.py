@@ -53,7 +53,7 @@ def project_normalized(extrinsics: np.ndarray, points3d: np.ndarray) -> np.ndarr
         (C, N, 2) normalized coordinates, NaN behind a camera or for missing points.
     """
     homogeneous = np.concatenate([points3d, np.ones(points3d.shape[:-1] + (1,))], axis=-1)
-    in_camera = np.einsum("cij,nj->cni", extrinsics, homogeneous)
+    in_camera = homogeneous @ np.swapaxes(extrinsics, 1, 2)  # (C, N, 3)
     depth = in_camera[..., 2:3]
     with np.errstate(divide="ignore", invalid="ignore"):
         projected = in_camera[..., :2] / depth
@@ -89,7 +89,8 @@ def triangulate_dlt(
     rows = (
         observed[..., :, None] * extrinsics[:, None, 2:3, :] - extrinsics[:, None, :2, :]
     ) * weights[..., None, None]
-    normal_matrix = np.einsum("cnri,cnrj->nij", rows, rows)
+    stacked = np.moveaxis(rows, 0, 1).reshape(rows.shape[1], -1, 4)  # (N, 2C, 4)
+    normal_matrix = np.swapaxes(stacked, 1, 2) @ stacked
     _, eigenvectors = np.linalg.eigh(normal_matrix)
     homogeneous = eigenvectors[..., :, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -340,9 +341,9 @@ def triangulate_robust(
         best_score = np.full(chunk_points.shape[1], -np.inf)
         best_inliers = np.zeros((n_cameras, chunk_points.shape[1]), dtype=bool)
         for i, j in pairs:
-            pair_weights = np.zeros_like(chunk_weights)
-            pair_weights[[i, j]] = chunk_weights[[i, j]]
-            proposal = triangulate_dlt(extrinsics, chunk_points, pair_weights)
+            proposal = triangulate_dlt(
+                extrinsics[[i, j]], chunk_points[[i, j]], chunk_weights[[i, j]]
+            )
             errors = reprojection_errors(extrinsics, chunk_points, proposal) * focal_lengths
             agree = (chunk_weights > 0) & (errors < threshold_px)
             # Ties in summed confidence go to the proposal with the smaller residuals.

@@ -1,0 +1,395 @@
+"""Benchmarks of the geometry core: accuracy on real footage and real 3D, and speed.
+
+    .venv/bin/python bench/bench_geometry.py                 # every section, print tables
+    .venv/bin/python bench/bench_geometry.py --write-readme  # and put them into README.md
+    .venv/bin/python bench/bench_geometry.py --section speed
+
+Sections:
+  pose2sim   real footage: Pose2Sim's Demo_SinglePerson (4 cameras, 1088x1920), BlazePose 2D
+             from mediapipe==0.10.14, self-calibration against the Qualisys extrinsics.
+  panoptic   real 3D: CMU Panoptic joints19 from ../shared/data projected through the real
+             31 HD cameras with 2 px noise and 5 % gross outliers.
+  synthetic  generated scenes at several noise and outlier levels.
+  speed      batched DLT vs aniposelib's CameraGroup.triangulate (warm) on the same input, and
+             self-calibration of 4 cameras x 1000 frames.
+Each accuracy section also runs the naive pipeline (bench/naive_calibration.py) on the same
+input. Real data missing on this machine makes its section print a skip line, not fail.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from naive_calibration import naive_calibrate, naive_extrinsics  # noqa: E402
+
+from epipose_core.calibration_io import load_calibration  # noqa: E402
+from epipose_core.camera import Camera  # noqa: E402
+from epipose_core.geometry import (  # noqa: E402
+    calibrate,
+    relative_rotation_errors_deg,
+    similarity_transform,
+    triangulate,
+)
+from epipose_core.geometry.rotations import apply_similarity  # noqa: E402
+from epipose_core.skeleton import FROM_BLAZEPOSE  # noqa: E402
+from epipose_core.synthetic import make_scene, observe  # noqa: E402
+
+SHARED_DATA = ROOT.parent / "shared" / "data"
+CACHE = ROOT / "bench" / ".cache"
+POSE2SIM_VERSION = "0.10.49"
+# BlazePose landmarks 11-32: shoulders to feet, hands included. The face landmarks (0-10) are
+# left out: BlazePose places them even when the face is turned away from the camera.
+BLAZEPOSE_BODY = list(range(11, 33))
+
+
+def _rotation_row(name: str, estimated, reference) -> tuple[str, dict]:
+    errors = relative_rotation_errors_deg(estimated, reference)
+    values = np.array(list(errors.values()))
+    summary = {"median": float(np.nanmedian(values)), "max": float(np.nanmax(values))}
+    return f"| {name} | {summary['median']:.2f} | {summary['max']:.2f} |", summary
+
+
+# ---------------------------------------------------------------- pose2sim (real footage)
+
+
+def _pose2sim_demo() -> Path | None:
+    demo = CACHE / "Pose2Sim" / "Demo_SinglePerson"
+    if demo.is_dir():
+        return demo
+    CACHE.mkdir(parents=True, exist_ok=True)
+    wheel = CACHE / f"pose2sim-{POSE2SIM_VERSION}-py3-none-any.whl"
+    if not wheel.exists():
+        command = [sys.executable, "-m", "pip", "download", "--no-deps", "--quiet",
+                   f"pose2sim=={POSE2SIM_VERSION}", "-d", str(CACHE)]  # fmt: skip
+        if subprocess.run(command, capture_output=True).returncode != 0 or not wheel.exists():
+            return None
+    with zipfile.ZipFile(wheel) as archive:
+        members = [m for m in archive.namelist() if m.startswith("Pose2Sim/Demo_SinglePerson/")]
+        archive.extractall(CACHE, members)
+    return demo if demo.is_dir() else None
+
+
+def _blazepose_2d(video: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """(F, 33, 2) pixels, (F, 33) visibility and frames/s for one video, cached."""
+    cached = CACHE / f"{video.stem}_blazepose.npz"
+    if cached.exists():
+        data = np.load(cached)
+        return data["points"], data["visibility"], float(data["fps"])
+    import cv2
+    import mediapipe
+
+    capture = cv2.VideoCapture(str(video))
+    # model_complexity=1 is pose_landmark_full, the model the wheel ships (2 would download).
+    estimator = mediapipe.solutions.pose.Pose(static_image_mode=False, model_complexity=1)
+    points, visibility, started = [], [], time.perf_counter()
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        height, width = frame.shape[:2]
+        found = estimator.process(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)).pose_landmarks
+        if found is None:
+            points.append(np.full((33, 2), np.nan))
+            visibility.append(np.zeros(33))
+            continue
+        points.append([[mark.x * width, mark.y * height] for mark in found.landmark])
+        visibility.append([mark.visibility for mark in found.landmark])
+    fps = len(points) / (time.perf_counter() - started)
+    np.savez(cached, points=np.array(points), visibility=np.array(visibility), fps=fps)
+    return np.array(points), np.array(visibility), fps
+
+
+def bench_pose2sim() -> list[str]:
+    try:
+        import mediapipe  # noqa: F401
+    except ImportError:
+        return [
+            "pose2sim: skipped (mediapipe==0.10.14 is not installed: pip install -e '.[mediapipe]')"
+        ]
+    demo = _pose2sim_demo()
+    if demo is None:
+        return [f"pose2sim: skipped (could not get pose2sim=={POSE2SIM_VERSION} from PyPI)"]
+    reference = load_calibration(demo / "calibration" / "Calib.qca.txt")
+    names = [camera.name for camera in reference]
+    detections = [_blazepose_2d(demo / "videos" / f"{name}.mp4") for name in names]
+    points = np.stack([d[0] for d in detections])
+    visibility = np.stack([d[1] for d in detections])
+    fps = np.mean([d[2] for d in detections])
+    reference_rotations = np.stack([camera.R for camera in reference])
+    intrinsics = [(camera.K, camera.dist) for camera in reference]
+
+    lines = [
+        f"Real footage: Pose2Sim Demo_SinglePerson, {points.shape[1]} frames x 4 cameras "
+        f"(1088x1920), BlazePose (mediapipe 0.10.14, {fps:.0f} frames/s per stream here), "
+        "Qualisys intrinsics. Relative rotation error against the Qualisys extrinsics over "
+        "the 6 camera pairs, degrees:",
+        "",
+        "| pipeline | median | max |",
+        "| --- | --- | --- |",
+    ]
+    results = {}
+    started = time.perf_counter()
+    result = calibrate(points[:, :, BLAZEPOSE_BODY], intrinsics, visibility[:, :, BLAZEPOSE_BODY])
+    seconds = time.perf_counter() - started
+    row, results["epipose"] = _rotation_row(
+        f"epipose, 22 BlazePose body landmarks ({seconds:.1f} s)", result.rotations,
+        reference_rotations,
+    )  # fmt: skip
+    lines.append(row)
+    mapped, mapped_confidence = FROM_BLAZEPOSE.apply(points, visibility)
+    result = calibrate(mapped, intrinsics, mapped_confidence)
+    row, results["epipose_h36m17"] = _rotation_row(
+        "epipose, BlazePose mapped to H36M-17", result.rotations, reference_rotations
+    )
+    lines.append(row)
+    naive = naive_calibrate(points[:, :, BLAZEPOSE_BODY], reference)
+    row, results["naive"] = _rotation_row(
+        "naive (E + RANSAC 3 px + recoverPose + PnP), same 22 landmarks", naive,
+        reference_rotations,
+    )  # fmt: skip
+    lines.append(row)
+    print(json.dumps({"pose2sim": results}))
+    return lines
+
+
+# ---------------------------------------------------------------- panoptic (real 3D)
+
+
+def _panoptic(sequence: Path) -> tuple[list[Camera], np.ndarray]:
+    calibration = json.loads(next(sequence.glob("calibration_*.json")).read_text())
+    cameras = []
+    for entry in calibration["cameras"]:
+        if entry["type"] != "hd":
+            continue
+        cameras.append(
+            Camera(
+                K=entry["K"],
+                dist=np.asarray(entry["distCoef"]),
+                R=entry["R"],
+                t=np.asarray(entry["t"]).reshape(3) / 100.0,  # cm -> m
+                width=entry["resolution"][0],
+                height=entry["resolution"][1],
+                name=entry["name"],
+            )  # fmt: skip
+        )
+    poses = []
+    for frame in sorted((sequence / "hdPose3d_stage1_coco19").glob("*.json")):
+        for body in json.loads(frame.read_text())["bodies"]:
+            joints = np.asarray(body["joints19"], dtype=float).reshape(-1, 4)
+            joints[joints[:, 3] <= 0.1, :3] = np.nan
+            poses.append(joints[:, :3] / 100.0)
+    return cameras, np.stack(poses)
+
+
+def bench_panoptic() -> list[str]:
+    root = SHARED_DATA / "panoptic"
+    if not root.is_dir():
+        return [f"panoptic: skipped ({root} is absent)"]
+    lines = [
+        "Real 3D: CMU Panoptic joints19 (20 frames x 3 people per sequence) projected through "
+        "the real 31 HD cameras (1920x1080, real distortion) with 2 px noise and 5 % gross "
+        "outliers. Maximum relative rotation error over all 465 camera pairs, and the "
+        "triangulation from the self-calibrated cameras after one similarity alignment:",
+        "",
+        "| sequence | pipeline | max rotation error deg | median deg | mean per-joint error mm |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    results = {}
+    for sequence in sorted(root.iterdir()):
+        cameras, poses = _panoptic(sequence)
+        points2d, confidence, _ = observe(cameras, poses, noise_px=2.0, outlier_ratio=0.05, seed=0)
+        reference = np.stack([camera.R for camera in cameras])
+        started = time.perf_counter()
+        result = calibrate(points2d, [(c.K, c.dist) for c in cameras], confidence)
+        seconds = time.perf_counter() - started
+        errors = np.array(list(relative_rotation_errors_deg(result.rotations, reference).values()))
+        aligned = apply_similarity(
+            result.points3d, *similarity_transform(result.points3d.reshape(-1, 3),
+                                                   poses.reshape(-1, 3)),
+        )  # fmt: skip
+        mpjpe = float(np.nanmean(np.linalg.norm(aligned - poses, axis=-1)) * 1000)
+        lines.append(
+            f"| {sequence.name} | epipose ({seconds:.1f} s) | {errors.max():.3f} | "
+            f"{np.median(errors):.3f} | {mpjpe:.1f} |"
+        )
+        naive = naive_calibrate(points2d, cameras)
+        naive_errors = np.array(list(relative_rotation_errors_deg(naive, reference).values()))
+        naive_mpjpe = _naive_triangulation_error(points2d, cameras, poses)
+        lines.append(
+            f"| {sequence.name} | naive | {np.nanmax(naive_errors):.3f} | "
+            f"{np.nanmedian(naive_errors):.3f} | {naive_mpjpe} |"
+        )
+        results[sequence.name] = {"max_deg": float(errors.max()), "mpjpe_mm": mpjpe,
+                                  "naive_max_deg": float(np.nanmax(naive_errors))}  # fmt: skip
+    print(json.dumps({"panoptic": results}))
+    return lines
+
+
+def _naive_triangulation_error(points2d, cameras, poses) -> str:
+    """Mean per-joint error (mm, after one similarity) of DLT from the naive cameras."""
+    extrinsics = naive_extrinsics(points2d, cameras)
+    if not np.isfinite(extrinsics).all():
+        return "n/a (PnP failed)"
+    posed = [camera.with_pose(e[:, :3], e[:, 3]) for camera, e in zip(cameras, extrinsics)]
+    points = triangulate(points2d, posed, method="dlt")
+    aligned = apply_similarity(
+        points, *similarity_transform(points.reshape(-1, 3), poses.reshape(-1, 3))
+    )
+    return f"{np.nanmean(np.linalg.norm(aligned - poses, axis=-1)) * 1000:.1f}"
+
+
+# ---------------------------------------------------------------- synthetic
+
+
+def bench_synthetic() -> list[str]:
+    lines = [
+        "Synthetic: 4 cameras in a jittered ring, 300 frames of a walking, gesturing person "
+        "(640x480, f = 550 px), 5 % of joints occluded:",
+        "",
+        "| 2D noise px | gross outliers | epipose max rotation error deg | epipose mean per-joint "
+        "error mm | naive max rotation error deg |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for noise, outliers in ((0.5, 0.0), (1.0, 0.05), (2.0, 0.05), (4.0, 0.10)):
+        scene = make_scene(4, 300, noise, outliers, 0.05, seed=3, jitter=0.3)
+        reference = np.stack([camera.R for camera in scene.cameras])
+        result = calibrate(scene.points2d, scene.intrinsics, scene.confidence)
+        errors = relative_rotation_errors_deg(result.rotations, reference).values()
+        aligned = apply_similarity(
+            result.points3d,
+            *similarity_transform(result.points3d.reshape(-1, 3), scene.points3d.reshape(-1, 3)),
+        )
+        mpjpe = np.nanmean(np.linalg.norm(aligned - scene.points3d, axis=-1)) * 1000
+        naive = naive_calibrate(scene.points2d, scene.cameras)
+        naive_errors = relative_rotation_errors_deg(naive, reference).values()
+        lines.append(
+            f"| {noise} | {outliers:.0%} | {max(errors):.3f} | {mpjpe:.1f} | "
+            f"{np.nanmax(list(naive_errors)):.3f} |"
+        )
+    return lines
+
+
+# ---------------------------------------------------------------- speed
+
+
+def _best_of(function, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - started)
+    return min(times)
+
+
+def bench_speed() -> list[str]:
+    lines = []
+    scene = make_scene(4, 300, 1.0, 0.0, 0.0, seed=5, jitter=0.3)
+    try:
+        from aniposelib.cameras import Camera as AniposeCamera
+        from aniposelib.cameras import CameraGroup
+    except ImportError:
+        lines.append("speed: aniposelib not installed (pip install -e '.[bench]'), DLT skipped")
+    else:
+        import cv2
+
+        group = CameraGroup([
+            AniposeCamera(matrix=c.K, dist=c.dist, size=(c.width, c.height),
+                          rvec=cv2.Rodrigues(c.R)[0].reshape(3), tvec=c.t, name=c.name)
+            for c in scene.cameras
+        ])  # fmt: skip
+        flat = scene.points2d.reshape(4, -1, 2)
+        group.triangulate(flat[:, :50], undistort=True, progress=False)  # warm (numba jit)
+        theirs_seconds = _best_of(
+            lambda: group.triangulate(flat, undistort=True, progress=False), 3
+        )
+        ours_seconds = _best_of(lambda: triangulate(scene.points2d, scene.cameras), 5)
+        theirs = group.triangulate(flat, undistort=True, progress=False).reshape(-1, 17, 3)
+        ours = triangulate(scene.points2d, scene.cameras)
+        error_theirs = np.nanmean(np.linalg.norm(theirs - scene.points3d, axis=-1)) * 1000
+        error_ours = np.nanmean(np.linalg.norm(ours - scene.points3d, axis=-1)) * 1000
+        n_points = flat.shape[1]
+        lines += [
+            f"Triangulation, 4 cameras x 17 joints x 300 frames ({n_points} points, 1 px noise), "
+            "same input, best of several runs, measured side by side:",
+            "",
+            "| triangulator | time ms | points/s | mean error mm |",
+            "| --- | --- | --- | --- |",
+            f"| epipose triangulate (batched DLT) | {ours_seconds * 1000:.1f} | "
+            f"{n_points / ours_seconds:,.0f} | {error_ours:.2f} |",
+            f"| aniposelib CameraGroup.triangulate (warm) | {theirs_seconds * 1000:.1f} | "
+            f"{n_points / theirs_seconds:,.0f} | {error_theirs:.2f} |",
+            f"| ratio | **{theirs_seconds / ours_seconds:.0f}x faster** | | |",
+            "",
+        ]
+    scene = make_scene(4, 1000, 2.0, 0.05, 0.05, seed=6, jitter=0.3)
+    started = time.perf_counter()
+    calibrate(scene.points2d, scene.intrinsics, scene.confidence)
+    ours_seconds = time.perf_counter() - started
+    started = time.perf_counter()
+    naive_calibrate(scene.points2d, scene.cameras)
+    naive_seconds = time.perf_counter() - started
+    lines += [
+        "Self-calibration of 4 cameras x 1000 frames x 17 joints (2 px noise, 5 % outliers) on "
+        "this 2-core machine:",
+        "",
+        "| pipeline | seconds |",
+        "| --- | --- |",
+        f"| epipose calibrate (pairs, PnP, robust bundle adjustment) | {ours_seconds:.2f} |",
+        f"| naive (E + recoverPose + PnP, no refinement) | {naive_seconds:.2f} |",
+    ]
+    return lines
+
+
+SECTIONS = {
+    "pose2sim": bench_pose2sim,
+    "panoptic": bench_panoptic,
+    "synthetic": bench_synthetic,
+    "speed": bench_speed,
+}
+
+
+def _write_readme(text: str) -> None:
+    readme = ROOT / "README.md"
+    content = readme.read_text()
+    pattern = re.compile(
+        r"(<!-- bench:geometry:start -->\n).*?(<!-- bench:geometry:end -->)", re.S
+    )
+    if not pattern.search(content):
+        raise SystemExit("README.md has no <!-- bench:geometry:start/end --> block")
+    readme.write_text(pattern.sub(lambda m: m.group(1) + text + "\n" + m.group(2), content))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--section", choices=sorted(SECTIONS), action="append")
+    parser.add_argument("--write-readme", action="store_true")
+    arguments = parser.parse_args()
+    chosen = arguments.section or list(SECTIONS)
+    blocks = []
+    for name in chosen:
+        print(f"== {name}", flush=True)
+        lines = SECTIONS[name]()
+        print("\n".join(lines), flush=True)
+        blocks.append("\n".join(lines))
+    if arguments.write_readme:
+        stamp = time.strftime("%Y-%m-%d")
+        header = f"_Output of `bench/bench_geometry.py`, run {stamp} on this 2-core machine._\n"
+        _write_readme(header + "\n" + "\n\n".join(blocks) + "\n")
+        print("README.md updated")
+
+
+if __name__ == "__main__":
+    main()
