@@ -116,9 +116,7 @@ def bench_pose2sim() -> list[str]:
     try:
         import mediapipe  # noqa: F401
     except ImportError:
-        return [
-            "pose2sim: skipped (mediapipe==0.10.14 is not installed: pip install -e '.[mediapipe]')"
-        ]
+        return ["pose2sim: skipped (mediapipe is not installed: pip install -e '.[mediapipe]')"]
     demo = _pose2sim_demo()
     if demo is None:
         return [f"pose2sim: skipped (could not get pose2sim=={POSE2SIM_VERSION} from PyPI)"]
