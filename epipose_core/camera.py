@@ -138,7 +138,7 @@ class Camera:
             else:
                 # The iterative solver converges where plain undistortPoints stops early for
                 # strong distortion near the image border.
-                criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+                criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
                 normalized[valid] = _UNDISTORT_ITERATIVE(
                     flat[valid].reshape(-1, 1, 2),
                     self.K,

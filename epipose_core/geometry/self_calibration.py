@@ -11,7 +11,7 @@ the scale is the unit distance between cameras 0 and 1 unless a metric reference
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import cv2
 import numpy as np
@@ -20,7 +20,7 @@ from ..camera import Camera, as_cameras
 from ..skeleton import H36M_BONES, HUMAN_PROPORTIONS, LIMB_BONES
 from ..skeleton import bone_lengths as measure_bone_lengths
 from .bundle_adjustment import bundle_adjust
-from .errors import DisconnectedCamerasError, InsufficientDataError
+from .errors import CalibrationError, DisconnectedCamerasError, InsufficientDataError
 from .relative_pose import RelativePose, estimate_relative_pose
 from .triangulation import reprojection_errors, triangulate_robust
 from .validation import check_calibration_input, check_motion, connected_components
@@ -310,6 +310,60 @@ def _metric_scale(points3d, extrinsics, baseline, bone_length_reference, height)
     return float(np.median(ratios)), "height"
 
 
+def _estimate_extrinsics(normalized, weights, shared, focal_lengths, cameras, settings):
+    """Pairs, seed, PnP and bundle adjustment: (C, 3, 4) extrinsics with camera 0 the identity
+    and a unit distance between cameras 0 and 1, plus the pair poses."""
+    pair_poses = _pairwise_poses(normalized, weights, shared, focal_lengths, cameras, settings)
+    if not pair_poses:
+        raise InsufficientDataError(
+            "no camera pair gave a relative pose; record longer, with the person moving "
+            "through the space all cameras see"
+        )
+    extrinsics, seed_pair = _initialise(
+        normalized, weights, focal_lengths, pair_poses, cameras, settings
+    )
+    if settings.bundle_adjustment:
+        extrinsics = _refine(extrinsics, normalized, weights, focal_lengths, seed_pair, settings)
+    extrinsics = _to_camera0_frame(extrinsics)
+    centre1 = -extrinsics[1, :, :3].T @ extrinsics[1, :, 3]
+    extrinsics[:, :, 3] /= np.linalg.norm(centre1)
+    return extrinsics, pair_poses
+
+
+def _estimate_with_retries(normalized, weights, shared, focal_lengths, cameras, settings):
+    """Estimate, and check that every camera agrees with most of its detections. A camera the
+    model disowns means the inlier threshold was too tight for the detector's noise (the seed
+    or a PnP registration then locks onto a wrong solution), so the threshold doubles, twice at
+    most, before the calibration is refused rather than returned wrong."""
+    seen = np.maximum((weights > 0).sum(axis=1), 1)
+    for attempt in range(3):
+        extrinsics, pair_poses = _estimate_extrinsics(
+            normalized, weights, shared, focal_lengths, cameras, settings
+        )
+        _, inliers = triangulate_robust(
+            extrinsics, normalized, weights, focal_lengths, settings.threshold_px
+        )
+        fractions = inliers.sum(axis=1) / seen
+        weak = fractions < max(0.25, 0.5 * float(np.median(fractions)))
+        if not weak.any():
+            return extrinsics, pair_poses, settings
+        described = ", ".join(
+            f"{cameras[c].name} {fractions[c]:.0%}" for c in np.flatnonzero(weak)
+        )
+        if attempt == 2:
+            raise CalibrationError(
+                f"cameras disagree with the calibration even at a {settings.threshold_px:g} px "
+                f"threshold (share of their detections explained: {described}); check their "
+                "intrinsics, synchronisation and detector output"
+            )
+        logger.warning(
+            "cameras %s agree with few detections at %.1f px; retrying at %.1f px",
+            described, settings.threshold_px, 2 * settings.threshold_px,
+        )  # fmt: skip
+        settings = replace(settings, threshold_px=2 * settings.threshold_px)
+    raise AssertionError("unreachable")
+
+
 def calibrate(
     points2d: np.ndarray,
     intrinsics,
@@ -384,22 +438,9 @@ def calibrate(
                 f"joints with each other: {described}. Each camera must see the person at the "
                 "same time as at least one camera of the other group"
             )
-        pair_poses = _pairwise_poses(normalized, weights, shared, focal_lengths, cameras, settings)
-        if not pair_poses:
-            raise InsufficientDataError(
-                "no camera pair gave a relative pose; record longer, with the person moving "
-                "through the space all cameras see"
-            )
-        extrinsics, seed_pair = _initialise(
-            normalized, weights, focal_lengths, pair_poses, cameras, settings
+        extrinsics, pair_poses, settings = _estimate_with_retries(
+            normalized, weights, shared, focal_lengths, cameras, settings
         )
-        if settings.bundle_adjustment:
-            extrinsics = _refine(
-                extrinsics, normalized, weights, focal_lengths, seed_pair, settings
-            )
-        extrinsics = _to_camera0_frame(extrinsics)
-        centre1 = -extrinsics[1, :, :3].T @ extrinsics[1, :, 3]
-        extrinsics[:, :, 3] /= np.linalg.norm(centre1)
         scale_name = "unit_baseline"
 
     points3d, inliers = triangulate_robust(

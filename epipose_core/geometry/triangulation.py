@@ -72,8 +72,10 @@ def triangulate_dlt(
 ) -> np.ndarray:
     """Confidence-weighted linear triangulation from any number of views.
 
-    Each view contributes the two rows of x P3 - P1, y P3 - P2 scaled by its weight; the point is
-    the smallest eigenvector of A^T A, solved for all points in one batched eigh.
+    Each view contributes the two rows of x P3 - P1, y P3 - P2 scaled by its weight; with the
+    homogeneous coordinate fixed to 1 (Hartley & Zisserman's inhomogeneous method) the point
+    solves a 3x3 normal system. The normal matrices of all points come from one matrix product
+    and are solved in closed form, so there is no per-point LAPACK call.
 
     Args:
         extrinsics: (C, 3, 4).
@@ -84,19 +86,46 @@ def triangulate_dlt(
         (N, 3), NaN where fewer than two views have positive weight.
     """
     extrinsics, normalized, weights = _check(extrinsics, normalized, weights)
-    observed = np.nan_to_num(normalized)
-    # rows: (C, N, 2, 4)
-    rows = (
-        observed[..., :, None] * extrinsics[:, None, 2:3, :] - extrinsics[:, None, :2, :]
-    ) * weights[..., None, None]
-    stacked = np.moveaxis(rows, 0, 1).reshape(rows.shape[1], -1, 4)  # (N, 2C, 4)
-    normal_matrix = np.swapaxes(stacked, 1, 2) @ stacked
-    _, eigenvectors = np.linalg.eigh(normal_matrix)
-    homogeneous = eigenvectors[..., :, 0]
+    n_cameras = extrinsics.shape[0]
+    x, y = np.nan_to_num(normalized[..., 0]), np.nan_to_num(normalized[..., 1])
+    squared = weights**2
+    # The normal matrix sum_c w^2 [(x^2 + y^2) Q + x S + y T + U] of the rows
+    # w (x P3 - P1), w (y P3 - P2), with per-camera constant 4x4 matrices Q, S, T, U: one matmul.
+    features = np.stack([squared * (x**2 + y**2), squared * x, squared * y, squared], axis=-1)
+    first, second, third = extrinsics[:, 0], extrinsics[:, 1], extrinsics[:, 2]
+
+    def outer(u, v):
+        return u[:, :, None] * v[:, None, :]
+
+    basis = np.stack(
+        [
+            outer(third, third),
+            -(outer(third, first) + outer(first, third)),
+            -(outer(third, second) + outer(second, third)),
+            outer(first, first) + outer(second, second),
+        ],
+        axis=1,
+    )  # fmt: skip  (C, 4, 4, 4)
+    normal = (
+        np.moveaxis(features, 0, 1).reshape(-1, 4 * n_cameras) @ basis.reshape(4 * n_cameras, 16)
+    ).reshape(-1, 4, 4)
+    m00, m01, m02 = normal[:, 0, 0], normal[:, 0, 1], normal[:, 0, 2]
+    m11, m12, m22 = normal[:, 1, 1], normal[:, 1, 2], normal[:, 2, 2]
+    b0, b1, b2 = -normal[:, 0, 3], -normal[:, 1, 3], -normal[:, 2, 3]
+    # Adjugate of the symmetric 3x3 block, for the inhomogeneous solution with w = 1.
+    c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
+    c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
+    determinant = m00 * c00 + m01 * c01 + m02 * c02
     with np.errstate(divide="ignore", invalid="ignore"):
-        points = homogeneous[:, :3] / homogeneous[:, 3:4]
+        points = np.stack(
+            [c00 * b0 + c01 * b1 + c02 * b2,
+             c01 * b0 + c11 * b1 + c12 * b2,
+             c02 * b0 + c12 * b1 + c22 * b2], axis=-1,
+        ) / determinant[:, None]  # fmt: skip
     n_views = (weights > 0).sum(axis=0)
-    points[(n_views < 2) | ~np.isfinite(points).all(axis=1)] = np.nan
+    scale = (m00 + m11 + m22) ** 3
+    degenerate = ~(np.abs(determinant) > 1e-12 * scale)
+    points[(n_views < 2) | degenerate | ~np.isfinite(points).all(axis=1)] = np.nan
     return points
 
 
