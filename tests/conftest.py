@@ -1,0 +1,23 @@
+"""Shared pytest configuration for the epipose_core suite.
+
+OpenBLAS's default thread pool fights OpenCV's on small machines: on a 2-core runner a 3-camera
+self-calibration takes ~30 s instead of ~2 s. The suite pins BLAS to one thread before numpy is
+imported (conftest.py is loaded before any test module), and the subprocesses it starts inherit
+the setting.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    """A fresh, seeded generator per test, so that tests do not depend on their order."""
+    return np.random.default_rng(12345)

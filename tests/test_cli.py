@@ -1,0 +1,167 @@
+"""The `epipose` command line, run through the installed console script."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from epipose_core.calibration_io import load_calibration, write_epipose_json
+from epipose_core.synthetic import ring_of_cameras
+from epipose_ros.cli import build_parser, main
+
+EPIPOSE = Path(sys.executable).parent / "epipose"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _run(*arguments: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    assert EPIPOSE.is_file(), f"console script not installed at {EPIPOSE}"
+    environment = {**os.environ, "MPLBACKEND": "Agg"}
+    return subprocess.run(
+        [str(EPIPOSE), *arguments], capture_output=True, text=True, timeout=timeout,
+        env=environment,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory) -> tuple[subprocess.CompletedProcess, Path]:
+    out = tmp_path_factory.mktemp("demo")
+    return _run("demo", "--out", str(out), "--frames", "120"), out
+
+
+@pytest.fixture
+def rig_json(tmp_path) -> Path:
+    path = tmp_path / "rig.json"
+    write_epipose_json(path, ring_of_cameras(2), units="m")
+    return path
+
+
+# --- demo ----------------------------------------------------------------------------------
+
+
+def test_demo_exits_zero(demo):
+    completed, _ = demo
+    assert completed.returncode == 0, completed.stderr
+
+
+def test_demo_prints_the_relative_rotation_error(demo):
+    completed, _ = demo
+    match = re.search(
+        r"relative rotation error over all pairs: median ([\d.]+) deg, max ([\d.]+) deg",
+        completed.stdout,
+    )
+    assert match, completed.stdout
+    median, worst = float(match[1]), float(match[2])
+    assert 0.0 <= median <= worst < 1.0
+
+
+def test_demo_writes_a_png_picture(demo):
+    _, out = demo
+    picture = out / "rig.png"
+    data = picture.read_bytes()
+    assert data.startswith(PNG_SIGNATURE)
+    assert data[12:16] == b"IHDR"
+    width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    assert width >= 200 and height >= 200
+    assert len(data) > 20_000  # a drawn figure, not an empty canvas
+
+
+def test_demo_writes_a_readable_calibration(demo):
+    _, out = demo
+    cameras = load_calibration(out / "calibration.json")
+    assert len(cameras) == 4
+    np.testing.assert_allclose(cameras[0].R, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(cameras[0].t, 0.0, atol=1e-12)
+    # Metric from the person's height: the ring's cameras are metres apart, not one unit.
+    assert 1.5 < np.linalg.norm(cameras[1].center) < 10.0
+
+
+# --- convert-calibration -------------------------------------------------------------------
+
+
+def test_convert_calibration_json_to_toml(rig_json, tmp_path):
+    target = tmp_path / "Calib.toml"
+    completed = _run("convert-calibration", str(rig_json), str(target))
+    assert completed.returncode == 0, completed.stderr
+    assert f"wrote {target} (2 cameras)" in completed.stdout
+    for converted, original in zip(load_calibration(target), load_calibration(rig_json)):
+        np.testing.assert_allclose(converted.K, original.K, atol=1e-12)
+        np.testing.assert_allclose(converted.R, original.R, atol=1e-12)
+        np.testing.assert_allclose(converted.t, original.t, atol=1e-12)
+        np.testing.assert_allclose(converted.dist, original.dist[:4], atol=1e-12)
+
+
+def test_convert_calibration_to_yaml_writes_one_file_per_camera(rig_json, tmp_path, capsys):
+    assert main(["convert-calibration", str(rig_json), str(tmp_path / "intr.yaml")]) == 0
+    written = sorted(path.name for path in tmp_path.glob("intr_*.yaml"))
+    assert written == ["intr_cam0.yaml", "intr_cam1.yaml"]
+    assert capsys.readouterr().out.count("wrote") == 2
+    (camera,) = load_calibration(tmp_path / "intr_cam1.yaml")
+    np.testing.assert_allclose(camera.K, load_calibration(rig_json)[1].K)
+
+
+def test_convert_calibration_units_go_into_the_json(rig_json, tmp_path, capsys):
+    import json
+
+    target = tmp_path / "copy.json"
+    assert main(["convert-calibration", str(rig_json), str(target), "--units", "mm"]) == 0
+    assert json.loads(target.read_text())["units"] == "mm"
+
+
+def test_missing_file_gives_exit_code_2_and_a_one_line_error(tmp_path):
+    missing = tmp_path / "absent.json"
+    completed = _run("convert-calibration", str(missing), str(tmp_path / "out.toml"))
+    assert completed.returncode == 2
+    lines = completed.stderr.strip().splitlines()
+    assert len(lines) == 1, completed.stderr
+    assert lines[0] == f"epipose convert-calibration: error: {missing}: no such file"
+    assert "Traceback" not in completed.stderr
+    assert not (tmp_path / "out.toml").exists()
+
+
+def test_unknown_target_format_gives_exit_code_2(rig_json, tmp_path, capsys):
+    assert main(["convert-calibration", str(rig_json), str(tmp_path / "out.txt")]) == 2
+    assert "write .json, .toml or .yaml" in capsys.readouterr().err
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: a corrupt OpenCV %YAML file raises SystemError out of read_opencv_yaml, which "
+    "the CLI does not catch: a traceback and exit code 1 instead of a one-line error and 2",
+)
+def test_corrupt_opencv_yaml_gives_exit_code_2(tmp_path):
+    source = tmp_path / "corrupt.yaml"
+    source.write_text("%YAML:1.0\n---\ncamera_matrix: [1, 2\n  ::: bad\n")
+    completed = _run("convert-calibration", str(source), str(tmp_path / "out.json"))
+    assert completed.returncode == 2
+    assert "Traceback" not in completed.stderr
+
+
+# --- parser --------------------------------------------------------------------------------
+
+
+def test_no_subcommand_is_a_usage_error():
+    completed = _run()
+    assert completed.returncode == 2
+    assert "usage: epipose" in completed.stderr
+
+
+def test_parser_defaults():
+    arguments = build_parser().parse_args(["demo"])
+    assert (arguments.cameras, arguments.frames, arguments.noise, arguments.seed) == (
+        4, 300, 1.5, 0,
+    )  # fmt: skip
+    assert arguments.out == "out/demo"
+    convert = build_parser().parse_args(["convert-calibration", "a.json", "b.toml"])
+    assert (convert.source, convert.target, convert.units) == ("a.json", "b.toml", "m")
+
+
+def test_help_lists_both_subcommands():
+    completed = _run("--help")
+    assert completed.returncode == 0
+    assert "demo" in completed.stdout and "convert-calibration" in completed.stdout
