@@ -150,14 +150,6 @@ def test_robust_estimate_rejects_gross_outliers(rng):
     assert pose.inliers[100:].mean() > 0.95
 
 
-_OUTLIER_REFINE_REASON = (
-    "bug: estimate_relative_pose refines R, t on every usable correspondence (RANSAC outliers "
-    "included) under a Huber loss, not on the inliers as the module docstring says; 10 % gross "
-    "outliers pull the refined rotation ~0.8 deg off where the RANSAC estimate was ~0.04 deg"
-)
-
-
-@pytest.mark.xfail(strict=True, reason=_OUTLIER_REFINE_REASON)
 def test_refinement_with_outliers_does_not_make_the_estimate_worse(rng):
     cameras, first, second = _with_outliers(rng)
     rotation, _ = _truth(*cameras)
@@ -209,15 +201,6 @@ def test_refined_pose_keeps_the_points_in_front_of_both_cameras(method, seed):
     assert angle_between_deg(pose.translation, translation) < 1.0
 
 
-_FLIP_REASON = (
-    "bug: the Sampson refinement in estimate_relative_pose is blind to the sign of t and its "
-    "unnormalised t parameters can pass through 0; with method='fundamental' the refined t "
-    "comes back reversed (~180 deg) with the points behind the cameras, while front_fraction "
-    "still reports the pre-refinement 1.0"
-)
-
-
-@pytest.mark.xfail(strict=True, reason=_FLIP_REASON)
 def test_fundamental_refinement_does_not_reverse_the_baseline():
     cameras, first, second = _correspondences(np.random.default_rng(12345), noise=0.3 / 550.0)
     pose = estimate_relative_pose(

@@ -204,12 +204,6 @@ def test_without_bundle_adjustment_the_initialisation_is_already_close():
     assert _max_relative_rotation_error(result, clean) < 0.3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug (relative_pose.py): the pair refinement runs on all correspondences, RANSAC "
-    "outliers included; with 2 % outliers the initial pose is 1.85 deg off where RANSAC alone "
-    "was 0.02 deg (only the bundle adjustment hides it)",
-)
 def test_without_bundle_adjustment_outliers_do_not_spoil_the_initialisation(scene2):
     result = calibrate(
         scene2.points2d, scene2.intrinsics, scene2.confidence, bundle_adjustment=False
@@ -310,13 +304,6 @@ def test_too_few_joints_seen_by_two_views_raise_insufficient_data(scene2):
         calibrate(few, scene2.intrinsics, min_shared=5)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: with too few frames no pair reaches min_shared, and calibrate raises "
-    "DisconnectedCamerasError ('the cameras fall into groups ... must see the person at the "
-    "same time') although the cameras do see the person together; errors.py documents this "
-    "case (too few frames seen by two views) as InsufficientDataError",
-)
 def test_too_few_frames_raise_insufficient_data(scene2):
     # Two frames far apart (so the person did move): 34 shared joints, fewer than min_shared.
     two_frames = scene2.points2d[:, [0, 75]]
@@ -324,11 +311,6 @@ def test_too_few_frames_raise_insufficient_data(scene2):
         calibrate(two_frames, scene2.intrinsics)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: a known_extrinsics list of the wrong length raises a plain ValueError, not "
-    "the InputShapeError that calibrate documents for counts that disagree",
-)
 def test_known_extrinsics_count_mismatch_raises_input_shape_error(scene3):
     poses = [(camera.R, camera.t) for camera in scene3.cameras[:2]]
     with pytest.raises(InputShapeError, match="known_extrinsics has 2 poses for 3 cameras"):

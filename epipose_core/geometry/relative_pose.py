@@ -78,20 +78,23 @@ def choose_by_cheirality(
     rotation_a, rotation_b, translation = cv2.decomposeEssentialMat(essential)
     translation = translation.reshape(3)
     best = (None, None, -1.0)
-    observations = np.stack([points1, points2])
-    total = weights.sum()
     for rotation in (rotation_a, rotation_b):
         for sign in (1.0, -1.0):
-            candidate_t = sign * translation
-            extrinsics = np.stack([np.eye(3, 4), np.hstack([rotation, candidate_t[:, None]])])
-            points = triangulate_dlt(extrinsics, observations)
-            depth1 = points[:, 2]
-            depth2 = points @ rotation[2] + candidate_t[2]
-            in_front = np.isfinite(depth1) & (depth1 > 0) & (depth2 > 0)
-            fraction = float((weights * in_front).sum() / total) if total > 0 else 0.0
+            fraction = _front_fraction(rotation, sign * translation, points1, points2, weights)
             if fraction > best[2]:
-                best = (rotation, candidate_t, fraction)
+                best = (rotation, sign * translation, fraction)
     return best
+
+
+def _front_fraction(rotation, translation, points1, points2, weights) -> float:
+    """Weighted fraction of the triangulated points in front of both cameras."""
+    extrinsics = np.stack([np.eye(3, 4), np.hstack([rotation, translation[:, None]])])
+    points = triangulate_dlt(extrinsics, np.stack([points1, points2]))
+    depth1 = points[:, 2]
+    depth2 = points @ rotation[2] + translation[2]
+    in_front = np.isfinite(depth1) & (depth1 > 0) & (depth2 > 0)
+    total = weights.sum()
+    return float((weights * in_front).sum() / total) if total > 0 else 0.0
 
 
 def _sampson_residuals(params, points1, points2, sqrt_weights):
@@ -200,16 +203,29 @@ def estimate_relative_pose(
 
     if refine and inliers_usable.sum() >= 8:
         start = np.concatenate([Rotation.from_matrix(rotation).as_rotvec(), translation])
+        # Refine on the points within three thresholds of the RANSAC model: RANSAC's own tight
+        # inlier set would keep only the luckiest points, all points would let gross outliers in.
+        start_residuals = np.abs(_sampson_residuals(start, first, second, np.ones(len(first))))
+        near = start_residuals < 3 * threshold
+        inlier1, inlier2, inlier_weights = first[near], second[near], usable_weights[near]
         solution = least_squares(
             _sampson_residuals,
             start,
-            args=(first, second, np.sqrt(usable_weights)),
+            args=(inlier1, inlier2, np.sqrt(inlier_weights)),
             loss="huber",
             f_scale=threshold,
             method="trf",
         )
         rotation = Rotation.from_rotvec(solution.x[:3]).as_matrix()
         translation = solution.x[3:] / np.linalg.norm(solution.x[3:])
+        # The Sampson cost cannot tell t from -t: settle the sign by cheirality again.
+        fraction = -1.0
+        for candidate in (translation, -translation):
+            candidate_fraction = _front_fraction(
+                rotation, candidate, inlier1, inlier2, inlier_weights
+            )
+            if candidate_fraction > fraction:
+                fraction, translation = candidate_fraction, candidate
         residuals = np.abs(_sampson_residuals(solution.x, first, second, np.ones(len(first))))
         inliers_usable = residuals < threshold
 

@@ -20,7 +20,12 @@ from ..camera import Camera, as_cameras
 from ..skeleton import H36M_BONES, HUMAN_PROPORTIONS, LIMB_BONES
 from ..skeleton import bone_lengths as measure_bone_lengths
 from .bundle_adjustment import bundle_adjust
-from .errors import CalibrationError, DisconnectedCamerasError, InsufficientDataError
+from .errors import (
+    CalibrationError,
+    DisconnectedCamerasError,
+    InputShapeError,
+    InsufficientDataError,
+)
 from .relative_pose import RelativePose, estimate_relative_pose
 from .triangulation import reprojection_errors, triangulate_robust
 from .validation import check_calibration_input, check_motion, connected_components
@@ -418,7 +423,7 @@ def calibrate(
     pair_poses: dict[tuple[int, int], RelativePose] = {}
     if known_extrinsics is not None:
         if len(known_extrinsics) != n_cameras:
-            raise ValueError(
+            raise InputShapeError(
                 f"known_extrinsics has {len(known_extrinsics)} poses for {n_cameras} cameras"
             )
         extrinsics = np.stack([
@@ -430,6 +435,13 @@ def calibrate(
         check_motion(points2d, names, settings.min_motion)
         seen = weights > 0
         shared = (seen[:, None] & seen[None, :]).sum(axis=-1)
+        most_shared = int(shared[~np.eye(n_cameras, dtype=bool)].max())
+        if most_shared < settings.min_shared:
+            raise InsufficientDataError(
+                f"only {most_shared} joints are seen by two views at once (best camera pair); "
+                f"at least {settings.min_shared} are needed: record more frames with the person "
+                "in view of several cameras"
+            )
         components = connected_components(shared >= settings.min_shared)
         if len(components) > 1:
             described = "; ".join(str([names[c] for c in group]) for group in components)
