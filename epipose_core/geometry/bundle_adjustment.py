@@ -15,6 +15,8 @@ from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
+from .rotations import skew_matrix
+
 __all__ = ["BundleAdjustmentResult", "bundle_adjust"]
 
 
@@ -148,7 +150,7 @@ def bundle_adjust(
             # d(R X)/d(omega) = -R [X]x J_r(omega), exact for the rotation-vector parameters.
             d_rotation = -(
                 rotation_free
-                @ _skew_batch(points[observed_point[free]])
+                @ skew_matrix(points[observed_point[free]])
                 @ right_jacobians[observed_slot[free]]
             )
             camera_block = np.concatenate(
@@ -219,19 +221,10 @@ def _jacobian_layout(
     return np.concatenate(rows), np.concatenate(columns)
 
 
-def _skew_batch(vectors: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) cross-product matrices."""
-    skew = np.zeros(vectors.shape[:-1] + (3, 3))
-    skew[..., 0, 1], skew[..., 0, 2] = -vectors[..., 2], vectors[..., 1]
-    skew[..., 1, 0], skew[..., 1, 2] = vectors[..., 2], -vectors[..., 0]
-    skew[..., 2, 0], skew[..., 2, 1] = -vectors[..., 1], vectors[..., 0]
-    return skew
-
-
 def _right_jacobians(rotation_vectors: np.ndarray) -> np.ndarray:
     """(N, 3) rotation vectors -> (N, 3, 3) right Jacobians of SO(3)."""
     angle = np.linalg.norm(rotation_vectors, axis=-1)[:, None, None]
-    skew = _skew_batch(rotation_vectors)
+    skew = skew_matrix(rotation_vectors)
     small = angle < 1e-8
     safe = np.where(small, 1.0, angle)
     first = np.where(small, 0.5, (1 - np.cos(safe)) / safe**2)

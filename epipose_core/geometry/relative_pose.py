@@ -15,6 +15,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from .errors import DegenerateGeometryError, InsufficientDataError
+from .rotations import skew_matrix
 from .triangulation import triangulate_dlt
 
 __all__ = ["RelativePose", "estimate_relative_pose", "choose_by_cheirality"]
@@ -58,11 +59,6 @@ class RelativePose:
         return np.stack([np.eye(3, 4), np.hstack([self.rotation, self.translation[:, None]])])
 
 
-def _skew(vector: np.ndarray) -> np.ndarray:
-    x, y, z = vector
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
 def choose_by_cheirality(
     essential: np.ndarray, points1: np.ndarray, points2: np.ndarray, weights: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -100,7 +96,7 @@ def _front_fraction(rotation, translation, points1, points2, weights) -> float:
 def _sampson_residuals(params, points1, points2, sqrt_weights):
     rotation = Rotation.from_rotvec(params[:3]).as_matrix()
     translation = params[3:] / np.linalg.norm(params[3:])
-    essential = _skew(translation) @ rotation
+    essential = skew_matrix(translation) @ rotation
     homogeneous1 = np.column_stack([points1, np.ones(len(points1))])
     homogeneous2 = np.column_stack([points2, np.ones(len(points2))])
     line2 = homogeneous1 @ essential.T  # E x1

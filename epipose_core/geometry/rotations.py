@@ -11,6 +11,7 @@ __all__ = [
     "relative_rotation_errors_deg",
     "similarity_transform",
     "apply_similarity",
+    "skew_matrix",
 ]
 
 
@@ -83,3 +84,13 @@ def similarity_transform(source: np.ndarray, target: np.ndarray, with_scale: boo
 def apply_similarity(points: np.ndarray, scale: float, rotation: np.ndarray, translation):
     """(*, 3) points -> scale * R @ p + t."""
     return scale * np.asarray(points, dtype=float) @ rotation.T + translation
+
+
+def skew_matrix(vectors: np.ndarray) -> np.ndarray:
+    """(*, 3) vectors -> (*, 3, 3) cross-product matrices, [v]x w = v x w."""
+    vectors = np.asarray(vectors, dtype=float)
+    skew = np.zeros(vectors.shape[:-1] + (3, 3))
+    skew[..., 0, 1], skew[..., 0, 2] = -vectors[..., 2], vectors[..., 1]
+    skew[..., 1, 0], skew[..., 1, 2] = vectors[..., 2], -vectors[..., 0]
+    skew[..., 2, 0], skew[..., 2, 1] = -vectors[..., 1], vectors[..., 0]
+    return skew

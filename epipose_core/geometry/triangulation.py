@@ -11,6 +11,8 @@ from itertools import combinations
 
 import numpy as np
 
+from .rotations import skew_matrix
+
 __all__ = [
     "project_normalized",
     "reprojection_errors",
@@ -129,16 +131,11 @@ def triangulate_dlt(
     return points
 
 
-def _skew(vector: np.ndarray) -> np.ndarray:
-    x, y, z = vector
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
 def _essential_between(extrinsic1: np.ndarray, extrinsic2: np.ndarray) -> np.ndarray:
     """(3, 3) E with x2^T E x1 = 0 for normalized points of two cameras."""
     rotation = extrinsic2[:, :3] @ extrinsic1[:, :3].T
     translation = extrinsic2[:, 3] - rotation @ extrinsic1[:, 3]
-    return _skew(translation) @ rotation
+    return skew_matrix(translation) @ rotation
 
 
 def _polymul(first: np.ndarray, second: np.ndarray) -> np.ndarray:
