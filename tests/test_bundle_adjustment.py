@@ -16,9 +16,9 @@ from scipy.spatial.transform import Rotation
 from epipose_core.geometry.bundle_adjustment import (
     BundleAdjustmentResult,
     _right_jacobians,
-    _skew_batch,
     bundle_adjust,
 )
+from epipose_core.geometry.rotations import skew_matrix
 
 N_CAMERAS, N_POINTS = 4, 150
 
@@ -76,10 +76,10 @@ def recovered(problem):
 # --- the Jacobian's building blocks --------------------------------------------------------
 
 
-def test_skew_batch_is_the_cross_product_matrix(rng):
+def test_skew_matrix_is_the_cross_product_matrix(rng):
     vectors, others = rng.normal(size=(10, 3)), rng.normal(size=(10, 3))
     np.testing.assert_allclose(
-        np.einsum("nij,nj->ni", _skew_batch(vectors), others), np.cross(vectors, others)
+        np.einsum("nij,nj->ni", skew_matrix(vectors), others), np.cross(vectors, others)
     )
 
 
@@ -91,7 +91,7 @@ def test_rotation_derivative_of_the_jacobian_matches_finite_differences(angle_sc
     points = rng.normal(size=(6, 3))
     rotations = Rotation.from_rotvec(rotvecs).as_matrix()
     analytic = -np.einsum(
-        "nij,njk,nkl->nil", rotations, _skew_batch(points), _right_jacobians(rotvecs)
+        "nij,njk,nkl->nil", rotations, skew_matrix(points), _right_jacobians(rotvecs)
     )
     step = 1e-6
     numeric = np.empty_like(analytic)
