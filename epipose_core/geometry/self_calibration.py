@@ -336,7 +336,10 @@ def _estimate_extrinsics(normalized, weights, shared, focal_lengths, cameras, se
 
 
 def _estimate_with_retries(normalized, weights, shared, focal_lengths, cameras, settings):
-    """Estimate, and check that every camera agrees with most of its detections. A camera the
+    """Extrinsics, pair poses, and the robustly triangulated points (P, 3) with the inlier
+    mask (C, P) that checked them.
+
+    Estimate, and check that every camera agrees with most of its detections. A camera the
     model disowns means the inlier threshold was too tight for the detector's noise (the seed
     or a PnP registration then locks onto a wrong solution), so the threshold doubles, twice at
     most, before the calibration is refused rather than returned wrong."""
@@ -345,13 +348,13 @@ def _estimate_with_retries(normalized, weights, shared, focal_lengths, cameras, 
         extrinsics, pair_poses = _estimate_extrinsics(
             normalized, weights, shared, focal_lengths, cameras, settings
         )
-        _, inliers = triangulate_robust(
+        points3d, inliers = triangulate_robust(
             extrinsics, normalized, weights, focal_lengths, settings.threshold_px
         )
         fractions = inliers.sum(axis=1) / seen
         weak = fractions < max(0.25, 0.5 * float(np.median(fractions)))
         if not weak.any():
-            return extrinsics, pair_poses, settings
+            return extrinsics, pair_poses, points3d, inliers
         described = ", ".join(
             f"{cameras[c].name} {fractions[c]:.0%}" for c in np.flatnonzero(weak)
         )
@@ -431,6 +434,9 @@ def calibrate(
             for R, t in known_extrinsics
         ])  # fmt: skip
         scale_name = "known_extrinsics"
+        points3d, inliers = triangulate_robust(
+            extrinsics, normalized, weights, focal_lengths, settings.threshold_px
+        )
     else:
         check_motion(points2d, names, settings.min_motion)
         seen = weights > 0
@@ -450,14 +456,10 @@ def calibrate(
                 f"joints with each other: {described}. Each camera must see the person at the "
                 "same time as at least one camera of the other group"
             )
-        extrinsics, pair_poses, settings = _estimate_with_retries(
+        extrinsics, pair_poses, points3d, inliers = _estimate_with_retries(
             normalized, weights, shared, focal_lengths, cameras, settings
         )
-        scale_name = "unit_baseline"
 
-    points3d, inliers = triangulate_robust(
-        extrinsics, normalized, weights, focal_lengths, settings.threshold_px
-    )
     if known_extrinsics is None:
         factor, scale_name = _metric_scale(
             points3d.reshape(n_frames, n_joints, 3), extrinsics, baseline, bone_lengths,
