@@ -55,6 +55,14 @@ POSE2SIM_VERSION = "0.10.49"
 BLAZEPOSE_BODY = list(range(11, 33))
 
 
+def _error_after_similarity_mm(points: np.ndarray, truth: np.ndarray) -> float:
+    """Mean per-joint error in mm of (*, J, 3) points in metres after one similarity onto the
+    truth (the reconstruction's frame and scale are arbitrary)."""
+    transform = similarity_transform(points.reshape(-1, 3), truth.reshape(-1, 3))
+    aligned = apply_similarity(points, *transform)
+    return float(np.nanmean(np.linalg.norm(aligned - truth, axis=-1)) * 1000)
+
+
 def _rotation_row(name: str, estimated, reference) -> tuple[str, dict]:
     errors = relative_rotation_errors_deg(estimated, reference)
     values = np.array(list(errors.values()))
@@ -214,11 +222,7 @@ def bench_panoptic() -> list[str]:
         result = calibrate(points2d, [(c.K, c.dist) for c in cameras], confidence)
         seconds = time.perf_counter() - started
         errors = np.array(list(relative_rotation_errors_deg(result.rotations, reference).values()))
-        aligned = apply_similarity(
-            result.points3d, *similarity_transform(result.points3d.reshape(-1, 3),
-                                                   poses.reshape(-1, 3)),
-        )  # fmt: skip
-        mpjpe = float(np.nanmean(np.linalg.norm(aligned - poses, axis=-1)) * 1000)
+        mpjpe = _error_after_similarity_mm(result.points3d, poses)
         lines.append(
             f"| {sequence.name} | epipose ({seconds:.1f} s) | {errors.max():.3f} | "
             f"{np.median(errors):.3f} | {mpjpe:.1f} |"
@@ -243,10 +247,7 @@ def _naive_triangulation_error(points2d, cameras, poses) -> str:
         return "n/a (PnP failed)"
     posed = [camera.with_pose(e[:, :3], e[:, 3]) for camera, e in zip(cameras, extrinsics)]
     points = triangulate(points2d, posed, method="dlt")
-    aligned = apply_similarity(
-        points, *similarity_transform(points.reshape(-1, 3), poses.reshape(-1, 3))
-    )
-    return f"{np.nanmean(np.linalg.norm(aligned - poses, axis=-1)) * 1000:.1f}"
+    return f"{_error_after_similarity_mm(points, poses):.1f}"
 
 
 # ---------------------------------------------------------------- synthetic
@@ -266,11 +267,7 @@ def bench_synthetic() -> list[str]:
         reference = np.stack([camera.R for camera in scene.cameras])
         result = calibrate(scene.points2d, scene.intrinsics, scene.confidence)
         errors = relative_rotation_errors_deg(result.rotations, reference).values()
-        aligned = apply_similarity(
-            result.points3d,
-            *similarity_transform(result.points3d.reshape(-1, 3), scene.points3d.reshape(-1, 3)),
-        )
-        mpjpe = np.nanmean(np.linalg.norm(aligned - scene.points3d, axis=-1)) * 1000
+        mpjpe = _error_after_similarity_mm(result.points3d, scene.points3d)
         naive = naive_calibrate(scene.points2d, scene.cameras)
         naive_errors = relative_rotation_errors_deg(naive, reference).values()
         lines.append(
