@@ -4,6 +4,10 @@ OpenBLAS's default thread pool fights OpenCV's on small machines: on a 2-core ru
 self-calibration takes ~30 s instead of ~2 s. The suite pins BLAS to one thread before numpy is
 imported (conftest.py is loaded before any test module), and the subprocesses it starts inherit
 the setting.
+
+Tests that start rclpy nodes talk over real DDS. Each pytest run takes a ROS domain of its own
+(from its process id, so that parallel runs on one machine do not hear each other) and keeps
+discovery on localhost; subprocesses inherit both.
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ import os
 
 for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
+os.environ["ROS_DOMAIN_ID"] = str(os.getpid() % 100 + 1)
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
