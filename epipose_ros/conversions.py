@@ -1,0 +1,447 @@
+"""Every conversion between ROS messages and numpy: the one place where the two meet.
+
+Topic and frame conventions (README, "Topics and frames"):
+- ``<cam>/image_raw`` (sensor_msgs/Image) or ``<cam>/image_raw/compressed`` (CompressedImage),
+  ``<cam>/camera_info``; frame ``<cam>_optical_frame`` unless camera_info names another.
+- ``<cam>/pose2d``: an organized PointCloud2, height = people, width = joints, float32 fields
+  ``u, v, confidence`` in pixels; the header is the image's. Columns 0-16 are the H36M joints in
+  ``epipose_core.skeleton.H36M_JOINTS`` order; a backend may append its own keypoints after them
+  (mediapipe: BlazePose landmarks 11-32), which calibration uses and training ignores.
+- ``<cam>/pose3d_label``: PointCloud2 ``x, y, z, confidence`` in metres in that camera's optical
+  frame, same layout, the 2D pose's stamp.
+- ``epipose/extrinsics``: PoseArray, ``poses[i]`` = camera i's pose in camera 0's optical frame.
+- ``epipose/ground_truth``: PointCloud2 ``x, y, z`` in the world frame (synthetic bags only).
+- Skeletons as visualization_msgs/MarkerArray, status as diagnostic_msgs/DiagnosticArray.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, Pose, PoseArray
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
+from std_msgs.msg import ColorRGBA, Header
+from visualization_msgs.msg import Marker, MarkerArray
+
+from epipose_core.camera import Camera
+from epipose_core.skeleton import H36M_BONES, H36M_JOINTS
+
+__all__ = [
+    "POSE2D_FIELDS",
+    "POSE3D_FIELDS",
+    "MessageError",
+    "array_to_compressed",
+    "array_to_image",
+    "camera_info_to_camera",
+    "camera_to_camera_info",
+    "cloud_to_pose2d",
+    "cloud_to_pose3d",
+    "compressed_to_array",
+    "diagnostic_array",
+    "extrinsics_to_pose_array",
+    "header",
+    "image_message_to_array",
+    "image_to_array",
+    "ns_to_stamp",
+    "optical_frame",
+    "pose2d_to_cloud",
+    "pose3d_to_cloud",
+    "pose_array_to_extrinsics",
+    "skeleton_markers",
+    "stamp_to_ns",
+]
+
+POSE2D_FIELDS = ("u", "v", "confidence")
+POSE3D_FIELDS = ("x", "y", "z", "confidence")
+_NUMPY_OF_DATATYPE = {
+    PointField.INT8: "i1",
+    PointField.UINT8: "u1",
+    PointField.INT16: "i2",
+    PointField.UINT16: "u2",
+    PointField.INT32: "i4",
+    PointField.UINT32: "u4",
+    PointField.FLOAT32: "f4",
+    PointField.FLOAT64: "f8",
+}
+# Encodings a camera driver commonly publishes, as (channels, dtype, OpenCV conversion to BGR).
+_ENCODINGS = {
+    "bgr8": (3, np.uint8, None),
+    "rgb8": (3, np.uint8, cv2.COLOR_RGB2BGR),
+    "bgra8": (4, np.uint8, cv2.COLOR_BGRA2BGR),
+    "rgba8": (4, np.uint8, cv2.COLOR_RGBA2BGR),
+    "mono8": (1, np.uint8, cv2.COLOR_GRAY2BGR),
+    "8uc1": (1, np.uint8, cv2.COLOR_GRAY2BGR),
+    "8uc3": (3, np.uint8, None),
+    "uyvy": (2, np.uint8, cv2.COLOR_YUV2BGR_UYVY),
+    "yuv422": (2, np.uint8, cv2.COLOR_YUV2BGR_UYVY),
+    "yuyv": (2, np.uint8, cv2.COLOR_YUV2BGR_YUY2),
+    "yuv422_yuy2": (2, np.uint8, cv2.COLOR_YUV2BGR_YUY2),
+}
+_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial", "")
+
+
+class MessageError(ValueError):
+    """A message that cannot be converted; the text names the field and what to fix."""
+
+
+# ---------------------------------------------------------------- stamps and headers
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(nanoseconds: int) -> Time:
+    return Time(sec=int(nanoseconds // 1_000_000_000), nanosec=int(nanoseconds % 1_000_000_000))
+
+
+def header(stamp_ns: int, frame_id: str) -> Header:
+    return Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)
+
+
+def optical_frame(camera_name: str) -> str:
+    return f"{camera_name}_optical_frame"
+
+
+# ---------------------------------------------------------------- point clouds
+
+
+def _cloud(values: np.ndarray, names: Sequence[str], message_header: Header) -> PointCloud2:
+    """An organized float32 cloud from (H, W, len(names)) values."""
+    values = np.ascontiguousarray(values, dtype="<f4")
+    fields = [
+        PointField(name=name, offset=4 * index, datatype=PointField.FLOAT32, count=1)
+        for index, name in enumerate(names)
+    ]
+    height, width = values.shape[:2]
+    return PointCloud2(
+        header=message_header,
+        height=height,
+        width=width,
+        fields=fields,
+        is_bigendian=False,
+        point_step=4 * len(names),
+        row_step=4 * len(names) * width,
+        data=values.tobytes(),
+        is_dense=bool(np.isfinite(values).all()),
+    )
+
+
+def _cloud_values(message: PointCloud2, names: Sequence[str]) -> np.ndarray:
+    """(H, W, len(names)) float64 values of the named fields, whatever their type and offset."""
+    offsets = {field.name: field for field in message.fields}
+    missing = [name for name in names if name not in offsets]
+    if missing:
+        present = [field.name for field in message.fields]
+        raise MessageError(f"PointCloud2 lacks field(s) {missing}; it has {present}")
+    byte_order = ">" if message.is_bigendian else "<"
+    dtype_fields = {}
+    for name in names:
+        field = offsets[name]
+        if field.datatype not in _NUMPY_OF_DATATYPE:
+            raise MessageError(f"PointCloud2 field '{name}' has unknown datatype {field.datatype}")
+        dtype_fields[name] = (byte_order + _NUMPY_OF_DATATYPE[field.datatype], field.offset)
+    if message.point_step <= 0 or message.row_step < message.point_step * message.width:
+        raise MessageError(
+            f"PointCloud2 point_step {message.point_step} / row_step {message.row_step} do not "
+            f"fit width {message.width}"
+        )
+    expected = message.row_step * message.height
+    data = bytes(message.data)
+    if len(data) != expected:
+        raise MessageError(
+            f"PointCloud2 holds {len(data)} bytes, but height x row_step = {expected}"
+        )
+    dtype = np.dtype(
+        {
+            "names": list(dtype_fields),
+            "formats": [fmt for fmt, _ in dtype_fields.values()],
+            "offsets": [offset for _, offset in dtype_fields.values()],
+            "itemsize": message.point_step,
+        }
+    )
+    rows = np.frombuffer(data, np.uint8).reshape(message.height, message.row_step)
+    points = rows[:, : message.point_step * message.width].copy().view(dtype)
+    return np.stack([points[name].astype(float) for name in names], axis=-1)
+
+
+def pose2d_to_cloud(
+    points2d: np.ndarray, confidence: np.ndarray, message_header: Header
+) -> PointCloud2:
+    """``<cam>/pose2d`` from (P, J, 2) pixels and (P, J) confidences (NaN pixels: confidence 0)."""
+    points2d = np.asarray(points2d, dtype=float)
+    confidence = np.asarray(confidence, dtype=float)
+    if points2d.ndim != 3 or points2d.shape[-1] != 2 or confidence.shape != points2d.shape[:2]:
+        raise MessageError(
+            f"2D poses must be (P, J, 2) with (P, J) confidences, got {points2d.shape} and "
+            f"{confidence.shape}"
+        )
+    confidence = np.where(np.isfinite(points2d).all(-1), np.nan_to_num(confidence), 0.0)
+    return _cloud(
+        np.concatenate([points2d, confidence[..., None]], -1), POSE2D_FIELDS, message_header
+    )
+
+
+def cloud_to_pose2d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
+    """(P, J, 2) pixels and (P, J) confidences of a pose2d cloud. Non-finite keypoints come out
+    as NaN with confidence 0, so that a detector's NaN never reaches the geometry."""
+    values = _cloud_values(message, POSE2D_FIELDS)
+    points2d, confidence = values[..., :2], values[..., 2]
+    valid = np.isfinite(points2d).all(-1) & np.isfinite(confidence) & (confidence > 0)
+    points2d = np.where(valid[..., None], points2d, np.nan)
+    return points2d, np.where(valid, np.clip(confidence, 0.0, 1.0), 0.0)
+
+
+def pose3d_to_cloud(
+    points3d: np.ndarray, confidence: np.ndarray | None, message_header: Header
+) -> PointCloud2:
+    """A pose3d cloud (labels, ground truth) from (P, J, 3) metres and (P, J) confidences."""
+    points3d = np.asarray(points3d, dtype=float)
+    if points3d.ndim != 3 or points3d.shape[-1] != 3:
+        raise MessageError(f"3D poses must be (P, J, 3), got {points3d.shape}")
+    if confidence is None:
+        confidence = np.isfinite(points3d).all(-1).astype(float)
+    confidence = np.asarray(confidence, dtype=float)
+    if confidence.shape != points3d.shape[:2]:
+        raise MessageError(f"confidence must be {points3d.shape[:2]}, got {confidence.shape}")
+    return _cloud(
+        np.concatenate([points3d, confidence[..., None]], -1), POSE3D_FIELDS, message_header
+    )
+
+
+def cloud_to_pose3d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
+    """(P, J, 3) metres and (P, J) confidences of a pose3d cloud (confidence 1 if absent)."""
+    names = [field.name for field in message.fields]
+    if "confidence" in names:
+        values = _cloud_values(message, POSE3D_FIELDS)
+        return values[..., :3], values[..., 3]
+    values = _cloud_values(message, POSE3D_FIELDS[:3])
+    return values, np.isfinite(values).all(-1).astype(float)
+
+
+# ---------------------------------------------------------------- cameras
+
+
+def camera_info_to_camera(message: CameraInfo, name: str) -> Camera:
+    """The camera of a camera_info (intrinsics only; the pose is what calibration finds)."""
+    model = message.distortion_model
+    if model not in _DISTORTION_MODELS:
+        raise MessageError(
+            f"camera_info of '{name}': distortion model '{model}' is not supported "
+            f"(use plumb_bob or rational_polynomial)"
+        )
+    intrinsics = np.asarray(message.k, dtype=float).reshape(3, 3)
+    if not np.all(np.isfinite(intrinsics)) or intrinsics[0, 0] <= 0 or intrinsics[1, 1] <= 0:
+        raise MessageError(f"camera_info of '{name}' has no valid K: {intrinsics.tolist()}")
+    distortion = np.asarray(message.d, dtype=float)
+    if distortion.size and not np.any(distortion):
+        distortion = np.zeros(0)
+    try:
+        return Camera(
+            intrinsics, distortion, width=message.width, height=message.height, name=name
+        )
+    except ValueError as error:
+        raise MessageError(f"camera_info of '{name}': {error}") from error
+
+
+def camera_to_camera_info(camera: Camera, message_header: Header) -> CameraInfo:
+    distortion = list(camera.dist) + [0.0] * max(0, 5 - camera.dist.size)
+    projection = np.hstack([camera.K, np.zeros((3, 1))])
+    return CameraInfo(
+        header=message_header,
+        width=int(camera.width),
+        height=int(camera.height),
+        distortion_model="plumb_bob" if len(distortion) == 5 else "rational_polynomial",
+        d=[float(value) for value in distortion],
+        k=camera.K.reshape(-1).tolist(),
+        r=np.eye(3).reshape(-1).tolist(),
+        p=projection.reshape(-1).tolist(),
+    )
+
+
+def extrinsics_to_pose_array(cameras: Sequence[Camera], message_header: Header) -> PoseArray:
+    """``poses[i]`` = camera i's pose (position, orientation) in camera 0's optical frame."""
+    reference = cameras[0]
+    poses = []
+    for camera in cameras:
+        # camera-to-reference: x_ref = R_ref R_i^T (x_i - t_i) + t_ref
+        rotation = reference.R @ camera.R.T
+        position = reference.t - rotation @ camera.t
+        x, y, z, w = Rotation.from_matrix(rotation).as_quat()
+        pose = Pose()
+        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
+        pose.orientation.x, pose.orientation.y = float(x), float(y)
+        pose.orientation.z, pose.orientation.w = float(z), float(w)
+        poses.append(pose)
+    return PoseArray(header=message_header, poses=poses)
+
+
+def pose_array_to_extrinsics(message: PoseArray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """World-to-camera (R (3, 3), t (3,)) per camera, the world being camera 0's frame."""
+    extrinsics = []
+    for index, pose in enumerate(message.poses):
+        quaternion = [
+            pose.orientation.x,
+            pose.orientation.y,
+            pose.orientation.z,
+            pose.orientation.w,
+        ]
+        if not np.isfinite(quaternion).all() or np.linalg.norm(quaternion) < 1e-9:
+            raise MessageError(f"extrinsics pose {index} has an invalid orientation {quaternion}")
+        camera_to_world = Rotation.from_quat(quaternion).as_matrix()
+        position = np.array([pose.position.x, pose.position.y, pose.position.z])
+        extrinsics.append((camera_to_world.T, -camera_to_world.T @ position))
+    return extrinsics
+
+
+# ---------------------------------------------------------------- images
+
+
+def image_to_array(message: Image, camera_info: CameraInfo | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 BGR pixels of a sensor_msgs/Image, checked against its camera_info."""
+    encoding = message.encoding.lower()
+    if encoding not in _ENCODINGS:
+        raise MessageError(
+            f"image encoding '{message.encoding}' is not supported; use one of "
+            f"{sorted(_ENCODINGS)}"
+        )
+    channels, dtype, conversion = _ENCODINGS[encoding]
+    row_bytes = message.width * channels * np.dtype(dtype).itemsize
+    if message.width == 0 or message.height == 0 or message.step < row_bytes:
+        raise MessageError(
+            f"image {message.width}x{message.height} with step {message.step} is empty or its "
+            f"step is shorter than a row of {row_bytes} bytes"
+        )
+    data = bytes(message.data)
+    if len(data) != message.step * message.height:
+        raise MessageError(
+            f"image holds {len(data)} bytes, but step x height = {message.step * message.height}"
+        )
+    _check_size(message.width, message.height, camera_info)
+    rows = np.frombuffer(data, np.uint8).reshape(message.height, message.step)[:, :row_bytes]
+    pixels = rows.reshape(message.height, message.width, channels)
+    if conversion is None:
+        return np.ascontiguousarray(pixels)
+    return cv2.cvtColor(pixels if channels > 1 else pixels[..., 0], conversion)
+
+
+def compressed_to_array(
+    message: CompressedImage, camera_info: CameraInfo | None = None
+) -> np.ndarray:
+    """(H, W, 3) uint8 BGR pixels of a JPEG or PNG sensor_msgs/CompressedImage."""
+    pixels = cv2.imdecode(np.frombuffer(bytes(message.data), np.uint8), cv2.IMREAD_COLOR)
+    if pixels is None:
+        raise MessageError(
+            f"compressed image (format '{message.format}', {len(message.data)} bytes) does not "
+            "decode as JPEG or PNG"
+        )
+    _check_size(pixels.shape[1], pixels.shape[0], camera_info)
+    return pixels
+
+
+def image_message_to_array(message, camera_info: CameraInfo | None = None) -> np.ndarray:
+    """Image or CompressedImage to (H, W, 3) BGR."""
+    if isinstance(message, CompressedImage):
+        return compressed_to_array(message, camera_info)
+    return image_to_array(message, camera_info)
+
+
+def _check_size(width: int, height: int, camera_info: CameraInfo | None) -> None:
+    if camera_info is None or (camera_info.width == 0 and camera_info.height == 0):
+        return
+    if (width, height) != (camera_info.width, camera_info.height):
+        raise MessageError(
+            f"image is {width}x{height} but its camera_info says "
+            f"{camera_info.width}x{camera_info.height}; the intrinsics would not fit it"
+        )
+
+
+def array_to_image(pixels: np.ndarray, message_header: Header) -> Image:
+    """A bgr8 Image from (H, W, 3) uint8 pixels."""
+    pixels = np.ascontiguousarray(pixels, dtype=np.uint8)
+    if pixels.ndim != 3 or pixels.shape[2] != 3:
+        raise MessageError(f"pixels must be (H, W, 3) uint8 BGR, got {pixels.shape}")
+    height, width = pixels.shape[:2]
+    return Image(
+        header=message_header,
+        height=height,
+        width=width,
+        encoding="bgr8",
+        is_bigendian=0,
+        step=3 * width,
+        data=pixels.tobytes(),
+    )
+
+
+def array_to_compressed(
+    pixels: np.ndarray, message_header: Header, quality: int = 90
+) -> CompressedImage:
+    """A JPEG CompressedImage (as image_transport's compressed plugin names it)."""
+    ok, encoded = cv2.imencode(".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise MessageError(f"OpenCV could not JPEG-encode pixels of shape {pixels.shape}")
+    return CompressedImage(header=message_header, format="bgr8; jpeg compressed bgr8",
+                           data=encoded.tobytes())  # fmt: skip
+
+
+# ---------------------------------------------------------------- visualisation and status
+
+_LEFT = ColorRGBA(r=0.2, g=0.5, b=1.0, a=1.0)
+_RIGHT = ColorRGBA(r=1.0, g=0.35, b=0.2, a=1.0)
+_CENTRE = ColorRGBA(r=0.9, g=0.9, b=0.9, a=1.0)
+
+
+def _joint_colour(joint: int) -> ColorRGBA:
+    name = H36M_JOINTS[joint]
+    return _LEFT if name.startswith("left") else _RIGHT if name.startswith("right") else _CENTRE
+
+
+def skeleton_markers(
+    points3d: np.ndarray, message_header: Header, namespace: str, lifetime_s: float = 0.5
+) -> MarkerArray:
+    """RViz/Foxglove skeletons from (P, 17, 3) metres: one LINE_LIST of bones (left blue, right
+    orange) and one SPHERE_LIST of joints per person; missing joints are left out."""
+    markers = []
+    lifetime = ns_to_stamp(int(lifetime_s * 1e9))
+    for person, joints in enumerate(np.asarray(points3d, dtype=float)):
+        valid = np.isfinite(joints).all(-1)
+        bones = Marker(header=message_header, ns=namespace, id=2 * person, type=Marker.LINE_LIST,
+                       action=Marker.ADD)  # fmt: skip
+        bones.scale.x = 0.02
+        bones.pose.orientation.w = 1.0
+        bones.lifetime.sec, bones.lifetime.nanosec = lifetime.sec, lifetime.nanosec
+        for parent, child in H36M_BONES:
+            if valid[parent] and valid[child]:
+                bones.points += [Point(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+                                 for v in (joints[parent], joints[child])]  # fmt: skip
+                bones.colors += [_joint_colour(child), _joint_colour(child)]
+        spheres = Marker(header=message_header, ns=namespace, id=2 * person + 1,
+                         type=Marker.SPHERE_LIST, action=Marker.ADD)  # fmt: skip
+        spheres.scale.x = spheres.scale.y = spheres.scale.z = 0.05
+        spheres.pose.orientation.w = 1.0
+        spheres.lifetime = bones.lifetime
+        for joint in np.flatnonzero(valid):
+            x, y, z = (float(v) for v in joints[joint])
+            spheres.points.append(Point(x=x, y=y, z=z))
+            spheres.colors.append(_joint_colour(int(joint)))
+        markers += [bones, spheres]
+    return MarkerArray(markers=markers)
+
+
+def diagnostic_array(
+    stamp_ns: int, name: str, level: bytes, message: str, values: dict[str, object]
+) -> DiagnosticArray:
+    """A one-status DiagnosticArray; ``level`` is DiagnosticStatus.OK/WARN/ERROR/STALE."""
+    status = DiagnosticStatus(
+        level=level,
+        name=name,
+        message=message,
+        hardware_id=name,
+        values=[KeyValue(key=key, value=str(value)) for key, value in values.items()],
+    )
+    return DiagnosticArray(header=header(stamp_ns, ""), status=[status])
