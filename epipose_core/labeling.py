@@ -1,0 +1,255 @@
+"""From synchronised 2D poses to calibrated cameras and 3D pseudo-labels, without ROS.
+
+The calibration-triangulation node is a thin shell around this module: it collects the frames
+:class:`CorrespondenceBuffer` keeps, hands them to :func:`calibrate_from_buffer` in a worker
+thread, and turns each later synchronised set into a :class:`PseudoLabel`.
+
+2D poses carry the 17 H36M joints first and, optionally, a detector's own keypoints after them
+(``epipose_ros.conversions``). Calibration prefers those extra keypoints: BlazePose's heels, toes
+and hands are measured, while several H36M joints (spine, thorax, head) are interpolated from
+other landmarks and add noise to the epipolar geometry.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera
+from .geometry import CalibrationResult, calibrate, triangulate
+from .skeleton import H36M_JOINTS
+
+__all__ = [
+    "LabelingOptions",
+    "CorrespondenceBuffer",
+    "PseudoLabel",
+    "calibrate_from_buffer",
+    "calibration_columns",
+    "label_frame",
+]
+
+N_H36M = len(H36M_JOINTS)
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LabelingOptions:
+    """Settings of the calibration-triangulation node (its ROS parameters).
+
+    Attributes:
+        min_frames: varied frames collected before the first self-calibration.
+        max_frames: frames kept for calibration; beyond it every other frame is dropped, so the
+            buffer keeps spanning the whole recording.
+        min_motion_px: a frame joins the buffer only if its keypoints moved at least this much
+            (median over joints and cameras) since the last frame kept: a person standing
+            still adds no new geometry.
+        min_cameras: views a frame needs to be kept or labelled.
+        max_reprojection_px: a label whose median reprojection error is larger is rejected,
+            and joints reprojecting worse than twice this lose their confidence.
+        person_height: stature in metres that sets the metric scale (0: unit baseline).
+        columns: 'auto' (the detector's extra keypoints when it has them, else the H36M
+            joints), 'h36m' or 'all': which keypoint columns calibrate.
+        min_confidence: keypoints below this confidence are ignored.
+    """
+
+    min_frames: int = 100
+    max_frames: int = 2000
+    min_motion_px: float = 1.0
+    min_cameras: int = 2
+    max_reprojection_px: float = 15.0
+    person_height: float = 1.7
+    columns: str = "auto"
+    min_confidence: float = 0.3
+
+    def __post_init__(self):
+        if self.columns not in ("auto", "h36m", "all"):
+            raise ValueError(f"columns must be 'auto', 'h36m' or 'all', got '{self.columns}'")
+        if self.min_frames < 1 or self.max_frames < self.min_frames:
+            raise ValueError(
+                f"need 1 <= min_frames <= max_frames, got {self.min_frames}, {self.max_frames}"
+            )
+        if self.min_cameras < 2:
+            raise ValueError(f"min_cameras must be at least 2, got {self.min_cameras}")
+
+
+def calibration_columns(n_keypoints: int, columns: str) -> slice:
+    """The keypoint columns that calibrate (see :class:`LabelingOptions`)."""
+    if columns == "h36m" or (columns == "auto" and n_keypoints <= N_H36M):
+        return slice(0, N_H36M)
+    if columns == "auto":
+        return slice(N_H36M, n_keypoints)
+    return slice(0, n_keypoints)
+
+
+class CorrespondenceBuffer:
+    """Bounded store of the frames self-calibration will use.
+
+    Each frame is one person's keypoints in every camera: (C, K, 2) pixels, NaN where a camera
+    is missing, and (C, K) confidences.
+    """
+
+    def __init__(self, n_cameras: int, options: LabelingOptions):
+        self.n_cameras = n_cameras
+        self.options = options
+        self._points: list[np.ndarray] = []
+        self._confidence: list[np.ndarray] = []
+        self.frames_seen = 0
+
+    def __len__(self) -> int:
+        return len(self._points)
+
+    @property
+    def ready(self) -> bool:
+        return len(self) >= self.options.min_frames
+
+    def add(self, points2d: np.ndarray, confidence: np.ndarray) -> bool:
+        """Offer one frame, (C, K, 2) and (C, K); returns whether it was kept."""
+        if points2d.shape[0] != self.n_cameras or confidence.shape != points2d.shape[:2]:
+            raise ValueError(
+                f"a frame must be ({self.n_cameras}, K, 2) with (C, K) confidences, got "
+                f"{points2d.shape} and {confidence.shape}"
+            )
+        self.frames_seen += 1
+        seen = (confidence >= self.options.min_confidence) & np.isfinite(points2d).all(-1)
+        if (seen.sum(axis=1) > 0).sum() < self.options.min_cameras:
+            return False
+        if self._points and self.options.min_motion_px > 0:
+            motion = np.linalg.norm(points2d - self._points[-1], axis=-1)
+            if not np.isfinite(motion).any() or np.nanmedian(motion) < self.options.min_motion_px:
+                return False
+        if self._points and self._points[-1].shape != points2d.shape:
+            raise ValueError(
+                f"keypoint count changed from {self._points[-1].shape[1]} to {points2d.shape[1]}"
+            )
+        self._points.append(points2d.copy())
+        self._confidence.append(confidence.copy())
+        if len(self._points) > self.options.max_frames:
+            self._points = self._points[::2]
+            self._confidence = self._confidence[::2]
+        return True
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(C, F, K, 2) pixels and (C, F, K) confidences of the frames kept."""
+        if not self._points:
+            raise ValueError("no frame has been collected yet")
+        return np.stack(self._points, axis=1), np.stack(self._confidence, axis=1)
+
+
+def calibrate_from_buffer(
+    buffer: CorrespondenceBuffer,
+    cameras: list[Camera],
+    options: LabelingOptions,
+    **calibration_options,
+) -> CalibrationResult:
+    """Self-calibrate the cameras (intrinsics as given) from the buffered frames.
+
+    The columns chosen by ``options.columns`` find the poses; the metric scale then comes from
+    the H36M joints and ``options.person_height`` (average body proportions), since only those
+    joints have known proportions.
+    """
+    points2d, confidence = buffer.arrays()
+    confidence = np.where(confidence >= options.min_confidence, confidence, 0.0)
+    columns = calibration_columns(points2d.shape[2], options.columns)
+    intrinsics = [(camera.K, camera.dist) for camera in cameras]
+    names = [camera.name for camera in cameras]
+    use_height = options.person_height > 0 and columns == slice(0, N_H36M)
+    result = calibrate(
+        points2d[:, :, columns],
+        intrinsics,
+        confidence[:, :, columns],
+        names=names,
+        person_height=options.person_height if use_height else None,
+        **calibration_options,
+    )
+    if options.person_height > 0 and not use_height:
+        result = _rescale_by_height(result, points2d, confidence, options.person_height)
+    calibrated = [
+        Camera(c.K, c.dist, c.R, c.t, cameras[i].width, cameras[i].height, cameras[i].name)
+        for i, c in enumerate(result.cameras)
+    ]
+    return CalibrationResult(
+        calibrated,
+        result.points3d,
+        result.reprojection_error_px,
+        result.inlier_fraction,
+        result.scale,
+        result.pair_poses,
+    )
+
+
+def _rescale_by_height(result, points2d, confidence, person_height) -> CalibrationResult:
+    from .geometry.self_calibration import _metric_scale  # the same rule calibrate applies
+
+    h36m = triangulate(points2d[:, :, :N_H36M], result.cameras, confidence[:, :, :N_H36M])
+    extrinsics = [(camera.R, camera.t) for camera in result.cameras]
+    try:
+        factor, scale_name = _metric_scale(h36m, extrinsics, None, None, person_height)
+    except ValueError as error:
+        logger.warning("metric scale from person height failed (%s): unit baseline", error)
+        return result
+    cameras = [camera.with_pose(camera.R, camera.t * factor) for camera in result.cameras]
+    return CalibrationResult(
+        cameras,
+        result.points3d * factor,
+        result.reprojection_error_px,
+        result.inlier_fraction,
+        scale_name,
+        result.pair_poses,
+    )
+
+
+@dataclass(frozen=True)
+class PseudoLabel:
+    """One person's triangulated H36M joints.
+
+    Attributes:
+        points3d: (J, 3) in the world frame (camera 0's), NaN where not triangulated.
+        confidence: (J,) in [0, 1], 0 where a joint was not triangulated or was gated out.
+        reprojection_px: (J,) median reprojection error over the views that saw each joint.
+        accepted: whether the label passed the reprojection gate.
+        cameras: indices of the cameras that contributed.
+    """
+
+    points3d: np.ndarray
+    confidence: np.ndarray
+    reprojection_px: np.ndarray
+    accepted: bool
+    cameras: tuple[int, ...]
+
+    def in_camera(self, camera: Camera) -> np.ndarray:
+        """(J, 3) joints in that camera's optical frame."""
+        return camera.to_camera_frame(self.points3d)
+
+
+def label_frame(
+    cameras: list[Camera],
+    points2d: np.ndarray,
+    confidence: np.ndarray,
+    options: LabelingOptions,
+) -> PseudoLabel:
+    """Triangulate one person from (C, J, 2) pixels and (C, J) confidences (H36M columns)."""
+    confidence = np.where(
+        (confidence >= options.min_confidence) & np.isfinite(points2d).all(-1), confidence, 0.0
+    )
+    views = tuple(int(i) for i in np.flatnonzero((confidence > 0).sum(axis=1) > 0))
+    n_joints = points2d.shape[1]
+    empty = np.full(n_joints, np.nan)
+    if len(views) < options.min_cameras:
+        return PseudoLabel(np.full((n_joints, 3), np.nan), np.zeros(n_joints), empty, False, views)
+    masked = np.where(confidence[..., None] > 0, points2d, np.nan)
+    points3d = triangulate(masked, cameras, confidence, method="dlt")
+    reprojected = np.stack([camera.project(points3d) for camera in cameras])
+    errors = np.linalg.norm(reprojected - masked, axis=-1)  # (C, J), NaN where unseen
+    with np.errstate(all="ignore"):
+        per_joint = np.nanmedian(np.where(confidence > 0, errors, np.nan), axis=0)
+    good = np.isfinite(points3d).all(-1) & (per_joint <= 2 * options.max_reprojection_px)
+    weight = np.where(confidence > 0, confidence, np.nan)
+    with np.errstate(all="ignore"):
+        joint_confidence = np.where(good, np.nanmean(weight, axis=0), 0.0)
+    accepted = bool(good.any()) and float(np.nanmedian(per_joint[good])) <= (
+        options.max_reprojection_px
+    )
+    points3d = np.where(good[:, None], points3d, np.nan)
+    return PseudoLabel(points3d, np.nan_to_num(joint_confidence), per_joint, accepted, views)
