@@ -28,6 +28,7 @@ __all__ = [
     "calibrate_from_buffer",
     "calibration_columns",
     "label_frame",
+    "single_person_frame",
 ]
 
 N_H36M = len(H36M_JOINTS)
@@ -81,6 +82,24 @@ def calibration_columns(n_keypoints: int, columns: str) -> slice:
     if columns == "auto":
         return slice(N_H36M, n_keypoints)
     return slice(0, n_keypoints)
+
+
+def single_person_frame(
+    n_cameras: int, views: dict[int, tuple[np.ndarray, np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """One frame as (C, K, 2) pixels (NaN for absent cameras) and (C, K) confidences, from
+    {camera index: ((P, K, 2), (P, K))} detections; None when nobody or several people are seen
+    (which person is which across cameras is not solved here)."""
+    people = [points.shape[0] for points, _ in views.values()]
+    if not people or max(people) != 1:
+        return None
+    n_keypoints = next(points.shape[1] for points, _ in views.values() if points.shape[0] == 1)
+    frame_points = np.full((n_cameras, n_keypoints, 2), np.nan)
+    frame_confidence = np.zeros((n_cameras, n_keypoints))
+    for index, (points, confidence) in views.items():
+        if points.shape[0] == 1 and points.shape[1] == n_keypoints:
+            frame_points[index], frame_confidence[index] = points[0], confidence[0]
+    return frame_points, frame_confidence
 
 
 class CorrespondenceBuffer:

@@ -1,0 +1,31 @@
+# Parameters of the epipose nodes, as a ROS 2 params file:
+#   ros2 run epipose_ros detector_node --ros-args --params-file config/epipose.yaml
+#   epipose pipeline BAG --out OUT.mcap --params config/epipose.yaml
+# `cameras` is filled in by `epipose pipeline` from the bag; set it here for live rigs.
+detector:
+  ros__parameters:
+    cameras: [cam0, cam1, cam2, cam3]
+    backend: mediapipe          # mediapipe | ground_truth
+    image_transport: raw        # raw (sensor_msgs/Image) | compressed
+    reliable_images: false      # true to replay a bag without losing frames
+    queue_size: 2               # images waiting per camera; older ones are dropped
+    noise_px: 0.0               # ground_truth backend only
+    seed: 0
+calibration:
+  ros__parameters:
+    cameras: [cam0, cam1, cam2, cam3]
+    min_frames: 100             # varied frames before self-calibration
+    max_frames: 2000
+    min_motion_px: 1.0
+    min_cameras: 2
+    max_reprojection_px: 15.0
+    person_height: 1.7          # metres; 0 keeps the unit baseline
+    calibration_keypoints: auto # auto | h36m | all
+    min_confidence: 0.3
+    slop_ms: 15.0
+    partial_timeout_ms: 100.0
+    camera_stopped_ms: 100.0
+    calibration_file: ""        # e.g. rig.json, written after each calibration
+    extrinsics_file: ""         # a known calibration: skips self-calibration
+    publish_markers: true
+    backlog: 3000

@@ -1,0 +1,420 @@
+"""Calibration-triangulation node: synchronised 2D poses in, extrinsics and 3D pseudo-labels out.
+
+1. Synchronises the cameras' ``<cam>/pose2d`` by stamp (``epipose_core.sync``); a camera that
+   stops only shrinks the sets.
+2. Until it is calibrated, keeps varied single-person frames; with ``min_frames`` of them it
+   self-calibrates in a worker thread (``epipose_core.labeling``), publishes
+   ``epipose/extrinsics`` (PoseArray, transient local, ``poses[i]`` = camera i in camera 0's
+   optical frame) and writes ``calibration_file``. ``epipose/recalibrate`` (std_srvs/Trigger)
+   calibrates again from what it has; ``extrinsics_file`` skips self-calibration.
+3. Triangulates every synchronised set, gates it by reprojection error and publishes
+   ``<cam>/pose3d_label`` in each camera's optical frame; sets that arrived before the
+   calibration are labelled from a bounded backlog once it is done.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseArray
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, PointCloud2
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from epipose_core.calibration_io import load_calibration, save_calibration
+from epipose_core.camera import Camera
+from epipose_core.labeling import (
+    N_H36M,
+    CorrespondenceBuffer,
+    LabelingOptions,
+    calibrate_from_buffer,
+    label_frame,
+    single_person_frame,
+)
+from epipose_core.sync import ApproximateTimeSync
+
+from . import conversions
+from .parameters import declare
+from .qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
+
+__all__ = ["CalibrationNode", "main"]
+
+# Spreads a backlog's labels out a little, so that subscribers' queues are not overrun.
+_BACKLOG_PAUSE_S = 0.002
+
+
+class CalibrationNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("calibration", **node_options)
+        self.cameras = declare(self, "cameras", [], "camera names, camera 0 defines the frame")
+        if len(self.cameras) < 2:
+            raise ValueError(f"parameter 'cameras' needs at least 2 cameras, got {self.cameras}")
+        defaults = LabelingOptions()
+        self.options = LabelingOptions(
+            min_frames=declare(
+                self,
+                "min_frames",
+                defaults.min_frames,
+                "varied frames before self-calibration",
+                minimum=1,
+            ),
+            max_frames=declare(
+                self, "max_frames", defaults.max_frames, "frames kept for calibration", minimum=1
+            ),
+            min_motion_px=declare(
+                self,
+                "min_motion_px",
+                defaults.min_motion_px,
+                "motion that makes a frame new",
+                minimum=0.0,
+            ),
+            min_cameras=declare(
+                self, "min_cameras", defaults.min_cameras, "views a label needs", minimum=2
+            ),
+            max_reprojection_px=declare(
+                self,
+                "max_reprojection_px",
+                defaults.max_reprojection_px,
+                "reprojection gate of a label",
+                minimum=0.0,
+            ),
+            person_height=declare(
+                self,
+                "person_height",
+                defaults.person_height,
+                "stature (m) that sets the metric scale; 0: none",
+                minimum=0.0,
+            ),
+            columns=declare(
+                self,
+                "calibration_keypoints",
+                defaults.columns,
+                "'auto', 'h36m' or 'all': keypoints that calibrate",
+            ),
+            min_confidence=declare(
+                self,
+                "min_confidence",
+                defaults.min_confidence,
+                "keypoints below are ignored",
+                minimum=0.0,
+                maximum=1.0,
+            ),
+        )
+        slop_ms = declare(self, "slop_ms", 15.0, "stamps within this are one frame", minimum=0.1)
+        timeout_ms = declare(
+            self, "partial_timeout_ms", 100.0, "wait before a set without all cameras", minimum=0.0
+        )
+        stopped_ms = declare(
+            self,
+            "camera_stopped_ms",
+            100.0,
+            "a camera silent this long (stamp time) is not waited for",
+            minimum=1.0,
+        )
+        self.calibration_file = declare(self, "calibration_file", "", "write the result here")
+        extrinsics_file = declare(self, "extrinsics_file", "", "known calibration: no self-cal")
+        self.publish_markers = declare(self, "publish_markers", True, "epipose/skeleton markers")
+        backlog = declare(
+            self, "backlog", 3000, "sets kept for labelling after calibration", minimum=0
+        )
+
+        n = len(self.cameras)
+        self._sync = ApproximateTimeSync(
+            self.cameras,
+            int(slop_ms * 1e6),
+            min_sources=self.options.min_cameras,
+            max_buffer=32,
+            timeout_ns=int(max(timeout_ms, slop_ms) * 1e6),
+            stopped_after_ns=int(stopped_ms * 1e6),
+        )
+        self._buffer = CorrespondenceBuffer(n, self.options)
+        self._backlog: deque = deque(maxlen=max(backlog, 1))
+        self._lock = threading.RLock()
+        self._camera_info: dict[str, CameraInfo] = {}
+        self._calibrated: list[Camera] | None = None
+        self._calibrating = False
+        self._worker: threading.Thread | None = None
+        self.counts = dict.fromkeys(
+            (
+                "poses",
+                "bad_messages",
+                "sets",
+                "partial_sets",
+                "multi_person",
+                "labels",
+                "rejected",
+                "label_messages",
+                "calibrations",
+                "failed_calibrations",
+            ),
+            0,
+        )
+        self.quality: dict[str, object] = {}
+
+        for camera in self.cameras:
+            self.create_subscription(
+                PointCloud2,
+                f"{camera}/pose2d",
+                lambda message, camera=camera: self._on_pose2d(camera, message),
+                RESULT_QOS,
+            )
+            self.create_subscription(
+                CameraInfo,
+                f"{camera}/camera_info",
+                lambda message, camera=camera: self._camera_info.__setitem__(camera, message),
+                SENSOR_QOS,
+            )
+        self._label_publishers = {
+            camera: self.create_publisher(PointCloud2, f"{camera}/pose3d_label", RESULT_QOS)
+            for camera in self.cameras
+        }
+        self._extrinsics = self.create_publisher(PoseArray, "epipose/extrinsics", LATCHED_QOS)
+        self._markers = self.create_publisher(MarkerArray, "epipose/skeleton", 10)
+        self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_service(Trigger, "epipose/recalibrate", self._on_recalibrate)
+        self.create_timer(1.0, self._publish_diagnostics)
+        if extrinsics_file:
+            self._use_known(extrinsics_file)
+
+    # ------------------------------------------------------------ input
+
+    def _on_pose2d(self, camera: str, message: PointCloud2) -> None:
+        try:
+            points2d, confidence = conversions.cloud_to_pose2d(message)
+        except conversions.MessageError as error:
+            self.counts["bad_messages"] += 1
+            self.get_logger().warning(f"{camera}/pose2d ignored: {error}", throttle_duration_sec=5)
+            return
+        self.counts["poses"] += 1
+        stamp_ns = conversions.stamp_to_ns(message.header.stamp)
+        item = (points2d, confidence, message.header.frame_id)
+        for synced in self._sync.add(camera, stamp_ns, item):
+            self._on_set(synced)
+
+    def _on_set(self, synced) -> None:
+        self.counts["sets"] += 1
+        self.counts["partial_sets"] += 0 if synced.complete else 1
+        frame = self._frame(synced)
+        if frame is None:
+            return
+        with self._lock:
+            if not self._calibrating:  # the worker reads the buffer while it calibrates
+                self._buffer.add(frame[0], frame[1])
+                if self._calibrated is None and self._buffer.ready:
+                    self._start_calibration()
+            if self._calibrated is None or (self._calibrating and self._backlog):
+                self._backlog.append(frame)
+                return
+            cameras = self._calibrated
+        self._publish_label(cameras, *frame)
+
+    def _frame(self, synced):
+        """(C, K, 2), (C, K), stamps and frame ids of a single-person set, or None."""
+        views, stamps, frames = {}, {}, {}
+        for camera, (stamp_ns, (points2d, confidence, frame_id)) in synced.members.items():
+            index = self.cameras.index(camera)
+            views[index], stamps[index], frames[index] = (points2d, confidence), stamp_ns, frame_id
+        if any(points.shape[0] > 1 for points, _ in views.values()):
+            self.counts["multi_person"] += 1
+        frame = single_person_frame(len(self.cameras), views)
+        return None if frame is None else (*frame, stamps, frames)
+
+    # ------------------------------------------------------------ calibration
+
+    def _on_recalibrate(self, request, response):
+        with self._lock:
+            if self._calibrating:
+                response.success, response.message = False, "a calibration is already running"
+            elif len(self._buffer) < 2:
+                response.success = False
+                response.message = f"only {len(self._buffer)} frames collected so far"
+            else:
+                self._start_calibration()
+                response.success = True
+                response.message = f"calibrating from {len(self._buffer)} frames"
+        return response
+
+    def _intrinsics(self) -> list[Camera] | None:
+        missing = [camera for camera in self.cameras if camera not in self._camera_info]
+        if missing:
+            self.get_logger().warning(
+                f"cannot calibrate yet: no camera_info from {missing}", throttle_duration_sec=5
+            )
+            return None
+        try:
+            return [
+                conversions.camera_info_to_camera(self._camera_info[c], c) for c in self.cameras
+            ]
+        except conversions.MessageError as error:
+            self.get_logger().error(f"cannot calibrate: {error}", throttle_duration_sec=5)
+            return None
+
+    def _start_calibration(self) -> None:
+        intrinsics = self._intrinsics()
+        if intrinsics is None:
+            return
+        self._calibrating = True
+        self._worker = threading.Thread(
+            target=self._calibrate, args=(intrinsics,), name="calibration", daemon=True
+        )
+        self._worker.start()
+
+    def _calibrate(self, intrinsics: list[Camera]) -> None:
+        started = time.perf_counter()
+        frames = len(self._buffer)
+        self.get_logger().info(f"self-calibrating {len(intrinsics)} cameras from {frames} frames")
+        try:
+            result = calibrate_from_buffer(self._buffer, intrinsics, self.options)
+        except Exception as error:  # the node keeps collecting and may try again
+            self.counts["failed_calibrations"] += 1
+            self.get_logger().error(f"self-calibration failed: {error}")
+            with self._lock:
+                self._calibrating = False
+                self._buffer.options = LabelingOptions(
+                    **{**self.options.__dict__, "min_frames": 2 * max(frames, 1)}
+                )  # try again with twice the data
+            return
+        self.counts["calibrations"] += 1
+        self.quality = {
+            "frames": frames,
+            "seconds": round(time.perf_counter() - started, 2),
+            "reprojection_px": [round(float(v), 2) for v in result.reprojection_error_px],
+            "inlier_fraction": [round(float(v), 3) for v in result.inlier_fraction],
+            "scale": result.scale,
+        }
+        self.get_logger().info(f"calibrated: {self.quality}")
+        self._install(result.cameras)
+
+    def _use_known(self, path: str) -> None:
+        by_name = {camera.name: camera for camera in load_calibration(path)}
+        missing = [camera for camera in self.cameras if camera not in by_name]
+        if missing:
+            raise ValueError(f"{path} has no camera(s) {missing}; it has {sorted(by_name)}")
+        self.quality = {"source": path}
+        self._install([by_name[camera] for camera in self.cameras])
+
+    def _install(self, cameras: list[Camera]) -> None:
+        """Publish and save the calibration, then label the backlog with it."""
+        self._extrinsics.publish(
+            conversions.extrinsics_to_pose_array(
+                cameras,
+                conversions.header(self.get_clock().now().nanoseconds, self._frame_id(0, None)),
+            )
+        )
+        if self.calibration_file:
+            try:
+                save_calibration(self.calibration_file, cameras)
+                self.get_logger().info(f"wrote {self.calibration_file}")
+            except (OSError, ValueError) as error:
+                self.get_logger().error(f"could not write {self.calibration_file}: {error}")
+        while True:
+            with self._lock:
+                if not self._backlog:
+                    self._calibrated, self._calibrating = cameras, False
+                    return
+                frame = self._backlog.popleft()
+                self._calibrated = cameras
+            self._publish_label(cameras, *frame)
+            time.sleep(_BACKLOG_PAUSE_S)
+
+    # ------------------------------------------------------------ labels
+
+    def _frame_id(self, index: int, frame_id: str | None) -> str:
+        if frame_id:
+            return frame_id
+        info = self._camera_info.get(self.cameras[index])
+        if info is not None and info.header.frame_id:
+            return info.header.frame_id
+        return conversions.optical_frame(self.cameras[index])
+
+    def _publish_label(self, cameras, points, confidence, stamps, frames) -> None:
+        label = label_frame(cameras, points[:, :N_H36M], confidence[:, :N_H36M], self.options)
+        if not label.accepted:
+            self.counts["rejected"] += 1
+            return
+        self.counts["labels"] += 1
+        for index, stamp_ns in stamps.items():
+            message_header = conversions.header(stamp_ns, self._frame_id(index, frames[index]))
+            in_camera = label.in_camera(cameras[index])[None]
+            self._label_publishers[self.cameras[index]].publish(
+                conversions.pose3d_to_cloud(in_camera, label.confidence[None], message_header)
+            )
+            self.counts["label_messages"] += 1
+        if self.publish_markers:
+            reference = min(stamps)
+            self._markers.publish(
+                conversions.skeleton_markers(
+                    label.in_camera(cameras[0])[None],
+                    conversions.header(stamps[reference], self._frame_id(0, None)),
+                    "epipose/pseudo_label",
+                )
+            )
+
+    # ------------------------------------------------------------ status
+
+    def _state(self) -> str:
+        if self._calibrating:
+            return "calibrating"
+        if self._calibrated is not None:
+            return "calibrated"
+        return f"collecting {len(self._buffer)}/{self._buffer.options.min_frames} frames"
+
+    def _publish_diagnostics(self) -> None:
+        statistics = self._sync.statistics
+        level = DiagnosticStatus.OK if self._calibrated is not None else DiagnosticStatus.WARN
+        values = {
+            "state": self._state(),
+            **self.counts,
+            **self.quality,
+            **{f"sync/{k}": v for k, v in vars(statistics).items()},
+        }
+        self._diagnostics.publish(
+            conversions.diagnostic_array(
+                self.get_clock().now().nanoseconds,
+                "epipose/calibration",
+                level,
+                self._state(),
+                values,
+            )
+        )
+
+    def finish(self, timeout_s: float = 120.0) -> None:
+        """Emit what the synchroniser still holds and wait for a running calibration."""
+        for synced in self._sync.flush():
+            self._on_set(synced)
+        if self._worker is not None:
+            self._worker.join(timeout=timeout_s)
+
+    @property
+    def calibrated_cameras(self) -> list[Camera] | None:
+        return self._calibrated
+
+    @property
+    def busy(self) -> bool:
+        """Calibrating, or labels of the backlog still to publish."""
+        with self._lock:
+            return self._calibrating or bool(self._backlog) and self._calibrated is not None
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = CalibrationNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

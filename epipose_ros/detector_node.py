@@ -1,0 +1,240 @@
+"""Detector node: each camera's images in, its 2D human pose out as ``<cam>/pose2d``.
+
+Subscribes to ``<cam>/image_raw`` (or ``<cam>/image_raw/compressed``) and ``<cam>/camera_info``
+for every camera in the ``cameras`` parameter. Images go into a bounded drop-oldest queue that
+one worker thread empties through the chosen backend (``epipose_core.detectors``), so a slow
+model drops stale frames instead of backing up DDS. Every processed image gives one pose2d
+message with the image's header, also when nobody is seen (then with height 0), so that
+downstream nodes can tell "no person" from "no data".
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseArray
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+
+from epipose_core.camera import Camera
+from epipose_core.detectors import BACKENDS, make_detector
+
+from . import conversions
+from .parameters import declare
+from .qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
+from .work_queue import DropOldestQueue
+
+__all__ = ["DetectorNode", "main"]
+
+_TRUTH_WAIT_S = 0.5
+_TRUTH_KEPT = 600
+
+
+class DetectorNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("detector", **node_options)
+        self.cameras = declare(self, "cameras", [], "camera names: topic namespaces <cam>/...")
+        if not self.cameras:
+            raise ValueError("parameter 'cameras' is empty: name the cameras, e.g. [cam0, cam1]")
+        self.backend = declare(self, "backend", "mediapipe", f"2D pose backend: {BACKENDS}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"parameter 'backend' is '{self.backend}'; use one of {BACKENDS}")
+        transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
+        reliable = declare(
+            self, "reliable_images", False, "subscribe to images reliably (bag replay)"
+        )
+        capacity = declare(self, "queue_size", 2, "images waiting per camera", minimum=1)
+        self.noise_px = declare(self, "noise_px", 0.0, "ground_truth: pixel noise", minimum=0.0)
+        self.seed = declare(self, "seed", 0, "ground_truth: noise seed")
+
+        self._queue: DropOldestQueue = DropOldestQueue(capacity * len(self.cameras))
+        self._camera_info: dict[str, CameraInfo] = {}
+        self._detectors: dict[str, object] = {}
+        self._truth: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._truth_ready = threading.Condition()
+        self._reference_poses: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._published = dict.fromkeys(self.cameras, 0)
+        self._errors = 0
+        self._processing_s = 0.0
+        image_qos = RESULT_QOS if reliable else SENSOR_QOS
+        image_type = CompressedImage if transport == "compressed" else Image
+        suffix = "image_raw/compressed" if transport == "compressed" else "image_raw"
+        self._pose_publishers = {}
+        for camera in self.cameras:
+            self.create_subscription(
+                image_type,
+                f"{camera}/{suffix}",
+                lambda message, camera=camera: self._queue.put((camera, message)),
+                image_qos,
+            )
+            self.create_subscription(
+                CameraInfo,
+                f"{camera}/camera_info",
+                lambda message, camera=camera: self._camera_info.__setitem__(camera, message),
+                SENSOR_QOS,
+            )
+            self._pose_publishers[camera] = self.create_publisher(
+                PointCloud2, f"{camera}/pose2d", RESULT_QOS
+            )
+        if self.backend == "ground_truth":
+            self.create_subscription(
+                PointCloud2, "epipose/ground_truth", self._on_truth, RESULT_QOS
+            )
+            self.create_subscription(
+                PoseArray, "epipose/reference_extrinsics", self._on_reference, LATCHED_QOS
+            )
+        self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._worker = threading.Thread(target=self._work, name="detector", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"detecting with '{self.backend}' on {len(self.cameras)} cameras ({suffix})"
+        )
+
+    # ------------------------------------------------------------ callbacks
+
+    def _on_truth(self, message: PointCloud2) -> None:
+        try:
+            points, _ = conversions.cloud_to_pose3d(message)
+        except conversions.MessageError as error:
+            self.get_logger().warning(f"ignoring ground truth: {error}", throttle_duration_sec=5)
+            return
+        with self._truth_ready:
+            self._truth[conversions.stamp_to_ns(message.header.stamp)] = points
+            while len(self._truth) > _TRUTH_KEPT:
+                self._truth.popitem(last=False)
+            self._truth_ready.notify_all()
+
+    def _on_reference(self, message: PoseArray) -> None:
+        try:
+            self._reference_poses = conversions.pose_array_to_extrinsics(message)
+        except conversions.MessageError as error:
+            self.get_logger().error(f"ignoring reference extrinsics: {error}")
+
+    # ------------------------------------------------------------ worker
+
+    def _work(self) -> None:
+        while not self._queue.closed:
+            item = self._queue.get(timeout=0.2)
+            if item is None:
+                continue
+            camera, message = item
+            started = time.perf_counter()
+            try:
+                self._detect(camera, message)
+            except Exception as error:  # a bad frame must not stop the node
+                self._errors += 1
+                self.get_logger().warning(
+                    f"{camera}: frame skipped: {error}", throttle_duration_sec=2
+                )
+            self._processing_s += time.perf_counter() - started
+
+    def _detect(self, camera: str, message) -> None:
+        info = self._camera_info.get(camera)
+        if info is None:
+            self.get_logger().warning(
+                f"{camera}: no camera_info received yet; image size is not checked",
+                throttle_duration_sec=10,
+            )
+        pixels = conversions.image_message_to_array(message, info)
+        stamp_ns = conversions.stamp_to_ns(message.header.stamp)
+        detector = self._detector(camera, info)
+        truth = self._truth_at(stamp_ns) if self.backend == "ground_truth" else None
+        points2d, confidence = detector.detect(pixels, stamp_ns, truth)
+        self._pose_publishers[camera].publish(
+            conversions.pose2d_to_cloud(points2d, confidence, message.header)
+        )
+        self._published[camera] += 1
+
+    def _detector(self, camera: str, info: CameraInfo | None):
+        if camera in self._detectors:
+            return self._detectors[camera]
+        if self.backend == "ground_truth":
+            if info is None or self._reference_poses is None:
+                raise ValueError(
+                    "the ground_truth backend needs camera_info and epipose/reference_extrinsics"
+                )
+            index = self.cameras.index(camera)
+            if index >= len(self._reference_poses):
+                raise ValueError(
+                    f"epipose/reference_extrinsics has {len(self._reference_poses)} poses, "
+                    f"none for camera {index} ({camera})"
+                )
+            intrinsics = conversions.camera_info_to_camera(info, camera)
+            R, t = self._reference_poses[index]
+            true_camera = Camera(intrinsics.K, intrinsics.dist, R, t, info.width, info.height)
+            self._detectors[camera] = make_detector(
+                "ground_truth", true_camera, noise_px=self.noise_px, seed=self.seed + index
+            )
+        else:
+            self._detectors[camera] = make_detector(self.backend)
+        return self._detectors[camera]
+
+    def _truth_at(self, stamp_ns: int) -> np.ndarray:
+        """The ground truth with this stamp, waiting briefly: topics arrive in any order."""
+        with self._truth_ready:
+            self._truth_ready.wait_for(lambda: stamp_ns in self._truth, _TRUTH_WAIT_S)
+            if stamp_ns not in self._truth:
+                raise ValueError(f"no ground truth with stamp {stamp_ns} ns")
+            return self._truth[stamp_ns]
+
+    # ------------------------------------------------------------ status
+
+    def _publish_diagnostics(self) -> None:
+        published = sum(self._published.values())
+        level = DiagnosticStatus.OK if self._queue.dropped == 0 else DiagnosticStatus.WARN
+        values = {
+            "backend": self.backend,
+            "published": published,
+            "dropped_oldest": self._queue.dropped,
+            "errors": self._errors,
+            "mean_ms_per_frame": round(1000 * self._processing_s / max(published, 1), 2),
+            **{f"published/{camera}": count for camera, count in self._published.items()},
+        }
+        self._diagnostics.publish(
+            conversions.diagnostic_array(
+                self.get_clock().now().nanoseconds,
+                "epipose/detector",
+                level,
+                f"{published} poses, {self._queue.dropped} frames dropped",
+                values,
+            )
+        )
+
+    def stats(self) -> dict[str, int]:
+        return {
+            "published": sum(self._published.values()),
+            "dropped": self._queue.dropped,
+            "errors": self._errors,
+        }
+
+    def destroy_node(self) -> None:
+        self._queue.close()
+        self._worker.join(timeout=5)
+        for detector in self._detectors.values():
+            detector.close()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = DetectorNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,182 @@
+"""Reading a recorded rig out of a bag, and ``epipose calibrate BAG``: the offline equivalent of
+the detector and calibration nodes, without DDS.
+
+A bag's cameras are the namespaces of its ``<cam>/camera_info`` topics, in the bag's channel
+order; that order is the cameras' order everywhere (camera 0 defines the extrinsics' frame).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from epipose_core.camera import Camera
+from epipose_core.detectors import make_detector
+from epipose_core.geometry import relative_rotation_errors_deg
+from epipose_core.labeling import (
+    CorrespondenceBuffer,
+    LabelingOptions,
+    calibrate_from_buffer,
+    single_person_frame,
+)
+from epipose_core.sync import ApproximateTimeSync
+
+from . import conversions
+from .bag import BagReader
+from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TOPIC
+
+__all__ = ["BagRig", "calibrate_bag", "read_rig", "rotation_report"]
+
+
+@dataclass
+class BagRig:
+    """What a bag says about its cameras.
+
+    Attributes:
+        cameras: intrinsics per camera (pose unknown), bag order.
+        image_topics: the image topic of each camera (raw or compressed).
+        compressed: whether the images are CompressedImage.
+        reference: the reference calibration (world-to-camera poses) when the bag has one.
+        ground_truth: {stamp_ns: (P, 17, 3)} world joints when the bag has them.
+        frames: image messages of camera 0.
+    """
+
+    cameras: list[Camera]
+    image_topics: list[str]
+    compressed: bool
+    reference: list[Camera] | None = None
+    ground_truth: dict[int, np.ndarray] = field(default_factory=dict)
+    frames: int = 0
+
+    @property
+    def names(self) -> list[str]:
+        return [camera.name for camera in self.cameras]
+
+
+def read_rig(path: str | Path) -> BagRig:
+    """Cameras, image topics, reference calibration and ground truth of a bag."""
+    reader = BagReader(path)
+    topics = {topic.name: topic for topic in reader.topics()}
+    names = [name[1 : -len("/camera_info")] for name in topics if name.endswith("/camera_info")]
+    if len(names) < 2:
+        raise ValueError(
+            f"{path}: a rig needs <cam>/camera_info topics for 2 or more cameras, found {names}; "
+            f"topics are {sorted(topics)}"
+        )
+    image_topics, compressed = [], []
+    for name in names:
+        for suffix, is_compressed in (("/image_raw/compressed", True), ("/image_raw", False)):
+            if f"/{name}{suffix}" in topics:
+                image_topics.append(f"/{name}{suffix}")
+                compressed.append(is_compressed)
+                break
+        else:
+            raise ValueError(f"{path}: camera '{name}' has no /{name}/image_raw[/compressed]")
+    if len(set(compressed)) > 1:
+        raise ValueError(f"{path}: mixes raw and compressed images; use one transport")
+    wanted = [f"/{name}/camera_info" for name in names]
+    extras = [topic for topic in (REFERENCE_TOPIC, GROUND_TRUTH_TOPIC) if topic in topics]
+    infos, reference, truth = {}, None, {}
+    for message in reader.messages(topics=wanted + extras, strict=False):
+        if message.topic == REFERENCE_TOPIC:
+            reference = conversions.pose_array_to_extrinsics(message.message)
+        elif message.topic == GROUND_TRUTH_TOPIC:
+            stamp = conversions.stamp_to_ns(message.message.header.stamp)
+            truth[stamp] = conversions.cloud_to_pose3d(message.message)[0]
+        else:
+            infos.setdefault(message.topic[1 : -len("/camera_info")], message.message)
+    missing = [name for name in names if name not in infos]
+    if missing:
+        raise ValueError(f"{path}: no camera_info message for {missing}")
+    cameras = [conversions.camera_info_to_camera(infos[name], name) for name in names]
+    reference_cameras = None
+    if reference is not None and len(reference) == len(cameras):
+        reference_cameras = [
+            camera.with_pose(R, t) for camera, (R, t) in zip(cameras, reference, strict=True)
+        ]
+    return BagRig(
+        cameras,
+        image_topics,
+        compressed[0],
+        reference_cameras,
+        truth,
+        topics[image_topics[0]].message_count,
+    )
+
+
+def rotation_report(estimated: list[Camera], reference: list[Camera]) -> dict[str, object]:
+    """Relative rotation errors (degrees) over all camera pairs against a reference."""
+    errors = relative_rotation_errors_deg(
+        np.stack([camera.R for camera in estimated]), np.stack([camera.R for camera in reference])
+    )
+    values = np.array(list(errors.values()))
+    return {
+        "pairs": {
+            f"{estimated[i].name}-{estimated[j].name}": round(float(e), 3)
+            for (i, j), e in errors.items()
+        },
+        "median_deg": float(np.median(values)),
+        "max_deg": float(np.max(values)),
+    }
+
+
+def _detections(path, rig: BagRig, backend: str, noise_px: float):
+    """{stamp_ns: {camera index: (points (P, K, 2), confidence (P, K))}} of every image."""
+    detectors = []
+    for index in range(len(rig.cameras)):
+        true_camera = rig.reference[index] if rig.reference else None
+        options = {"noise_px": noise_px, "seed": index} if backend == "ground_truth" else {}
+        detectors.append(make_detector(backend, true_camera, **options))
+    index_of = {topic: index for index, topic in enumerate(rig.image_topics)}
+    detections: dict[int, dict[int, tuple]] = {}
+    reader = BagReader(path)
+    total = sum(t.message_count for t in reader.topics() if t.name in index_of)
+    for message in tqdm(
+        reader.messages(topics=list(index_of), strict=False),
+        total=total,
+        desc="detecting",
+        unit="image",
+    ):
+        index = index_of[message.topic]
+        stamp = conversions.stamp_to_ns(message.message.header.stamp)
+        pixels = conversions.image_message_to_array(message.message)
+        detected = detectors[index].detect(pixels, stamp, rig.ground_truth.get(stamp))
+        detections.setdefault(stamp, {})[index] = detected
+    for detector in detectors:
+        detector.close()
+    if reader.damage is not None:
+        print(f"warning: {reader.damage}")
+    return detections
+
+
+def calibrate_bag(
+    path: str | Path,
+    backend: str = "mediapipe",
+    options: LabelingOptions | None = None,
+    noise_px: float = 1.0,
+    slop_ms: float = 15.0,
+):
+    """Detect, synchronise and self-calibrate a bag's cameras; returns (result, rig)."""
+    rig = read_rig(path)
+    if backend == "ground_truth" and (rig.reference is None or not rig.ground_truth):
+        raise ValueError(f"{path} has no ground truth: use --detector mediapipe")
+    options = options or LabelingOptions()
+    detections = _detections(path, rig, backend, noise_px)
+    sync = ApproximateTimeSync(rig.names, int(slop_ms * 1e6), min_sources=options.min_cameras)
+    sets = []
+    for stamp in sorted(detections):
+        for index, detected in sorted(detections[stamp].items()):
+            sets += sync.add(rig.names[index], stamp, detected)
+    sets += sync.flush()
+    buffer = CorrespondenceBuffer(len(rig.cameras), options)
+    for synced in sets:
+        views = {rig.names.index(name): item for name, (_, item) in synced.members.items()}
+        frame = single_person_frame(len(rig.cameras), views)
+        if frame is not None:
+            buffer.add(*frame)
+    if len(buffer) < 2:
+        raise ValueError(f"{path}: only {len(buffer)} usable frames with one person in them")
+    return calibrate_from_buffer(buffer, rig.cameras, options), rig

@@ -1,0 +1,199 @@
+"""The detector and calibration nodes as real rclpy nodes over DDS (this run's own domain)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseArray
+from rclpy.parameter import Parameter
+from ros_fixtures import RosHarness, wait_for
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_srvs.srv import Trigger
+
+from epipose_core.calibration_io import save_calibration
+from epipose_core.geometry import relative_rotation_errors_deg
+from epipose_core.synthetic import make_scene
+from epipose_ros import conversions
+from epipose_ros.calibration_node import CalibrationNode
+from epipose_ros.detector_node import DetectorNode
+from epipose_ros.qos import LATCHED_QOS, RESULT_QOS
+
+NAMES = ["cam0", "cam1", "cam2"]
+STAMP0 = 1_800_000_000_000_000_000
+PERIOD = 33_333_333
+
+
+@pytest.fixture
+def ros():
+    harness = RosHarness()
+    yield harness
+    harness.close()
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_scene(n_cameras=3, n_frames=120, noise_px=1.0)
+
+
+class _Source:
+    """Publishes camera_info and pose2d like a detector would, and collects the results."""
+
+    def __init__(self, ros: RosHarness, names=NAMES):
+        self.node = ros.node("test_source")
+        self.poses = {
+            n: self.node.create_publisher(PointCloud2, f"{n}/pose2d", RESULT_QOS) for n in names
+        }
+        self.infos = {
+            n: self.node.create_publisher(CameraInfo, f"{n}/camera_info", 10) for n in names
+        }
+        self.labels: dict[str, list[PointCloud2]] = {n: [] for n in names}
+        self.extrinsics: list[PoseArray] = []
+        for name in names:
+            self.node.create_subscription(
+                PointCloud2, f"{name}/pose3d_label", self.labels[name].append, RESULT_QOS
+            )
+
+    def listen_to_extrinsics(self):
+        self.node.create_subscription(
+            PoseArray, "epipose/extrinsics", self.extrinsics.append, LATCHED_QOS
+        )
+
+    def publish(self, scene, frame: int, cameras=None, points=None):
+        stamp = STAMP0 + frame * PERIOD
+        for index, name in enumerate(NAMES):
+            if cameras is not None and index not in cameras:
+                continue
+            message_header = conversions.header(stamp, f"{name}_optical_frame")
+            self.infos[name].publish(
+                conversions.camera_to_camera_info(scene.cameras[index], message_header)
+            )
+            frame_points = scene.points2d[index, frame] if points is None else points
+            self.poses[name].publish(
+                conversions.pose2d_to_cloud(
+                    frame_points[None], scene.confidence[index, frame][None], message_header
+                )
+            )
+
+
+def _calibration_node(ros, **parameters) -> CalibrationNode:
+    overrides = [Parameter("cameras", value=NAMES)] + [
+        Parameter(name, value=value) for name, value in parameters.items()
+    ]
+    return ros.add(CalibrationNode(context=ros.context, parameter_overrides=overrides))
+
+
+def _matched(source: _Source, node) -> bool:
+    return all(p.get_subscription_count() > 0 for p in source.poses.values())
+
+
+def test_calibration_node_self_calibrates_labels_backlog_and_recalibrates(ros, scene, tmp_path):
+    written = tmp_path / "rig.json"
+    node = _calibration_node(ros, min_frames=80, calibration_file=str(written))
+    source = _Source(ros)
+    source.listen_to_extrinsics()
+    assert wait_for(lambda: _matched(source, node))
+    for frame in range(100):
+        source.publish(scene, frame)
+    assert wait_for(lambda: len(source.extrinsics) == 1 and not node.busy, 60)
+    assert wait_for(lambda: len(source.labels["cam1"]) >= 95)
+    estimated = conversions.pose_array_to_extrinsics(source.extrinsics[0])
+    errors = relative_rotation_errors_deg(
+        np.stack([R for R, _ in estimated]), np.stack([c.R for c in scene.cameras])
+    )
+    assert max(errors.values()) < 1.0
+    assert json.loads(written.read_text())["cameras"][0]["name"] == "cam0"
+    # labels are in each camera's own frame, with the stamp of that camera's pose
+    label = source.labels["cam2"][10]
+    points, confidence = conversions.cloud_to_pose3d(label)
+    assert label.header.frame_id == "cam2_optical_frame" and points.shape == (1, 17, 3)
+    stamp = conversions.stamp_to_ns(label.header.stamp)
+    truth = scene.cameras[2].to_camera_frame(scene.points3d[(stamp - STAMP0) // PERIOD])
+    scale = np.linalg.norm(truth[0] - truth[10]) / np.linalg.norm(points[0, 0] - points[0, 10])
+    assert scale == pytest.approx(1.0, rel=0.15)  # metric through the person's height
+    # a Trigger re-calibrates from what it has, and the new extrinsics come out
+    client = source.node.create_client(Trigger, "epipose/recalibrate")
+    assert client.wait_for_service(timeout_sec=10)
+    future = client.call_async(Trigger.Request())
+    assert wait_for(future.done)
+    assert future.result().success, future.result().message
+    assert wait_for(lambda: len(source.extrinsics) == 2, 60)
+
+
+def test_known_extrinsics_label_at_once_and_a_stopped_camera_only_shrinks_sets(
+    ros, scene, tmp_path
+):
+    known = tmp_path / "known.json"
+    save_calibration(known, [c for c in scene.cameras])
+    node = _calibration_node(ros, extrinsics_file=str(known), publish_markers=False)
+    source = _Source(ros)
+    assert wait_for(lambda: _matched(source, node))
+    for frame in range(10):
+        source.publish(scene, frame)
+    assert wait_for(lambda: len(source.labels["cam0"]) == 10)
+    for frame in range(10, 30):  # cam2 stops
+        source.publish(scene, frame, cameras=(0, 1))
+    assert wait_for(lambda: len(source.labels["cam0"]) >= 28)
+    assert len(source.labels["cam2"]) == 10
+    assert node.counts["partial_sets"] >= 18
+
+
+def test_bad_pose_messages_are_counted_and_the_node_keeps_labelling(ros, scene, tmp_path):
+    known = tmp_path / "known.json"
+    save_calibration(known, list(scene.cameras))
+    node = _calibration_node(ros, extrinsics_file=str(known))
+    source = _Source(ros)
+    assert wait_for(lambda: _matched(source, node))
+    broken = PointCloud2(header=conversions.header(STAMP0, "cam0"), height=1, width=17)
+    source.poses["cam0"].publish(broken)  # no fields, no data
+    nan_points = np.full((17, 2), np.nan)
+    source.publish(scene, 1, cameras=(0,), points=nan_points)  # NaN keypoints
+    source.publish(scene, 1, cameras=(1, 2))
+    source.publish(scene, 0)  # stamps out of order: older than what came before
+    for frame in range(2, 8):
+        source.publish(scene, frame)
+    assert wait_for(lambda: len(source.labels["cam1"]) >= 7)
+    assert node.counts["bad_messages"] == 1
+    assert node._sync.statistics.rejected_out_of_order + node._sync.statistics.rejected_late >= 1
+    first = conversions.cloud_to_pose3d(source.labels["cam1"][0])
+    assert np.isfinite(first[0]).all()  # the NaN view was ignored, the other two triangulate
+
+
+def test_detector_node_reports_bad_images_and_keeps_running(ros):
+    pytest.importorskip("mediapipe")
+    node = ros.add(
+        DetectorNode(
+            context=ros.context,
+            parameter_overrides=[
+                Parameter("cameras", value=["cam0"]),
+                Parameter("reliable_images", value=True),
+            ],
+        )
+    )
+    source = ros.node("test_images")
+    images = source.create_publisher(Image, "cam0/image_raw", RESULT_QOS)
+    infos = source.create_publisher(CameraInfo, "cam0/camera_info", 10)
+    poses: list[PointCloud2] = []
+    source.create_subscription(PointCloud2, "cam0/pose2d", poses.append, RESULT_QOS)
+    assert wait_for(lambda: images.get_subscription_count() > 0)
+    pixels = np.full((120, 160, 3), 90, np.uint8)
+    message_header = conversions.header(STAMP0, "cam0_optical_frame")
+    images.publish(conversions.array_to_image(pixels, message_header))  # no camera_info yet
+    assert wait_for(lambda: len(poses) == 1, 30)
+    info = CameraInfo(
+        header=message_header, width=640, height=480, k=[500.0, 0, 320, 0, 500, 240, 0, 0, 1]
+    )
+    infos.publish(info)
+    assert wait_for(lambda: "cam0" in node._camera_info)
+    images.publish(conversions.array_to_image(pixels, message_header))  # disagrees with info
+    odd = Image(header=message_header, height=2, width=2, encoding="32FC1", step=8, data=bytes(16))
+    images.publish(odd)
+    assert wait_for(lambda: node.stats()["errors"] == 2)
+    info.width, info.height = 160, 120
+    infos.publish(info)
+    assert wait_for(lambda: node._camera_info["cam0"].width == 160)
+    images.publish(conversions.array_to_image(pixels, message_header))
+    assert wait_for(lambda: len(poses) == 2, 30)
+    assert poses[1].height == 0  # nobody in a grey image, and the message says so
+    assert poses[1].header.stamp == message_header.stamp
