@@ -16,6 +16,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", ["config/epipose.yaml"]),
     ],
     install_requires=[
         "numpy>=1.24",
@@ -24,7 +25,7 @@ setup(
         "matplotlib>=3.7",
         "pyyaml>=6",
         "tqdm>=4.60",
-        "mcap>=1.1",
+        "mcap>=1.6",
         "mcap-ros2-support>=0.5",
     ],
     extras_require={
@@ -35,6 +36,15 @@ setup(
         "dev": ["pytest>=7", "hypothesis>=6", "ruff>=0.5", "rosbags>=0.9"],
         "bench": ["aniposelib>=0.5"],
     },
-    entry_points={"console_scripts": ["epipose = epipose_ros.cli:main"]},
+    entry_points={
+        "console_scripts": [
+            "epipose = epipose_ros.cli:main",
+            # `ros2 run epipose_ros <name>` finds these in lib/epipose_ros (setup.cfg)
+            "detector_node = epipose_ros.detector_node:main",
+            "calibration_node = epipose_ros.calibration_node:main",
+            "bag_player = epipose_ros.player:main",
+            "bag_recorder = epipose_ros.recorder:main",
+        ]
+    },
     zip_safe=True,
 )
