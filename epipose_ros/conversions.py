@@ -264,14 +264,19 @@ def camera_to_camera_info(camera: Camera, message_header: Header) -> CameraInfo:
     )
 
 
-def extrinsics_to_pose_array(cameras: Sequence[Camera], message_header: Header) -> PoseArray:
-    """``poses[i]`` = camera i's pose (position, orientation) in camera 0's optical frame."""
-    reference = cameras[0]
+def extrinsics_to_pose_array(
+    cameras: Sequence[Camera], message_header: Header, relative_to_first: bool = True
+) -> PoseArray:
+    """``poses[i]`` = camera i's pose (position, orientation) in camera 0's optical frame, or in
+    the cameras' world frame when not ``relative_to_first``."""
+    reference_R, reference_t = (
+        (cameras[0].R, cameras[0].t) if relative_to_first else (np.eye(3), np.zeros(3))
+    )
     poses = []
     for camera in cameras:
         # camera-to-reference: x_ref = R_ref R_i^T (x_i - t_i) + t_ref
-        rotation = reference.R @ camera.R.T
-        position = reference.t - rotation @ camera.t
+        rotation = reference_R @ camera.R.T
+        position = reference_t - rotation @ camera.t
         x, y, z, w = Rotation.from_matrix(rotation).as_quat()
         pose = Pose()
         pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
@@ -385,8 +390,9 @@ def array_to_compressed(
     ok, encoded = cv2.imencode(".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise MessageError(f"OpenCV could not JPEG-encode pixels of shape {pixels.shape}")
-    return CompressedImage(header=message_header, format="bgr8; jpeg compressed bgr8",
-                           data=encoded.tobytes())  # fmt: skip
+    return CompressedImage(
+        header=message_header, format="bgr8; jpeg compressed bgr8", data=encoded.tobytes()
+    )
 
 
 # ---------------------------------------------------------------- visualisation and status
@@ -410,18 +416,30 @@ def skeleton_markers(
     lifetime = ns_to_stamp(int(lifetime_s * 1e9))
     for person, joints in enumerate(np.asarray(points3d, dtype=float)):
         valid = np.isfinite(joints).all(-1)
-        bones = Marker(header=message_header, ns=namespace, id=2 * person, type=Marker.LINE_LIST,
-                       action=Marker.ADD)  # fmt: skip
+        bones = Marker(
+            header=message_header,
+            ns=namespace,
+            id=2 * person,
+            type=Marker.LINE_LIST,
+            action=Marker.ADD,
+        )
         bones.scale.x = 0.02
         bones.pose.orientation.w = 1.0
         bones.lifetime.sec, bones.lifetime.nanosec = lifetime.sec, lifetime.nanosec
         for parent, child in H36M_BONES:
             if valid[parent] and valid[child]:
-                bones.points += [Point(x=float(v[0]), y=float(v[1]), z=float(v[2]))
-                                 for v in (joints[parent], joints[child])]  # fmt: skip
+                bones.points += [
+                    Point(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+                    for v in (joints[parent], joints[child])
+                ]
                 bones.colors += [_joint_colour(child), _joint_colour(child)]
-        spheres = Marker(header=message_header, ns=namespace, id=2 * person + 1,
-                         type=Marker.SPHERE_LIST, action=Marker.ADD)  # fmt: skip
+        spheres = Marker(
+            header=message_header,
+            ns=namespace,
+            id=2 * person + 1,
+            type=Marker.SPHERE_LIST,
+            action=Marker.ADD,
+        )
         spheres.scale.x = spheres.scale.y = spheres.scale.z = 0.05
         spheres.pose.orientation.w = 1.0
         spheres.lifetime = bones.lifetime

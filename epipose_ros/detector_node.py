@@ -208,10 +208,14 @@ class DetectorNode(Node):
         )
 
     def stats(self) -> dict[str, int]:
+        """Images published, dropped, failed, and all images received ("handled" once the
+        worker is idle)."""
+        published = sum(self._published.values())
         return {
-            "published": sum(self._published.values()),
+            "published": published,
             "dropped": self._queue.dropped,
             "errors": self._errors,
+            "handled": published + self._queue.dropped + self._errors - len(self._queue),
         }
 
     def destroy_node(self) -> None:

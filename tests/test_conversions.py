@@ -46,22 +46,37 @@ def test_pose2d_with_nan_confidence_or_inf_point_is_missing():
 
 
 def test_empty_pose2d_means_nobody_seen():
-    message = conversions.pose2d_to_cloud(np.zeros((0, 17, 2)), np.zeros((0, 17)),
-                                          conversions.header(0, "f"))  # fmt: skip
+    message = conversions.pose2d_to_cloud(
+        np.zeros((0, 17, 2)), np.zeros((0, 17)), conversions.header(0, "f")
+    )
     points, confidence = conversions.cloud_to_pose2d(_through_cdr(message))
     assert points.shape == (0, 17, 2) and confidence.shape == (0, 17)
 
 
 def test_cloud_reader_honours_offsets_float64_and_padding():
     # A cloud another node could publish: float64 fields, a padding byte, other field order.
-    dtype = np.dtype({"names": ["confidence", "v", "u"], "formats": ["<f8", "<f8", "<f8"],
-                      "offsets": [0, 8, 17], "itemsize": 32})  # fmt: skip
+    dtype = np.dtype(
+        {
+            "names": ["confidence", "v", "u"],
+            "formats": ["<f8", "<f8", "<f8"],
+            "offsets": [0, 8, 17],
+            "itemsize": 32,
+        }
+    )
     values = np.zeros((1, 2), dtype)
     values["u"], values["v"], values["confidence"] = [[10, 20]], [[30, 40]], [[0.5, 0.7]]
-    message = PointCloud2(height=1, width=2, point_step=32, row_step=64, data=values.tobytes(),
-                          fields=[PointField(name="confidence", offset=0, datatype=8, count=1),
-                                  PointField(name="v", offset=8, datatype=8, count=1),
-                                  PointField(name="u", offset=17, datatype=8, count=1)])  # fmt: skip
+    message = PointCloud2(
+        height=1,
+        width=2,
+        point_step=32,
+        row_step=64,
+        data=values.tobytes(),
+        fields=[
+            PointField(name="confidence", offset=0, datatype=8, count=1),
+            PointField(name="v", offset=8, datatype=8, count=1),
+            PointField(name="u", offset=17, datatype=8, count=1),
+        ],
+    )
     points, confidence = conversions.cloud_to_pose2d(message)
     assert points.tolist() == [[[10, 30], [20, 40]]]
     assert confidence.tolist() == [[0.5, 0.7]]
@@ -77,8 +92,9 @@ def test_cloud_reader_honours_offsets_float64_and_padding():
     ],
 )
 def test_malformed_pose2d_is_named(change, message_part):
-    message = conversions.pose2d_to_cloud(np.ones((1, 17, 2)), np.ones((1, 17)),
-                                          conversions.header(0, "f"))  # fmt: skip
+    message = conversions.pose2d_to_cloud(
+        np.ones((1, 17, 2)), np.ones((1, 17)), conversions.header(0, "f")
+    )
     change(message)
     with pytest.raises(MessageError, match=message_part):
         conversions.cloud_to_pose2d(message)
@@ -122,15 +138,20 @@ def test_extrinsics_round_trip_is_relative_to_camera_zero():
         assert np.allclose(R @ in_zero + t, camera.to_camera_frame(point), atol=1e-9)
     # the position of camera 1 in camera 0's frame is where camera 0 sees camera 1's centre
     position = message.poses[1].position
-    assert np.allclose([position.x, position.y, position.z],
-                       cameras[0].to_camera_frame(cameras[1].center))  # fmt: skip
+    assert np.allclose(
+        [position.x, position.y, position.z], cameras[0].to_camera_frame(cameras[1].center)
+    )
 
 
 @pytest.mark.parametrize("encoding", ["bgr8", "rgb8", "mono8", "bgra8"])
 def test_image_encodings(encoding, rng):
     bgr = rng.integers(0, 255, (6, 5, 3), dtype=np.uint8)
-    channels = {"bgr8": bgr, "rgb8": bgr[..., ::-1], "mono8": bgr[..., :1],
-                "bgra8": np.concatenate([bgr, np.full((6, 5, 1), 255, np.uint8)], -1)}[encoding]  # fmt: skip
+    channels = {
+        "bgr8": bgr,
+        "rgb8": bgr[..., ::-1],
+        "mono8": bgr[..., :1],
+        "bgra8": np.concatenate([bgr, np.full((6, 5, 1), 255, np.uint8)], -1),
+    }[encoding]
     step = channels.shape[1] * channels.shape[2] + 3  # rows padded, as some drivers do
     padded = np.zeros((6, step), np.uint8)
     padded[:, : channels.shape[1] * channels.shape[2]] = channels.reshape(6, -1)
@@ -153,15 +174,18 @@ def test_image_round_trip_and_jpeg(rng):
 
 def test_bad_images_are_named():
     with pytest.raises(MessageError, match="encoding '32FC1' is not supported"):
-        conversions.image_to_array(Image(height=1, width=1, encoding="32FC1", step=4,
-                                         data=bytes(4)))  # fmt: skip
+        conversions.image_to_array(
+            Image(height=1, width=1, encoding="32FC1", step=4, data=bytes(4))
+        )
     with pytest.raises(MessageError, match="holds 5 bytes"):
-        conversions.image_to_array(Image(height=2, width=1, encoding="mono8", step=1,
-                                         data=bytes(5)))  # fmt: skip
+        conversions.image_to_array(
+            Image(height=2, width=1, encoding="mono8", step=1, data=bytes(5))
+        )
     info = CameraInfo(width=640, height=480)
     with pytest.raises(MessageError, match="image is 1x2 but its camera_info says 640x480"):
-        conversions.image_to_array(Image(height=2, width=1, encoding="mono8", step=1,
-                                         data=bytes(2)), info)  # fmt: skip
+        conversions.image_to_array(
+            Image(height=2, width=1, encoding="mono8", step=1, data=bytes(2)), info
+        )
     with pytest.raises(MessageError, match="does not decode"):
         conversions.compressed_to_array(CompressedImage(format="jpeg", data=b"not a jpeg"))
 
@@ -179,7 +203,8 @@ def test_skeleton_markers_skip_missing_joints(rng):
 def test_diagnostics():
     from diagnostic_msgs.msg import DiagnosticStatus
 
-    array = _through_cdr(conversions.diagnostic_array(5, "epipose/x", DiagnosticStatus.WARN,
-                                                      "hello", {"count": 3}))  # fmt: skip
+    array = _through_cdr(
+        conversions.diagnostic_array(5, "epipose/x", DiagnosticStatus.WARN, "hello", {"count": 3})
+    )
     status = array.status[0]
     assert status.level == DiagnosticStatus.WARN and status.values[0].value == "3"
