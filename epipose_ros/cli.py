@@ -31,6 +31,134 @@ def _convert_calibration(arguments: argparse.Namespace) -> int:
     return 0
 
 
+def _bag_info(arguments: argparse.Namespace) -> int:
+    from epipose_ros.bag import BagError, describe_bag
+
+    try:
+        print(describe_bag(arguments.bag))
+    except BagError as error:
+        print(f"epipose bag info: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _bag_synth(arguments: argparse.Namespace) -> int:
+    from epipose_ros.recordings import SynthOptions, synthesize_bag
+
+    options = SynthOptions(
+        cameras=arguments.cameras,
+        frames=arguments.frames,
+        fps=arguments.fps,
+        width=arguments.width,
+        height=arguments.height,
+        compressed=not arguments.raw,
+        jpeg_quality=arguments.quality,
+        seed=arguments.seed,
+    )
+    path = synthesize_bag(arguments.out, options)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+def _bag_from_videos(arguments: argparse.Namespace) -> int:
+    from epipose_ros.recordings import bag_from_videos
+
+    path = bag_from_videos(
+        arguments.videos,
+        arguments.out,
+        arguments.calibration,
+        fps=arguments.fps,
+        jpeg_quality=arguments.quality,
+        max_frames=arguments.max_frames,
+    )
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    return 0
+
+
+def _bag_play(arguments: argparse.Namespace) -> int:
+    from epipose_ros.player import main as play
+
+    play(["epipose bag play", *arguments.rest])
+    return 0
+
+
+def _bag_record(arguments: argparse.Namespace) -> int:
+    from epipose_ros.recorder import main as record
+
+    record(["epipose bag record", *arguments.rest])
+    return 0
+
+
+def _pipeline(arguments: argparse.Namespace) -> int:
+    from epipose_ros.pipeline import PipelineOptions, run_pipeline
+
+    options = PipelineOptions(
+        detector=arguments.detector,
+        rate=arguments.rate,
+        params_file=arguments.params,
+        calibration_file=arguments.calibration_out,
+        extrinsics_file=arguments.extrinsics,
+        noise_px=arguments.noise,
+        record_images=arguments.record_images,
+    )
+    print(run_pipeline(arguments.bag, arguments.out, options).text())
+    return 0
+
+
+def _calibrate(arguments: argparse.Namespace) -> int:
+    from epipose_core.calibration_io import save_calibration
+    from epipose_ros.offline import calibrate_bag, rotation_report
+
+    detector = arguments.detector
+    result, rig = calibrate_bag(arguments.bag, detector, noise_px=arguments.noise)
+    print(result.summary())
+    if rig.reference is not None:
+        report = rotation_report(result.cameras, rig.reference)
+        print(
+            f"against the bag's reference: median {report['median_deg']:.2f} deg, "
+            f"max {report['max_deg']:.2f} deg over {len(report['pairs'])} pairs"
+        )
+    save_calibration(arguments.out, result.cameras)
+    print(f"wrote {arguments.out}")
+    return 0
+
+
+def _add_bag_commands(commands) -> None:
+    bag = commands.add_parser("bag", help="MCAP bags: info, play, record, synth, from-videos")
+    verbs = bag.add_subparsers(dest="verb", required=True)
+    info = verbs.add_parser("info", help="topics, types, counts and times of a bag")
+    info.add_argument("bag")
+    info.set_defaults(handler=_bag_info)
+    synth = verbs.add_parser("synth", help="render a synthetic multi-camera recording")
+    synth.add_argument("--out", required=True, help="the .mcap file to write")
+    synth.add_argument("--cameras", type=int, default=4)
+    synth.add_argument("--frames", type=int, default=150)
+    synth.add_argument("--fps", type=float, default=30.0)
+    synth.add_argument("--width", type=int, default=320)
+    synth.add_argument("--height", type=int, default=240)
+    synth.add_argument("--raw", action="store_true", help="raw bgr8 images instead of JPEG")
+    synth.add_argument("--quality", type=int, default=85, help="JPEG quality")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.set_defaults(handler=_bag_synth)
+    videos = verbs.add_parser(
+        "from-videos", help="synchronised videos of a rig (+ calibration) into a bag"
+    )
+    videos.add_argument("videos", nargs="+", help="one video per camera, named after it")
+    videos.add_argument("--calibration", help="intrinsics (and reference extrinsics) file")
+    videos.add_argument("--out", required=True)
+    videos.add_argument("--fps", type=float, help="override the videos' frame rate")
+    videos.add_argument("--quality", type=int, default=90, help="JPEG quality")
+    videos.add_argument("--max-frames", type=int)
+    videos.set_defaults(handler=_bag_from_videos)
+    for verb, handler, text in (
+        ("play", _bag_play, "publish a bag (BAG [--rate R] [--loop] [--clock] [--topics ...])"),
+        ("record", _bag_record, "record topics into a bag until Ctrl-C (OUT [TOPIC ...])"),
+    ):
+        parser = verbs.add_parser(verb, help=text, add_help=False)
+        parser.add_argument("rest", nargs=argparse.REMAINDER)
+        parser.set_defaults(handler=handler)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="epipose", description="3D human pose from uncalibrated cameras (EpipolarPose)"
@@ -56,6 +184,40 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("target", help=".json (epipose), .toml (Pose2Sim) or .yaml (camera_info)")
     convert.add_argument("--units", default="m", help="what one unit of translation is")
     convert.set_defaults(handler=_convert_calibration)
+
+    _add_bag_commands(commands)
+    pipeline = commands.add_parser(
+        "pipeline", help="run the nodes on a bag over DDS and record what they publish"
+    )
+    pipeline.add_argument("bag")
+    pipeline.add_argument("--out", required=True, help="the .mcap file the outputs go to")
+    pipeline.add_argument(
+        "--detector",
+        default="auto",
+        choices=["auto", "mediapipe", "ground_truth"],
+        help="auto: ground_truth if the bag has it",
+    )
+    pipeline.add_argument(
+        "--rate",
+        type=float,
+        default=0.0,
+        help="replay speed; 0 (default): lockstep with the detector",
+    )
+    pipeline.add_argument("--params", help="ROS params YAML for the nodes (config/epipose.yaml)")
+    pipeline.add_argument("--calibration-out", help="write the calibration here (.json/.toml)")
+    pipeline.add_argument("--extrinsics", help="a known calibration: skip self-calibration")
+    pipeline.add_argument("--noise", type=float, default=1.0, help="ground_truth noise, px")
+    pipeline.add_argument("--record-images", action="store_true", help="copy images into OUT")
+    pipeline.set_defaults(handler=_pipeline)
+
+    calibrate = commands.add_parser("calibrate", help="self-calibrate a bag's cameras offline")
+    calibrate.add_argument("bag")
+    calibrate.add_argument("--out", default="calibration.json", help=".json, .toml or .yaml")
+    calibrate.add_argument(
+        "--detector", default="mediapipe", choices=["mediapipe", "ground_truth"]
+    )
+    calibrate.add_argument("--noise", type=float, default=1.0, help="ground_truth noise, px")
+    calibrate.set_defaults(handler=_calibrate)
     return parser
 
 
@@ -67,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         return arguments.handler(arguments)
-    except (ValueError, OSError) as error:
+    except (ValueError, OSError, RuntimeError) as error:
         print(f"epipose {arguments.command}: error: {error}", file=sys.stderr)
         return 2
 
