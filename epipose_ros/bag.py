@@ -96,7 +96,7 @@ _SEPARATOR = "=" * 80
 # ---------------------------------------------------------------- errors and records
 
 
-class BagError(Exception):
+class BagError(ValueError):
     """A bag that cannot be read (completely); ``str()`` is one line that says what to do.
 
     ``kind`` is ``"missing"``, ``"not_mcap"``, ``"truncated"``, ``"corrupt"``,

@@ -57,7 +57,7 @@ class DetectorNode(Node):
         self._camera_info: dict[str, CameraInfo] = {}
         self._detectors: dict[str, object] = {}
         self._truth: OrderedDict[int, np.ndarray] = OrderedDict()
-        self._truth_ready = threading.Condition()
+        self._arrivals = threading.Condition()
         self._reference_poses: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._published = dict.fromkeys(self.cameras, 0)
         self._errors = 0
@@ -76,7 +76,7 @@ class DetectorNode(Node):
             self.create_subscription(
                 CameraInfo,
                 f"{camera}/camera_info",
-                lambda message, camera=camera: self._camera_info.__setitem__(camera, message),
+                lambda message, camera=camera: self._on_camera_info(camera, message),
                 SENSOR_QOS,
             )
             self._pose_publishers[camera] = self.create_publisher(
@@ -105,17 +105,26 @@ class DetectorNode(Node):
         except conversions.MessageError as error:
             self.get_logger().warning(f"ignoring ground truth: {error}", throttle_duration_sec=5)
             return
-        with self._truth_ready:
+        with self._arrivals:
             self._truth[conversions.stamp_to_ns(message.header.stamp)] = points
             while len(self._truth) > _TRUTH_KEPT:
                 self._truth.popitem(last=False)
-            self._truth_ready.notify_all()
+            self._arrivals.notify_all()
+
+    def _on_camera_info(self, camera: str, message: CameraInfo) -> None:
+        with self._arrivals:
+            self._camera_info[camera] = message
+            self._arrivals.notify_all()
 
     def _on_reference(self, message: PoseArray) -> None:
         try:
-            self._reference_poses = conversions.pose_array_to_extrinsics(message)
+            poses = conversions.pose_array_to_extrinsics(message)
         except conversions.MessageError as error:
             self.get_logger().error(f"ignoring reference extrinsics: {error}")
+            return
+        with self._arrivals:
+            self._reference_poses = poses
+            self._arrivals.notify_all()
 
     # ------------------------------------------------------------ worker
 
@@ -156,6 +165,12 @@ class DetectorNode(Node):
         if camera in self._detectors:
             return self._detectors[camera]
         if self.backend == "ground_truth":
+            with self._arrivals:  # topics arrive in any order: give the others a moment
+                self._arrivals.wait_for(
+                    lambda: camera in self._camera_info and self._reference_poses is not None,
+                    _TRUTH_WAIT_S,
+                )
+            info = self._camera_info.get(camera)
             if info is None or self._reference_poses is None:
                 raise ValueError(
                     "the ground_truth backend needs camera_info and epipose/reference_extrinsics"
@@ -178,8 +193,8 @@ class DetectorNode(Node):
 
     def _truth_at(self, stamp_ns: int) -> np.ndarray:
         """The ground truth with this stamp, waiting briefly: topics arrive in any order."""
-        with self._truth_ready:
-            self._truth_ready.wait_for(lambda: stamp_ns in self._truth, _TRUTH_WAIT_S)
+        with self._arrivals:
+            self._arrivals.wait_for(lambda: stamp_ns in self._truth, _TRUTH_WAIT_S)
             if stamp_ns not in self._truth:
                 raise ValueError(f"no ground truth with stamp {stamp_ns} ns")
             return self._truth[stamp_ns]

@@ -23,9 +23,12 @@ def _run(*arguments: str, timeout: float = 120.0) -> subprocess.CompletedProcess
     assert EPIPOSE.is_file(), f"console script not installed at {EPIPOSE}"
     environment = {**os.environ, "MPLBACKEND": "Agg"}
     return subprocess.run(
-        [str(EPIPOSE), *arguments], capture_output=True, text=True, timeout=timeout,
+        [str(EPIPOSE), *arguments],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
         env=environment,
-    )  # fmt: skip
+    )
 
 
 @pytest.fixture(scope="module")
@@ -154,8 +157,11 @@ def test_no_subcommand_is_a_usage_error():
 def test_parser_defaults():
     arguments = build_parser().parse_args(["demo"])
     assert (arguments.cameras, arguments.frames, arguments.noise, arguments.seed) == (
-        4, 300, 1.5, 0,
-    )  # fmt: skip
+        4,
+        300,
+        1.5,
+        0,
+    )
     assert arguments.out == "out/demo"
     convert = build_parser().parse_args(["convert-calibration", "a.json", "b.toml"])
     assert (convert.source, convert.target, convert.units) == ("a.json", "b.toml", "m")
@@ -165,3 +171,58 @@ def test_help_lists_both_subcommands():
     completed = _run("--help")
     assert completed.returncode == 0
     assert "demo" in completed.stdout and "convert-calibration" in completed.stdout
+
+
+# ---------------------------------------------------------------- bags and the pipeline
+
+
+def test_bag_synth_then_info(tmp_path):
+    bag = tmp_path / "s.mcap"
+    made = _run(
+        "bag",
+        "synth",
+        "--out",
+        str(bag),
+        "--cameras",
+        "2",
+        "--frames",
+        "3",
+        "--width",
+        "64",
+        "--height",
+        "48",
+    )
+    assert made.returncode == 0, made.stderr
+    info = _run("bag", "info", str(bag))
+    assert info.returncode == 0, info.stderr
+    assert "/cam1/image_raw/compressed" in info.stdout and "/epipose/ground_truth" in info.stdout
+
+
+@pytest.mark.parametrize(
+    ("content", "reason"),
+    [(None, "truncated at byte"), (b"not a bag at all", "not an MCAP file")],
+)
+def test_bag_info_on_a_damaged_file_fails_with_one_line(tmp_path, content, reason):
+    bag = tmp_path / "bad.mcap"
+    demo = (Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap").read_bytes()
+    bag.write_bytes(demo[: len(demo) // 2] if content is None else content)
+    info = _run("bag", "info", str(bag))
+    assert info.returncode != 0
+    lines = info.stderr.strip().splitlines()
+    assert len(lines) == 1 and reason in lines[0] and str(bag) in lines[0]
+
+
+def test_pipeline_command_on_the_tiny_bag(tmp_path):
+    out = tmp_path / "out.mcap"
+    tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
+    run = _run("pipeline", str(tiny), "--out", str(out), timeout=180)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "detector: ground_truth" in run.stdout
+    assert re.search(r"extrinsics vs the bag's reference: median [0-9.]+ deg", run.stdout)
+    assert out.stat().st_size > 0
+
+
+def test_pipeline_on_a_missing_bag_is_a_clear_error(tmp_path):
+    run = _run("pipeline", str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "o.mcap"))
+    assert run.returncode == 2 and "nope.mcap: no such file" in run.stderr
+    assert "Traceback" not in run.stderr

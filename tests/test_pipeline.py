@@ -1,0 +1,161 @@
+"""`epipose pipeline` on the committed tiny bag: real nodes over DDS, outputs recorded to MCAP and
+read back by two independent readers; and the bags the project writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
+
+from epipose_core.calibration_io import save_calibration
+from epipose_core.geometry import relative_rotation_errors_deg
+from epipose_core.render import render_person_view
+from epipose_core.synthetic import ring_of_cameras, walking_person
+from epipose_ros import conversions
+from epipose_ros.bag import BagError, BagReader
+from epipose_ros.offline import calibrate_bag, read_rig
+from epipose_ros.pipeline import PipelineOptions, run_pipeline
+from epipose_ros.recordings import SynthOptions, bag_from_videos, synthesize_bag
+
+BAGS = Path(__file__).resolve().parents[1] / "bags"
+TINY = BAGS / "tiny.mcap"
+
+
+@pytest.fixture(scope="module")
+def pipeline_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pipeline") / "out.mcap"
+    summary = run_pipeline(TINY, out, PipelineOptions(detector="ground_truth", noise_px=1.0))
+    return summary, out
+
+
+def _decoded_with_mcap(path: Path) -> dict[str, list]:
+    messages: dict[str, list] = {}
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _, channel, _, decoded in reader.iter_decoded_messages():
+            messages.setdefault(channel.topic, []).append(decoded)
+    return messages
+
+
+def test_pipeline_publishes_a_pose_per_image_and_a_label_per_frame(pipeline_run):
+    summary, out = pipeline_run
+    rig = read_rig(TINY)
+    counts = {topic.name: topic.message_count for topic in BagReader(out).topics()}
+    for camera in rig.names:
+        assert counts[f"/{camera}/pose2d"] == rig.frames
+        assert counts[f"/{camera}/pose3d_label"] >= 0.95 * rig.frames
+    assert counts["/epipose/extrinsics"] >= 1
+    assert summary.detector_stats["dropped"] == 0
+
+
+def test_pipeline_extrinsics_match_the_bag_reference(pipeline_run):
+    _, out = pipeline_run
+    rig = read_rig(TINY)
+    extrinsics = [m.message for m in BagReader(out).messages(topics=["/epipose/extrinsics"])]
+    poses = conversions.pose_array_to_extrinsics(extrinsics[-1])
+    assert len(poses) == len(rig.names)  # poses[i] is camera i, in the bag's order
+    assert np.allclose(poses[0][0], np.eye(3)) and np.allclose(poses[0][1], 0)
+    errors = relative_rotation_errors_deg(
+        np.stack([R for R, _ in poses]), np.stack([camera.R for camera in rig.reference])
+    )
+    assert max(errors.values()) < 1.0
+
+
+def test_pipeline_labels_are_in_each_camera_frame_and_near_the_truth(pipeline_run):
+    summary, out = pipeline_run
+    assert summary.against_ground_truth["aligned_mm"] < 40
+    label = next(BagReader(out).messages(topics=["/cam1/pose3d_label"])).message
+    assert label.header.frame_id == "cam1_optical_frame"
+    points, _ = conversions.cloud_to_pose3d(label)
+    assert np.nanmedian(points[..., 2]) > 1.0  # in front of camera 1
+    written = json.loads(out.with_suffix(".summary.json").read_text())
+    assert written["against_reference"]["max_deg"] < 1.0
+
+
+def test_pipeline_output_decodes_with_mcap_and_rosbags(pipeline_run):
+    _, out = pipeline_run
+    by_mcap = _decoded_with_mcap(out)
+    with AnyReader([out]) as reader:
+        by_rosbags = {}
+        for connection, _, raw in reader.messages():
+            by_rosbags.setdefault(connection.topic, []).append(
+                reader.deserialize(raw, connection.msgtype)
+            )
+    assert {t: len(m) for t, m in by_mcap.items()} == {t: len(m) for t, m in by_rosbags.items()}
+    ours = [m.message for m in BagReader(out).messages(topics=["/cam0/pose2d"])]
+    theirs = by_rosbags["/cam0/pose2d"]
+    assert bytes(ours[3].data) == bytes(theirs[3].data)
+    assert [f.name for f in by_mcap["/cam0/pose2d"][0].fields] == ["u", "v", "confidence"]
+
+
+@pytest.mark.parametrize("bag", sorted(BAGS.glob("*.mcap")), ids=lambda p: p.name)
+def test_committed_bags_decode_with_both_readers(bag):
+    by_mcap = _decoded_with_mcap(bag)
+    with AnyReader([bag]) as reader:
+        count = sum(
+            1
+            for connection, _, raw in reader.messages()
+            if reader.deserialize(raw, connection.msgtype) is not None
+        )
+    assert count == sum(len(messages) for messages in by_mcap.values()) > 0
+
+
+def test_synthesized_bag_is_reproducible(tmp_path):
+    # Messages, not bytes: rclpy leaves CDR padding bytes uninitialised.
+    options = SynthOptions(cameras=2, frames=3, width=64, height=48, seed=3)
+    first = list(BagReader(synthesize_bag(tmp_path / "a.mcap", options)).messages())
+    second = list(BagReader(synthesize_bag(tmp_path / "b.mcap", options)).messages())
+    assert len(first) == len(second) == 1 + 3 * (1 + 2 * 2)
+    assert first == second
+
+
+def test_truncated_bag_reports_and_yields_its_complete_messages(tmp_path):
+    cut = tmp_path / "cut.mcap"
+    data = (BAGS / "demo.mcap").read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    reader = BagReader(cut)
+    complete = list(reader.messages(strict=False))
+    assert 0 < len(complete) < BagReader(BAGS / "demo.mcap").message_count
+    assert reader.damage is not None and "truncated at byte" in str(reader.damage)
+    with pytest.raises(BagError, match=f"after {len(complete)} complete messages"):
+        list(BagReader(cut).messages())
+
+
+def test_offline_calibrate_matches_reference():
+    result, rig = calibrate_bag(TINY, "ground_truth")
+    errors = relative_rotation_errors_deg(result.rotations, np.stack([c.R for c in rig.reference]))
+    assert max(errors.values()) < 1.0
+
+
+def test_from_videos_names_cameras_after_the_files_and_uses_the_calibration(tmp_path):
+    cameras = ring_of_cameras(
+        3, image_size=(96, 64), focal_px=90, names=["left", "middle", "right"]
+    )
+    joints = walking_person(4)
+    for camera in cameras:
+        writer = cv2.VideoWriter(
+            str(tmp_path / f"{camera.name}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 25, (96, 64)
+        )
+        for frame in joints:
+            writer.write(render_person_view(camera, frame))
+        writer.release()
+    calibration = tmp_path / "rig.json"
+    save_calibration(calibration, cameras)
+    order = ["right", "left", "middle"]
+    out = bag_from_videos(
+        [tmp_path / f"{name}.avi" for name in order], tmp_path / "v.mcap", calibration
+    )
+    rig = read_rig(out)
+    assert rig.names == order and rig.frames == 4 and rig.compressed
+    by_name = {camera.name: camera for camera in cameras}
+    for camera in rig.cameras:
+        assert np.allclose(camera.K, by_name[camera.name].K)
+    assert np.allclose(rig.reference[0].R, by_name["right"].R)
+    with pytest.raises(ValueError, match="cannot open video"):
+        bag_from_videos([tmp_path / "left.avi", tmp_path / "nope.avi"], tmp_path / "x.mcap")
