@@ -6,6 +6,7 @@ INSTALLED := $(VENV)/.installed
 # This machine keeps these torch builds on disk; elsewhere set TORCH_SPEC (e.g. TORCH_SPEC=torch).
 TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
 EXTRAS ?= ros,learn,mediapipe,dev,bench
+DEMO_BAG ?= bags/demo.mcap
 DEMO_OUT ?= out/demo
 
 .PHONY: demo test venv clean
@@ -20,7 +21,8 @@ $(INSTALLED): setup.py setup.cfg
 	touch $(INSTALLED)
 
 demo: $(INSTALLED)
-	$(VENV)/bin/epipose demo --out $(DEMO_OUT)
+	mkdir -p $(DEMO_OUT)
+	$(VENV)/bin/epipose pipeline $(DEMO_BAG) --out $(DEMO_OUT)/pipeline.mcap --calibration-out $(DEMO_OUT)/calibration.json
 
 test: $(INSTALLED)
 	$(PYTHON) -m pytest -q

@@ -197,3 +197,73 @@ def test_detector_node_reports_bad_images_and_keeps_running(ros):
     assert wait_for(lambda: len(poses) == 2, 30)
     assert poses[1].height == 0  # nobody in a grey image, and the message says so
     assert poses[1].header.stamp == message_header.stamp
+
+
+def test_nodes_read_a_params_file_and_exit_cleanly_on_sigint(tmp_path):
+    """`ros2 run epipose_ros calibration_node --ros-args --params-file ...`, as a process."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        "calibration:\n  ros__parameters:\n    cameras: [a, b, c]\n    min_frames: 7\n"
+        "    slop_ms: 5.0\n"
+    )
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "epipose_ros.calibration_node",
+            "--ros-args",
+            "--params-file",
+            str(params),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ),
+    )
+    harness = RosHarness()
+    try:
+        probe = harness.node("probe")
+        assert wait_for(lambda: ("calibration", "/") in probe.get_node_names_and_namespaces(), 20)
+        assert wait_for(
+            lambda: any(name == "/c/pose2d" for name, _ in probe.get_topic_names_and_types()), 20
+        )
+        from rcl_interfaces.srv import GetParameters
+
+        client = probe.create_client(GetParameters, "/calibration/get_parameters")
+        assert client.wait_for_service(timeout_sec=10)
+        future = client.call_async(GetParameters.Request(names=["min_frames", "slop_ms"]))
+        assert wait_for(future.done)
+        values = future.result().values
+        assert (values[0].integer_value, values[1].double_value) == (7, 5.0)
+    finally:
+        harness.close()
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=20)
+    assert process.returncode == 0, output
+
+
+def test_a_params_file_that_breaks_a_range_is_refused(tmp_path):
+    import subprocess
+    import sys
+
+    params = tmp_path / "params.yaml"
+    params.write_text("calibration:\n  ros__parameters:\n    cameras: [a, b]\n    min_frames: 0\n")
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "epipose_ros.calibration_node",
+            "--ros-args",
+            "--params-file",
+            str(params),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert run.returncode != 0 and "min_frames" in run.stderr
