@@ -43,6 +43,12 @@ from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TOPIC
 __all__ = ["PipelineOptions", "PipelineSummary", "run_pipeline"]
 
 _WAIT_S = 30.0
+_SCALE_TEXT = {
+    "height": "metric scale from the person's height",
+    "unit_baseline": "unit baseline (no metric scale)",
+    "bone_lengths": "metric scale from bone lengths",
+    "baseline": "metric scale from the baseline",
+}
 
 
 @dataclass(frozen=True)
@@ -89,8 +95,12 @@ class PipelineSummary:
             f"  cameras: {', '.join(self.cameras)} ({self.frames} frames each), detector: "
             f"{self.detector}, {self.detector_stats.get('published', 0)} 2D poses, "
             f"{self.detector_stats.get('dropped', 0)} frames dropped",
-            f"  calibration: {self.calibration or 'none'}",
-            f"  labels: {self.labels}",
+            f"  calibration: {self._calibration_text()}",
+            f"  labels: {self.labels.get('labels', 0)} of {self.labels.get('sets', 0)} "
+            f"synchronised sets ({self.labels.get('label_messages', 0)} messages), "
+            f"{self.labels.get('rejected', 0)} rejected by the reprojection gate, "
+            f"{self.labels.get('partial_sets', 0)} sets without every camera, "
+            f"{self.labels.get('bad_messages', 0)} bad messages",
         ]
         if self.against_reference:
             report = self.against_reference
@@ -106,6 +116,21 @@ class PipelineSummary:
                 f"{report['aligned_mm']:.1f} mm after one similarity"
             )
         return "\n".join(lines)
+
+    def _calibration_text(self) -> str:
+        quality = self.calibration
+        if not quality:
+            return "none (see the calibration node's log)"
+        if "source" in quality:
+            return f"known, from {quality['source']}"
+        reprojection = quality["reprojection_px"]
+        inliers = quality["inlier_fraction"]
+        return (
+            f"{quality['frames']} frames in {quality['seconds']:.1f} s, reprojection "
+            f"{min(reprojection):.2f}-{max(reprojection):.2f} px, inliers "
+            f"{100 * min(inliers):.0f}-{100 * max(inliers):.0f} % per camera, "
+            f"{_SCALE_TEXT.get(quality['scale'], quality['scale'])}"
+        )
 
 
 class _Monitor(Node):
