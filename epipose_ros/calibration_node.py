@@ -18,10 +18,8 @@ import threading
 import time
 from collections import deque
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
@@ -42,6 +40,7 @@ from epipose_core.sync import ApproximateTimeSync
 from . import conversions
 from .parameters import declare
 from .qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
+from .spin import spin_node
 
 __all__ = ["CalibrationNode", "main"]
 
@@ -403,17 +402,7 @@ class CalibrationNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = CalibrationNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(CalibrationNode, args)
 
 
 if __name__ == "__main__":

@@ -15,10 +15,8 @@ import time
 from collections import OrderedDict
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 
@@ -28,6 +26,7 @@ from epipose_core.detectors import BACKENDS, make_detector
 from . import conversions
 from .parameters import declare
 from .qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
+from .spin import spin_node
 from .work_queue import DropOldestQueue
 
 __all__ = ["DetectorNode", "main"]
@@ -242,17 +241,7 @@ class DetectorNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = DetectorNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    spin_node(DetectorNode, args)
 
 
 if __name__ == "__main__":
