@@ -199,7 +199,8 @@ def test_detector_node_reports_bad_images_and_keeps_running(ros):
     assert poses[1].header.stamp == message_header.stamp
 
 
-def test_nodes_read_a_params_file_and_exit_cleanly_on_sigint(tmp_path):
+@pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
+def test_nodes_read_a_params_file_and_exit_cleanly_on_a_signal(tmp_path, signal_name):
     """`ros2 run epipose_ros calibration_node --ros-args --params-file ...`, as a process."""
     import os
     import signal
@@ -242,7 +243,7 @@ def test_nodes_read_a_params_file_and_exit_cleanly_on_sigint(tmp_path):
         assert (values[0].integer_value, values[1].double_value) == (7, 5.0)
     finally:
         harness.close()
-        process.send_signal(signal.SIGINT)
+        process.send_signal(getattr(signal, signal_name))
         output, _ = process.communicate(timeout=20)
     assert process.returncode == 0, output
 
