@@ -101,7 +101,15 @@ def _pipeline(arguments: argparse.Namespace) -> int:
         noise_px=arguments.noise,
         record_images=arguments.record_images,
     )
-    print(run_pipeline(arguments.bag, arguments.out, options).text())
+    summary = run_pipeline(arguments.bag, arguments.out, options)
+    print(summary.text())
+    if not summary.calibration:
+        print(
+            "epipose pipeline: error: no calibration came out (too few frames with one "
+            "person seen by two cameras?); the nodes' log above says why",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

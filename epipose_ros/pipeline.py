@@ -295,11 +295,9 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
         calibration.finish()
         if calibration.calibrated_cameras is None:
             _trigger_recalibration(monitor)
-        _wait(
-            lambda: calibration.calibrated_cameras is not None and not calibration.busy,
-            timeout_s=300,
-        )
-        _wait(lambda: monitor.extrinsics is not None, 5)
+        _wait(lambda: not calibration.busy, timeout_s=600)
+        if calibration.calibrated_cameras is not None:
+            _wait(lambda: monitor.extrinsics is not None, 5)
         label_topics = [f"/{camera}/pose3d_label" for camera in cameras]
         _wait(
             lambda: (
