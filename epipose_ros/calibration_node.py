@@ -345,7 +345,8 @@ class CalibrationNode(Node):
                 conversions.pose3d_to_cloud(in_camera, label.confidence[None], message_header)
             )
             self.counts["label_messages"] += 1
-        if self.publish_markers:
+        # Building markers costs ~3 % of the node's time; skip it while nobody looks.
+        if self.publish_markers and self._markers.get_subscription_count() > 0:
             reference = min(stamps)
             self._markers.publish(
                 conversions.skeleton_markers(
