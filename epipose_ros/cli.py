@@ -230,6 +230,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:2] in (["bag", "play"], ["bag", "record"]):
+        # These hand their whole command line (options first, ROS arguments included) to the
+        # player's and recorder's own parsers, which argparse.REMAINDER cannot do.
+        rest = argparse.Namespace(rest=argv[2:])
+        return (_bag_play if argv[1] == "play" else _bag_record)(rest)
     arguments = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if arguments.verbose else logging.WARNING,

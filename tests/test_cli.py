@@ -13,6 +13,7 @@ import pytest
 
 from epipose_core.calibration_io import load_calibration, write_epipose_json
 from epipose_core.synthetic import ring_of_cameras
+from epipose_ros.bag import BagReader
 from epipose_ros.cli import build_parser, main
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
@@ -226,3 +227,25 @@ def test_pipeline_on_a_missing_bag_is_a_clear_error(tmp_path):
     run = _run("pipeline", str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "o.mcap"))
     assert run.returncode == 2 and "nope.mcap: no such file" in run.stderr
     assert "Traceback" not in run.stderr
+
+
+def test_bag_record_and_play_from_the_command_line(tmp_path):
+    import signal
+
+    recorded = tmp_path / "recorded.mcap"
+    tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
+    recorder = subprocess.Popen(
+        [str(EPIPOSE), "bag", "record", "-o", str(recorded)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        played = _run("bag", "play", str(tiny), "--rate", "4", "--delay", "2", timeout=60)
+        assert played.returncode == 0, played.stderr
+    finally:
+        recorder.send_signal(signal.SIGINT)
+        output, _ = recorder.communicate(timeout=30)
+    assert recorder.returncode == 0, output
+    counts = {t.name: t.message_count for t in BagReader(recorded).topics()}
+    assert counts["/cam1/image_raw/compressed"] == 60 and counts["/epipose/ground_truth"] == 60
