@@ -21,7 +21,7 @@ import rclpy
 import yaml
 from geometry_msgs.msg import PoseArray
 from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import PointCloud2
@@ -253,7 +253,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
         if value:
             calibration_overrides.append(Parameter(name, value=str(value)))
     nodes = []
-    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    executor = SingleThreadedExecutor(context=context)
     try:
         detector = DetectorNode(context=context, parameter_overrides=detector_overrides)
         calibration = CalibrationNode(context=context, parameter_overrides=calibration_overrides)
