@@ -1,0 +1,22 @@
+"""The monocular 3D pose network and its checkpoints (needs the ``learn`` extra: torch)."""
+
+from .checkpoints import (
+    CheckpointError,
+    config_from_state_dict,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
+from .integral import BACKBONES, IntegralPoseNet, ModelConfig, soft_argmax
+
+__all__ = [
+    "BACKBONES",
+    "CheckpointError",
+    "IntegralPoseNet",
+    "ModelConfig",
+    "config_from_state_dict",
+    "load_checkpoint",
+    "read_checkpoint",
+    "save_checkpoint",
+    "soft_argmax",
+]
