@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
+import re
+import secrets
+import stat
 import tomllib
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
@@ -61,14 +63,51 @@ def _fail(path, reason: str):
     raise CalibrationFileError(f"{path}: {reason}")
 
 
+def _one_line(error: BaseException) -> str:
+    """An error's message on one line (OpenCV's span several)."""
+    return " ".join(str(error).split())
+
+
+_JSON_KINDS = {dict: "object", list: "array", str: "string", int: "number", float: "number",
+               bool: "boolean", type(None): "null"}  # fmt: skip
+
+
+def _json_kind(value) -> str:
+    return _JSON_KINDS.get(type(value), type(value).__name__)
+
+
+def _create_temporary(path: Path) -> tuple[int, Path]:
+    """Open a new, uniquely named file beside ``path`` with mode 0666, which the kernel limits
+    by the umask (and any default ACL) just as for ``open(path, "w")``; tempfile.mkstemp
+    would give 0600."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOINHERIT", 0)
+    for _ in range(100):
+        temporary = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+        try:
+            return os.open(temporary, flags, 0o666), temporary
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary file name beside {path}")
+
+
 def _atomic_write(path: Path, text: str) -> None:
-    """Write through a temporary file and rename, so a crash never leaves half a file."""
+    """Write through a temporary file and rename, so a crash never leaves half a file.
+
+    The file gets the mode a plain ``open(path, "w")`` would give it: that of the file it
+    replaces, or 0666 less the umask for a new one.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        replaced_mode = stat.S_IMODE(path.stat().st_mode)
+    except FileNotFoundError:
+        replaced_mode = None
+    handle, temporary = _create_temporary(path)
     try:
         with os.fdopen(handle, "w") as stream:
             stream.write(text)
+        if replaced_mode is not None:
+            os.chmod(temporary, replaced_mode)
         os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
@@ -80,12 +119,19 @@ def read_epipose_json(path) -> list[Camera]:
         document = json.loads(Path(path).read_text())
     except json.JSONDecodeError as error:
         _fail(path, f"not valid JSON ({error})")
+    if not isinstance(document, dict):
+        _fail(path, f"holds a JSON {_json_kind(document)}, expected an object")
     if document.get("format") != FORMAT_NAME:
         _fail(path, f"'format' is {document.get('format')!r}, expected {FORMAT_NAME!r}")
     if document.get("version", 0) > FORMAT_VERSION:
         _fail(path, f"version {document['version']} is newer than this epipose reads")
+    entries = document.get("cameras", [])
+    if not isinstance(entries, list):
+        _fail(path, f"'cameras' is a JSON {_json_kind(entries)}, expected an array")
     cameras = []
-    for index, entry in enumerate(document.get("cameras", [])):
+    for index, entry in enumerate(entries):
+        if not isinstance(entry, dict):
+            _fail(path, f"camera {index} is a JSON {_json_kind(entry)}, expected an object")
         try:
             cameras.append(
                 Camera(
@@ -98,7 +144,7 @@ def read_epipose_json(path) -> list[Camera]:
                     name=entry.get("name", f"cam{index}"),
                 )  # fmt: skip
             )
-        except (KeyError, ValueError) as error:
+        except (KeyError, TypeError, ValueError) as error:
             _fail(path, f"camera {index}: {error}")
     if not cameras:
         _fail(path, "holds no cameras")
@@ -190,9 +236,25 @@ _OPENCV_KEYS = {
 }
 
 
+def _node_value(node):
+    """A FileStorage node as a number, a nested list of numbers (a plain YAML sequence, which
+    ``node.mat()`` rejects) or an array (an ``!!opencv-matrix``)."""
+    if node.isReal() or node.isInt():
+        return node.real()
+    if node.isSeq():
+        return [_node_value(node.at(index)) for index in range(node.size())]
+    return node.mat()
+
+
 def read_opencv_yaml(path) -> list[Camera]:
     """An OpenCV FileStorage YAML/XML (as written by the calibration samples)."""
-    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as error:
+        # OpenCV's parse errors surface as cv2.error or, from the constructor, as a
+        # SystemError ("returned a result with an exception set") wrapping it.
+        reason = _one_line(error.__cause__ or error)
+        _fail(path, f"OpenCV cannot parse it as a FileStorage YAML/XML file ({reason})")
     if not storage.isOpened():
         _fail(path, "OpenCV cannot open it as a FileStorage YAML/XML file")
     try:
@@ -202,26 +264,34 @@ def read_opencv_yaml(path) -> list[Camera]:
                 node = storage.getNode(key)
                 if node.empty():
                     continue
-                found[role] = node.real() if node.isReal() or node.isInt() else node.mat()
+                try:
+                    found[role] = _node_value(node)
+                except cv2.error as error:
+                    _fail(
+                        path, f"'{key}' is not a number, sequence or matrix ({_one_line(error)})"
+                    )
                 break
         if found.get("K") is None:
             _fail(path, f"no camera matrix under any of {_OPENCV_KEYS['K']}")
-        rotation = found.get("R")
-        if rotation is not None and np.asarray(rotation).size == 3:
-            found["rvec"], rotation = rotation, None
-        if rotation is None and found.get("rvec") is not None:
-            rotation, _ = cv2.Rodrigues(np.asarray(found["rvec"], dtype=float).reshape(3))
-        return [
-            Camera(
-                K=found["K"],
-                dist=np.zeros(0) if found.get("dist") is None else found["dist"],
-                R=np.eye(3) if rotation is None else rotation,
-                t=np.zeros(3) if found.get("t") is None else np.reshape(found["t"], 3),
-                width=int(found.get("width") or 0),
-                height=int(found.get("height") or 0),
-                name=Path(path).stem,
-            )  # fmt: skip
-        ]
+        try:
+            rotation = found.get("R")
+            if rotation is not None and np.asarray(rotation).size == 3:
+                found["rvec"], rotation = rotation, None
+            if rotation is None and found.get("rvec") is not None:
+                rotation, _ = cv2.Rodrigues(np.asarray(found["rvec"], dtype=float).reshape(3))
+            return [
+                Camera(
+                    K=found["K"],
+                    dist=np.zeros(0) if found.get("dist") is None else found["dist"],
+                    R=np.eye(3) if rotation is None else rotation,
+                    t=np.zeros(3) if found.get("t") is None else np.reshape(found["t"], 3),
+                    width=int(found.get("width") or 0),
+                    height=int(found.get("height") or 0),
+                    name=Path(path).stem,
+                )  # fmt: skip
+            ]
+        except (TypeError, ValueError, cv2.error) as error:
+            _fail(path, _one_line(error))
     finally:
         storage.release()
 
@@ -236,10 +306,13 @@ def read_pose2sim_toml(path) -> list[Camera]:
     for key, table in document.items():
         if key == "metadata" or not isinstance(table, dict):
             continue
+        if table.get("fisheye", False):
+            _fail(path, f"camera {key} is a fisheye model, which epipose does not support")
         try:
-            if table.get("fisheye", False):
-                _fail(path, f"camera {key} is a fisheye model, which epipose does not support")
-            rotation, _ = cv2.Rodrigues(np.asarray(table["rotation"], dtype=float))
+            rotation_vector = np.asarray(table["rotation"], dtype=float)
+            if rotation_vector.shape != (3,):
+                raise ValueError(f"rotation must be 3 values, got shape {rotation_vector.shape}")
+            rotation, _ = cv2.Rodrigues(rotation_vector)
             width, height = (int(round(v)) for v in table.get("size", (0, 0)))
             cameras.append(
                 Camera(
@@ -254,9 +327,31 @@ def read_pose2sim_toml(path) -> list[Camera]:
             )
         except KeyError as error:
             _fail(path, f"camera {key} lacks {error}")
+        except (TypeError, ValueError, cv2.error) as error:
+            _fail(path, f"camera {key}: {_one_line(error)}")
     if not cameras:
         _fail(path, "holds no camera tables")
     return cameras
+
+
+_TOML_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+_TOML_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n",
+                 "\f": "\\f", "\r": "\\r"}  # fmt: skip
+
+
+def _toml_string(text: str) -> str:
+    """``text`` as a TOML basic string (quotes, backslashes and control characters escaped)."""
+    escaped = "".join(
+        _TOML_ESCAPES.get(char)
+        or (f"\\u{ord(char):04x}" if ord(char) < 0x20 or ord(char) == 0x7F else char)
+        for char in text
+    )
+    return f'"{escaped}"'
+
+
+def _toml_key(text: str) -> str:
+    """``text`` as a TOML key: bare where TOML allows it, quoted otherwise."""
+    return text if _TOML_BARE_KEY.fullmatch(text) else _toml_string(text)
 
 
 def _toml_list(values) -> str:
@@ -271,7 +366,7 @@ def write_pose2sim_toml(path, cameras: list[Camera]) -> None:
         dist = np.zeros(4) if camera.dist.size == 0 else camera.dist[:4]
         matrix = "[ " + ", ".join(_toml_list(row) for row in camera.K) + "]"
         blocks.append(
-            f'[{camera.name}]\nname = "{camera.name}"\n'
+            f"[{_toml_key(camera.name)}]\nname = {_toml_string(camera.name)}\n"
             f"size = {_toml_list([camera.width, camera.height])}\nmatrix = {matrix}\n"
             f"distortions = {_toml_list(dist)}\n"
             f"rotation = {_toml_list(rotation_vector.reshape(3))}\n"

@@ -16,6 +16,7 @@ __all__ = ["Camera", "as_cameras"]
 
 # OpenCV 4 has undistortPointsIter; OpenCV 5 folded its criteria into undistortPoints.
 _UNDISTORT_ITERATIVE = getattr(cv2, "undistortPointsIter", cv2.undistortPoints)
+_ZERO3 = np.zeros(3)
 
 
 def _as_matrix(value, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -108,11 +109,15 @@ class Camera:
             raise ValueError(f"project expects (*, 3) points, got {points3d.shape}")
         flat = points3d.reshape(-1, 3)
         pixels = np.full((flat.shape[0], 2), np.nan)
-        depth = self.to_camera_frame(flat)[:, 2]
+        in_camera = self.to_camera_frame(flat)
+        depth = in_camera[:, 2]
         visible = np.isfinite(depth) & (depth > 1e-9)
         if visible.any():
-            rvec, _ = cv2.Rodrigues(self.R)
-            projected, _ = cv2.projectPoints(flat[visible], rvec, self.t, self.K, self.dist)
+            # The pose is applied here rather than passed to projectPoints as a rotation
+            # vector: cv2.Rodrigues returns a zero vector for rotations of 1e-5 rad or less.
+            projected, _ = cv2.projectPoints(
+                np.ascontiguousarray(in_camera[visible]), _ZERO3, _ZERO3, self.K, self.dist
+            )
             pixels[visible] = projected.reshape(-1, 2)
         return pixels.reshape(points3d.shape[:-1] + (2,))
 

@@ -141,7 +141,10 @@ def walking_person(
     path_angle = 2 * np.pi * seconds / rng.uniform(12, 20) + rng.uniform(0, 2 * np.pi)
     path_radius = _slow_noise(rng, n_frames, n_knots, 0.2, area_radius)
     root_xy = np.column_stack([path_radius * np.cos(path_angle), path_radius * np.sin(path_angle)])
-    velocity = np.gradient(root_xy, axis=0)
+    if n_frames >= 2:
+        velocity = np.gradient(root_xy, axis=0)
+    else:  # too few frames to differentiate: face along the loop (increasing path_angle)
+        velocity = np.column_stack([-np.sin(path_angle), np.cos(path_angle)])
     heading = np.unwrap(np.arctan2(velocity[:, 1], velocity[:, 0]))
     heading += _slow_noise(rng, n_frames, n_knots, -0.6, 0.6)  # looking around, side steps
 

@@ -102,12 +102,6 @@ def test_pose2sim_toml_without_distortion_writes_zeros(tmp_path):
     np.testing.assert_array_equal(read.dist, np.zeros(4))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: write_pose2sim_toml writes the camera name unquoted as the table header "
-    "('[{name}]'), so an unnamed camera ('[]') or a ROS-style name ('[front/left]') gives a "
-    "file that read_pose2sim_toml rejects as invalid TOML",
-)
 @pytest.mark.parametrize("name", ["", "front/left", "cam 1"])
 def test_pose2sim_toml_round_trip_keeps_any_camera_name(tmp_path, name):
     camera = Camera(_camera(0).K, _camera(0, 4).dist, _camera(0).R, _camera(0).t, name=name)
@@ -170,11 +164,6 @@ def test_writing_creates_missing_folders(tmp_path):
     assert path.is_file()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: _atomic_write keeps tempfile.mkstemp's 0600 mode, so calibration files are "
-    "unreadable by other users (a plain open() honours the umask, usually giving 0644)",
-)
 def test_written_files_have_the_usual_permissions(tmp_path):
     import os
 
@@ -378,12 +367,6 @@ def test_calibration_file_error_is_a_value_error():
     assert issubclass(CalibrationFileError, ValueError)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: read_opencv_yaml lets OpenCV's parse error through (SystemError/cv2.error "
-    "from cv2.FileStorage), so a corrupt %YAML file is not a CalibrationFileError and the "
-    "CLI crashes with a traceback instead of exit code 2",
-)
 def test_corrupt_opencv_yaml_raises_calibration_file_error(tmp_path):
     path = tmp_path / "corrupt.yaml"
     path.write_text("%YAML:1.0\n---\ncamera_matrix: [1, 2\n  ::: bad\n")
@@ -391,12 +374,6 @@ def test_corrupt_opencv_yaml_raises_calibration_file_error(tmp_path):
         load_calibration(path)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: read_opencv_yaml calls node.mat() on every non-number node; a plain YAML "
-    "sequence (distortion_coefficients: [k1, ...], common in hand-written files) makes "
-    "OpenCV raise cv2.error instead of being read",
-)
 def test_opencv_yaml_with_distortion_as_a_plain_sequence(tmp_path):
     path = tmp_path / "sequence.yaml"
     path.write_text(
@@ -408,11 +385,6 @@ def test_opencv_yaml_with_distortion_as_a_plain_sequence(tmp_path):
     np.testing.assert_allclose(camera.dist, [-0.2, 0.05, 0.001, 0.002, 0.0])
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: read_pose2sim_toml catches only KeyError, so a malformed table (a 2x2 "
-    "matrix) raises Camera's plain ValueError without the file name",
-)
 def test_pose2sim_toml_with_a_bad_matrix_raises_calibration_file_error(tmp_path):
     path = tmp_path / "badmatrix.toml"
     path.write_text("[c]\nmatrix = [[1.0, 2.0], [3.0, 4.0]]\nrotation = [0.0, 0.0, 0.0]\n"
@@ -421,11 +393,6 @@ def test_pose2sim_toml_with_a_bad_matrix_raises_calibration_file_error(tmp_path)
         load_calibration(path)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: read_epipose_json assumes a JSON object; a file holding a JSON array raises "
-    "AttributeError ('list' object has no attribute 'get')",
-)
 def test_epipose_json_that_is_not_an_object_raises_calibration_file_error(tmp_path):
     path = tmp_path / "array.json"
     path.write_text("[1, 2, 3]")

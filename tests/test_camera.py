@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 from helpers import random_rotation
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -206,8 +206,6 @@ _small = st.floats(-1.0, 1.0)
 def test_property_undistort_inverts_project_for_mild_distortion(
     fx, aspect, cx, cy, radial, tangential, rotvec, translation, seed
 ):
-    # Rotations of 1e-5 rad and less are the known cv2.Rodrigues problem tested (xfail) below.
-    assume(np.linalg.norm(rotvec) == 0.0 or np.linalg.norm(rotvec) > 1e-4)
     intrinsics = np.array([[fx, 0.0, 320.0 + cx], [0.0, fx * aspect, 240.0 + cy], [0, 0, 1.0]])
     k1, k2, k3 = 0.15 * radial[0], 0.03 * radial[1], 0.005 * radial[2]
     p1, p2 = 1e-3 * tangential[0], 1e-3 * tangential[1]
@@ -219,12 +217,6 @@ def test_property_undistort_inverts_project_for_mild_distortion(
     np.testing.assert_allclose(recovered, in_camera[:, :2] / in_camera[:, 2:], atol=1e-8)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: Camera.project converts R with cv2.Rodrigues, which returns a zero rotation "
-    "vector for any rotation of 1e-5 rad or less, so tiny rotations are dropped from the "
-    "projection (up to ~0.01 px at f = 1000 px)",
-)
 def test_project_honours_a_tiny_rotation():
     rotation = Rotation.from_rotvec([0.0, 8e-6, 0.0]).as_matrix()
     camera = Camera(np.diag([1000.0, 1000.0, 1.0]), R=rotation)

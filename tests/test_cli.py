@@ -133,11 +133,6 @@ def test_unknown_target_format_gives_exit_code_2(rig_json, tmp_path, capsys):
     assert "write .json, .toml or .yaml" in capsys.readouterr().err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: a corrupt OpenCV %YAML file raises SystemError out of read_opencv_yaml, which "
-    "the CLI does not catch: a traceback and exit code 1 instead of a one-line error and 2",
-)
 def test_corrupt_opencv_yaml_gives_exit_code_2(tmp_path):
     source = tmp_path / "corrupt.yaml"
     source.write_text("%YAML:1.0\n---\ncamera_matrix: [1, 2\n  ::: bad\n")

@@ -124,11 +124,6 @@ def test_walking_person_is_reproducible_and_seeded():
     assert not np.allclose(walking_person(30, seed=5), walking_person(30, seed=6))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: walking_person(1) raises ValueError from np.gradient (needs at least 2 "
-    "frames for the heading) instead of returning a (1, 17, 3) pose",
-)
 def test_walking_person_of_one_frame():
     assert walking_person(1).shape == (1, 17, 3)
 
