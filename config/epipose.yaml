@@ -5,12 +5,14 @@
 detector:
   ros__parameters:
     cameras: [cam0, cam1, cam2, cam3]
-    backend: mediapipe          # mediapipe | ground_truth
+    backend: mediapipe          # mediapipe | ground_truth | torch
     image_transport: raw        # raw (sensor_msgs/Image) | compressed
     reliable_images: false      # true to replay a bag without losing frames
     queue_size: 2               # images waiting per camera; older ones are dropped
     noise_px: 0.0               # ground_truth backend only
     seed: 0
+    checkpoint: ""              # torch backend: a 2D checkpoint (ours or the authors' MPII one)
+    device: cpu                 # torch backend: cpu | cuda | cuda:1
 calibration:
   ros__parameters:
     cameras: [cam0, cam1, cam2, cam3]

@@ -9,6 +9,8 @@ instance serves one camera, because video backends track the person from frame t
   are left out because BlazePose places them even on a person seen from behind).
 - ``ground_truth``: projects known 3D joints through the true camera, with optional noise
   (synthetic bags carry both); K = 17.
+- ``torch``: a 2D pose checkpoint, ours or the authors' MPII model (``epipose_core.models.
+  teacher``; needs the ``learn`` extra); K = 17, + 16 MPII joints for an MPII model.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ __all__ = [
     "make_detector",
 ]
 
-BACKENDS = ("mediapipe", "ground_truth")
+BACKENDS = ("mediapipe", "ground_truth", "torch")
 BLAZEPOSE_BODY = tuple(range(11, 33))
 
 
@@ -112,6 +114,12 @@ def make_detector(backend: str, camera: Camera | None = None, **options) -> Pose
     """One camera's detector; ``camera`` (with its true pose) only for ``ground_truth``."""
     if backend == "mediapipe":
         return MediapipeDetector(**options)
+    if backend == "torch":
+        from .models.teacher import TorchDetector  # torch is an optional extra
+
+        if not options.get("checkpoint"):
+            raise ValueError("the torch backend needs a checkpoint file (parameter 'checkpoint')")
+        return TorchDetector(**options)
     if backend == "ground_truth":
         if camera is None:
             raise ValueError("the ground_truth backend needs the camera's true pose")

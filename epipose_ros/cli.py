@@ -100,6 +100,7 @@ def _pipeline(arguments: argparse.Namespace) -> int:
         extrinsics_file=arguments.extrinsics,
         noise_px=arguments.noise,
         record_images=arguments.record_images,
+        checkpoint=arguments.checkpoint,
     )
     summary = run_pipeline(arguments.bag, arguments.out, options)
     print(summary.text())
@@ -202,7 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline.add_argument(
         "--detector",
         default="auto",
-        choices=["auto", "mediapipe", "ground_truth"],
+        choices=["auto", "mediapipe", "ground_truth", "torch"],
         help="auto: ground_truth if the bag has it",
     )
     pipeline.add_argument(
@@ -216,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline.add_argument("--extrinsics", help="a known calibration: skip self-calibration")
     pipeline.add_argument("--noise", type=float, default=1.0, help="ground_truth noise, px")
     pipeline.add_argument("--record-images", action="store_true", help="copy images into OUT")
+    pipeline.add_argument("--checkpoint", help="the torch detector's 2D checkpoint")
     pipeline.set_defaults(handler=_pipeline)
 
     calibrate = commands.add_parser("calibrate", help="self-calibrate a bag's cameras offline")

@@ -51,6 +51,10 @@ class DetectorNode(Node):
         capacity = declare(self, "queue_size", 2, "images waiting per camera", minimum=1)
         self.noise_px = declare(self, "noise_px", 0.0, "ground_truth: pixel noise", minimum=0.0)
         self.seed = declare(self, "seed", 0, "ground_truth: noise seed")
+        self.checkpoint = declare(self, "checkpoint", "", "torch: the 2D model's checkpoint")
+        self.device = declare(self, "device", "cpu", "torch: 'cpu' or 'cuda[:N]'")
+        if self.backend == "torch" and not self.checkpoint:
+            raise ValueError("backend 'torch' needs parameter 'checkpoint' (a 2D model file)")
 
         self._queue: DropOldestQueue = DropOldestQueue(capacity * len(self.cameras))
         self._camera_info: dict[str, CameraInfo] = {}
@@ -185,6 +189,10 @@ class DetectorNode(Node):
             true_camera = Camera(intrinsics.K, intrinsics.dist, R, t, info.width, info.height)
             self._detectors[camera] = make_detector(
                 "ground_truth", true_camera, noise_px=self.noise_px, seed=self.seed + index
+            )
+        elif self.backend == "torch":
+            self._detectors[camera] = make_detector(
+                "torch", checkpoint=self.checkpoint, device=self.device
             )
         else:
             self._detectors[camera] = make_detector(self.backend)

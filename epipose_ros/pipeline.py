@@ -64,6 +64,7 @@ class PipelineOptions:
         extrinsics_file: a known calibration: no self-calibration.
         noise_px: pixel noise of the ground_truth detector.
         record_images: also copy the images into OUT (large).
+        checkpoint: the 2D checkpoint of the 'torch' detector.
     """
 
     detector: str = "auto"
@@ -73,6 +74,7 @@ class PipelineOptions:
     extrinsics_file: str | None = None
     noise_px: float = 1.0
     record_images: bool = False
+    checkpoint: str | None = None
 
 
 @dataclass
@@ -227,6 +229,8 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
         backend = "ground_truth" if rig.ground_truth and rig.reference else "mediapipe"
     if backend == "ground_truth" and not (rig.ground_truth and rig.reference):
         raise ValueError(f"{bag} has no ground truth for the ground_truth detector")
+    if backend == "torch" and not options.checkpoint:
+        raise ValueError("--detector torch needs --checkpoint (a 2D model file)")
     cameras = rig.names
     ros_arguments = (
         ["--ros-args", "--params-file", options.params_file] if (options.params_file) else []
@@ -239,6 +243,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
         Parameter("image_transport", value="compressed" if rig.compressed else "raw"),
         Parameter("reliable_images", value=True),
         Parameter("noise_px", value=float(options.noise_px)),
+        Parameter("checkpoint", value=str(options.checkpoint or "")),
     ]
     calibration_overrides = [Parameter("cameras", value=cameras)]
     if not _configured(options.params_file, "calibration", "min_frames"):

@@ -192,3 +192,36 @@ def test_bad_checkpoints_are_named(tmp_path):
     torch.save(broken, tmp_path / "broken.pt")
     with pytest.raises(CheckpointError, match="wrong shapes"):
         load_checkpoint(tmp_path / "broken.pt")
+
+
+def test_letterbox_round_trip():
+    import numpy as np
+
+    from epipose_core.models.teacher import letterbox, unletterbox
+
+    image = np.zeros((120, 200, 3), np.uint8)
+    image[30, 50] = 255
+    pixels, scale, offset = letterbox(image, 64)
+    assert pixels.shape == (64, 64, 3) and scale == pytest.approx(64 / 200)
+    point = np.array([50.0, 30.0])
+    assert np.allclose(unletterbox(point * scale + offset, scale, offset), point)
+    assert offset[0] == 0 and offset[1] > 0  # a wide image is padded above and below
+
+
+def test_torch_backend_runs_an_mpii_2d_checkpoint(tmp_path):
+    import numpy as np
+
+    from epipose_core.detectors import make_detector
+
+    mpii = IntegralPoseNet(
+        ModelConfig(backbone=18, n_joints=16, depth_bins=1, input_size=64, joint_order="mpii")
+    )
+    torch.save({"state_dict": mpii.state_dict()}, tmp_path / "mpii.pth")  # the authors' layout
+    detector = make_detector("torch", checkpoint=str(tmp_path / "mpii.pth"))
+    image = np.random.default_rng(0).integers(0, 255, (90, 160, 3), dtype=np.uint8)
+    points, confidence = detector.detect(image, 0)
+    assert points.shape == (1, 17 + 16, 2) and confidence.shape == (1, 33)
+    assert (points[..., 0] >= 0).all() and (points[..., 0] < 160).all()
+    assert (confidence >= 0).all() and (confidence <= 1).all()
+    with pytest.raises(ValueError, match="needs a checkpoint"):
+        make_detector("torch")

@@ -1,0 +1,92 @@
+"""A 2D pose model (ours or the authors' MPII one) as a frozen detector backend.
+
+The model sees the whole image, letterboxed into its square input (padding keeps the aspect
+ratio, so the pixel mapping back is exact) and normalised with the ImageNet mean and standard
+deviation, as torchvision backbones are trained. A joint's confidence is the share of its 2D
+probability mass within one heatmap cell of its expected position: a sharp peak gives ~1, a
+model unsure where the joint is gives a small value.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ..skeleton import FROM_MPII, H36M_JOINTS
+from .checkpoints import load_checkpoint
+
+__all__ = ["TorchDetector", "letterbox", "unletterbox"]
+
+_MEAN = np.array([0.485, 0.456, 0.406])
+_STD = np.array([0.229, 0.224, 0.225])
+
+
+def letterbox(image_bgr: np.ndarray, size: int) -> tuple[np.ndarray, float, np.ndarray]:
+    """(size, size, 3) RGB float image, the scale and the (2,) offset that map original pixels
+    p to input pixels p * scale + offset."""
+    height, width = image_bgr.shape[:2]
+    scale = size / max(height, width)
+    resized = cv2.resize(
+        image_bgr, (round(width * scale), round(height * scale)), interpolation=cv2.INTER_AREA
+    )
+    offset = np.array([(size - resized.shape[1]) / 2, (size - resized.shape[0]) / 2])
+    canvas = np.zeros((size, size, 3), np.float32)
+    top, left = int(offset[1]), int(offset[0])
+    canvas[top : top + resized.shape[0], left : left + resized.shape[1]] = resized[..., ::-1]
+    return (canvas / 255.0 - _MEAN) / _STD, scale, np.array([left, top], dtype=float)
+
+
+def unletterbox(points: np.ndarray, scale: float, offset: np.ndarray) -> np.ndarray:
+    """Input pixels (*, 2) back to the original image's pixels."""
+    return (points - offset) / scale
+
+
+class TorchDetector:
+    """A checkpoint's 2D output as one person's keypoints: 17 H36M joints, then (for an MPII
+    model) its 16 MPII joints as the backend's own keypoints."""
+
+    def __init__(self, checkpoint: str | Path, device: str = "cpu"):
+        self.device = torch.device(device)
+        self.model = load_checkpoint(checkpoint, map_location=self.device)
+        config = self.model.config
+        self.mpii = config.joint_order == "mpii"
+        if not self.mpii and config.n_joints != len(H36M_JOINTS):
+            raise ValueError(
+                f"{checkpoint}: {config.n_joints} joints in '{config.joint_order}' order; the "
+                "torch backend needs 17 H36M joints or 16 MPII joints"
+            )
+        self.n_keypoints = len(H36M_JOINTS) + (config.n_joints if self.mpii else 0)
+
+    @torch.no_grad()
+    def detect(self, image_bgr, stamp_ns, truth3d=None):
+        size = self.model.config.input_size
+        pixels, scale, offset = letterbox(image_bgr, size)
+        batch = torch.from_numpy(pixels.transpose(2, 0, 1)[None].copy()).float().to(self.device)
+        volume = self.model.volume(batch)
+        n, joints, depth = 1, self.model.config.n_joints, self.model.config.depth_bins
+        height, width = volume.shape[-2:]
+        probability = torch.softmax(volume.reshape(n, joints, -1), -1)
+        heatmap = probability.reshape(n, joints, depth, height, width).sum(2)[0].cpu().numpy()
+        ys, xs = np.arange(height), np.arange(width)
+        x = (heatmap.sum(1) * xs).sum(-1)
+        y = (heatmap.sum(2) * ys).sum(-1)
+        near = (np.abs(xs[None, None, :] - x[:, None, None]) <= 1) & (
+            np.abs(ys[None, :, None] - y[:, None, None]) <= 1
+        )
+        confidence = (heatmap * near).sum((1, 2))
+        # heatmap cell centres -> input pixels -> original pixels
+        cells = np.stack([(x + 0.5) * size / width, (y + 0.5) * size / height], -1)
+        points = unletterbox(cells, scale, offset)
+        if not self.mpii:
+            return points[None], confidence[None]
+        h36m, h36m_confidence = FROM_MPII.apply(points, confidence)
+        return (
+            np.concatenate([h36m, points])[None],
+            np.concatenate([h36m_confidence, confidence])[None],
+        )
+
+    def close(self) -> None:
+        pass
