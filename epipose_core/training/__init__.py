@@ -1,0 +1,1 @@
+"""Training data for the monocular network: crops, normalised targets, the label cache."""
