@@ -132,6 +132,25 @@ def _calibrate(arguments: argparse.Namespace) -> int:
     return 0
 
 
+def _label(arguments: argparse.Namespace) -> int:
+    from epipose_ros.label_cache import build_label_cache
+
+    options = {"checkpoint": arguments.checkpoint} if arguments.checkpoint else {}
+    meta = build_label_cache(
+        arguments.bag,
+        arguments.out,
+        arguments.detector,
+        arguments.size,
+        arguments.noise,
+        **options,
+    )
+    print(
+        f"wrote {meta['crops']} crops of {meta['frames']} frames to {arguments.out} "
+        f"({meta['frames_rejected']} frames without a label)"
+    )
+    return 0
+
+
 def _add_bag_commands(commands) -> None:
     bag = commands.add_parser("bag", help="MCAP bags: info, play, record, synth, from-videos")
     verbs = bag.add_subparsers(dest="verb", required=True)
@@ -228,6 +247,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     calibrate.add_argument("--noise", type=float, default=1.0, help="ground_truth noise, px")
     calibrate.set_defaults(handler=_calibrate)
+
+    label = commands.add_parser(
+        "label", help="cache person crops and 3D pseudo-labels of a bag for training"
+    )
+    label.add_argument("bag")
+    label.add_argument("--out", required=True, help="the folder for images/ and labels.npz")
+    label.add_argument(
+        "--detector", default="mediapipe", choices=["mediapipe", "ground_truth", "torch"]
+    )
+    label.add_argument("--checkpoint", help="the torch detector's 2D checkpoint")
+    label.add_argument("--size", type=int, default=256, help="crop side in pixels")
+    label.add_argument("--noise", type=float, default=1.0, help="ground_truth noise, px")
+    label.set_defaults(handler=_label)
     return parser
 
 

@@ -28,7 +28,15 @@ from . import conversions
 from .bag import BagReader
 from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TOPIC
 
-__all__ = ["BagRig", "calibrate_bag", "read_rig", "rotation_report"]
+__all__ = [
+    "BagRig",
+    "SyncedFrame",
+    "calibrate_bag",
+    "calibrate_frames",
+    "read_rig",
+    "rotation_report",
+    "synchronised_frames",
+]
 
 
 @dataclass
@@ -123,12 +131,13 @@ def rotation_report(estimated: list[Camera], reference: list[Camera]) -> dict[st
     }
 
 
-def _detections(path, rig: BagRig, backend: str, noise_px: float):
+def _detections(path, rig: BagRig, backend: str, noise_px: float, **detector_options):
     """{stamp_ns: {camera index: (points (P, K, 2), confidence (P, K))}} of every image."""
     detectors = []
     for index in range(len(rig.cameras)):
         true_camera = rig.reference[index] if rig.reference else None
         options = {"noise_px": noise_px, "seed": index} if backend == "ground_truth" else {}
+        options |= detector_options
         detectors.append(make_detector(backend, true_camera, **options))
     index_of = {topic: index for index, topic in enumerate(rig.image_topics)}
     detections: dict[int, dict[int, tuple]] = {}
@@ -152,31 +161,70 @@ def _detections(path, rig: BagRig, backend: str, noise_px: float):
     return detections
 
 
+@dataclass(frozen=True)
+class SyncedFrame:
+    """One person seen at one instant: (C, K, 2) pixels (NaN for absent cameras), (C, K)
+    confidences, and {camera index: image stamp}."""
+
+    points2d: np.ndarray
+    confidence: np.ndarray
+    stamps: dict[int, int]
+
+
+def synchronised_frames(
+    path: str | Path,
+    rig: BagRig,
+    backend: str,
+    noise_px: float = 1.0,
+    slop_ms: float = 15.0,
+    min_cameras: int = 2,
+    **detector_options,
+) -> list[SyncedFrame]:
+    """Detect every image of a bag and synchronise the detections into single-person frames."""
+    if backend == "ground_truth" and (rig.reference is None or not rig.ground_truth):
+        raise ValueError(f"{path} has no ground truth: use --detector mediapipe")
+    detections = _detections(path, rig, backend, noise_px, **detector_options)
+    sync = ApproximateTimeSync(rig.names, int(slop_ms * 1e6), min_sources=min_cameras)
+    sets = []
+    for stamp in sorted(detections):
+        for index, detected in sorted(detections[stamp].items()):
+            sets += sync.add(rig.names[index], stamp, detected)
+    sets += sync.flush()
+    frames = []
+    for synced in sets:
+        views = {rig.names.index(name): item for name, (_, item) in synced.members.items()}
+        frame = single_person_frame(len(rig.cameras), views)
+        if frame is not None:
+            stamps = {rig.names.index(name): stamp for name, (stamp, _) in synced.members.items()}
+            frames.append(SyncedFrame(frame[0], frame[1], stamps))
+    return frames
+
+
+def calibrate_frames(frames: list[SyncedFrame], rig: BagRig, options: LabelingOptions):
+    """Self-calibrate the rig's cameras (intrinsics as given) from synchronised frames."""
+    buffer = CorrespondenceBuffer(len(rig.cameras), options)
+    for frame in frames:
+        buffer.add(frame.points2d, frame.confidence)
+    if len(buffer) < 2:
+        raise ValueError(f"only {len(buffer)} usable frames with one person in them")
+    return calibrate_from_buffer(buffer, rig.cameras, options)
+
+
 def calibrate_bag(
     path: str | Path,
     backend: str = "mediapipe",
     options: LabelingOptions | None = None,
     noise_px: float = 1.0,
     slop_ms: float = 15.0,
+    **detector_options,
 ):
     """Detect, synchronise and self-calibrate a bag's cameras; returns (result, rig)."""
     rig = read_rig(path)
-    if backend == "ground_truth" and (rig.reference is None or not rig.ground_truth):
-        raise ValueError(f"{path} has no ground truth: use --detector mediapipe")
     options = options or LabelingOptions()
-    detections = _detections(path, rig, backend, noise_px)
-    sync = ApproximateTimeSync(rig.names, int(slop_ms * 1e6), min_sources=options.min_cameras)
-    sets = []
-    for stamp in sorted(detections):
-        for index, detected in sorted(detections[stamp].items()):
-            sets += sync.add(rig.names[index], stamp, detected)
-    sets += sync.flush()
-    buffer = CorrespondenceBuffer(len(rig.cameras), options)
-    for synced in sets:
-        views = {rig.names.index(name): item for name, (_, item) in synced.members.items()}
-        frame = single_person_frame(len(rig.cameras), views)
-        if frame is not None:
-            buffer.add(*frame)
-    if len(buffer) < 2:
-        raise ValueError(f"{path}: only {len(buffer)} usable frames with one person in them")
-    return calibrate_from_buffer(buffer, rig.cameras, options), rig
+    frames = synchronised_frames(
+        path, rig, backend, noise_px, slop_ms, options.min_cameras, **detector_options
+    )
+    try:
+        return calibrate_frames(frames, rig, options), rig
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from error

@@ -159,3 +159,17 @@ def test_from_videos_names_cameras_after_the_files_and_uses_the_calibration(tmp_
     assert np.allclose(rig.reference[0].R, by_name["right"].R)
     with pytest.raises(ValueError, match="cannot open video"):
         bag_from_videos([tmp_path / "left.avi", tmp_path / "nope.avi"], tmp_path / "x.mcap")
+
+
+def test_label_cache_of_the_tiny_bag(tmp_path):
+    from epipose_ros.label_cache import build_label_cache
+
+    meta = build_label_cache(TINY, tmp_path / "cache", "ground_truth", size=64)
+    arrays = np.load(tmp_path / "cache" / "labels.npz")
+    assert meta["crops"] == len(arrays["targets"]) >= 0.9 * 3 * 60
+    assert len(list((tmp_path / "cache" / "images").glob("*.jpg"))) == meta["crops"]
+    assert cv2.imread(str(tmp_path / "cache" / "images" / "000000.jpg")).shape == (64, 64, 3)
+    # the pseudo-label targets agree with the ground truth's (both scale-free)
+    error = np.abs(arrays["targets"] - arrays["truth_targets"])
+    assert np.nanmean(error) < 0.03 and np.abs(arrays["targets"][..., :2]).max() < 0.6
+    assert meta["against_reference"]["max_deg"] < 1.0
