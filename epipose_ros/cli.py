@@ -151,6 +151,27 @@ def _label(arguments: argparse.Namespace) -> int:
     return 0
 
 
+def _train(arguments: argparse.Namespace) -> int:
+    import torch
+
+    from epipose_core.training.trainer import TrainingOptions, train
+
+    device = arguments.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    options = TrainingOptions(
+        epochs=arguments.epochs,
+        batch_size=arguments.batch_size,
+        backbone=arguments.backbone,
+        depth_bins=arguments.depth_bins,
+        targets=arguments.targets,
+        device=device,
+        workers=arguments.workers,
+        seed=arguments.seed,
+    )
+    train(arguments.cache, arguments.out, options)
+    print(f"trained on {device}; wrote {arguments.out}/last.pt, loss.csv and loss.png")
+    return 0
+
+
 def _add_bag_commands(commands) -> None:
     bag = commands.add_parser("bag", help="MCAP bags: info, play, record, synth, from-videos")
     verbs = bag.add_subparsers(dest="verb", required=True)
@@ -260,6 +281,26 @@ def build_parser() -> argparse.ArgumentParser:
     label.add_argument("--size", type=int, default=256, help="crop side in pixels")
     label.add_argument("--noise", type=float, default=1.0, help="ground_truth noise, px")
     label.set_defaults(handler=_label)
+
+    training = commands.add_parser(
+        "train", help="train the monocular 3D network on a label cache (resumes a run folder)"
+    )
+    training.add_argument("cache", help="the folder `epipose label` wrote")
+    training.add_argument("--out", required=True, help="the run folder (checkpoints, curves)")
+    training.add_argument("--epochs", type=int, default=140)
+    training.add_argument("--batch-size", type=int, default=32)
+    training.add_argument("--backbone", type=int, default=50, choices=[18, 34, 50])
+    training.add_argument("--depth-bins", type=int, default=64)
+    training.add_argument(
+        "--targets",
+        default="pseudo",
+        choices=["pseudo", "truth"],
+        help="pseudo: self-supervised; truth: the bag's ground truth",
+    )
+    training.add_argument("--device", help="cpu, cuda, cuda:1 (default: a GPU when present)")
+    training.add_argument("--workers", type=int, default=2, help="data loader processes")
+    training.add_argument("--seed", type=int, default=0)
+    training.set_defaults(handler=_train)
     return parser
 
 

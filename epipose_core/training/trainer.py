@@ -1,0 +1,175 @@
+"""The training loop of the paper: smooth L1 on the soft-argmax output, Adam at 1e-3 with x0.1
+steps at 90/140 and 120/140 of the run, batch 32.
+
+``train`` writes into its run folder: ``last.pt`` (our checkpoint with the optimizer,
+scheduler, epoch and RNG state, atomically after every epoch), ``loss.csv`` (one row per
+epoch) and ``loss.png``. Started again on the same folder it resumes from ``last.pt``.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from ..models import IntegralPoseNet, ModelConfig, read_checkpoint, save_checkpoint
+from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
+from .dataset import Augmentation, CropDataset, LabelCache
+
+__all__ = ["TrainingOptions", "train"]
+
+logger = logging.getLogger(__name__)
+MILESTONES = (90 / 140, 120 / 140)
+
+
+@dataclass(frozen=True)
+class TrainingOptions:
+    epochs: int = 140
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    backbone: int = 50
+    depth_bins: int = 64
+    targets: str = "pseudo"
+    augment: bool = True
+    device: str = "cpu"
+    workers: int = 0
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(f"need epochs, batch_size >= 1, got {self.epochs}, {self.batch_size}")
+
+
+def _plot_losses(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6, 3.5))
+    axis.plot([row["epoch"] for row in rows], [row["loss"] for row in rows], marker="o")
+    axis.set_xlabel("epoch")
+    axis.set_ylabel("smooth L1 loss")
+    axis.set_yscale("log")
+    axis.grid(True, alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+
+
+def train(
+    cache_folder: str | Path,
+    run_folder: str | Path,
+    options: TrainingOptions = TrainingOptions(),
+    indices: np.ndarray | None = None,
+    stop_after_epoch: int | None = None,
+) -> IntegralPoseNet:
+    """Train (or resume) a model on a label cache; returns it after the last epoch, or after
+    ``stop_after_epoch`` (the schedule still spans ``options.epochs``: a later call resumes)."""
+    cache = LabelCache(cache_folder)
+    run = Path(run_folder)
+    run.mkdir(parents=True, exist_ok=True)
+    augmentation = Augmentation() if options.augment else None
+    dataset = CropDataset(cache, indices, options.targets, augmentation, options.seed)
+    if len(dataset) < options.batch_size:
+        raise ValueError(
+            f"{cache.folder}: {len(dataset)} samples is fewer than one batch of "
+            f"{options.batch_size}; label a longer bag or lower --batch-size"
+        )
+    device = torch.device(options.device)
+    config = ModelConfig(
+        backbone=options.backbone,
+        n_joints=dataset.targets.shape[1],
+        depth_bins=options.depth_bins,
+        input_size=cache.size,
+    )
+    torch.manual_seed(options.seed)
+    model = IntegralPoseNet(config).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=options.learning_rate)
+    milestones = [max(1, round(fraction * options.epochs)) for fraction in MILESTONES]
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones, gamma=0.1)
+    start_epoch, rows = 0, []
+    checkpoint = run / "last.pt"
+    if checkpoint.exists():
+        saved = read_checkpoint(checkpoint, map_location=device)
+        if ModelConfig(**saved["config"]) != config or saved.get("training") is None:
+            raise CheckpointError(
+                f"{checkpoint} was made for another model or run; start in a new folder"
+            )
+        model.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["training"]["optimizer"])
+        scheduler.load_state_dict(saved["training"]["scheduler"])
+        restore_rng_state(saved["training"]["rng"])
+        start_epoch, rows = saved["training"]["epoch"], saved["training"]["losses"]
+        logger.info("resuming %s at epoch %d", checkpoint, start_epoch)
+    last_epoch = (
+        options.epochs if stop_after_epoch is None else min(stop_after_epoch, options.epochs)
+    )
+    for epoch in range(start_epoch, last_epoch):
+        dataset.epoch = epoch
+        order = torch.Generator().manual_seed(options.seed * 100_003 + epoch)
+        loader = DataLoader(
+            dataset,
+            batch_size=options.batch_size,
+            shuffle=True,
+            drop_last=True,
+            generator=order,
+            num_workers=options.workers,
+        )
+        model.train()
+        total, count, started = 0.0, 0, time.perf_counter()
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{options.epochs}", unit="batch", leave=False)
+        for images, targets, weights in bar:
+            images, targets, weights = images.to(device), targets.to(device), weights.to(device)
+            loss = _weighted_smooth_l1(model(images), targets, weights)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            value = float(loss.detach())
+            total, count = total + value * len(images), count + len(images)
+            bar.set_postfix(loss=f"{value:.4f}")
+        scheduler.step()
+        seconds = time.perf_counter() - started
+        rows.append(
+            {
+                "epoch": epoch + 1,
+                "loss": total / count,
+                "images_per_s": count / seconds,
+                "lr": optimizer.param_groups[0]["lr"],
+            }
+        )
+        save_checkpoint(
+            checkpoint,
+            model,
+            {
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "epoch": epoch + 1,
+                "rng": rng_state(),
+                "losses": rows,
+                "options": asdict(options),
+            },
+        )
+        _write_losses(rows, run)
+    return model.eval()
+
+
+def _weighted_smooth_l1(predicted, targets, weights) -> torch.Tensor:
+    """Mean smooth L1 over joints and axes, each joint weighted by its label confidence."""
+    per_joint = torch.nn.functional.smooth_l1_loss(predicted, targets, reduction="none").sum(-1)
+    return (per_joint * weights).sum() / weights.sum().clamp_min(1e-6)
+
+
+def _write_losses(rows: list[dict], run: Path) -> None:
+    with open(run / "loss.csv", "w", newline="") as stream:
+        writer = csv.DictWriter(stream, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    _plot_losses(rows, run / "loss.png")
