@@ -42,6 +42,7 @@ setup(
             # `ros2 run epipose_ros <name>` finds these in lib/epipose_ros (setup.cfg)
             "detector_node = epipose_ros.detector_node:main",
             "calibration_node = epipose_ros.calibration_node:main",
+            "inference_node = epipose_ros.inference_node:main",
             "bag_player = epipose_ros.player:main",
             "bag_recorder = epipose_ros.recorder:main",
         ]

@@ -60,3 +60,12 @@ def test_crop_needs_two_keypoints_and_targets_need_a_root_in_front(view):
     assert crop_around(points2d, confidence, 64) is None
     with pytest.raises(ValueError, match="root joint must be in front"):
         targets_from_joints(joints * np.array([1, 1, -1]), camera, crop)
+
+
+def test_metric_root_depth_recovers_the_true_depth(view):
+    from epipose_core.training.targets import metric_root_depth
+
+    camera, joints, _, crop = view
+    targets = targets_from_joints(joints, camera, crop)
+    depth = metric_root_depth(targets, camera, crop, person_height=1.75)  # walking_person's
+    assert depth == pytest.approx(joints[0, 2], rel=0.08)

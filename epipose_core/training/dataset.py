@@ -19,10 +19,16 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-__all__ = ["Augmentation", "CropDataset", "LabelCache"]
+__all__ = ["Augmentation", "CropDataset", "LabelCache", "normalise_image"]
 
 _MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 _STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
+
+
+def normalise_image(image_bgr: np.ndarray) -> torch.Tensor:
+    """(S, S, 3) uint8 BGR crop to the (3, S, S) float input: RGB, ImageNet mean and std."""
+    pixels = (image_bgr[..., ::-1].astype(np.float32) / 255.0 - _MEAN) / _STD
+    return torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))
 
 
 class LabelCache:
@@ -128,9 +134,8 @@ class CropDataset(Dataset):
         if self.augmentation is not None:
             rng = np.random.default_rng((self.seed, self.epoch, index))
             image, targets = self.augmentation.apply(image, targets, rng)
-        pixels = (image[..., ::-1].astype(np.float32) / 255.0 - _MEAN) / _STD
         return (
-            torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1))),
+            normalise_image(image),
             torch.from_numpy(targets.astype(np.float32)),
             torch.from_numpy(self.weights[index]),
         )

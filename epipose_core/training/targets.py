@@ -22,7 +22,14 @@ import numpy as np
 
 from ..camera import Camera
 
-__all__ = ["Crop", "crop_image", "crop_around", "joints_from_targets", "targets_from_joints"]
+__all__ = [
+    "Crop",
+    "crop_around",
+    "crop_image",
+    "joints_from_targets",
+    "metric_root_depth",
+    "targets_from_joints",
+]
 
 ROOT_JOINT = 0  # H36M pelvis
 
@@ -106,3 +113,21 @@ def joints_from_targets(
     depth = root_depth + targets[:, 2] * extent
     rays = np.column_stack([pixels, np.ones(len(pixels))]) @ np.linalg.inv(camera.K).T
     return rays * depth[:, None]
+
+
+def metric_root_depth(
+    targets: np.ndarray, camera: Camera, crop: Crop, person_height: float
+) -> float:
+    """The root depth at which a pose from :func:`joints_from_targets` has the limb lengths of
+    a person of ``person_height`` metres (average proportions, Winter 2009)."""
+    from ..skeleton import H36M_BONES, HUMAN_PROPORTIONS, LIMB_BONES, bone_lengths
+
+    unit = bone_lengths(joints_from_targets(targets, camera, crop, root_depth=1.0))
+    ratios = [
+        person_height * HUMAN_PROPORTIONS[bone] / unit[H36M_BONES.index(bone)]
+        for bone in LIMB_BONES
+        if unit[H36M_BONES.index(bone)] > 1e-9
+    ]
+    if not ratios:
+        raise ValueError("no limb has a length: cannot set the scale from a person's height")
+    return float(np.median(ratios))

@@ -1,0 +1,214 @@
+"""Inference node: one camera's images in, the monocular 3D skeleton out.
+
+Subscribes to ``<camera>/image_raw`` (or ``/compressed``), ``<camera>/camera_info`` and
+``<camera>/pose2d``; crops the person around the pose2d with the image's stamp (or the last
+crop when none came), runs the model in a worker thread behind a drop-oldest queue and
+publishes ``<camera>/pose3d`` (PointCloud2 ``x, y, z, confidence`` in metres in the camera's
+optical frame, the scale from ``person_height``) and ``<camera>/skeleton`` (MarkerArray). It
+checks ``checkpoint`` every ``reload_period_s`` and loads a newer one (a trainer writes them
+atomically); a checkpoint that fails to load is reported and the current model kept.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from visualization_msgs.msg import MarkerArray
+
+from epipose_core.labeling import N_H36M
+from epipose_core.models import CheckpointError, load_checkpoint
+from epipose_core.training.dataset import normalise_image
+from epipose_core.training.targets import (
+    crop_around,
+    crop_image,
+    joints_from_targets,
+    metric_root_depth,
+)
+
+from . import conversions
+from .parameters import declare
+from .qos import RESULT_QOS, SENSOR_QOS
+from .spin import spin_node
+from .work_queue import DropOldestQueue
+
+__all__ = ["InferenceNode", "main"]
+
+_POSES_KEPT = 120
+_POSE_WAIT_S = 0.2
+
+
+class InferenceNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("inference", **node_options)
+        self.camera = declare(self, "camera", "cam0", "the camera's name (topic namespace)")
+        self.checkpoint = Path(declare(self, "checkpoint", "", "the model's checkpoint file"))
+        if not str(self.checkpoint) or not self.checkpoint.name:
+            raise ValueError("parameter 'checkpoint' is empty: give the model's file")
+        self.device = declare(self, "device", "cpu", "'cpu' or 'cuda[:N]'")
+        self.person_height = declare(
+            self, "person_height", 1.7, "metres; sets the scale", minimum=0.5, maximum=2.5
+        )
+        transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
+        reliable = declare(self, "reliable_images", False, "subscribe to images reliably")
+        period = declare(
+            self, "reload_period_s", 1.0, "how often to look for a newer model", minimum=0.05
+        )
+        self._model_lock = threading.Lock()
+        self._model, self._loaded_mtime = None, None
+        self._load_error = f"{self.checkpoint}: not loaded yet"
+        self.reloads, self.published, self.errors = 0, 0, 0
+        self._load_if_newer()
+        if self._model is None:
+            raise ValueError(f"cannot start: {self._load_error}")
+        self._queue: DropOldestQueue = DropOldestQueue(2)
+        self._info: CameraInfo | None = None
+        self._poses: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._poses_ready = threading.Condition()
+        self._last_crop = None
+        image_type = CompressedImage if transport == "compressed" else Image
+        suffix = "image_raw/compressed" if transport == "compressed" else "image_raw"
+        self.create_subscription(
+            image_type,
+            f"{self.camera}/{suffix}",
+            self._queue.put,
+            RESULT_QOS if reliable else SENSOR_QOS,
+        )
+        self.create_subscription(
+            CameraInfo,
+            f"{self.camera}/camera_info",
+            lambda message: setattr(self, "_info", message),
+            SENSOR_QOS,
+        )
+        self.create_subscription(PointCloud2, f"{self.camera}/pose2d", self._on_pose2d, RESULT_QOS)
+        self._pose3d = self.create_publisher(PointCloud2, f"{self.camera}/pose3d", RESULT_QOS)
+        self._skeleton = self.create_publisher(MarkerArray, f"{self.camera}/skeleton", 10)
+        self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(period, self._load_if_newer)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._worker = threading.Thread(target=self._work, name="inference", daemon=True)
+        self._worker.start()
+
+    # ------------------------------------------------------------ model
+
+    def _load_if_newer(self) -> None:
+        try:
+            mtime = self.checkpoint.stat().st_mtime_ns
+        except OSError as error:
+            self._load_error = f"{self.checkpoint}: {error.strerror}"
+            return
+        if mtime == self._loaded_mtime:
+            return
+        try:
+            model = load_checkpoint(self.checkpoint, map_location=self.device)
+        except CheckpointError as error:
+            self._load_error = str(error)
+            self._loaded_mtime = mtime  # report a bad file once, not every period
+            self.get_logger().error(f"keeping the current model: {error}")
+            return
+        if model.config.n_joints != N_H36M or model.config.depth_bins < 2:
+            self._load_error = f"{self.checkpoint}: not a 17-joint 3D model ({model.config})"
+            self._loaded_mtime = mtime
+            self.get_logger().error(self._load_error)
+            return
+        with self._model_lock:
+            self._model, self._loaded_mtime = model, mtime
+        self.reloads += 1
+        self.get_logger().info(f"loaded {self.checkpoint} ({model.config.backbone} layers)")
+
+    # ------------------------------------------------------------ input
+
+    def _on_pose2d(self, message: PointCloud2) -> None:
+        try:
+            points, confidence = conversions.cloud_to_pose2d(message)
+        except conversions.MessageError as error:
+            self.get_logger().warning(f"pose2d ignored: {error}", throttle_duration_sec=5)
+            return
+        with self._poses_ready:
+            self._poses[conversions.stamp_to_ns(message.header.stamp)] = (points, confidence)
+            while len(self._poses) > _POSES_KEPT:
+                self._poses.popitem(last=False)
+            self._poses_ready.notify_all()
+
+    def _crop_for(self, stamp_ns: int, size: int):
+        with self._poses_ready:
+            self._poses_ready.wait_for(lambda: stamp_ns in self._poses, _POSE_WAIT_S)
+            pose = self._poses.get(stamp_ns)
+        if pose is not None and pose[0].shape[0] >= 1:
+            crop = crop_around(pose[0][0, :N_H36M], pose[1][0, :N_H36M], size)
+            if crop is not None:
+                self._last_crop = crop
+        return self._last_crop
+
+    # ------------------------------------------------------------ worker
+
+    def _work(self) -> None:
+        while not self._queue.closed:
+            message = self._queue.get(timeout=0.2)
+            if message is None:
+                continue
+            try:
+                self._infer(message)
+            except Exception as error:  # a bad frame must not stop the node
+                self.errors += 1
+                self.get_logger().warning(f"frame skipped: {error}", throttle_duration_sec=2)
+
+    def _infer(self, message) -> None:
+        if self._info is None:
+            raise ValueError(f"no camera_info on {self.camera}/camera_info yet")
+        camera = conversions.camera_info_to_camera(self._info, self.camera)
+        pixels = conversions.image_message_to_array(message, self._info)
+        with self._model_lock:
+            model = self._model
+        stamp_ns = conversions.stamp_to_ns(message.header.stamp)
+        crop = self._crop_for(stamp_ns, model.config.input_size)
+        if crop is None:
+            raise ValueError("no pose2d has given a person crop yet")
+        batch = normalise_image(crop_image(pixels, crop))[None].to(self.device)
+        with torch.no_grad():
+            targets = model(batch)[0].cpu().numpy().astype(float)
+        depth = metric_root_depth(targets, camera, crop, self.person_height)
+        joints = joints_from_targets(targets, camera, crop, root_depth=depth)[None]
+        self._pose3d.publish(conversions.pose3d_to_cloud(joints, None, message.header))
+        self._skeleton.publish(
+            conversions.skeleton_markers(joints, message.header, f"epipose/{self.camera}")
+        )
+        self.published += 1
+
+    def _publish_diagnostics(self) -> None:
+        level = DiagnosticStatus.OK if self.errors == 0 else DiagnosticStatus.WARN
+        values = {
+            "published": self.published,
+            "dropped_oldest": self._queue.dropped,
+            "errors": self.errors,
+            "reloads": self.reloads,
+            "checkpoint": str(self.checkpoint),
+        }
+        self._diagnostics.publish(
+            conversions.diagnostic_array(
+                self.get_clock().now().nanoseconds,
+                f"epipose/inference/{self.camera}",
+                level,
+                f"{self.published} skeletons",
+                values,
+            )
+        )
+
+    def destroy_node(self) -> None:
+        self._queue.close()
+        self._worker.join(timeout=5)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    spin_node(InferenceNode, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,112 @@
+"""The inference node over DDS: skeletons from one camera, and hot reload of a newer model."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from rclpy.parameter import Parameter  # noqa: E402
+from ros_fixtures import RosHarness, wait_for  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
+
+from epipose_core.models import IntegralPoseNet, ModelConfig, save_checkpoint  # noqa: E402
+from epipose_core.render import render_person_view  # noqa: E402
+from epipose_core.synthetic import ring_of_cameras, walking_person  # noqa: E402
+from epipose_ros import conversions  # noqa: E402
+from epipose_ros.inference_node import InferenceNode  # noqa: E402
+from epipose_ros.qos import RESULT_QOS  # noqa: E402
+
+CONFIG = ModelConfig(backbone=18, n_joints=17, depth_bins=8, input_size=64)
+
+
+@pytest.fixture
+def ros():
+    harness = RosHarness()
+    yield harness
+    harness.close()
+
+
+def _model(seed: int) -> IntegralPoseNet:
+    torch.manual_seed(seed)
+    model = IntegralPoseNet(CONFIG)
+    with torch.no_grad():  # a head that does not sit at the centre
+        model.final_layer.weight.normal_(std=0.05)
+    return model
+
+
+def _replace(path, write, mtime_ns: int) -> None:
+    """Put new content at ``path`` in one step, with a surely newer mtime, as a trainer's
+    atomic write does (the node must never see the content without the mtime)."""
+    staged = path.with_name("staged.pt")
+    write(staged)
+    os.utime(staged, ns=(mtime_ns, mtime_ns))
+    os.replace(staged, path)
+
+
+def test_inference_publishes_skeletons_and_reloads_a_newer_checkpoint(ros, tmp_path):
+    checkpoint = save_checkpoint(tmp_path / "model.pt", _model(0))
+    node = ros.add(
+        InferenceNode(
+            context=ros.context,
+            parameter_overrides=[
+                Parameter("camera", value="cam0"),
+                Parameter("checkpoint", value=str(checkpoint)),
+                Parameter("reliable_images", value=True),
+                Parameter("reload_period_s", value=0.1),
+            ],
+        )
+    )
+    source = ros.node("source")
+    images = source.create_publisher(Image, "cam0/image_raw", RESULT_QOS)
+    infos = source.create_publisher(CameraInfo, "cam0/camera_info", 10)
+    poses = source.create_publisher(PointCloud2, "cam0/pose2d", RESULT_QOS)
+    received: list[PointCloud2] = []
+    source.create_subscription(PointCloud2, "cam0/pose3d", received.append, RESULT_QOS)
+    assert wait_for(
+        lambda: images.get_subscription_count() > 0 and poses.get_subscription_count() > 0
+    )
+    camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+    joints = walking_person(2)[0]
+
+    def send(stamp_ns: int) -> None:
+        message_header = conversions.header(stamp_ns, "cam0_optical_frame")
+        infos.publish(conversions.camera_to_camera_info(camera, message_header))
+        pose = conversions.pose2d_to_cloud(
+            camera.project(joints)[None], np.ones((1, 17)), message_header
+        )
+        poses.publish(pose)
+        images.publish(
+            conversions.array_to_image(render_person_view(camera, joints), message_header)
+        )
+
+    send(1_000)
+    assert wait_for(lambda: len(received) >= 1, 30)
+    first, _ = conversions.cloud_to_pose3d(received[-1])
+    assert first.shape == (1, 17, 3) and (first[0, :, 2] > 0).all()
+    assert received[-1].header.frame_id == "cam0_optical_frame"
+    # a trainer writes a newer model: the node picks it up
+    _replace(checkpoint, lambda path: save_checkpoint(path, _model(1)), 10**18)
+    assert wait_for(lambda: node.reloads == 2, 10)
+    count = len(received)
+    send(2_000)
+    assert wait_for(lambda: len(received) > count, 30)
+    second, _ = conversions.cloud_to_pose3d(received[-1])
+    assert not np.allclose(first, second)
+    # a broken file is reported and the current model kept
+    _replace(checkpoint, lambda path: path.write_bytes(b"not a checkpoint"), 2 * 10**18)
+    assert wait_for(lambda: "not a readable torch checkpoint" in node._load_error, 10)
+    count = len(received)
+    send(3_000)
+    assert wait_for(lambda: len(received) > count, 30) and node.reloads == 2
+
+
+def test_inference_node_refuses_a_missing_checkpoint(ros, tmp_path):
+    with pytest.raises(ValueError, match="cannot start"):
+        InferenceNode(
+            context=ros.context,
+            parameter_overrides=[Parameter("checkpoint", value=str(tmp_path / "none.pt"))],
+        )
