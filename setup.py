@@ -43,6 +43,7 @@ setup(
             "detector_node = epipose_ros.detector_node:main",
             "calibration_node = epipose_ros.calibration_node:main",
             "inference_node = epipose_ros.inference_node:main",
+            "trainer_node = epipose_ros.trainer_node:main",
             "bag_player = epipose_ros.player:main",
             "bag_recorder = epipose_ros.recorder:main",
         ]

@@ -1,0 +1,152 @@
+"""Training while the rig runs: an on-disk sample store that only grows, and a trainer that
+takes one step at a time from it and checkpoints so that a kill loses no more than the steps
+since the last checkpoint.
+
+The store is a folder of ``0000042.jpg`` (the person crop) + ``0000042.npz`` (targets (17, 3),
+confidence (17,), camera, stamp) pairs. The ``.npz`` is written last and atomically, so a
+sample without one was cut off by a crash and is ignored; memory holds only the sample
+numbers, however long the node runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ..models import IntegralPoseNet, ModelConfig, read_checkpoint, save_checkpoint
+from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
+from .dataset import Augmentation, normalise_image
+from .trainer import _weighted_smooth_l1
+
+__all__ = ["OnlineTrainer", "SampleStore"]
+
+logger = logging.getLogger(__name__)
+
+
+class SampleStore:
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._numbers = sorted(int(path.stem) for path in self.folder.glob("*.npz"))
+        self._next = (self._numbers[-1] + 1) if self._numbers else 0
+
+    def __len__(self) -> int:
+        return len(self._numbers)
+
+    def append(
+        self,
+        crop_bgr: np.ndarray,
+        targets: np.ndarray,
+        confidence: np.ndarray,
+        camera: int,
+        stamp_ns: int,
+    ) -> int:
+        number = self._next
+        self._next += 1
+        stem = self.folder / f"{number:07d}"
+        if not cv2.imwrite(
+            str(stem.with_suffix(".jpg")), crop_bgr, [cv2.IMWRITE_JPEG_QUALITY, 95]
+        ):
+            raise OSError(f"could not write {stem.with_suffix('.jpg')}")
+        descriptor, temporary = tempfile.mkstemp(dir=self.folder, suffix=".partial")
+        with os.fdopen(descriptor, "wb") as stream:
+            np.savez(stream, targets=targets, confidence=confidence, camera=camera, stamp=stamp_ns)
+        os.replace(temporary, stem.with_suffix(".npz"))
+        self._numbers.append(number)
+        return number
+
+    def sample(self, position: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        stem = self.folder / f"{self._numbers[position]:07d}"
+        with np.load(stem.with_suffix(".npz")) as arrays:
+            targets, confidence = arrays["targets"], arrays["confidence"]
+        image = cv2.imread(str(stem.with_suffix(".jpg")), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ValueError(f"{stem}.jpg is missing or damaged")
+        return image, targets, confidence
+
+
+class OnlineTrainer:
+    """One Adam step at a time on random batches of a growing store; ``save`` checkpoints."""
+
+    def __init__(
+        self,
+        store: SampleStore,
+        run_folder: str | Path,
+        config: ModelConfig,
+        batch_size: int = 32,
+        learning_rate: float = 1e-3,
+        device: str = "cpu",
+        seed: int = 0,
+    ):
+        self.store = store
+        self.checkpoint = Path(run_folder) / "last.pt"
+        self.batch_size = batch_size
+        self.device = torch.device(device)
+        torch.manual_seed(seed)
+        self.model = IntegralPoseNet(config).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=learning_rate)
+        self.augmentation = Augmentation()
+        self.rng = np.random.default_rng(seed)
+        self.step_count, self.last_loss, self.images_per_s = 0, float("nan"), 0.0
+        if self.checkpoint.exists():
+            self._resume()
+
+    def _resume(self) -> None:
+        saved = read_checkpoint(self.checkpoint, map_location=self.device)
+        if ModelConfig(**saved["config"]) != self.model.config or not saved.get("training"):
+            raise CheckpointError(
+                f"{self.checkpoint} was made for another model; use another run folder"
+            )
+        self.model.load_state_dict(saved["model"])
+        self.optimizer.load_state_dict(saved["training"]["optimizer"])
+        restore_rng_state(saved["training"]["rng"])
+        self.step_count = saved["training"]["step"]
+        self.rng = np.random.default_rng(saved["training"]["seed_sequence"])
+        logger.info("resumed %s at step %d", self.checkpoint, self.step_count)
+
+    def step(self) -> float:
+        if len(self.store) < self.batch_size:
+            raise ValueError(
+                f"{len(self.store)} samples is fewer than one batch of {self.batch_size}"
+            )
+        started = time.perf_counter()
+        positions = self.rng.choice(len(self.store), self.batch_size, replace=False)
+        images, targets, weights = [], [], []
+        for position in positions:
+            image, target, confidence = self.store.sample(int(position))
+            image, target = self.augmentation.apply(image, target.astype(float), self.rng)
+            images.append(normalise_image(image))
+            targets.append(torch.from_numpy(target.astype(np.float32)))
+            weights.append(torch.from_numpy(confidence.astype(np.float32)))
+        self.model.train()
+        loss = _weighted_smooth_l1(
+            self.model(torch.stack(images).to(self.device)),
+            torch.stack(targets).to(self.device),
+            torch.stack(weights).to(self.device),
+        )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.step_count += 1
+        self.last_loss = float(loss.detach())
+        self.images_per_s = self.batch_size / (time.perf_counter() - started)
+        return self.last_loss
+
+    def save(self) -> Path:
+        return save_checkpoint(
+            self.checkpoint,
+            self.model,
+            {
+                "optimizer": self.optimizer.state_dict(),
+                "step": self.step_count,
+                "rng": rng_state(),
+                "seed_sequence": int(self.rng.integers(2**31)),
+            },
+        )

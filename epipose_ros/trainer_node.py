@@ -1,0 +1,214 @@
+"""Trainer node: pairs each camera's images with its pseudo-labels, stores them, trains.
+
+For every camera in ``cameras`` it keeps recent images, pose2d and ``<cam>/pose3d_label`` by
+stamp; when all three of one stamp are in, it crops the person around the pose2d, turns the
+label (camera frame) into the scale-free targets of ``epipose_core.training.targets`` and appends
+the sample to the on-disk store in ``dataset_dir`` (memory stays bounded). Once the store holds
+``min_samples`` a background thread trains (``epipose_core.training.online``), publishes
+progress on /diagnostics (step, loss, images/s, checkpoint), writes ``run_dir/last.pt`` every
+``checkpoint_period_s`` and on the ``epipose/save_checkpoint`` Trigger. Killed and started
+again it resumes from the last checkpoint with the store intact.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_srvs.srv import Trigger
+
+from epipose_core.labeling import N_H36M
+from epipose_core.models import ModelConfig
+from epipose_core.training.online import OnlineTrainer, SampleStore
+from epipose_core.training.targets import crop_around, crop_image, targets_from_joints
+
+from . import conversions
+from .parameters import declare
+from .qos import RESULT_QOS, SENSOR_QOS
+from .spin import spin_node
+
+__all__ = ["TrainerNode", "main"]
+
+_KEPT = 90  # stamps kept per camera and kind while waiting for their partners
+
+
+class TrainerNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("trainer", **node_options)
+        self.cameras = declare(self, "cameras", [], "camera names (topic namespaces)")
+        if not self.cameras:
+            raise ValueError("parameter 'cameras' is empty: name the cameras to learn from")
+        dataset = declare(self, "dataset_dir", "epipose_dataset", "the on-disk sample store")
+        run = declare(self, "run_dir", "epipose_run", "checkpoints go here (last.pt)")
+        size = declare(self, "input_size", 128, "crop side in pixels", minimum=32)
+        config = ModelConfig(
+            backbone=declare(self, "backbone", 18, "ResNet depth: 18, 34 or 50"),
+            n_joints=N_H36M,
+            depth_bins=declare(self, "depth_bins", 64, "depth resolution", minimum=2),
+            input_size=size,
+        )
+        self.min_samples = declare(
+            self, "min_samples", 64, "samples before training starts", minimum=1
+        )
+        self.period_s = declare(
+            self, "checkpoint_period_s", 60.0, "seconds between checkpoints", minimum=0.1
+        )
+        batch = declare(self, "batch_size", 32, "images per step", minimum=1)
+        transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
+        reliable = declare(self, "reliable_images", False, "subscribe to images reliably")
+        device = declare(self, "device", "cpu", "'cpu' or 'cuda[:N]'")
+        self.store = SampleStore(dataset)
+        self.trainer = OnlineTrainer(
+            self.store, run, config, batch_size=max(1, batch), device=device
+        )
+        self._pending = {
+            camera: {"image": OrderedDict(), "pose": OrderedDict(), "label": OrderedDict()}
+            for camera in self.cameras
+        }
+        self._info: dict[str, CameraInfo] = {}
+        self._lock = threading.Lock()
+        self._save_requested = threading.Event()
+        self._stop = threading.Event()
+        self.errors = 0
+        self.checkpoints = 0
+        image_type = CompressedImage if transport == "compressed" else Image
+        suffix = "image_raw/compressed" if transport == "compressed" else "image_raw"
+        for camera in self.cameras:
+            self.create_subscription(
+                image_type,
+                f"{camera}/{suffix}",
+                lambda m, c=camera: self._arrive(c, "image", m),
+                RESULT_QOS if reliable else SENSOR_QOS,
+            )
+            self.create_subscription(
+                PointCloud2,
+                f"{camera}/pose2d",
+                lambda m, c=camera: self._arrive(c, "pose", m),
+                RESULT_QOS,
+            )
+            self.create_subscription(
+                PointCloud2,
+                f"{camera}/pose3d_label",
+                lambda m, c=camera: self._arrive(c, "label", m),
+                RESULT_QOS,
+            )
+            self.create_subscription(
+                CameraInfo,
+                f"{camera}/camera_info",
+                lambda m, c=camera: self._info.__setitem__(c, m),
+                SENSOR_QOS,
+            )
+        self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_service(Trigger, "epipose/save_checkpoint", self._on_save)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._worker = threading.Thread(target=self._train, name="trainer", daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f"{len(self.store)} samples in {dataset}; training from step {self.trainer.step_count}"
+        )
+
+    # ------------------------------------------------------------ pairing
+
+    def _arrive(self, camera: str, kind: str, message) -> None:
+        stamp = conversions.stamp_to_ns(message.header.stamp)
+        with self._lock:
+            pending = self._pending[camera]
+            pending[kind][stamp] = message
+            while len(pending[kind]) > _KEPT:
+                pending[kind].popitem(last=False)
+            if not all(stamp in pending[k] for k in ("image", "pose", "label")):
+                return
+            image, pose, label = (pending[k].pop(stamp) for k in ("image", "pose", "label"))
+        try:
+            self._store(camera, stamp, image, pose, label)
+        except Exception as error:  # a bad sample must not stop the node
+            self.errors += 1
+            self.get_logger().warning(
+                f"{camera}: sample skipped: {error}", throttle_duration_sec=5
+            )
+
+    def _store(self, camera: str, stamp: int, image, pose, label) -> None:
+        info = self._info.get(camera)
+        if info is None:
+            raise ValueError(f"no camera_info on {camera}/camera_info yet")
+        points2d, confidence2d = conversions.cloud_to_pose2d(pose)
+        joints, confidence = conversions.cloud_to_pose3d(label)
+        if points2d.shape[0] != 1 or joints.shape[0] != 1:
+            return  # nobody, or several people
+        size = self.trainer.model.config.input_size
+        crop = crop_around(points2d[0, :N_H36M], confidence2d[0, :N_H36M], size)
+        if crop is None:
+            return
+        model_camera = conversions.camera_info_to_camera(info, camera)
+        targets = targets_from_joints(joints[0], model_camera, crop)
+        pixels = conversions.image_message_to_array(image, info)
+        self.store.append(
+            crop_image(pixels, crop), targets, confidence[0], self.cameras.index(camera), stamp
+        )
+
+    # ------------------------------------------------------------ training
+
+    def _train(self) -> None:
+        last_save = time.monotonic()
+        while not self._stop.is_set():
+            if len(self.store) < max(self.min_samples, self.trainer.batch_size):
+                self._stop.wait(0.5)
+                continue
+            try:
+                self.trainer.step()
+            except Exception as error:
+                self.errors += 1
+                self.get_logger().error(f"training step failed: {error}", throttle_duration_sec=5)
+                self._stop.wait(1.0)
+                continue
+            if self._save_requested.is_set() or time.monotonic() - last_save > self.period_s:
+                self._save_requested.clear()
+                self.trainer.save()
+                self.checkpoints += 1
+                last_save = time.monotonic()
+                self.get_logger().info(f"checkpoint at step {self.trainer.step_count}")
+
+    def _on_save(self, request, response):
+        self._save_requested.set()
+        response.success = True
+        response.message = f"a checkpoint will be written after step {self.trainer.step_count}"
+        return response
+
+    def _publish_diagnostics(self) -> None:
+        trainer = self.trainer
+        level = DiagnosticStatus.OK if self.errors == 0 else DiagnosticStatus.WARN
+        values = {
+            "step": trainer.step_count,
+            "loss": round(trainer.last_loss, 6),
+            "images_per_s": round(trainer.images_per_s, 2),
+            "samples": len(self.store),
+            "checkpoint": str(trainer.checkpoint),
+            "checkpoints": self.checkpoints,
+            "errors": self.errors,
+        }
+        self._diagnostics.publish(
+            conversions.diagnostic_array(
+                self.get_clock().now().nanoseconds,
+                "epipose/trainer",
+                level,
+                f"step {trainer.step_count}, {len(self.store)} samples",
+                values,
+            )
+        )
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=30)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    spin_node(TrainerNode, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,136 @@
+"""The trainer node over DDS: samples from a replayed pipeline output, training, checkpoints,
+and a SIGKILL mid-training followed by a restart that resumes with the store intact."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from rclpy.parameter import Parameter  # noqa: E402
+from ros_fixtures import RosHarness, wait_for  # noqa: E402
+
+from epipose_core.models import read_checkpoint  # noqa: E402
+from epipose_core.training.online import SampleStore  # noqa: E402
+from epipose_ros.pipeline import PipelineOptions, run_pipeline  # noqa: E402
+from epipose_ros.player import BagPlayer  # noqa: E402
+from epipose_ros.trainer_node import TrainerNode  # noqa: E402
+
+TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
+CAMERAS = ["cam0", "cam1", "cam2"]
+SMALL = {"input_size": 64, "backbone": 18, "depth_bins": 8, "batch_size": 8, "min_samples": 16}
+
+
+@pytest.fixture(scope="module")
+def labelled_bag(tmp_path_factory):
+    """The tiny bag through the pipeline, images recorded too: what a live rig would carry."""
+    out = tmp_path_factory.mktemp("labelled") / "out.mcap"
+    run_pipeline(TINY, out, PipelineOptions(detector="ground_truth", record_images=True))
+    return out
+
+
+def _parameters(folder: Path, **extra) -> dict:
+    return {
+        "cameras": CAMERAS,
+        "dataset_dir": str(folder / "dataset"),
+        "run_dir": str(folder / "run"),
+        "image_transport": "compressed",
+        "reliable_images": True,
+        "checkpoint_period_s": 0.5,
+        **SMALL,
+        **extra,
+    }
+
+
+@pytest.fixture(scope="module")
+def trained(labelled_bag, tmp_path_factory):
+    """A trainer node fed the labelled bag over DDS until its first checkpoint; its folder."""
+    tmp_path = tmp_path_factory.mktemp("trained")
+    ros = RosHarness()
+    try:
+        node = ros.add(
+            TrainerNode(
+                context=ros.context,
+                parameter_overrides=[
+                    Parameter(k, value=v) for k, v in _parameters(tmp_path).items()
+                ],
+            )
+        )
+        player = ros.add(BagPlayer(labelled_bag, rate=4.0, context=ros.context))
+        assert wait_for(
+            lambda: all(
+                player.count_subscribers(t) > 0
+                for t in player.topics
+                if "image" in t or "label" in t
+            )
+        )
+        player.play()
+        assert wait_for(lambda: len(node.store) >= 0.9 * 3 * 60, 30)
+        assert wait_for(lambda: node.checkpoints >= 1, 120)
+        errors = node.errors
+    finally:
+        ros.close()
+    return tmp_path, errors
+
+
+def test_trainer_node_stores_samples_and_trains(trained):
+    folder, errors = trained
+    assert len(SampleStore(folder / "dataset")) >= 0.9 * 3 * 60 and errors == 0
+    assert read_checkpoint(folder / "run" / "last.pt")["training"]["step"] >= 1
+
+
+def _start(folder: Path) -> subprocess.Popen:
+    arguments = []
+    for name, value in _parameters(folder).items():
+        text = (
+            "[" + ", ".join(value) + "]"
+            if isinstance(value, list)
+            else str(value).lower()
+            if isinstance(value, bool)
+            else str(value)
+        )
+        arguments += ["-p", f"{name}:={text}"]
+    return subprocess.Popen(
+        [sys.executable, "-m", "epipose_ros.trainer_node", "--ros-args", *arguments],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ),
+    )
+
+
+def test_sigkill_mid_training_then_restart_resumes(trained, tmp_path):
+    shutil.copytree(trained[0], tmp_path, dirs_exist_ok=True)
+    samples = len(SampleStore(tmp_path / "dataset"))
+    checkpoint = tmp_path / "run" / "last.pt"
+    process = _start(tmp_path)
+    try:
+        start_step = read_checkpoint(checkpoint)["training"]["step"]
+        deadline = time.monotonic() + 120
+        while read_checkpoint(checkpoint)["training"]["step"] <= start_step + 1:
+            assert time.monotonic() < deadline and process.poll() is None
+            time.sleep(0.2)
+    finally:
+        process.send_signal(signal.SIGKILL)  # no chance to clean up
+        output, _ = process.communicate(timeout=30)
+    killed_at = read_checkpoint(checkpoint)["training"]["step"]
+    assert len(SampleStore(tmp_path / "dataset")) == samples
+    process = _start(tmp_path)
+    try:
+        deadline = time.monotonic() + 120
+        while read_checkpoint(checkpoint)["training"]["step"] <= killed_at:
+            assert time.monotonic() < deadline and process.poll() is None
+            time.sleep(0.2)
+    finally:
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=60)
+    assert f"training from step {killed_at}" in output, output[-2000:]
+    assert process.returncode == 0, output[-2000:]
