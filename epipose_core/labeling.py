@@ -19,7 +19,7 @@ import numpy as np
 
 from .camera import Camera
 from .geometry import CalibrationResult, calibrate, triangulate
-from .skeleton import H36M_JOINTS
+from .skeleton import H36M_JOINTS, height_scale
 
 __all__ = [
     "LabelingOptions",
@@ -199,14 +199,12 @@ def calibrate_from_buffer(
 
 
 def _rescale_by_height(result, points2d, confidence, person_height) -> CalibrationResult:
-    from .geometry.self_calibration import _metric_scale  # the same rule calibrate applies
-
     h36m = triangulate(points2d[:, :, :N_H36M], result.cameras, confidence[:, :, :N_H36M])
-    extrinsics = [(camera.R, camera.t) for camera in result.cameras]
-    try:
-        factor, scale_name = _metric_scale(h36m, extrinsics, None, None, person_height)
-    except ValueError as error:
-        logger.warning("metric scale from person height failed (%s): unit baseline", error)
+    factor = height_scale(h36m, person_height)  # the same rule calibrate applies
+    if not np.isfinite(factor):
+        logger.warning(
+            "metric scale from person height failed (no limb was triangulated): unit baseline"
+        )
         return result
     cameras = [camera.with_pose(camera.R, camera.t * factor) for camera in result.cameras]
     return CalibrationResult(
@@ -214,7 +212,7 @@ def _rescale_by_height(result, points2d, confidence, person_height) -> Calibrati
         result.points3d * factor,
         result.reprojection_error_px,
         result.inlier_fraction,
-        scale_name,
+        "height",
         result.pair_poses,
     )
 

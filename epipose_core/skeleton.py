@@ -27,6 +27,7 @@ __all__ = [
     "FROM_BLAZEPOSE",
     "MAPPINGS",
     "bone_lengths",
+    "height_scale",
     "HUMAN_PROPORTIONS",
     "LIMB_BONES",
 ]
@@ -300,3 +301,23 @@ HUMAN_PROPORTIONS: dict[tuple[int, int], float] = {
 LIMB_BONES: tuple[tuple[int, int], ...] = (
     (1, 2), (2, 3), (4, 5), (5, 6), (11, 12), (12, 13), (14, 15), (15, 16),
 )  # fmt: skip
+
+
+def height_scale(points3d: np.ndarray, height: float) -> float:
+    """Factor that gives H36M joints the limb lengths of a person ``height`` tall.
+
+    Args:
+        points3d: (*, 17, 3) joints in any unit, NaN where missing; each bone's length is the
+            median over the poses.
+
+    Returns:
+        The median over :data:`LIMB_BONES` of ``height * HUMAN_PROPORTIONS[bone] / length``,
+        NaN when no limb has a length.
+    """
+    measured = np.nanmedian(bone_lengths(points3d).reshape(-1, len(H36M_BONES)), axis=0)
+    ratios = []
+    for bone in LIMB_BONES:
+        length = measured[H36M_BONES.index(bone)]
+        if np.isfinite(length) and length > 0:
+            ratios.append(height * HUMAN_PROPORTIONS[bone] / length)
+    return float(np.median(ratios)) if ratios else float("nan")

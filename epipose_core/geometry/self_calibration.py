@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera, as_cameras
-from ..skeleton import H36M_BONES, HUMAN_PROPORTIONS, LIMB_BONES
+from ..skeleton import H36M_BONES, height_scale
 from ..skeleton import bone_lengths as measure_bone_lengths
 from .bundle_adjustment import bundle_adjust
 from .errors import (
@@ -296,23 +296,21 @@ def _metric_scale(points3d, extrinsics, baseline, bone_length_reference, height)
         return 1.0, "unit_baseline"
     if points3d.shape[-2] != 17:
         raise ValueError("bone_lengths and person_height need H36M-17 joints")
-    measured = np.nanmedian(measure_bone_lengths(points3d).reshape(-1, len(H36M_BONES)), axis=0)
     if bone_length_reference is not None:
+        measured = np.nanmedian(
+            measure_bone_lengths(points3d).reshape(-1, len(H36M_BONES)), axis=0
+        )
         reference = np.asarray(bone_length_reference, dtype=float)
         if reference.shape != (len(H36M_BONES),):
             raise ValueError(f"bone_lengths must have {len(H36M_BONES)} values (H36M_BONES order)")
         usable = np.isfinite(measured) & np.isfinite(reference) & (reference > 0)
         return float(np.median(reference[usable] / measured[usable])), "bone_lengths"
-    ratios = []
-    for bone in LIMB_BONES:
-        length = measured[H36M_BONES.index(bone)]
-        if np.isfinite(length) and length > 0:
-            ratios.append(height * HUMAN_PROPORTIONS[bone] / length)
-    if not ratios:
+    factor = height_scale(points3d, height)
+    if not np.isfinite(factor):
         raise InsufficientDataError(
             "no limb was triangulated, so person_height cannot set a scale"
         )
-    return float(np.median(ratios)), "height"
+    return factor, "height"
 
 
 def _estimate_extrinsics(normalized, weights, shared, focal_lengths, cameras, settings):

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera
+from ..skeleton import height_scale
 
 __all__ = [
     "Crop",
@@ -120,14 +121,8 @@ def metric_root_depth(
 ) -> float:
     """The root depth at which a pose from :func:`joints_from_targets` has the limb lengths of
     a person of ``person_height`` metres (average proportions, Winter 2009)."""
-    from ..skeleton import H36M_BONES, HUMAN_PROPORTIONS, LIMB_BONES, bone_lengths
-
-    unit = bone_lengths(joints_from_targets(targets, camera, crop, root_depth=1.0))
-    ratios = [
-        person_height * HUMAN_PROPORTIONS[bone] / unit[H36M_BONES.index(bone)]
-        for bone in LIMB_BONES
-        if unit[H36M_BONES.index(bone)] > 1e-9
-    ]
-    if not ratios:
+    unit_pose = joints_from_targets(targets, camera, crop, root_depth=1.0)
+    depth = height_scale(unit_pose, person_height)
+    if not np.isfinite(depth):
         raise ValueError("no limb has a length: cannot set the scale from a person's height")
-    return float(np.median(ratios))
+    return depth
