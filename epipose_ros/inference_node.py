@@ -23,8 +23,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from epipose_core.labeling import N_H36M
-from epipose_core.models import CheckpointError, load_checkpoint
-from epipose_core.training.dataset import normalise_image
+from epipose_core.models import CheckpointError, load_checkpoint, normalise_image
 from epipose_core.training.targets import (
     crop_around,
     crop_image,

@@ -7,7 +7,14 @@ from .checkpoints import (
     read_checkpoint,
     save_checkpoint,
 )
-from .integral import BACKBONES, IntegralPoseNet, ModelConfig, soft_argmax
+from .integral import (
+    BACKBONES,
+    IntegralPoseNet,
+    ModelConfig,
+    joint_probability,
+    normalise_image,
+    soft_argmax,
+)
 
 __all__ = [
     "BACKBONES",
@@ -15,7 +22,9 @@ __all__ = [
     "IntegralPoseNet",
     "ModelConfig",
     "config_from_state_dict",
+    "joint_probability",
     "load_checkpoint",
+    "normalise_image",
     "read_checkpoint",
     "save_checkpoint",
     "soft_argmax",

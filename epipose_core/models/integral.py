@@ -15,11 +15,20 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 import torchvision
 from torch import nn
 
-__all__ = ["BACKBONES", "IntegralPoseNet", "ModelConfig", "soft_argmax"]
+__all__ = [
+    "BACKBONES",
+    "IntegralPoseNet",
+    "ModelConfig",
+    "expected_coordinates",
+    "joint_probability",
+    "normalise_image",
+    "soft_argmax",
+]
 
 BACKBONES = {
     18: torchvision.models.resnet18,
@@ -27,6 +36,8 @@ BACKBONES = {
     50: torchvision.models.resnet50,
 }
 DECONV_FILTERS = 256
+_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
+_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
 
 @dataclass(frozen=True)
@@ -64,6 +75,44 @@ class ModelConfig:
         return asdict(self)
 
 
+def normalise_image(image_bgr: np.ndarray) -> torch.Tensor:
+    """(S, S, 3) uint8 BGR crop to the (3, S, S) float input: RGB, ImageNet mean and std (what
+    torchvision's backbones expect)."""
+    pixels = (image_bgr[..., ::-1].astype(np.float32) / 255.0 - _MEAN) / _STD
+    return torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))
+
+
+def joint_probability(volume: torch.Tensor, n_joints: int, depth_bins: int) -> torch.Tensor:
+    """Each joint's softmax over its whole volume.
+
+    Args:
+        volume: (N, J * D, H, W) logits, channel j * D + d is joint j at depth bin d.
+
+    Returns:
+        (N, J, D, H, W) probabilities, each joint's summing to 1.
+    """
+    n, channels, height, width = volume.shape
+    if channels != n_joints * depth_bins:
+        raise ValueError(
+            f"volume has {channels} channels, expected {n_joints} joints x {depth_bins} bins"
+        )
+    probability = torch.softmax(volume.reshape(n, n_joints, -1).float(), dim=-1)
+    return probability.reshape(n, n_joints, depth_bins, height, width)
+
+
+def expected_coordinates(probability: torch.Tensor) -> torch.Tensor:
+    """(N, J, 3) expected (x, y, z) of (N, J, D, H, W) probabilities: index / size - 0.5."""
+    depth_bins, height, width = probability.shape[-3:]
+    axes = [
+        torch.arange(size, device=probability.device, dtype=probability.dtype)
+        for size in (width, height, depth_bins)
+    ]
+    x = (probability.sum(dim=(2, 3)) * axes[0]).sum(-1) / width
+    y = (probability.sum(dim=(2, 4)) * axes[1]).sum(-1) / height
+    z = (probability.sum(dim=(3, 4)) * axes[2]).sum(-1) / depth_bins
+    return torch.stack([x, y, z], dim=-1) - 0.5
+
+
 def soft_argmax(volume: torch.Tensor, n_joints: int, depth_bins: int) -> torch.Tensor:
     """Expected (x, y, z) of each joint's softmax-normalised volume.
 
@@ -73,21 +122,7 @@ def soft_argmax(volume: torch.Tensor, n_joints: int, depth_bins: int) -> torch.T
     Returns:
         (N, J, 3) coordinates in [-0.5, 0.5): x / W, y / H and z / D, minus one half.
     """
-    n, channels, height, width = volume.shape
-    if channels != n_joints * depth_bins:
-        raise ValueError(
-            f"volume has {channels} channels, expected {n_joints} joints x {depth_bins} bins"
-        )
-    probability = torch.softmax(volume.reshape(n, n_joints, -1).float(), dim=-1)
-    probability = probability.reshape(n, n_joints, depth_bins, height, width)
-    axes = [
-        torch.arange(size, device=volume.device, dtype=probability.dtype)
-        for size in (width, height, depth_bins)
-    ]
-    x = (probability.sum(dim=(2, 3)) * axes[0]).sum(-1) / width
-    y = (probability.sum(dim=(2, 4)) * axes[1]).sum(-1) / height
-    z = (probability.sum(dim=(3, 4)) * axes[2]).sum(-1) / depth_bins
-    return torch.stack([x, y, z], dim=-1) - 0.5
+    return expected_coordinates(joint_probability(volume, n_joints, depth_bins))
 
 
 class IntegralPoseNet(nn.Module):

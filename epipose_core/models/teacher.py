@@ -17,26 +17,24 @@ import torch
 
 from ..skeleton import FROM_MPII, H36M_JOINTS
 from .checkpoints import load_checkpoint
+from .integral import expected_coordinates, joint_probability, normalise_image
 
 __all__ = ["TorchDetector", "letterbox", "unletterbox"]
 
-_MEAN = np.array([0.485, 0.456, 0.406])
-_STD = np.array([0.229, 0.224, 0.225])
-
 
 def letterbox(image_bgr: np.ndarray, size: int) -> tuple[np.ndarray, float, np.ndarray]:
-    """(size, size, 3) RGB float image, the scale and the (2,) offset that map original pixels
-    p to input pixels p * scale + offset."""
+    """(size, size, 3) uint8 BGR image (black padding), the scale and the (2,) offset that map
+    original pixels p to input pixels p * scale + offset."""
     height, width = image_bgr.shape[:2]
     scale = size / max(height, width)
     resized = cv2.resize(
         image_bgr, (round(width * scale), round(height * scale)), interpolation=cv2.INTER_AREA
     )
     offset = np.array([(size - resized.shape[1]) / 2, (size - resized.shape[0]) / 2])
-    canvas = np.zeros((size, size, 3), np.float32)
+    canvas = np.zeros((size, size, 3), np.uint8)
     top, left = int(offset[1]), int(offset[0])
-    canvas[top : top + resized.shape[0], left : left + resized.shape[1]] = resized[..., ::-1]
-    return (canvas / 255.0 - _MEAN) / _STD, scale, np.array([left, top], dtype=float)
+    canvas[top : top + resized.shape[0], left : left + resized.shape[1]] = resized
+    return canvas, scale, np.array([left, top], dtype=float)
 
 
 def unletterbox(points: np.ndarray, scale: float, offset: np.ndarray) -> np.ndarray:
@@ -64,15 +62,14 @@ class TorchDetector:
     def detect(self, image_bgr, stamp_ns, truth3d=None):
         size = self.model.config.input_size
         pixels, scale, offset = letterbox(image_bgr, size)
-        batch = torch.from_numpy(pixels.transpose(2, 0, 1)[None].copy()).float().to(self.device)
-        volume = self.model.volume(batch)
-        n, joints, depth = 1, self.model.config.n_joints, self.model.config.depth_bins
+        volume = self.model.volume(normalise_image(pixels)[None].to(self.device))
+        config = self.model.config
+        probability = joint_probability(volume, config.n_joints, config.depth_bins)
         height, width = volume.shape[-2:]
-        probability = torch.softmax(volume.reshape(n, joints, -1), -1)
-        heatmap = probability.reshape(n, joints, depth, height, width).sum(2)[0].cpu().numpy()
+        normalised = expected_coordinates(probability)[0, :, :2].cpu().numpy().astype(float)
+        x, y = ((normalised + 0.5) * [width, height]).T  # in heatmap cells
+        heatmap = probability.sum(2)[0].cpu().numpy()
         ys, xs = np.arange(height), np.arange(width)
-        x = (heatmap.sum(1) * xs).sum(-1)
-        y = (heatmap.sum(2) * ys).sum(-1)
         near = (np.abs(xs[None, None, :] - x[:, None, None]) <= 1) & (
             np.abs(ys[None, :, None] - y[:, None, None]) <= 1
         )

@@ -19,16 +19,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-__all__ = ["Augmentation", "CropDataset", "LabelCache", "normalise_image"]
+from ..models.integral import normalise_image
 
-_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
-_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-
-
-def normalise_image(image_bgr: np.ndarray) -> torch.Tensor:
-    """(S, S, 3) uint8 BGR crop to the (3, S, S) float input: RGB, ImageNet mean and std."""
-    pixels = (image_bgr[..., ::-1].astype(np.float32) / 255.0 - _MEAN) / _STD
-    return torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1)))
+__all__ = ["Augmentation", "CropDataset", "LabelCache"]
 
 
 class LabelCache:

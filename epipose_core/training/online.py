@@ -22,7 +22,8 @@ import torch
 
 from ..models import IntegralPoseNet, ModelConfig, read_checkpoint, save_checkpoint
 from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
-from .dataset import Augmentation, normalise_image
+from ..models.integral import normalise_image
+from .dataset import Augmentation
 from .trainer import _weighted_smooth_l1
 
 __all__ = ["OnlineTrainer", "SampleStore"]
