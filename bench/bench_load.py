@@ -61,7 +61,7 @@ import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, PointCloud2  # noqa: E402
 
 from epipose_core.calibration_io import save_calibration  # noqa: E402
 from epipose_core.synthetic import make_scene  # noqa: E402
@@ -668,8 +668,7 @@ def _feed_detector_with(streams, transport: str, dds: str) -> dict[str, object]:
     rclpy.init()
     try:
         feeder = Node("detector_feeder", namespace=namespace)
-        image_type = CompressedImage if transport == "compressed" else Image
-        suffix = "image_raw/compressed" if transport == "compressed" else "image_raw"
+        image_type, suffix = conversions.image_topic(transport)
         images = {c: feeder.create_publisher(image_type, f"{c}/{suffix}", RESULT_QOS)
                   for c in cameras}  # fmt: skip
         infos = {c: feeder.create_publisher(CameraInfo, f"{c}/camera_info",

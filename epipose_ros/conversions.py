@@ -47,6 +47,7 @@ __all__ = [
     "header",
     "image_message_to_array",
     "image_to_array",
+    "image_topic",
     "ns_to_stamp",
     "optical_frame",
     "pose2d_to_cloud",
@@ -106,6 +107,14 @@ def header(stamp_ns: int, frame_id: str) -> Header:
 
 def optical_frame(camera_name: str) -> str:
     return f"{camera_name}_optical_frame"
+
+
+def image_topic(transport: str) -> tuple[type, str]:
+    """The message type and the topic below ``<cam>/`` of a camera's images: 'compressed' is
+    image_transport's JPEG/PNG topic, anything else the raw Image."""
+    if transport == "compressed":
+        return CompressedImage, "image_raw/compressed"
+    return Image, "image_raw"
 
 
 # ---------------------------------------------------------------- point clouds

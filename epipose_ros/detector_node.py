@@ -18,7 +18,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray
 from rclpy.node import Node
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from epipose_core.camera import Camera
 from epipose_core.detectors import BACKENDS, make_detector
@@ -66,8 +66,7 @@ class DetectorNode(Node):
         self._errors = 0
         self._processing_s = 0.0
         image_qos = RESULT_QOS if reliable else SENSOR_QOS
-        image_type = CompressedImage if transport == "compressed" else Image
-        suffix = "image_raw/compressed" if transport == "compressed" else "image_raw"
+        image_type, suffix = conversions.image_topic(transport)
         self._pose_publishers = {}
         for camera in self.cameras:
             self.create_subscription(

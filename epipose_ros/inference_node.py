@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from epipose_core.labeling import N_H36M
@@ -71,8 +71,7 @@ class InferenceNode(Node):
         self._poses: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._poses_ready = threading.Condition()
         self._last_crop = None
-        image_type = CompressedImage if transport == "compressed" else Image
-        suffix = "image_raw/compressed" if transport == "compressed" else "image_raw"
+        image_type, suffix = conversions.image_topic(transport)
         self.create_subscription(
             image_type,
             f"{self.camera}/{suffix}",

@@ -18,7 +18,7 @@ from collections import OrderedDict
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 
 from epipose_core.labeling import N_H36M
@@ -75,8 +75,7 @@ class TrainerNode(Node):
         self._stop = threading.Event()
         self.errors = 0
         self.checkpoints = 0
-        image_type = CompressedImage if transport == "compressed" else Image
-        suffix = "image_raw/compressed" if transport == "compressed" else "image_raw"
+        image_type, suffix = conversions.image_topic(transport)
         for camera in self.cameras:
             self.create_subscription(
                 image_type,
