@@ -33,7 +33,7 @@ import torch  # noqa: E402
 
 from epipose_core.models import IntegralPoseNet, ModelConfig, save_checkpoint  # noqa: E402
 from epipose_core.training.dataset import CropDataset, LabelCache  # noqa: E402
-from epipose_core.training.trainer import TrainingOptions, _weighted_smooth_l1, train  # noqa: E402
+from epipose_core.training.trainer import TrainingOptions, train, weighted_smooth_l1  # noqa: E402
 from epipose_ros.label_cache import build_label_cache  # noqa: E402
 
 BATCH, SIZE = 16, 128
@@ -47,7 +47,7 @@ def bare_training(dataset: CropDataset, batches: int) -> float:
     images, targets, weights = (torch.stack([s[k] for s in samples]) for k in range(3))
     started = time.perf_counter()
     for _ in range(batches):
-        loss = _weighted_smooth_l1(model(images), targets, weights)
+        loss = weighted_smooth_l1(model(images), targets, weights)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -347,11 +347,11 @@ class CalibrationNode(Node):
             self.counts["label_messages"] += 1
         # Building markers costs ~3 % of the node's time; skip it while nobody looks.
         if self.publish_markers and self._markers.get_subscription_count() > 0:
-            reference = min(stamps)
+            first_camera = min(stamps)  # the markers take its stamp
             self._markers.publish(
                 conversions.skeleton_markers(
                     label.in_camera(cameras[0])[None],
-                    conversions.header(stamps[reference], self._frame_id(0, None)),
+                    conversions.header(stamps[first_camera], self._frame_id(0, None)),
                     "epipose/pseudo_label",
                 )
             )

@@ -24,7 +24,7 @@ from ..models import IntegralPoseNet, ModelConfig, read_checkpoint, save_checkpo
 from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
 from ..models.integral import normalise_image
 from .dataset import Augmentation
-from .trainer import _weighted_smooth_l1
+from .trainer import weighted_smooth_l1
 
 __all__ = ["OnlineTrainer", "SampleStore"]
 
@@ -127,7 +127,7 @@ class OnlineTrainer:
             targets.append(torch.from_numpy(target.astype(np.float32)))
             weights.append(torch.from_numpy(confidence.astype(np.float32)))
         self.model.train()
-        loss = _weighted_smooth_l1(
+        loss = weighted_smooth_l1(
             self.model(torch.stack(images).to(self.device)),
             torch.stack(targets).to(self.device),
             torch.stack(weights).to(self.device),

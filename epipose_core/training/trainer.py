@@ -23,7 +23,7 @@ from ..models import IntegralPoseNet, ModelConfig, read_checkpoint, save_checkpo
 from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
 from .dataset import Augmentation, CropDataset, LabelCache
 
-__all__ = ["TrainingOptions", "train"]
+__all__ = ["TrainingOptions", "train", "weighted_smooth_l1"]
 
 logger = logging.getLogger(__name__)
 MILESTONES = (90 / 140, 120 / 140)
@@ -128,7 +128,7 @@ def train(
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{options.epochs}", unit="batch", leave=False)
         for images, targets, weights in bar:
             images, targets, weights = images.to(device), targets.to(device), weights.to(device)
-            loss = _weighted_smooth_l1(model(images), targets, weights)
+            loss = weighted_smooth_l1(model(images), targets, weights)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -161,7 +161,7 @@ def train(
     return model.eval()
 
 
-def _weighted_smooth_l1(predicted, targets, weights) -> torch.Tensor:
+def weighted_smooth_l1(predicted, targets, weights) -> torch.Tensor:
     """Mean smooth L1 over joints and axes, each joint weighted by its label confidence."""
     per_joint = torch.nn.functional.smooth_l1_loss(predicted, targets, reduction="none").sum(-1)
     return (per_joint * weights).sum() / weights.sum().clamp_min(1e-6)
