@@ -138,6 +138,7 @@ class CalibrationNode(Node):
         self._camera_info: dict[str, CameraInfo] = {}
         self._calibrated: list[Camera] | None = None
         self._calibrating = False
+        self._auto_calibrate = True
         self._worker: threading.Thread | None = None
         self.counts = dict.fromkeys(
             (
@@ -205,7 +206,7 @@ class CalibrationNode(Node):
         with self._lock:
             if not self._calibrating:  # the worker reads the buffer while it calibrates
                 self._buffer.add(frame[0], frame[1])
-                if self._calibrated is None and self._buffer.ready:
+                if self._calibrated is None and self._auto_calibrate and self._buffer.ready:
                     self._start_calibration()
             if self._calibrated is None or (self._calibrating and self._backlog):
                 self._backlog.append(frame)
@@ -275,9 +276,18 @@ class CalibrationNode(Node):
             self.get_logger().error(f"self-calibration failed: {error}")
             with self._lock:
                 self._calibrating = False
-                self._buffer.options = LabelingOptions(
-                    **{**self.options.__dict__, "min_frames": 2 * max(frames, 1)}
-                )  # try again with twice the data
+                # Try again with twice the data. The buffer holds at most max_frames, so past
+                # that only epipose/recalibrate retries (LabelingOptions refuses min > max).
+                retry_at = 2 * max(frames, 1)
+                if retry_at <= self.options.max_frames:
+                    self._buffer.options = LabelingOptions(
+                        **{**self.options.__dict__, "min_frames": retry_at}
+                    )
+                else:
+                    self._auto_calibrate = False
+                    self.get_logger().error(
+                        "no more automatic retries: call epipose/recalibrate to try again"
+                    )
             return
         self.counts["calibrations"] += 1
         self.quality = {

@@ -268,3 +268,18 @@ def test_a_params_file_that_breaks_a_range_is_refused(tmp_path):
         timeout=30,
     )
     assert run.returncode != 0 and "min_frames" in run.stderr
+
+
+def test_a_failed_calibration_is_reported_and_retried_only_while_the_buffer_can_grow(ros, scene):
+    node = _calibration_node(ros, min_frames=10, max_frames=15)
+    source = _Source(ros)
+    assert wait_for(lambda: _matched(source, node))
+    noise = np.random.default_rng(7)
+    for frame in range(10):  # views that share no geometry: calibration must fail
+        source.publish(scene, frame, points=noise.uniform(0, 600, (17, 2)))
+    assert wait_for(lambda: node.counts["failed_calibrations"] == 1 and not node.busy, 60)
+    for frame in range(10, 40):  # twice the data would not fit max_frames: no automatic retry
+        source.publish(scene, frame)
+    assert wait_for(lambda: node.counts["sets"] == 40)
+    assert wait_for(lambda: not node.busy, 60)
+    assert node.counts["failed_calibrations"] == 1 and node.counts["calibrations"] == 0
