@@ -21,6 +21,7 @@ setup(
     install_requires=[
         "numpy>=1.24",
         "scipy>=1.10",
+        "scikit-learn>=1.3",
         "opencv-python-headless>=4.8",
         "matplotlib>=3.7",
         "pyyaml>=6",
