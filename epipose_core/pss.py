@@ -333,8 +333,9 @@ def cluster_stability(
 
     Returns:
         {"k", "seeds", "n_poses", "mean_iou" (over all pairs of runs), "min_pair_iou",
-        "max_pair_iou"} and, with ``pred``, "mpss" (one per seed), "mpss_mean", "mpss_std",
-        "mpss_spread" (max - min), all mPSS in percent.
+        "max_pair_iou", "runs" (the fitted scores, one per seed, to score more predictions
+        without refitting)} and, with ``pred``, "mpss" (one per seed), "mpss_mean",
+        "mpss_std", "mpss_spread" (max - min), all mPSS in percent.
     """
     seeds = [int(seed) for seed in seeds]
     if len(seeds) < 2:
@@ -351,6 +352,7 @@ def cluster_stability(
         "mean_iou": float(np.mean(pair_ious)),
         "min_pair_iou": float(np.min(pair_ious)),
         "max_pair_iou": float(np.max(pair_ious)),
+        "runs": runs,
     }
     if pred is not None:
         scores = np.array([run.score(pred, poses if gt is None else gt) for run in runs])

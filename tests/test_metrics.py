@@ -380,6 +380,7 @@ def test_cluster_stability_reports_iou_and_mpss_spread(poses):
     assert report["seeds"] == [0, 1, 2] and len(report["mpss"]) == 3
     assert 0.0 < report["min_pair_iou"] <= report["mean_iou"] <= report["max_pair_iou"] <= 1.0
     assert report["mpss_spread"] == pytest.approx(max(report["mpss"]) - min(report["mpss"]))
+    assert [run.seed for run in report["runs"]] == [0, 1, 2]
     with pytest.raises(ValueError, match="at least two seeds"):
         cluster_stability(subset, 8, seeds=(0,))
 
