@@ -31,3 +31,28 @@ calibration:
     extrinsics_file: ""         # a known calibration: skips self-calibration
     publish_markers: true
     backlog: 3000
+trainer:
+  ros__parameters:
+    cameras: [cam0, cam1, cam2, cam3]
+    dataset_dir: epipose_dataset  # the on-disk sample store (grows; never held in memory)
+    run_dir: epipose_run          # last.pt goes here
+    input_size: 128               # crop side; 256 as in the paper on a GPU
+    backbone: 18                  # ResNet 18 | 34 | 50
+    depth_bins: 64
+    min_samples: 64               # samples before training starts
+    batch_size: 32
+    max_steps: 0                  # 0: train as long as the node runs
+    checkpoint_period_s: 60.0
+    pairing_window: 90            # stamps an image waits for its label
+    image_transport: raw
+    reliable_images: false
+    device: cpu
+inference:
+  ros__parameters:
+    camera: cam0
+    checkpoint: epipose_run/last.pt
+    person_height: 1.7            # metres; the monocular model has no scale of its own
+    reload_period_s: 1.0          # looks for a newer checkpoint this often
+    image_transport: raw
+    reliable_images: false
+    device: cpu

@@ -101,6 +101,10 @@ def _pipeline(arguments: argparse.Namespace) -> int:
         noise_px=arguments.noise,
         record_images=arguments.record_images,
         checkpoint=arguments.checkpoint,
+        learn=not arguments.no_learn,
+        train_steps=arguments.train_steps,
+        inference_camera=arguments.inference_camera,
+        training_dir=arguments.training_dir,
     )
     summary = run_pipeline(arguments.bag, arguments.out, options)
     print(summary.text())
@@ -109,6 +113,11 @@ def _pipeline(arguments: argparse.Namespace) -> int:
             "epipose pipeline: error: no calibration came out (too few frames with one "
             "person seen by two cameras?); the nodes' log above says why",
             file=sys.stderr,
+        )
+        return 1
+    if summary.training and "error" in summary.training:
+        print(
+            f"epipose pipeline: error: no training: {summary.training['error']}", file=sys.stderr
         )
         return 1
     return 0
@@ -152,23 +161,27 @@ def _label(arguments: argparse.Namespace) -> int:
 
 
 def _train(arguments: argparse.Namespace) -> int:
-    import torch
-
+    from epipose_core.training.distributed import launch_from_environment
     from epipose_core.training.trainer import TrainingOptions, train
 
-    device = arguments.device or ("cuda" if torch.cuda.is_available() else "cpu")
     options = TrainingOptions(
         epochs=arguments.epochs,
         batch_size=arguments.batch_size,
+        learning_rate=arguments.learning_rate,
         backbone=arguments.backbone,
         depth_bins=arguments.depth_bins,
         targets=arguments.targets,
-        device=device,
+        device=arguments.device,
         workers=arguments.workers,
         seed=arguments.seed,
     )
-    train(arguments.cache, arguments.out, options)
-    print(f"trained on {device}; wrote {arguments.out}/last.pt, loss.csv and loss.png")
+    model = train(arguments.cache, arguments.out, options)
+    launch = launch_from_environment()
+    if launch.is_main:
+        where = str(next(model.parameters()).device)
+        if launch.distributed:
+            where = f"{launch.world_size} processes (rank 0 on {where})"
+        print(f"trained on {where}; wrote {arguments.out}/last.pt, loss.csv and loss.png")
     return 0
 
 
@@ -258,6 +271,18 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline.add_argument("--noise", type=float, default=1.0, help="ground_truth noise, px")
     pipeline.add_argument("--record-images", action="store_true", help="copy images into OUT")
     pipeline.add_argument("--checkpoint", help="the torch detector's 2D checkpoint")
+    pipeline.add_argument(
+        "--no-learn", action="store_true", help="detect, calibrate and label only (no training)"
+    )
+    pipeline.add_argument(
+        "--train-steps", type=int, default=40, help="training steps before inference"
+    )
+    pipeline.add_argument(
+        "--inference-camera", help="the camera the monocular model runs on (default: the last)"
+    )
+    pipeline.add_argument(
+        "--training-dir", help="the trainer's store and checkpoints (default: OUT_training/)"
+    )
     pipeline.set_defaults(handler=_pipeline)
 
     calibrate = commands.add_parser("calibrate", help="self-calibrate a bag's cameras offline")
@@ -288,7 +313,19 @@ def build_parser() -> argparse.ArgumentParser:
     training.add_argument("cache", help="the folder `epipose label` wrote")
     training.add_argument("--out", required=True, help="the run folder (checkpoints, curves)")
     training.add_argument("--epochs", type=int, default=140)
-    training.add_argument("--batch-size", type=int, default=32)
+    training.add_argument(
+        "--batch-size",
+        type=int,
+        default=32,
+        help="samples per step in each process: under torchrun the global batch is "
+        "WORLD_SIZE x this",
+    )
+    training.add_argument(
+        "--learning-rate",
+        type=float,
+        default=1e-3,
+        help="Adam's rate (not rescaled for the global batch under torchrun)",
+    )
     training.add_argument("--backbone", type=int, default=50, choices=[18, 34, 50])
     training.add_argument("--depth-bins", type=int, default=64)
     training.add_argument(
@@ -297,7 +334,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["pseudo", "truth"],
         help="pseudo: self-supervised; truth: the bag's ground truth",
     )
-    training.add_argument("--device", help="cpu, cuda, cuda:1 (default: a GPU when present)")
+    training.add_argument(
+        "--device",
+        default="auto",
+        help="auto (a GPU when present), cpu, cuda or cuda:1; under torchrun cuda means each "
+        "process's cuda:LOCAL_RANK",
+    )
     training.add_argument("--workers", type=int, default=2, help="data loader processes")
     training.add_argument("--seed", type=int, default=0)
     training.set_defaults(handler=_train)

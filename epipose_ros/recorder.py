@@ -97,6 +97,7 @@ class BagRecorder(Node):
             raise
         self._topic_subscriptions: dict[str, Subscription] = {}
         self._skipped: set[str] = set()
+        self._stopped: frozenset[str] = frozenset()
         self._lock = threading.Lock()
         self._closed = False
         self._discovery_timer = self.create_timer(discovery_period_s, self.discover)
@@ -118,6 +119,12 @@ class BagRecorder(Node):
     @property
     def message_counts(self) -> dict[str, int]:
         return self._writer.topic_counts
+
+    def stop_recording(self, topics: Iterable[str]) -> None:
+        """Record nothing more on ``topics``; what they brought so far stays in the file."""
+        # Messages are dropped in the callback: destroying a subscription under a spinning
+        # executor from another thread is not safe in rclpy.
+        self._stopped = self._stopped | {t if t.startswith("/") else f"/{t}" for t in topics}
 
     def discover(self) -> None:
         """Subscribe to every wanted topic that has publishers and no subscription yet."""
@@ -166,7 +173,7 @@ class BagRecorder(Node):
     def _on_message(
         self, topic: str, type_name: str, data: bytes, info: dict[str, int | None]
     ) -> None:
-        if self._closed:
+        if self._closed or topic in self._stopped:
             return
         # The middleware's receive time, as rosbag2 Jazzy records: a busy executor delivers
         # callbacks in bursts, the stamps still say when each message came in. With sim time

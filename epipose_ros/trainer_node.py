@@ -6,8 +6,10 @@ label (camera frame) into the scale-free targets of ``epipose_core.training.targ
 the sample to the on-disk store in ``dataset_dir`` (memory stays bounded). Once the store holds
 ``min_samples`` a background thread trains (``epipose_core.training.online``), publishes
 progress on /diagnostics (step, loss, images/s, checkpoint), writes ``run_dir/last.pt`` every
-``checkpoint_period_s`` and on the ``epipose/save_checkpoint`` Trigger. Killed and started
-again it resumes from the last checkpoint with the store intact.
+``checkpoint_period_s``, on the ``epipose/save_checkpoint`` Trigger and once ``max_steps`` (when
+set) are done. Killed and started again it resumes from the last checkpoint with the store
+intact. ``pairing_window`` bounds how many stamps wait for their partners: labels come only
+after the rig is calibrated, so replaying a bag wants it as long as the calibration backlog.
 """
 
 from __future__ import annotations
@@ -17,7 +19,9 @@ import time
 from collections import OrderedDict
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 
@@ -33,7 +37,7 @@ from .spin import spin_node
 
 __all__ = ["TrainerNode", "main"]
 
-_KEPT = 90  # stamps kept per camera and kind while waiting for their partners
+_RUNTIME = ("training_enabled", "max_steps", "min_samples")
 
 
 class TrainerNode(Node):
@@ -52,15 +56,40 @@ class TrainerNode(Node):
             input_size=size,
         )
         self.min_samples = declare(
-            self, "min_samples", 64, "samples before training starts", minimum=1
+            self,
+            "min_samples",
+            64,
+            "samples before training starts",
+            minimum=1,
+            read_only=False,
         )
         self.period_s = declare(
             self, "checkpoint_period_s", 60.0, "seconds between checkpoints", minimum=0.1
         )
         batch = declare(self, "batch_size", 32, "images per step", minimum=1)
+        self.max_steps = declare(
+            self,
+            "max_steps",
+            0,
+            "stop training after this many steps (0: never)",
+            minimum=0,
+            read_only=False,
+        )
+        # Labels come after calibration, so a bag's early images wait for theirs this long.
+        self.pairing_window = declare(
+            self, "pairing_window", 90, "stamps kept per camera while waiting", minimum=1
+        )
         transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
         reliable = declare(self, "reliable_images", False, "subscribe to images reliably")
         device = declare(self, "device", "cpu", "'cpu' or 'cuda[:N]'")
+        self.training_enabled = declare(
+            self,
+            "training_enabled",
+            True,
+            "false collects samples without training",
+            read_only=False,
+        )
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.store = SampleStore(dataset)
         self.trainer = OnlineTrainer(
             self.store, run, config, batch_size=max(1, batch), device=device
@@ -73,8 +102,10 @@ class TrainerNode(Node):
         self._lock = threading.Lock()
         self._save_requested = threading.Event()
         self._stop = threading.Event()
+        self._done = threading.Event()
         self.errors = 0
         self.checkpoints = 0
+        self.received = {"image": 0, "pose": 0, "label": 0}
         image_type, suffix = conversions.image_topic(transport)
         for camera in self.cameras:
             self.create_subscription(
@@ -113,11 +144,18 @@ class TrainerNode(Node):
     # ------------------------------------------------------------ pairing
 
     def _arrive(self, camera: str, kind: str, message) -> None:
+        try:
+            self._pair(camera, kind, message)
+        finally:
+            with self._lock:
+                self.received[kind] += 1  # counted once handled: a waiter sees it stored
+
+    def _pair(self, camera: str, kind: str, message) -> None:
         stamp = conversions.stamp_to_ns(message.header.stamp)
         with self._lock:
             pending = self._pending[camera]
             pending[kind][stamp] = message
-            while len(pending[kind]) > _KEPT:
+            while len(pending[kind]) > self.pairing_window:
                 pending[kind].popitem(last=False)
             if not all(stamp in pending[k] for k in ("image", "pose", "label")):
                 return
@@ -151,10 +189,46 @@ class TrainerNode(Node):
 
     # ------------------------------------------------------------ training
 
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """training_enabled, max_steps and min_samples change at run time (the rest is
+        declared read-only, so rclpy refuses it before this is called)."""
+        changes = {}
+        for parameter in parameters:
+            if parameter.name not in _RUNTIME:
+                continue
+            value = parameter.value
+            if not isinstance(value, type(getattr(self, parameter.name))) or (
+                isinstance(value, int) and not isinstance(value, bool) and value < 0
+            ):
+                return SetParametersResult(
+                    successful=False, reason=f"{parameter.name} = {value!r} is not valid"
+                )
+            changes[parameter.name] = value
+        for name, value in changes.items():
+            setattr(self, name, value)
+        if "max_steps" in changes:
+            self._done.clear()  # a new budget: trained and saved again when it is reached
+        return SetParametersResult(successful=True)
+
+    @property
+    def done(self) -> bool:
+        """Whether ``max_steps`` are trained and their checkpoint written."""
+        return self._done.is_set()
+
     def _train(self) -> None:
         last_save = time.monotonic()
         while not self._stop.is_set():
-            if len(self.store) < max(self.min_samples, self.trainer.batch_size):
+            if self.max_steps and self.trainer.step_count >= self.max_steps:
+                if not self._done.is_set() or self._save_requested.is_set():
+                    self._save()
+                if not self._done.is_set():
+                    self.get_logger().info(f"trained {self.max_steps} steps (max_steps)")
+                    self._done.set()
+                self._stop.wait(0.5)
+                continue
+            if not self.training_enabled or len(self.store) < max(
+                self.min_samples, self.trainer.batch_size
+            ):
                 self._stop.wait(0.5)
                 continue
             try:
@@ -165,11 +239,14 @@ class TrainerNode(Node):
                 self._stop.wait(1.0)
                 continue
             if self._save_requested.is_set() or time.monotonic() - last_save > self.period_s:
-                self._save_requested.clear()
-                self.trainer.save()
-                self.checkpoints += 1
+                self._save()
                 last_save = time.monotonic()
-                self.get_logger().info(f"checkpoint at step {self.trainer.step_count}")
+
+    def _save(self) -> None:
+        self._save_requested.clear()
+        self.trainer.save()
+        self.checkpoints += 1
+        self.get_logger().info(f"checkpoint at step {self.trainer.step_count}")
 
     def _on_save(self, request, response):
         self._save_requested.set()

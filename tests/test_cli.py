@@ -211,11 +211,36 @@ def test_bag_info_on_a_damaged_file_fails_with_one_line(tmp_path, content, reaso
 def test_pipeline_command_on_the_tiny_bag(tmp_path):
     out = tmp_path / "out.mcap"
     tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
-    run = _run("pipeline", str(tiny), "--out", str(out), timeout=180)
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        "trainer:\n  ros__parameters:\n    input_size: 64\n    depth_bins: 8\n"
+        "    batch_size: 8\n    min_samples: 16\n"
+    )
+    run = _run(
+        "pipeline", str(tiny), "--out", str(out), "--params", str(params), "--train-steps", "2",
+        "--inference-camera", "cam0", timeout=300,
+    )  # fmt: skip
     assert run.returncode == 0, run.stderr[-2000:]
     assert "detector: ground_truth" in run.stdout
     assert re.search(r"extrinsics vs the bag's reference: median [0-9.]+ deg", run.stdout)
-    assert out.stat().st_size > 0
+    assert re.search(r"training: 2 steps of 8 on \d+ samples from cam1, cam2", run.stdout)
+    assert re.search(r"monocular model on cam0 \(held out of training\): 60 skeletons", run.stdout)
+    assert (tmp_path / "out_training" / "run" / "last.pt").exists()
+    # detect and calibrate only
+    again = _run("pipeline", str(tiny), "--out", str(out), "--no-learn", timeout=300)
+    assert again.returncode == 0 and "training:" not in again.stdout
+
+
+def test_pipeline_refuses_a_training_dir_it_did_not_make(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("precious")
+    tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
+    run = _run(
+        "pipeline", str(tiny), "--out", str(tmp_path / "o.mcap"),
+        "--training-dir", str(tmp_path / "mine"),
+    )  # fmt: skip
+    assert run.returncode != 0 and "holds more than an epipose training run" in run.stderr
+    assert (tmp_path / "mine" / "thesis.tex").read_text() == "precious"
 
 
 def test_pipeline_on_a_missing_bag_is_a_clear_error(tmp_path):

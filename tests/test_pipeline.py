@@ -15,6 +15,7 @@ from rosbags.highlevel import AnyReader
 
 from epipose_core.calibration_io import save_calibration
 from epipose_core.geometry import relative_rotation_errors_deg
+from epipose_core.models import load_checkpoint
 from epipose_core.render import render_person_view
 from epipose_core.synthetic import ring_of_cameras, walking_person
 from epipose_ros import conversions
@@ -27,11 +28,27 @@ BAGS = Path(__file__).resolve().parents[1] / "bags"
 TINY = BAGS / "tiny.mcap"
 
 
+# A small model, so that the four-node run stays a few seconds of training on a CPU.
+SMALL_TRAINER = """
+trainer:
+  ros__parameters:
+    input_size: 64
+    depth_bins: 8
+    batch_size: 8
+    min_samples: 16
+"""
+
+
 @pytest.fixture(scope="module")
 def pipeline_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("pipeline") / "out.mcap"
-    summary = run_pipeline(TINY, out, PipelineOptions(detector="ground_truth", noise_px=1.0))
-    return summary, out
+    folder = tmp_path_factory.mktemp("pipeline")
+    params = folder / "params.yaml"
+    params.write_text(SMALL_TRAINER)
+    out = folder / "out.mcap"
+    options = PipelineOptions(
+        detector="ground_truth", noise_px=1.0, params_file=str(params), train_steps=3
+    )
+    return run_pipeline(TINY, out, options), out
 
 
 def _decoded_with_mcap(path: Path) -> dict[str, list]:
@@ -52,6 +69,28 @@ def test_pipeline_publishes_a_pose_per_image_and_a_label_per_frame(pipeline_run)
         assert counts[f"/{camera}/pose3d_label"] >= 0.95 * rig.frames
     assert counts["/epipose/extrinsics"] >= 1
     assert summary.detector_stats["dropped"] == 0
+
+
+def test_pipeline_trains_and_the_held_out_camera_gets_monocular_skeletons(pipeline_run):
+    summary, out = pipeline_run
+    rig = read_rig(TINY)
+    assert summary.training["steps"] == 3 and summary.training["cameras"] == ["cam0", "cam1"]
+    assert summary.training["samples"] >= 0.9 * 2 * rig.frames
+    checkpoint = Path(summary.training["checkpoint"])
+    assert checkpoint == out.with_name("out_training") / "run" / "last.pt"
+    model = load_checkpoint(checkpoint)
+    assert model.config.input_size == 64 and model.config.depth_bins == 8
+    counts = {topic.name: topic.message_count for topic in BagReader(out).topics()}
+    assert counts["/cam2/pose3d"] == counts["/cam2/skeleton"] == rig.frames
+    assert "/cam0/pose3d" not in counts
+    monocular = summary.monocular
+    assert monocular["camera"] == "cam2" and monocular["held_out"]
+    assert monocular["skeletons"] == monocular["frames"] == rig.frames
+    # three steps teach little, but the errors are measured and finite
+    assert 0 < monocular["pmpjpe_mm"] < 1000 and np.isfinite(monocular["mpjpe_mm"])
+    skeleton = next(BagReader(out).messages(topics=["/cam2/pose3d"])).message
+    assert skeleton.header.frame_id == "cam2_optical_frame"
+    assert "monocular model on cam2 (held out of training): 60 skeletons" in summary.text()
 
 
 def test_pipeline_extrinsics_match_the_bag_reference(pipeline_run):

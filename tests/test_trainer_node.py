@@ -33,7 +33,9 @@ SMALL = {"input_size": 64, "backbone": 18, "depth_bins": 8, "batch_size": 8, "mi
 def labelled_bag(tmp_path_factory):
     """The tiny bag through the pipeline, images recorded too: what a live rig would carry."""
     out = tmp_path_factory.mktemp("labelled") / "out.mcap"
-    run_pipeline(TINY, out, PipelineOptions(detector="ground_truth", record_images=True))
+    run_pipeline(
+        TINY, out, PipelineOptions(detector="ground_truth", record_images=True, learn=False)
+    )
     return out
 
 
@@ -134,3 +136,33 @@ def test_sigkill_mid_training_then_restart_resumes(trained, tmp_path):
         output, _ = process.communicate(timeout=60)
     assert f"training from step {killed_at}" in output, output[-2000:]
     assert process.returncode == 0, output[-2000:]
+
+
+def test_trainer_parameters_pause_and_budget_training_at_run_time(trained, tmp_path):
+    shutil.copytree(trained[0], tmp_path, dirs_exist_ok=True)
+    start_step = read_checkpoint(tmp_path / "run" / "last.pt")["training"]["step"]
+    ros = RosHarness()
+    try:
+        overrides = _parameters(tmp_path, training_enabled=False, checkpoint_period_s=600.0)
+        node = ros.add(
+            TrainerNode(
+                context=ros.context,
+                parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+            )
+        )
+        time.sleep(1.5)
+        assert node.trainer.step_count == start_step  # paused: stores, does not train
+        budget = start_step + 2
+        results = node.set_parameters(
+            [Parameter("max_steps", value=budget), Parameter("training_enabled", value=True)]
+        )
+        assert all(result.successful for result in results)
+        assert wait_for(lambda: node.done, 120)
+        assert node.trainer.step_count == budget
+        assert read_checkpoint(tmp_path / "run" / "last.pt")["training"]["step"] == budget
+        refused = node.set_parameters([Parameter("input_size", value=32)])[0]
+        assert not refused.successful and "read-only" in refused.reason
+        negative = node.set_parameters([Parameter("max_steps", value=-1)])[0]
+        assert not negative.successful
+    finally:
+        ros.close()
