@@ -9,6 +9,9 @@ seen, on frames no model has seen) evaluates. Both models get the same epochs on
 triangulated pseudo-labels vs the bag's ground truth). Error: PMPJPE in mm (each pose aligned
 to the truth by a similarity) over the test crops, and the same for the mean training pose.
 Epochs, not minutes, fix the budget, so a busy machine changes the time and not the figures.
+``--out`` keeps the caches, both runs and ``predictions.npz`` (the models' poses on the test
+crops and the self-supervised model's on its training crops, with labels and truth, all in
+metres in each camera's frame) for bench/bench_refinement.py.
 """
 
 from __future__ import annotations
@@ -58,16 +61,31 @@ def _poses(targets: np.ndarray, cache: LabelCache, indices: np.ndarray) -> np.nd
     return np.stack(poses)
 
 
+def _predict(model, cache: LabelCache, indices: np.ndarray) -> np.ndarray:
+    """(N, 17, 3) the model's poses on the cache's crops, in metres in the camera frame."""
+    dataset = CropDataset(cache, indices, "truth")
+    outputs = []
+    with torch.no_grad():
+        for start in range(0, len(dataset), 64):
+            batch = torch.stack(
+                [dataset[i][0] for i in range(start, min(start + 64, len(dataset)))]
+            )
+            outputs.append(model(batch).numpy())
+    return _poses(np.concatenate(outputs).astype(float), cache, indices)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--epochs", type=int, default=6)
     parser.add_argument("--frames", type=int, default=400)
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--backbone", type=int, default=18)
+    parser.add_argument("--out", help="keep caches, runs and predictions here")
     arguments = parser.parse_args()
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as folder:
-        work = Path(folder)
+        work = Path(arguments.out or folder)
+        work.mkdir(parents=True, exist_ok=True)
         synth = {"cameras": 5, "frames": arguments.frames}
         synthesize_bag(work / "train.mcap", SynthOptions(**synth, seed=1))
         synthesize_bag(work / "test.mcap", SynthOptions(**synth, seed=2))
@@ -77,7 +95,7 @@ def main() -> None:
         training = np.flatnonzero(train_cache.arrays["camera"] < 4)
         testing = np.flatnonzero(test_cache.arrays["camera"] == 4)
         truth = test_cache.arrays["truth_camera"][testing]
-        results = {}
+        results, saved = {}, {"test_truth_poses": truth}
         for targets in ("pseudo", "truth"):
             options = TrainingOptions(
                 epochs=arguments.epochs,
@@ -89,15 +107,10 @@ def main() -> None:
             begun = time.perf_counter()
             model = train(work / "train", work / f"run_{targets}", options, indices=training)
             seconds = time.perf_counter() - begun
-            dataset = CropDataset(test_cache, testing, "truth")
-            outputs = []
-            with torch.no_grad():
-                for start in range(0, len(dataset), 64):
-                    batch = torch.stack(
-                        [dataset[i][0] for i in range(start, min(start + 64, len(dataset)))]
-                    )
-                    outputs.append(model(batch).numpy())
-            predicted = _poses(np.concatenate(outputs).astype(float), test_cache, testing)
+            predicted = _predict(model, test_cache, testing)
+            saved[f"test_{targets}"] = predicted
+            if targets == "pseudo":
+                saved["train_pseudo"] = _predict(model, train_cache, training)
             results[targets] = {
                 "pmpjpe_mm": float(_pmpjpe_mm(predicted, truth).mean()),
                 "train_seconds": round(seconds, 1),
@@ -105,6 +118,13 @@ def main() -> None:
         mean_targets = np.nanmean(train_cache.arrays["truth_targets"][training], axis=0)
         mean_pose = _poses(np.repeat(mean_targets[None], len(testing), 0), test_cache, testing)
         results["mean_pose"] = {"pmpjpe_mm": float(_pmpjpe_mm(mean_pose, truth).mean())}
+        if arguments.out:
+            np.savez(
+                work / "predictions.npz",
+                train_labels=train_cache.arrays["label_camera"][training],
+                train_truth=train_cache.arrays["truth_camera"][training],
+                **saved,
+            )
     ratio = results["pseudo"]["pmpjpe_mm"] / results["truth"]["pmpjpe_mm"]
     print(
         json.dumps(
