@@ -4,6 +4,12 @@ steps at 90/140 and 120/140 of the run, batch 32.
 ``train`` writes into its run folder: ``last.pt`` (our checkpoint with the optimizer,
 scheduler, epoch and RNG state, atomically after every epoch), ``loss.csv`` (one row per
 epoch) and ``loss.png``. Started again on the same folder it resumes from ``last.pt``.
+
+Started by torchrun (``WORLD_SIZE`` > 1) it trains with DistributedDataParallel: each process
+takes its share of every epoch, ``options.batch_size`` is per process and the learning rate is
+not rescaled; only rank 0 writes the run folder (the loss is the mean over all processes) and
+every process resumes from the same ``last.pt``, so on several machines the run folder must be
+shared. See ``distributed``.
 """
 
 from __future__ import annotations
@@ -22,6 +28,18 @@ from tqdm import tqdm
 from ..models import IntegralPoseNet, ModelConfig, read_checkpoint, save_checkpoint
 from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
 from .dataset import Augmentation, CropDataset, LabelCache
+from .distributed import (
+    Launch,
+    epoch_sampler,
+    join_process_group,
+    launch_from_environment,
+    leave_process_group,
+    same_on_every_process,
+    sum_over_processes,
+    training_device,
+    wait_for_every_process,
+    wrap_model,
+)
 
 __all__ = ["TrainingOptions", "train", "weighted_smooth_l1"]
 
@@ -72,18 +90,49 @@ def train(
     stop_after_epoch: int | None = None,
 ) -> IntegralPoseNet:
     """Train (or resume) a model on a label cache; returns it after the last epoch, or after
-    ``stop_after_epoch`` (the schedule still spans ``options.epochs``: a later call resumes)."""
+    ``stop_after_epoch`` (the schedule still spans ``options.epochs``: a later call resumes).
+    Under torchrun every process returns its replica (the same weights on all of them)."""
+    launch = launch_from_environment()
     cache = LabelCache(cache_folder)
     run = Path(run_folder)
-    run.mkdir(parents=True, exist_ok=True)
+    if launch.is_main:
+        run.mkdir(parents=True, exist_ok=True)
     augmentation = Augmentation() if options.augment else None
     dataset = CropDataset(cache, indices, options.targets, augmentation, options.seed)
-    if len(dataset) < options.batch_size:
+    _check_one_batch_per_process(len(dataset), options.batch_size, launch, cache.folder)
+    device = training_device(options.device, launch)
+    made_group = join_process_group(launch, device)
+    try:
+        return _train_in_group(dataset, run, options, launch, device, stop_after_epoch)
+    finally:
+        leave_process_group(made_group)
+
+
+def _check_one_batch_per_process(
+    samples: int, batch_size: int, launch: Launch, folder: Path
+) -> None:
+    if launch.distributed and samples // launch.world_size < batch_size:
         raise ValueError(
-            f"{cache.folder}: {len(dataset)} samples is fewer than one batch of "
-            f"{options.batch_size}; label a longer bag or lower --batch-size"
+            f"{folder}: {samples} samples shared by {launch.world_size} processes is "
+            f"{samples // launch.world_size} each, fewer than one batch of {batch_size} per "
+            "process; label a longer bag, lower --batch-size or start fewer processes"
         )
-    device = torch.device(options.device)
+    if samples < batch_size:
+        raise ValueError(
+            f"{folder}: {samples} samples is fewer than one batch of "
+            f"{batch_size}; label a longer bag or lower --batch-size"
+        )
+
+
+def _train_in_group(
+    dataset: CropDataset,
+    run: Path,
+    options: TrainingOptions,
+    launch: Launch,
+    device: torch.device,
+    stop_after_epoch: int | None,
+) -> IntegralPoseNet:
+    cache = dataset.cache
     config = ModelConfig(
         backbone=options.backbone,
         n_joints=dataset.targets.shape[1],
@@ -109,26 +158,40 @@ def train(
         restore_rng_state(saved["training"]["rng"])
         start_epoch, rows = saved["training"]["epoch"], saved["training"]["losses"]
         logger.info("resuming %s at epoch %d", checkpoint, start_epoch)
+    if not same_on_every_process(start_epoch, device, launch):
+        raise CheckpointError(
+            f"rank {launch.rank} found {checkpoint} at epoch {start_epoch} but another process "
+            "saw another epoch (or no file): on several machines the run folder must be shared"
+        )
+    network = wrap_model(model, device, launch)
     last_epoch = (
         options.epochs if stop_after_epoch is None else min(stop_after_epoch, options.epochs)
     )
     for epoch in range(start_epoch, last_epoch):
         dataset.epoch = epoch
         order = torch.Generator().manual_seed(options.seed * 100_003 + epoch)
+        share = epoch_sampler(dataset, launch, options.seed * 100_003, epoch)
         loader = DataLoader(
             dataset,
             batch_size=options.batch_size,
-            shuffle=True,
+            shuffle=share is None,
+            sampler=share,
             drop_last=True,
             generator=order,
             num_workers=options.workers,
         )
-        model.train()
+        network.train()
         total, count, started = 0.0, 0, time.perf_counter()
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{options.epochs}", unit="batch", leave=False)
+        bar = tqdm(
+            loader,
+            desc=f"epoch {epoch + 1}/{options.epochs}",
+            unit="batch",
+            leave=False,
+            disable=not launch.is_main,
+        )
         for images, targets, weights in bar:
             images, targets, weights = images.to(device), targets.to(device), weights.to(device)
-            loss = weighted_smooth_l1(model(images), targets, weights)
+            loss = weighted_smooth_l1(network(images), targets, weights)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -136,6 +199,7 @@ def train(
             total, count = total + value * len(images), count + len(images)
             bar.set_postfix(loss=f"{value:.4f}")
         scheduler.step()
+        total, count = sum_over_processes([total, count], device, launch)
         seconds = time.perf_counter() - started
         rows.append(
             {
@@ -145,19 +209,22 @@ def train(
                 "lr": optimizer.param_groups[0]["lr"],
             }
         )
-        save_checkpoint(
-            checkpoint,
-            model,
-            {
-                "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(),
-                "epoch": epoch + 1,
-                "rng": rng_state(),
-                "losses": rows,
-                "options": asdict(options),
-            },
-        )
-        _write_losses(rows, run)
+        if launch.is_main:
+            save_checkpoint(
+                checkpoint,
+                model,
+                {
+                    "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(),
+                    "epoch": epoch + 1,
+                    "rng": rng_state(),
+                    "losses": rows,
+                    "options": asdict(options),
+                },
+            )
+            _write_losses(rows, run)
+        # No process runs ahead, or ends and is restarted onto last.pt, before rank 0 wrote it.
+        wait_for_every_process(launch)
     return model.eval()
 
 
