@@ -6,6 +6,8 @@ import argparse
 import logging
 import sys
 
+from .evaluation_cli import add_evaluation_commands
+
 
 def _demo(arguments: argparse.Namespace) -> int:
     from epipose_core.demo import run_geometry_demo
@@ -248,6 +250,7 @@ def build_parser() -> argparse.ArgumentParser:
     convert.set_defaults(handler=_convert_calibration)
 
     _add_bag_commands(commands)
+    add_evaluation_commands(commands)
     pipeline = commands.add_parser(
         "pipeline", help="run the nodes on a bag over DDS and record what they publish"
     )
