@@ -240,8 +240,8 @@ def pss_cluster_counts(n_poses: int) -> tuple[list[int], str]:
         return [], f"{n_poses} reference pose(s) are too few for any clustering"
     k = max(2, n_poses // (2 * MIN_POSES_PER_CLUSTER))
     return [k], (
-        f"a smaller k={k}: {n_poses} poses are fewer than {MIN_POSES_PER_CLUSTER} per cluster "
-        f"for k={DEFAULT_CLUSTER_COUNTS[0]}"
+        f"smaller: {n_poses} poses are under {MIN_POSES_PER_CLUSTER} per cluster for "
+        f"k={DEFAULT_CLUSTER_COUNTS[0]}"
     )
 
 
@@ -270,7 +270,15 @@ def load_pss_reference(paths: Sequence[str]) -> PssReference:
     """Cluster centre files written by ``epipose pss fit`` (H36M-17 only), one per k."""
     scores: dict[int, PoseStructureScore] = {}
     for path in paths:
-        score = PoseStructureScore.load(path, joint_names=H36M_JOINTS)
+        if not Path(path).is_file():
+            raise ValueError(f"{path}: no such file")
+        score = PoseStructureScore.load(path)
+        if score.joint_names != H36M_JOINTS:
+            names = ", ".join(score.joint_names[:4])
+            raise ValueError(
+                f"{path} holds PSS centres of another skeleton ({score.n_joints} joints: "
+                f"{names}, ...); these poses are H36M-17 (hip, right_hip, ...)"
+            )
         if score.k in scores:
             raise ValueError(f"two PSS files have k={score.k}: give one file per k")
         scores[score.k] = score

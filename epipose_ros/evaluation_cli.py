@@ -88,6 +88,8 @@ def _pss_fit(arguments: argparse.Namespace) -> int:
 def _pss_stability(arguments: argparse.Namespace) -> int:
     from epipose_core.pss import cluster_stability
 
+    if arguments.seeds < 2:
+        raise ValueError("a stability check compares runs: --seeds must be 2 or more")
     poses, names = _load_poses(arguments.poses)
     seeds = list(range(arguments.seeds))
     print(
