@@ -56,3 +56,4 @@ inference:
     image_transport: raw
     reliable_images: false
     device: cpu
+    refinement: ""                # a refinement unit from `epipose refine`; empty: none

@@ -187,6 +187,38 @@ def _train(arguments: argparse.Namespace) -> int:
     return 0
 
 
+def _refine(arguments: argparse.Namespace) -> int:
+    import numpy as np
+    from tqdm import tqdm
+
+    from epipose_core.refinement import save_refinement
+    from epipose_core.training.dataset import LabelCache
+    from epipose_core.training.refine_cache import fit_refinement, predict_cache
+
+    mocap = None
+    if arguments.mocap:
+        with np.load(arguments.mocap) as arrays:
+            if "poses" not in arrays.files:
+                raise ValueError(f"{arguments.mocap}: needs 'poses' (N, 17, 3) in metres")
+            mocap = arrays["poses"].astype(float)
+    predictions = predict_cache(arguments.model, LabelCache(arguments.cache))
+    with tqdm(total=arguments.epochs, desc="refinement", unit="epoch") as bar:
+        model, report = fit_refinement(
+            predictions,
+            mocap,
+            views=arguments.views,
+            epochs=arguments.epochs,
+            progress=lambda epoch, loss: (bar.update(1), bar.set_postfix(loss=f"{loss:.4f}")),
+        )
+    save_refinement(arguments.out, model)
+    print(
+        f"trained on {report.pairs} pairs; on {report.validation_pairs} held-out crops PMPJPE "
+        f"against the pseudo-labels {report.before_mm:.1f} -> {report.after_mm:.1f} mm; "
+        f"wrote {arguments.out} (inference node parameter 'refinement')"
+    )
+    return 0
+
+
 def _add_bag_commands(commands) -> None:
     bag = commands.add_parser("bag", help="MCAP bags: info, play, record, synth, from-videos")
     verbs = bag.add_subparsers(dest="verb", required=True)
@@ -346,6 +378,21 @@ def build_parser() -> argparse.ArgumentParser:
     training.add_argument("--workers", type=int, default=2, help="data loader processes")
     training.add_argument("--seed", type=int, default=0)
     training.set_defaults(handler=_train)
+
+    refinement = commands.add_parser(
+        "refine", help="fit the refinement unit to a trained model (no 3D ground truth)"
+    )
+    refinement.add_argument("cache", help="the folder `epipose label` wrote")
+    refinement.add_argument("--model", required=True, help="the monocular model (run/last.pt)")
+    refinement.add_argument("--out", required=True, help="the refinement file to write")
+    refinement.add_argument(
+        "--mocap",
+        help="clean poses (.npz 'poses' (N, 17, 3), metres) seen from random views with the "
+        "model's own noise; default: the model's predictions against the cache's labels",
+    )
+    refinement.add_argument("--views", type=int, default=8, help="views per mocap pose")
+    refinement.add_argument("--epochs", type=int, default=30)
+    refinement.set_defaults(handler=_refine)
     return parser
 
 

@@ -6,7 +6,9 @@ crop when none came), runs the model in a worker thread behind a drop-oldest que
 publishes ``<camera>/pose3d`` (PointCloud2 ``x, y, z, confidence`` in metres in the camera's
 optical frame, the scale from ``person_height``) and ``<camera>/skeleton`` (MarkerArray). It
 checks ``checkpoint`` every ``reload_period_s`` and loads a newer one (a trainer writes them
-atomically); a checkpoint that fails to load is reported and the current model kept.
+atomically); a checkpoint that fails to load is reported and the current model kept. With
+``refinement`` set to a file from ``epipose refine``, the paper's refinement unit corrects each
+pose before it is published.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from visualization_msgs.msg import MarkerArray
 
 from epipose_core.labeling import N_H36M
 from epipose_core.models import CheckpointError, load_checkpoint, normalise_image
+from epipose_core.refinement import load_refinement, refine
 from epipose_core.training.targets import (
     crop_around,
     crop_image,
@@ -56,6 +59,10 @@ class InferenceNode(Node):
         )
         transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
         reliable = declare(self, "reliable_images", False, "subscribe to images reliably")
+        refinement = declare(
+            self, "refinement", "", "a refinement unit file (epipose refine); empty: none"
+        )
+        self._refinement = load_refinement(refinement, N_H36M) if refinement else None
         period = declare(
             self, "reload_period_s", 1.0, "how often to look for a newer model", minimum=0.05
         )
@@ -173,6 +180,8 @@ class InferenceNode(Node):
             targets = model(batch)[0].cpu().numpy().astype(float)
         depth = metric_root_depth(targets, camera, crop, self.person_height)
         joints = joints_from_targets(targets, camera, crop, root_depth=depth)[None]
+        if self._refinement is not None:
+            joints = refine(self._refinement, joints)
         self._pose3d.publish(conversions.pose3d_to_cloud(joints, None, message.header))
         self._skeleton.publish(
             conversions.skeleton_markers(joints, message.header, f"epipose/{self.camera}")

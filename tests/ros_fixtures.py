@@ -28,6 +28,12 @@ class RosHarness:
         self.executor.add_node(node)
         return node
 
+    def remove(self, node: Node) -> None:
+        """Stop spinning ``node`` and destroy it, before the harness closes."""
+        self.executor.remove_node(node)
+        self.nodes.remove(node)
+        node.destroy_node()
+
     def node(self, name: str) -> Node:
         return self.add(Node(name, context=self.context))
 

@@ -33,8 +33,8 @@ def ros():
 def _model(seed: int) -> IntegralPoseNet:
     torch.manual_seed(seed)
     model = IntegralPoseNet(CONFIG)
-    with torch.no_grad():  # a head that does not sit at the centre
-        model.final_layer.weight.normal_(std=0.05)
+    with torch.no_grad():  # sharp random peaks: joints spread over the crop like a trained
+        model.final_layer.weight.normal_(std=1e5)  # model's (a fresh head puts all at the centre)
     return model
 
 
@@ -110,3 +110,56 @@ def test_inference_node_refuses_a_missing_checkpoint(ros, tmp_path):
             context=ros.context,
             parameter_overrides=[Parameter("checkpoint", value=str(tmp_path / "none.pt"))],
         )
+
+
+def _one_skeleton(ros, checkpoint, refinement: str = "") -> np.ndarray:
+    """(1, 17, 3) what a fresh inference node publishes for one rendered frame."""
+    node = ros.add(
+        InferenceNode(
+            context=ros.context,
+            parameter_overrides=[
+                Parameter("camera", value="cam0"),
+                Parameter("checkpoint", value=str(checkpoint)),
+                Parameter("reliable_images", value=True),
+                Parameter("refinement", value=refinement),
+            ],
+        )
+    )
+    source = ros.node(f"source_{len(ros.nodes)}")
+    images = source.create_publisher(Image, "cam0/image_raw", RESULT_QOS)
+    infos = source.create_publisher(CameraInfo, "cam0/camera_info", 10)
+    poses = source.create_publisher(PointCloud2, "cam0/pose2d", RESULT_QOS)
+    received: list[PointCloud2] = []
+    source.create_subscription(PointCloud2, "cam0/pose3d", received.append, RESULT_QOS)
+    assert wait_for(lambda: images.get_subscription_count() > 0)
+    camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+    joints = walking_person(2)[0]
+    message_header = conversions.header(1_000, "cam0_optical_frame")
+    infos.publish(conversions.camera_to_camera_info(camera, message_header))
+    poses.publish(
+        conversions.pose2d_to_cloud(camera.project(joints)[None], np.ones((1, 17)), message_header)
+    )
+    images.publish(conversions.array_to_image(render_person_view(camera, joints), message_header))
+    assert wait_for(lambda: len(received) >= 1, 30)
+    ros.remove(node)
+    ros.remove(source)
+    return conversions.cloud_to_pose3d(received[0])[0]
+
+
+def test_inference_applies_the_refinement_unit_when_given_one(ros, tmp_path):
+    from epipose_core.refinement import RefinementConfig, RefinementNet, refine, save_refinement
+
+    checkpoint = save_checkpoint(tmp_path / "model.pt", _model(0))
+    torch.manual_seed(3)
+    unit = RefinementNet(RefinementConfig(width=32, dropout=0.0))
+    with torch.no_grad():  # a unit that changes poses (a fresh one is the identity)
+        for head in unit.heads:
+            head.weight.normal_(std=0.1)
+    path = save_refinement(tmp_path / "refine.pt", unit.eval())
+    plain = _one_skeleton(ros, checkpoint)
+    refined = _one_skeleton(ros, checkpoint, str(path))
+    assert not np.allclose(plain, refined, atol=1e-3)
+    assert np.allclose(refined, refine(unit, plain), atol=1e-4)
+    (tmp_path / "bad.pt").write_bytes(b"not a unit")
+    with pytest.raises(ValueError, match="bad.pt: not a readable refinement file"):
+        _one_skeleton(ros, checkpoint, str(tmp_path / "bad.pt"))

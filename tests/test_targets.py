@@ -69,3 +69,7 @@ def test_metric_root_depth_recovers_the_true_depth(view):
     targets = targets_from_joints(joints, camera, crop)
     depth = metric_root_depth(targets, camera, crop, person_height=1.75)  # walking_person's
     assert depth == pytest.approx(joints[0, 2], rel=0.08)
+    # an untrained model puts every joint at the crop's centre: no metric depth for that
+    collapsed = np.zeros_like(targets) + targets.mean(0) * 0.01
+    with pytest.raises(ValueError, match="degenerate"):
+        metric_root_depth(collapsed, camera, crop, person_height=1.75)

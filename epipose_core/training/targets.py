@@ -33,6 +33,7 @@ __all__ = [
 ]
 
 ROOT_JOINT = 0  # H36M pelvis
+MIN_SPAN = 0.1  # of the crop; crops are 1.3 x the person's extent, so a person spans ~0.75
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,15 @@ def metric_root_depth(
     targets: np.ndarray, camera: Camera, crop: Crop, person_height: float
 ) -> float:
     """The root depth at which a pose from :func:`joints_from_targets` has the limb lengths of
-    a person of ``person_height`` metres (average proportions, Winter 2009)."""
+    a person of ``person_height`` metres (average proportions, Winter 2009). A skeleton
+    squeezed into a speck of the crop (an untrained or wrong model) is a ValueError: its
+    "metric" depth would be kilometres."""
+    span = float(np.ptp(np.asarray(targets, dtype=float)[:, :2], axis=0).max())
+    if not span >= MIN_SPAN:
+        raise ValueError(
+            f"the skeleton spans {100 * span:.1f} % of the crop (a person fills about 75 %): "
+            "degenerate, from an untrained or wrong model?"
+        )
     unit_pose = joints_from_targets(targets, camera, crop, root_depth=1.0)
     depth = height_scale(unit_pose, person_height)
     if not np.isfinite(depth):
