@@ -5,8 +5,9 @@
 - training: images/s of `epipose train`'s loop (data loading from the label cache, augmentation,
   forward, backward, Adam) against bare forward + backward + Adam on the same model with the
   same batches already in memory (target: at least 90 %);
-- inference: frames/s of the inference node fed one camera's images and pose2d over DDS (at
-  most two images unanswered, so the worker is never idle and its queue of two never drops)
+- inference: frames/s of the inference node (its own process, as `ros2 run` starts it) fed one
+  camera's images and pose2d over DDS from this process (at most two images unanswered, so the
+  worker is never idle and its queue of two never drops)
   against bare model forward on the same crops (target: at least 90 %), and its latency from
   image stamp to received pose3d, p50 / p99.
 ResNet-18 at 128 px (the CPU settings), batch 16, the demo bag's crops.
@@ -31,12 +32,13 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import torch  # noqa: E402
 
-from epipose_core.models import IntegralPoseNet, ModelConfig, save_checkpoint  # noqa: E402
+from epipose_core.models import IntegralPoseNet, ModelConfig, load_checkpoint  # noqa: E402
 from epipose_core.training.dataset import CropDataset, LabelCache  # noqa: E402
 from epipose_core.training.trainer import TrainingOptions, train, weighted_smooth_l1  # noqa: E402
 from epipose_ros.label_cache import build_label_cache  # noqa: E402
 
 BATCH, SIZE = 16, 128
+QUIET = not os.environ.get("BENCH_VERBOSE")
 CONFIG = ModelConfig(backbone=18, n_joints=17, depth_bins=32, input_size=SIZE)
 
 
@@ -61,8 +63,8 @@ def loop_training(cache: Path, work: Path) -> float:
     return float(row[2])
 
 
-def bare_inference(dataset: CropDataset, frames: int) -> float:
-    model = IntegralPoseNet(CONFIG).eval()
+def bare_inference(model: torch.nn.Module, dataset: CropDataset, frames: int) -> float:
+    model.eval()
     crops = [dataset[i][0][None] for i in range(frames)]
     with torch.no_grad():
         model(crops[0])
@@ -72,16 +74,18 @@ def bare_inference(dataset: CropDataset, frames: int) -> float:
     return frames / (time.perf_counter() - started)
 
 
-def node_inference(bag: Path, work: Path, frames: int) -> tuple[float, list[float]]:
+def node_inference(bag: Path, checkpoint: Path, frames: int) -> tuple[float, list[float]]:
+    """The inference node as users run it, a process of its own (``python -m
+    epipose_ros.inference_node``), fed by this process over DDS."""
+    import subprocess
+
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
     from sensor_msgs.msg import CameraInfo, CompressedImage, PointCloud2
 
     from epipose_ros import conversions
     from epipose_ros.bag import BagReader
-    from epipose_ros.inference_node import InferenceNode
     from epipose_ros.offline import read_rig
     from epipose_ros.qos import RESULT_QOS
 
@@ -89,18 +93,20 @@ def node_inference(bag: Path, work: Path, frames: int) -> tuple[float, list[floa
     camera = rig.cameras[0]
     truth = rig.ground_truth
     images = [m.message for m in BagReader(bag).messages(topics=[rig.image_topics[0]])][:frames]
-    checkpoint = save_checkpoint(work / "model.pt", IntegralPoseNet(CONFIG))
+    node = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "epipose_ros.inference_node",
+            "--ros-args",
+            *("-p", f"camera:={camera.name}", "-p", f"checkpoint:={checkpoint}"),
+            *("-p", "image_transport:=compressed", "-p", "reliable_images:=true"),
+        ],
+        stdout=subprocess.DEVNULL if QUIET else None,
+        stderr=subprocess.DEVNULL if QUIET else None,
+    )
     context = Context()
     rclpy.init(context=context)
-    node = InferenceNode(
-        context=context,
-        parameter_overrides=[
-            Parameter("camera", value=camera.name),
-            Parameter("checkpoint", value=str(checkpoint)),
-            Parameter("image_transport", value="compressed"),
-            Parameter("reliable_images", value=True),
-        ],
-    )
     source = rclpy.create_node("bench_source", context=context)
     image_publisher = source.create_publisher(
         CompressedImage, f"{camera.name}/image_raw/compressed", RESULT_QOS
@@ -119,18 +125,22 @@ def node_inference(bag: Path, work: Path, frames: int) -> tuple[float, list[floa
 
     source.create_subscription(PointCloud2, f"{camera.name}/pose3d", on_pose3d, RESULT_QOS)
     executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
     executor.add_node(source)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
-    while image_publisher.get_subscription_count() == 0:
+    deadline = time.monotonic() + 60
+    while (
+        image_publisher.get_subscription_count() == 0
+        or source.count_publishers(f"{camera.name}/pose3d") == 0
+    ):
+        if time.monotonic() > deadline or node.poll() is not None:
+            raise RuntimeError("the inference node did not come up")
         time.sleep(0.05)
     reference = rig.reference[0]
     started, warmed = None, 0
     for index, image in enumerate(images):
         stamp = conversions.stamp_to_ns(image.header.stamp)
-        now = time.time_ns()
-        message_header = conversions.header(now, image.header.frame_id)
+        message_header = conversions.header(time.time_ns(), image.header.frame_id)
         image.header = message_header
         points = reference.project(truth[stamp][0])[None]
         info_publisher.publish(conversions.camera_to_camera_info(camera, message_header))
@@ -140,17 +150,18 @@ def node_inference(bag: Path, work: Path, frames: int) -> tuple[float, list[floa
         with answered:  # at most two unanswered
             answered.wait_for(lambda w=warmed, i=index: len(latencies) + w >= i - 1, 10)
         image_publisher.publish(image)
-        if index == 4:  # the first frames warm up
+        if index == 4:  # the first frames warm up (and camera_info is in)
             with answered:
-                answered.wait_for(lambda: len(latencies) >= 5, 10)
+                answered.wait_for(lambda: len(latencies) >= 5, 30)
                 started, warmed, latencies[:] = time.perf_counter(), len(latencies), []
     with answered:
         answered.wait_for(lambda: len(latencies) + warmed >= len(images), 10)
     rate = len(latencies) / (time.perf_counter() - started)
     executor.shutdown(timeout_sec=5)
-    node.destroy_node()
     source.destroy_node()
     rclpy.try_shutdown(context=context)
+    node.terminate()
+    node.wait(30)
     return rate, latencies
 
 
@@ -164,8 +175,13 @@ def main() -> None:
         batches = len(dataset) // BATCH
         bare = bare_training(dataset, batches)
         loop = loop_training(work / "cache", work)
-        forward = bare_inference(dataset, 100)
-        node_rate, latencies = node_inference(bag, work, 105)
+        # the model the loop trained: a fresh head puts every joint at the crop's centre,
+        # which the node refuses to publish
+        checkpoint = work / "run" / "last.pt"
+        model = load_checkpoint(checkpoint)
+        forward_before = bare_inference(model, dataset, 100)
+        node_rate, latencies = node_inference(bag, checkpoint, 105)
+        forward = (forward_before + bare_inference(model, dataset, 100)) / 2  # brackets it
     result = {
         "training_images_per_s": {"bare": bare, "loop": loop, "ratio": loop / bare},
         "inference_frames_per_s": {

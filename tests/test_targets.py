@@ -69,7 +69,10 @@ def test_metric_root_depth_recovers_the_true_depth(view):
     targets = targets_from_joints(joints, camera, crop)
     depth = metric_root_depth(targets, camera, crop, person_height=1.75)  # walking_person's
     assert depth == pytest.approx(joints[0, 2], rel=0.08)
-    # an untrained model puts every joint at the crop's centre: no metric depth for that
-    collapsed = np.zeros_like(targets) + targets.mean(0) * 0.01
-    with pytest.raises(ValueError, match="degenerate"):
-        metric_root_depth(collapsed, camera, crop, person_height=1.75)
+    # an untrained model puts every joint near the crop's centre: the crop's size bounds it
+    from_crop = 1.3 * 1.75 * camera.focal_length / crop.side
+    assert from_crop == pytest.approx(joints[0, 2], rel=0.5)
+    collapsed = targets.mean(0) + 0.001 * (targets - targets.mean(0))
+    assert metric_root_depth(collapsed, camera, crop, 1.75) == pytest.approx(3 * from_crop)
+    nowhere = np.zeros_like(targets)  # every joint at one point: no limb at all
+    assert metric_root_depth(nowhere, camera, crop, 1.75) == pytest.approx(from_crop)

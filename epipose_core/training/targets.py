@@ -33,7 +33,7 @@ __all__ = [
 ]
 
 ROOT_JOINT = 0  # H36M pelvis
-MIN_SPAN = 0.1  # of the crop; crops are 1.3 x the person's extent, so a person spans ~0.75
+CROP_MARGIN = 1.3  # a crop's side over the extent of the person's keypoints
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ def crop_around(
     points2d: np.ndarray,
     confidence: np.ndarray,
     size: int,
-    margin: float = 1.3,
+    margin: float = CROP_MARGIN,
     min_confidence: float = 0.3,
 ) -> Crop | None:
     """The square crop around one person's (K, 2) keypoints, ``margin`` times their extent;
@@ -121,17 +121,13 @@ def metric_root_depth(
     targets: np.ndarray, camera: Camera, crop: Crop, person_height: float
 ) -> float:
     """The root depth at which a pose from :func:`joints_from_targets` has the limb lengths of
-    a person of ``person_height`` metres (average proportions, Winter 2009). A skeleton
-    squeezed into a speck of the crop (an untrained or wrong model) is a ValueError: its
-    "metric" depth would be kilometres."""
-    span = float(np.ptp(np.asarray(targets, dtype=float)[:, :2], axis=0).max())
-    if not span >= MIN_SPAN:
-        raise ValueError(
-            f"the skeleton spans {100 * span:.1f} % of the crop (a person fills about 75 %): "
-            "degenerate, from an untrained or wrong model?"
-        )
+    a person of ``person_height`` metres (average proportions, Winter 2009), kept within a
+    factor of 3 of the depth the crop's size alone implies: a skeleton squeezed into a speck of
+    the crop (an untrained model) would otherwise be put kilometres away."""
     unit_pose = joints_from_targets(targets, camera, crop, root_depth=1.0)
     depth = height_scale(unit_pose, person_height)
+    # crops are CROP_MARGIN x the person's extent, which is about their height
+    from_crop = CROP_MARGIN * person_height * camera.focal_length / crop.side
     if not np.isfinite(depth):
-        raise ValueError("no limb has a length: cannot set the scale from a person's height")
-    return depth
+        return from_crop
+    return float(np.clip(depth, from_crop / 3, from_crop * 3))
