@@ -23,6 +23,7 @@ $(INSTALLED): setup.py setup.cfg
 demo: $(INSTALLED)
 	mkdir -p $(DEMO_OUT)
 	$(VENV)/bin/epipose pipeline $(DEMO_BAG) --out $(DEMO_OUT)/pipeline.mcap --calibration-out $(DEMO_OUT)/calibration.json
+	$(VENV)/bin/epipose eval $(DEMO_OUT)/pipeline.mcap --out $(DEMO_OUT)/eval
 
 test: $(INSTALLED)
 	$(PYTHON) -m pytest -q

@@ -42,6 +42,7 @@ trainer:
     min_samples: 64               # samples before training starts
     batch_size: 32
     max_steps: 0                  # 0: train as long as the node runs
+    training_enabled: true        # false: collect samples only (settable while running)
     checkpoint_period_s: 60.0
     pairing_window: 90            # stamps an image waits for its label
     image_transport: raw

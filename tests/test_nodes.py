@@ -283,3 +283,59 @@ def test_a_failed_calibration_is_reported_and_retried_only_while_the_buffer_can_
     assert wait_for(lambda: node.counts["sets"] == 40)
     assert wait_for(lambda: not node.busy, 60)
     assert node.counts["failed_calibrations"] == 1 and node.counts["calibrations"] == 0
+
+
+def test_config_file_sets_only_parameters_the_nodes_declare_with_their_defaults():
+    """config/epipose.yaml documents every node's parameters: none misspelt, none stale."""
+    import tempfile
+    from pathlib import Path
+
+    import rclpy
+    import yaml
+    from rclpy.context import Context
+
+    from epipose_core.models import IntegralPoseNet, ModelConfig, save_checkpoint
+    from epipose_ros.calibration_node import CalibrationNode
+    from epipose_ros.detector_node import DetectorNode
+    from epipose_ros.inference_node import InferenceNode
+    from epipose_ros.trainer_node import TrainerNode
+
+    config = yaml.safe_load((Path(__file__).parents[1] / "config" / "epipose.yaml").read_text())
+    context = Context()
+    rclpy.init(context=context)
+    folder = Path(tempfile.mkdtemp())
+    model = ModelConfig(backbone=18, depth_bins=4, input_size=32)
+    checkpoint = save_checkpoint(folder / "model.pt", IntegralPoseNet(model))
+    makers = {
+        "detector": lambda overrides: DetectorNode(context=context, parameter_overrides=overrides),
+        "calibration": lambda o: CalibrationNode(context=context, parameter_overrides=o),
+        "trainer": lambda o: TrainerNode(context=context, parameter_overrides=o),
+        "inference": lambda o: InferenceNode(context=context, parameter_overrides=o),
+    }
+    # paths a node writes or reads at start go to a scratch folder
+    local = {
+        "trainer": {"dataset_dir": str(folder / "d"), "run_dir": str(folder / "r")},
+        "inference": {"checkpoint": str(checkpoint)},
+    }
+    try:
+        assert set(config) == set(makers)
+        for name, make in makers.items():
+            written = config[name]["ros__parameters"]
+            node = make(
+                [Parameter(k, value=v) for k, v in local.get(name, {}).items()]
+                + [Parameter(k, value=written[k]) for k in ("cameras",) if k in written]
+            )
+            try:
+                declared = {
+                    key: value
+                    for key, value in node.get_parameters_by_prefix("").items()
+                    if key not in ("use_sim_time", "start_type_description_service")
+                }
+                assert set(written) == set(declared), name
+                for key, value in written.items():
+                    if key not in local.get(name, {}):
+                        assert declared[key].value == value, f"{name}.{key}"
+            finally:
+                node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
