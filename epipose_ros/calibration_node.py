@@ -49,6 +49,8 @@ _BACKLOG_PAUSE_S = 0.002
 
 
 class CalibrationNode(Node):
+    DEFAULT_BACKLOG = 3000
+
     def __init__(self, **node_options):
         super().__init__("calibration", **node_options)
         self.cameras = declare(self, "cameras", [], "camera names, camera 0 defines the frame")
@@ -120,7 +122,11 @@ class CalibrationNode(Node):
         extrinsics_file = declare(self, "extrinsics_file", "", "known calibration: no self-cal")
         self.publish_markers = declare(self, "publish_markers", True, "epipose/skeleton markers")
         backlog = declare(
-            self, "backlog", 3000, "sets kept for labelling after calibration", minimum=0
+            self,
+            "backlog",
+            self.DEFAULT_BACKLOG,
+            "sets kept for labelling after calibration",
+            minimum=0,
         )
 
         n = len(self.cameras)

@@ -331,11 +331,23 @@ def _trainer_overrides(
         Parameter("image_transport", value="compressed" if rig.compressed else "raw"),
         Parameter("reliable_images", value=True),
         Parameter("max_steps", value=int(options.train_steps)),
-        # Labels come after calibration: every image of the bag may wait for its label.
-        Parameter("pairing_window", value=rig.frames + 10),
+        # Labels come after calibration: a crop may wait for its label as long as the
+        # calibration node keeps frames in its backlog (the trainer keeps crops, not images).
+        Parameter("pairing_window", value=min(rig.frames, _backlog(options)) + 10),
         # Collect the whole first pass, then train on all of it.
         Parameter("training_enabled", value=False),
     ]
+
+
+def _backlog(options: PipelineOptions) -> int:
+    """The calibration node's backlog: the frames it labels once it has calibrated."""
+    if options.params_file:
+        content = yaml.safe_load(Path(options.params_file).read_text()) or {}
+        for key in ("calibration", "/**"):
+            value = ((content.get(key) or {}).get("ros__parameters") or {}).get("backlog")
+            if value is not None:
+                return int(value)
+    return CalibrationNode.DEFAULT_BACKLOG
 
 
 def _first_pass(

@@ -95,7 +95,7 @@ class TrainerNode(Node):
             self.store, run, config, batch_size=max(1, batch), device=device
         )
         self._pending = {
-            camera: {"image": OrderedDict(), "pose": OrderedDict(), "label": OrderedDict()}
+            camera: {kind: OrderedDict() for kind in ("image", "pose", "label", "crop")}
             for camera in self.cameras
         }
         self._info: dict[str, CameraInfo] = {}
@@ -151,41 +151,70 @@ class TrainerNode(Node):
                 self.received[kind] += 1  # counted once handled: a waiter sees it stored
 
     def _pair(self, camera: str, kind: str, message) -> None:
+        """Image + pose2d of a stamp become a crop at once (so only small crops wait for the
+        label, however large the images); crop + label become a sample."""
         stamp = conversions.stamp_to_ns(message.header.stamp)
-        with self._lock:
-            pending = self._pending[camera]
-            pending[kind][stamp] = message
-            while len(pending[kind]) > self.pairing_window:
-                pending[kind].popitem(last=False)
-            if not all(stamp in pending[k] for k in ("image", "pose", "label")):
-                return
-            image, pose, label = (pending[k].pop(stamp) for k in ("image", "pose", "label"))
         try:
-            self._store(camera, stamp, image, pose, label)
+            with self._lock:
+                pending = self._pending[camera]
+                pending[kind][stamp] = message
+                for waiting in pending.values():
+                    while len(waiting) > self.pairing_window:
+                        waiting.popitem(last=False)
+                if kind in ("image", "pose"):
+                    if stamp not in pending["image"] or stamp not in pending["pose"]:
+                        return
+                    image, pose = pending["image"].pop(stamp), pending["pose"].pop(stamp)
+                    cropped = None
+                else:
+                    cropped = pending["crop"].pop(stamp, None)
+                    if cropped is None:
+                        return
+                    label = pending["label"].pop(stamp)
+            if cropped is None:
+                # Without camera_info yet the pair waits whole, and is cropped with its label.
+                cropped = (
+                    self._crop(camera, image, pose) if camera in self._info else (image, pose)
+                )
+                with self._lock:
+                    if cropped is None or stamp not in self._pending[camera]["label"]:
+                        if cropped is not None:
+                            self._pending[camera]["crop"][stamp] = cropped
+                        return
+                    label = self._pending[camera]["label"].pop(stamp)
+            self._store(camera, stamp, cropped, label)
         except Exception as error:  # a bad sample must not stop the node
             self.errors += 1
             self.get_logger().warning(
                 f"{camera}: sample skipped: {error}", throttle_duration_sec=5
             )
 
-    def _store(self, camera: str, stamp: int, image, pose, label) -> None:
+    def _crop(self, camera: str, image, pose):
+        """(crop pixels, Crop, Camera) of the one person in the image, or None."""
         info = self._info.get(camera)
         if info is None:
             raise ValueError(f"no camera_info on {camera}/camera_info yet")
         points2d, confidence2d = conversions.cloud_to_pose2d(pose)
-        joints, confidence = conversions.cloud_to_pose3d(label)
-        if points2d.shape[0] != 1 or joints.shape[0] != 1:
-            return  # nobody, or several people
+        if points2d.shape[0] != 1:
+            return None  # nobody, or several people
         size = self.trainer.model.config.input_size
         crop = crop_around(points2d[0, :N_H36M], confidence2d[0, :N_H36M], size)
         if crop is None:
-            return
-        model_camera = conversions.camera_info_to_camera(info, camera)
-        targets = targets_from_joints(joints[0], model_camera, crop)
+            return None
         pixels = conversions.image_message_to_array(image, info)
-        self.store.append(
-            crop_image(pixels, crop), targets, confidence[0], self.cameras.index(camera), stamp
-        )
+        return crop_image(pixels, crop), crop, conversions.camera_info_to_camera(info, camera)
+
+    def _store(self, camera: str, stamp: int, cropped, label) -> None:
+        if len(cropped) == 2:  # an image and its pose2d that came before camera_info
+            cropped = self._crop(camera, *cropped)
+            if cropped is None:
+                return
+        pixels, crop, model_camera = cropped
+        joints, confidence = conversions.cloud_to_pose3d(label)
+        if joints.shape[0] != 1:
+            return
+        targets = targets_from_joints(joints[0], model_camera, crop)
+        self.store.append(pixels, targets, confidence[0], self.cameras.index(camera), stamp)
 
     # ------------------------------------------------------------ training
 

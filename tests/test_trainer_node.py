@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -164,5 +165,63 @@ def test_trainer_parameters_pause_and_budget_training_at_run_time(trained, tmp_p
         assert not refused.successful and "read-only" in refused.reason
         negative = node.set_parameters([Parameter("max_steps", value=-1)])[0]
         assert not negative.successful
+    finally:
+        ros.close()
+
+
+@pytest.mark.parametrize("order", ["label_first", "camera_info_last"])
+def test_trainer_pairs_messages_in_any_order(tmp_path, order):
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+    from epipose_core.render import render_person_view
+    from epipose_core.synthetic import ring_of_cameras, walking_person
+    from epipose_ros import conversions
+    from epipose_ros.qos import RESULT_QOS
+
+    ros = RosHarness()
+    try:
+        node = ros.add(
+            TrainerNode(
+                context=ros.context,
+                parameter_overrides=[
+                    Parameter(k, value=v)
+                    for k, v in _parameters(
+                        tmp_path, cameras=["cam0"], image_transport="raw"
+                    ).items()
+                ],
+            )
+        )
+        source = ros.node("source")
+        publishers = {
+            "image": source.create_publisher(Image, "cam0/image_raw", RESULT_QOS),
+            "info": source.create_publisher(CameraInfo, "cam0/camera_info", 10),
+            "pose": source.create_publisher(PointCloud2, "cam0/pose2d", RESULT_QOS),
+            "label": source.create_publisher(PointCloud2, "cam0/pose3d_label", RESULT_QOS),
+        }
+        assert wait_for(lambda: all(p.get_subscription_count() > 0 for p in publishers.values()))
+        camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+        joints = walking_person(2)[0]
+        header = conversions.header(1_000, "cam0_optical_frame")
+        messages = {
+            "image": conversions.array_to_image(render_person_view(camera, joints), header),
+            "info": conversions.camera_to_camera_info(camera, header),
+            "pose": conversions.pose2d_to_cloud(
+                camera.project(joints)[None], np.ones((1, 17)), header
+            ),
+            "label": conversions.pose3d_to_cloud(
+                camera.to_camera_frame(joints)[None], np.ones((1, 17)), header
+            ),
+        }
+        sequence = {
+            "label_first": ["info", "label", "image", "pose"],
+            "camera_info_last": ["image", "pose", "info", "label"],
+        }[order]
+        for name in sequence:
+            publishers[name].publish(messages[name])
+            time.sleep(0.3)  # the order is the point: let each arrive before the next
+        assert wait_for(lambda: len(node.store) == 1, 10), node.errors
+        assert node.errors == 0
+        image, targets, _ = node.store.sample(0)
+        assert image.shape == (64, 64, 3) and np.abs(targets[:, :2]).max() < 0.5
     finally:
         ros.close()
