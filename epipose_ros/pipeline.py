@@ -199,6 +199,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
     rig = read_rig(bag)
     backend = _backend(bag, rig, options)
     inference_camera = _inference_camera(rig, options) if options.learn else None
+    folder = _fresh_training_dir(out, options) if options.learn else None
     ros_arguments = (
         ["--ros-args", "--params-file", options.params_file] if options.params_file else []
     )
@@ -217,8 +218,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
             )
         )
         trainer = None
-        if options.learn:
-            folder = _fresh_training_dir(out, options)
+        if folder is not None:
             trainer = session.add(
                 TrainerNode(
                     context=context,
