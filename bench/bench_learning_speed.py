@@ -80,6 +80,7 @@ def node_inference(bag: Path, checkpoint: Path, frames: int) -> tuple[float, lis
     import subprocess
 
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import CameraInfo, CompressedImage, PointCloud2
@@ -124,6 +125,14 @@ def node_inference(bag: Path, checkpoint: Path, frames: int) -> tuple[float, lis
             answered.notify_all()
 
     source.create_subscription(PointCloud2, f"{camera.name}/pose3d", on_pose3d, RESULT_QOS)
+    diagnostics: dict[str, str] = {}
+
+    def on_diagnostics(message: DiagnosticArray) -> None:
+        for status in message.status:
+            if status.name.startswith("epipose/inference"):
+                diagnostics.update({value.key: value.value for value in status.values})
+
+    source.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(source)
     spinner = threading.Thread(target=executor.spin, daemon=True)
@@ -157,6 +166,8 @@ def node_inference(bag: Path, checkpoint: Path, frames: int) -> tuple[float, lis
     with answered:
         answered.wait_for(lambda: len(latencies) + warmed >= len(images), 10)
     rate = len(latencies) / (time.perf_counter() - started)
+    time.sleep(1.5)  # one more diagnostics message, with every frame in it
+    print(f"inference node diagnostics: {diagnostics}", file=sys.stderr)
     executor.shutdown(timeout_sec=5)
     source.destroy_node()
     rclpy.try_shutdown(context=context)
