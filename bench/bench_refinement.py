@@ -6,7 +6,9 @@
 Takes the self-supervised model that bench_learning.py trained and fits the refinement unit
 without any 3D ground truth, two ways: on the model's own poses against the pseudo-labels of
 the training bag's crops (all five cameras: four it trained on, one it never saw), and on the
-pseudo-labels seen from random views with noise fitted to the model's residuals. Then it scores
+pseudo-labels seen from random views with noise fitted to the model's residuals (on all
+training crops, or only on the training bag's fifth camera, which the model never trained on,
+so its residuals look like the errors it makes in use; still no ground truth). Then it scores
 the test bag's held-out camera (other motion, other rig, never seen by model or unit): PMPJPE
 in mm against the ground truth, before and after.
 """
@@ -51,10 +53,20 @@ def main() -> None:
     before = pmpjpe(test_poses * 1000, truth * 1000)
     predictions = predict_cache(model_path, train_cache)
     results = {"before_mm": before, "test_crops": len(testing)}
-    for name, mocap in (("pairs", None), ("simulated", predictions.labels)):
+    unseen = predictions.cameras == 4  # the training bag's camera no model trained on
+    variants = (
+        ("pairs", None, None),
+        ("simulated", predictions.labels, None),
+        ("simulated_unseen_noise", predictions.labels, unseen),
+    )
+    for name, mocap, noise_from in variants:
         started = time.perf_counter()
         unit, report = fit_refinement(
-            predictions, mocap, views=arguments.views, epochs=arguments.epochs
+            predictions,
+            mocap,
+            views=arguments.views,
+            epochs=arguments.epochs,
+            noise_from=noise_from,
         )
         after = pmpjpe(refine(unit, test_poses) * 1000, truth * 1000)
         results[name] = {
@@ -71,6 +83,10 @@ def main() -> None:
     for name, text in (
         ("pairs", "refined, unit trained on its own poses vs pseudo-labels"),
         ("simulated", "refined, unit trained on pseudo-labels from random views + fitted noise"),
+        (
+            "simulated_unseen_noise",
+            "the same, noise fitted on the training bag's camera the model never saw",
+        ),
     ):
         row = results[name]
         print(f"| {text} | {row['after_mm']:.1f} | {row['change_percent']:+.1f} % |")

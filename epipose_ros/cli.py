@@ -202,6 +202,8 @@ def _refine(arguments: argparse.Namespace) -> int:
                 raise ValueError(f"{arguments.mocap}: needs 'poses' (N, 17, 3) in metres")
             mocap = arrays["poses"].astype(float)
     predictions = predict_cache(arguments.model, LabelCache(arguments.cache))
+    if mocap is None and arguments.mode == "simulated":
+        mocap = predictions.labels  # the rig's own labels as the clean poses
     with tqdm(total=arguments.epochs, desc="refinement", unit="epoch") as bar:
         model, report = fit_refinement(
             predictions,
@@ -386,9 +388,16 @@ def build_parser() -> argparse.ArgumentParser:
     refinement.add_argument("--model", required=True, help="the monocular model (run/last.pt)")
     refinement.add_argument("--out", required=True, help="the refinement file to write")
     refinement.add_argument(
+        "--mode",
+        default="simulated",
+        choices=["simulated", "pairs"],
+        help="simulated (measured better): clean poses from random views + the model's fitted "
+        "noise; pairs: the model's own poses against the cache's labels",
+    )
+    refinement.add_argument(
         "--mocap",
-        help="clean poses (.npz 'poses' (N, 17, 3), metres) seen from random views with the "
-        "model's own noise; default: the model's predictions against the cache's labels",
+        help="clean poses for the simulated mode (.npz 'poses' (N, 17, 3), metres; any motion "
+        "capture); default: the cache's pseudo-labels",
     )
     refinement.add_argument("--views", type=int, default=8, help="views per mocap pose")
     refinement.add_argument("--epochs", type=int, default=30)

@@ -68,3 +68,38 @@ def test_too_small_a_dataset_and_a_missing_cache_are_named(cache, tmp_path):
         train(cache, tmp_path / "run", TrainingOptions(batch_size=10_000))
     with pytest.raises(ValueError, match="run `epipose label"):
         LabelCache(tmp_path / "nothing")
+
+
+def test_refine_command_fits_a_unit_the_inference_node_can_load(cache, tmp_path):
+    import subprocess
+    import sys
+
+    from epipose_core.refinement import load_refinement
+
+    train(
+        cache,
+        tmp_path / "run",
+        TrainingOptions(epochs=1, batch_size=16, depth_bins=8, backbone=18),
+    )
+    epipose = Path(sys.executable).with_name("epipose")
+    command = [str(epipose), "refine", str(cache), "--model", str(tmp_path / "run" / "last.pt")]
+    for mode in ("simulated", "pairs"):
+        out = tmp_path / f"{mode}.pt"
+        run = subprocess.run(
+            [*command, "--out", str(out), "--mode", mode, "--epochs", "2", "--views", "2"],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert run.returncode == 0, run.stderr[-2000:]
+        assert "held-out crops PMPJPE against the pseudo-labels" in run.stdout
+        assert load_refinement(out, 17).config.width == 1024
+    np.savez(tmp_path / "mocap.npz", joints=np.zeros((3, 17, 3)))
+    bad = subprocess.run(
+        [*command, "--out", str(tmp_path / "x.pt"), "--mocap", str(tmp_path / "mocap.npz")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert bad.returncode != 0 and "needs 'poses' (N, 17, 3)" in bad.stderr
+    assert "Traceback" not in bad.stderr and not (tmp_path / "x.pt").exists()

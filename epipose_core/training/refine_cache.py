@@ -32,6 +32,7 @@ class CachePredictions:
     predicted: np.ndarray
     labels: np.ndarray
     frames: np.ndarray  # (N,) stamps, to split by frame
+    cameras: np.ndarray  # (N,) camera index of each crop
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,9 @@ def predict_cache(model_path: str | Path, cache: LabelCache, indices=None) -> Ca
     model = load_checkpoint(model_path)
     targets = predict_targets(model, cache, indices)
     predicted = poses_from_targets(targets, cache, indices, labels[:, ROOT_JOINT, 2])
-    return CachePredictions(predicted, labels, cache.arrays["stamp"][indices])
+    return CachePredictions(
+        predicted, labels, cache.arrays["stamp"][indices], cache.arrays["camera"][indices]
+    )
 
 
 def fit_refinement(
@@ -65,9 +68,12 @@ def fit_refinement(
     config: RefinementConfig | None = None,
     seed: int = 0,
     progress=None,
+    noise_from: np.ndarray | None = None,
 ) -> tuple[RefinementNet, RefinementReport]:
     """Train the unit on the model's own (prediction, label) pairs, or, with ``mocap`` (M, 17, 3)
-    clean poses, on those poses seen from random views with noise fitted to the model's errors;
+    clean poses, on those poses seen from random views with noise fitted to the model's errors
+    (on the crops where the (N,) mask ``noise_from`` is true, e.g. a camera the model did not
+    train on, whose errors are like those it will make in use; default: all training frames);
     the last ``validation_fraction`` of the frames (by stamp) are kept out to report on."""
     frames = np.unique(predictions.frames)
     cut = frames[int(len(frames) * (1 - validation_fraction))]
@@ -79,7 +85,8 @@ def fit_refinement(
     if mocap is None:
         noisy, clean = predicted[training], labels[training]
     else:
-        noise = NoiseModel.fit(predicted[training], labels[training])
+        fitted = training if noise_from is None else training & noise_from
+        noise = NoiseModel.fit(predicted[fitted], labels[fitted])
         noisy, clean = simulated_pairs(mocap, noise, views, np.random.default_rng(seed))
     batch = min(256, len(noisy))
     model = train_refinement(
