@@ -64,7 +64,10 @@ def bench_pose2sim(work: Path) -> list[str]:
         "--out",
         str(bag),
     )
-    pipeline_s, _ = _epipose("pipeline", str(bag), "--out", str(out), "--detector", "mediapipe")
+    # calibration and labels only: the footage has no 3D truth to judge a monocular model by
+    pipeline_s, _ = _epipose(
+        "pipeline", str(bag), "--out", str(out), "--detector", "mediapipe", "--no-learn"
+    )
     summary = json.loads(out.with_suffix(".summary.json").read_text())
     report = summary["against_reference"]
     print(json.dumps({"pose2sim": report, "seconds": pipeline_s}))
@@ -88,16 +91,19 @@ def bench_demo(work: Path) -> list[str]:
     seconds, stdout = _epipose("pipeline", str(ROOT / "bags" / "demo.mcap"), "--out", str(out))
     summary = json.loads(out.with_suffix(".summary.json").read_text())
     truth = summary["against_ground_truth"]
+    monocular, training = summary["monocular"], summary["training"]
     print(json.dumps({"demo": {"seconds": seconds, **summary["against_reference"], **truth}}))
     return [
         "The main job, `epipose pipeline bags/demo.mcap` (4 synthetic cameras x 150 frames, "
-        "ground_truth detector with 1 px noise):",
+        "ground_truth detector with 1 px noise; all four nodes, 40 training steps):",
         "",
-        "| wall time | extrinsics median / max | labels vs ground truth | after one similarity |",
-        "| --- | --- | --- | --- |",
+        "| wall time | extrinsics median / max | labels after one similarity | training | "
+        "monocular on the held-out camera, PMPJPE |",
+        "| --- | --- | --- | --- | --- |",
         f"| {seconds:.1f} s | {summary['against_reference']['median_deg']:.2f} / "
-        f"{summary['against_reference']['max_deg']:.2f} deg | {truth['mpjpe_mm']:.0f} mm "
-        f"(scale from a 1.7 m person; the figure is 1.75 m) | {truth['aligned_mm']:.1f} mm |",
+        f"{summary['against_reference']['max_deg']:.2f} deg | {truth['aligned_mm']:.1f} mm | "
+        f"{training['steps']} steps in {training['seconds']:.0f} s | "
+        f"{monocular['pmpjpe_mm']:.0f} mm |",
         "",
         "```",
         *[line for line in stdout.strip().splitlines() if not re.match(r"^\s*$", line)],
