@@ -91,9 +91,10 @@ class TrainerNode(Node):
         )
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.store = SampleStore(dataset)
-        self.trainer = OnlineTrainer(
-            self.store, run, config, batch_size=max(1, batch), device=device
-        )
+        self._config = config
+        self.trainer: OnlineTrainer | None = None  # made in the training thread, see _train
+        self._ready = threading.Event()
+        self._start_error: Exception | None = None
         self._pending = {
             camera: {kind: OrderedDict() for kind in ("image", "pose", "label", "crop")}
             for camera in self.cameras
@@ -135,8 +136,14 @@ class TrainerNode(Node):
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(Trigger, "epipose/save_checkpoint", self._on_save)
         self.create_timer(1.0, self._publish_diagnostics)
-        self._worker = threading.Thread(target=self._train, name="trainer", daemon=True)
+        self._worker = threading.Thread(
+            target=self._train, args=(run, max(1, batch), device), name="trainer", daemon=True
+        )
         self._worker.start()
+        self._ready.wait()
+        if self._start_error is not None:
+            super().destroy_node()
+            raise self._start_error
         self.get_logger().info(
             f"{len(self.store)} samples in {dataset}; training from step {self.trainer.step_count}"
         )
@@ -197,7 +204,7 @@ class TrainerNode(Node):
         points2d, confidence2d = conversions.cloud_to_pose2d(pose)
         if points2d.shape[0] != 1:
             return None  # nobody, or several people
-        size = self.trainer.model.config.input_size
+        size = self._config.input_size
         crop = crop_around(points2d[0, :N_H36M], confidence2d[0, :N_H36M], size)
         if crop is None:
             return None
@@ -244,7 +251,18 @@ class TrainerNode(Node):
         """Whether ``max_steps`` are trained and their checkpoint written."""
         return self._done.is_set()
 
-    def _train(self) -> None:
+    def _train(self, run: str, batch_size: int, device: str) -> None:
+        # The model is made (and resumed) in this thread: once another thread had run a torch
+        # op, torch ran this thread's work on one core of two (measured for the inference node).
+        try:
+            self.trainer = OnlineTrainer(
+                self.store, run, self._config, batch_size=batch_size, device=device
+            )
+        except Exception as error:  # reported by __init__: the node does not start
+            self._start_error = error
+            return
+        finally:
+            self._ready.set()
         last_save = time.monotonic()
         while not self._stop.is_set():
             if self.max_steps and self.trainer.step_count >= self.max_steps:
