@@ -225,3 +225,20 @@ def test_trainer_pairs_messages_in_any_order(tmp_path, order):
         assert image.shape == (64, 64, 3) and np.abs(targets[:, :2]).max() < 0.5
     finally:
         ros.close()
+
+
+def test_trainer_refuses_at_start_a_run_folder_of_another_model(trained, tmp_path):
+    from epipose_core.models import CheckpointError
+
+    shutil.copytree(trained[0], tmp_path, dirs_exist_ok=True)
+    ros = RosHarness()
+    try:
+        bigger = _parameters(tmp_path, depth_bins=16)  # the run folder holds an 8-bin model
+        with pytest.raises(CheckpointError, match="use another run folder"):
+            TrainerNode(
+                context=ros.context,
+                parameter_overrides=[Parameter(k, value=v) for k, v in bigger.items()],
+            )
+        assert read_checkpoint(tmp_path / "run" / "last.pt")["config"]["depth_bins"] == 8
+    finally:
+        ros.close()
