@@ -26,6 +26,7 @@ from typing import Literal
 
 import numpy as np
 
+from .pose_arrays import as_poses
 from .pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore, cluster_stability, fit_default_scores
 from .skeleton import H36M_JOINTS
 
@@ -69,15 +70,6 @@ PCK_THRESHOLD_MM = 150.0
 AUC_THRESHOLDS_MM: tuple[float, ...] = tuple(np.arange(0.0, 151.0, 5.0).tolist())
 
 
-def _as_poses(poses: np.ndarray, name: str) -> np.ndarray:
-    poses = np.asarray(poses, dtype=float)
-    if poses.ndim != 3 or poses.shape[-1] != 3:
-        raise ValueError(f"{name} must be (N, J, 3) poses, got shape {poses.shape}")
-    if poses.shape[0] == 0 or poses.shape[1] == 0:
-        raise ValueError(f"{name} is empty (shape {poses.shape}): there is nothing to score")
-    return poses
-
-
 def _joint_indices(joints: Joints, n_joints: int) -> np.ndarray:
     if joints is None:
         return np.arange(n_joints)
@@ -117,7 +109,7 @@ def _prepare(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Check, root-centre and select: (N, J', 3) pred and gt with zeros where left out, and
     (N, J') weights, 1 where a joint is scored."""
-    pred, gt = _as_poses(pred, "pred"), _as_poses(gt, "gt")
+    pred, gt = as_poses(pred, "pred"), as_poses(gt, "gt")
     if pred.shape[1] != gt.shape[1]:
         raise ValueError(
             f"pred has {pred.shape[1]} joints but gt has {gt.shape[1]}: "

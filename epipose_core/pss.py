@@ -23,6 +23,7 @@ from typing import Literal
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from .pose_arrays import as_poses
 from .skeleton import H36M_JOINTS
 
 __all__ = [
@@ -43,11 +44,8 @@ _FILE_VERSION = 1
 
 
 def _as_poses(poses: np.ndarray, name: str) -> np.ndarray:
-    poses = np.asarray(poses, dtype=float)
-    if poses.ndim != 3 or poses.shape[-1] != 3:
-        raise ValueError(f"{name} must be (N, J, 3) poses, got shape {poses.shape}")
-    if poses.shape[0] == 0 or poses.shape[1] == 0:
-        raise ValueError(f"{name} is empty (shape {poses.shape}): there is nothing to score")
+    """:func:`as_poses`, and complete: k-means and the nearest centre need every joint."""
+    poses = as_poses(poses, name)
     if not np.isfinite(poses).all():
         pose = int(np.argwhere(~np.isfinite(poses))[0, 0])
         raise ValueError(
