@@ -74,3 +74,14 @@ def pixel_reprojection_sq(
     """(N,) summed squared pixel distance between observed and reprojected points."""
     projected = np.stack([camera.project(points3d) for camera in cameras])
     return ((projected - pixels) ** 2).sum(axis=(0, 2))
+
+
+# A params file with a small trainer, so a four-node pipeline run trains in seconds on a CPU.
+SMALL_TRAINER_PARAMS = """
+trainer:
+  ros__parameters:
+    input_size: 64
+    depth_bins: 8
+    batch_size: 8
+    min_samples: 16
+"""

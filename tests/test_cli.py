@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import SMALL_TRAINER_PARAMS
 
 from epipose_core.calibration_io import load_calibration, write_epipose_json
 from epipose_core.synthetic import ring_of_cameras
@@ -212,10 +213,7 @@ def test_pipeline_command_on_the_tiny_bag(tmp_path):
     out = tmp_path / "out.mcap"
     tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
     params = tmp_path / "params.yaml"
-    params.write_text(
-        "trainer:\n  ros__parameters:\n    input_size: 64\n    depth_bins: 8\n"
-        "    batch_size: 8\n    min_samples: 16\n"
-    )
+    params.write_text(SMALL_TRAINER_PARAMS)
     run = _run(
         "pipeline", str(tiny), "--out", str(out), "--params", str(params), "--train-steps", "2",
         "--inference-camera", "cam0", timeout=300,

@@ -17,6 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import SMALL_TRAINER_PARAMS
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
@@ -27,14 +28,6 @@ from epipose_ros.bag import BagReader, BagWriter
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
-SMALL_TRAINER = """
-trainer:
-  ros__parameters:
-    input_size: 64
-    depth_bins: 8
-    batch_size: 8
-    min_samples: 16
-"""
 SETS = ("monocular", "labels")
 FIGURES = (
     "errors_per_joint.png",
@@ -59,7 +52,7 @@ def _run(*arguments: str, timeout: float = 120.0) -> subprocess.CompletedProcess
 def pipeline_out(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("eval_pipeline")
     params = folder / "params.yaml"
-    params.write_text(SMALL_TRAINER)
+    params.write_text(SMALL_TRAINER_PARAMS)
     out = folder / "out.mcap"
     completed = _run(
         "pipeline", TINY, "--out", out, "--params", params, "--train-steps", "2", timeout=240

@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import SMALL_TRAINER_PARAMS
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
@@ -28,22 +29,11 @@ BAGS = Path(__file__).resolve().parents[1] / "bags"
 TINY = BAGS / "tiny.mcap"
 
 
-# A small model, so that the four-node run stays a few seconds of training on a CPU.
-SMALL_TRAINER = """
-trainer:
-  ros__parameters:
-    input_size: 64
-    depth_bins: 8
-    batch_size: 8
-    min_samples: 16
-"""
-
-
 @pytest.fixture(scope="module")
 def pipeline_run(tmp_path_factory):
     folder = tmp_path_factory.mktemp("pipeline")
     params = folder / "params.yaml"
-    params.write_text(SMALL_TRAINER)
+    params.write_text(SMALL_TRAINER_PARAMS)
     out = folder / "out.mcap"
     options = PipelineOptions(
         detector="ground_truth", noise_px=1.0, params_file=str(params), train_steps=3
