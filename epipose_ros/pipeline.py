@@ -130,6 +130,25 @@ def _first_person(message: PointCloud2) -> np.ndarray:
     return np.where(confidence[..., None] > 0, points, np.nan)[0]
 
 
+class _Lockstep:
+    """A player's pace: before each image, wait until the node it feeds has answered all but
+    ``window`` of the images sent so far (10 s at most), so an offline replay loses no frame
+    however slow the node is."""
+
+    def __init__(self, images, answered, window: int, who: str, logger, progress):
+        self.images, self.answered, self.window = set(images), answered, window
+        self.who, self.logger, self.progress = who, logger, progress
+        self.sent = 0
+
+    def __call__(self, log_time_ns: int, topic: str) -> None:
+        if topic not in self.images:
+            return
+        if not _wait(lambda: self.answered() >= self.sent - self.window, timeout_s=10):
+            self.logger.warning(f"the {self.who} did not answer for 10 s; going on")
+        self.sent += 1
+        self.progress.update(1)
+
+
 def _wait(condition, timeout_s: float = _WAIT_S, period_s: float = 0.05) -> bool:
     deadline = time.monotonic() + timeout_s
     while not condition():
@@ -139,14 +158,16 @@ def _wait(condition, timeout_s: float = _WAIT_S, period_s: float = 0.05) -> bool
     return True
 
 
-def _configured(params_file: str | None, node: str, name: str) -> bool:
-    """Whether a params YAML sets ``name`` for ``node`` (or for every node, '/**')."""
+def _configured(params_file: str | None, node: str, name: str):
+    """The value a params YAML sets for ``node``'s ``name`` (or for every node, '/**'), or None."""
     if not params_file:
-        return False
+        return None
     content = yaml.safe_load(Path(params_file).read_text()) or {}
-    return any(
-        name in (content.get(key) or {}).get("ros__parameters", {}) for key in (node, "/**")
-    )
+    for key in (node, "/**"):
+        value = ((content.get(key) or {}).get("ros__parameters") or {}).get(name)
+        if value is not None:
+            return value
+    return None
 
 
 def _recorded_topics(rig: BagRig, record_images: bool) -> list[str]:
@@ -309,7 +330,7 @@ def _detector_overrides(rig: BagRig, backend: str, options: PipelineOptions) -> 
 
 def _calibration_overrides(rig: BagRig, options: PipelineOptions) -> list[Parameter]:
     overrides = [Parameter("cameras", value=rig.names)]
-    if not _configured(options.params_file, "calibration", "min_frames"):
+    if _configured(options.params_file, "calibration", "min_frames") is None:
         # Calibrate once most of a short bag is in, not after a fixed count it never reaches.
         overrides.append(Parameter("min_frames", value=max(2, min(300, int(0.9 * rig.frames)))))
     for name, value in (
@@ -341,13 +362,8 @@ def _trainer_overrides(
 
 def _backlog(options: PipelineOptions) -> int:
     """The calibration node's backlog: the frames it labels once it has calibrated."""
-    if options.params_file:
-        content = yaml.safe_load(Path(options.params_file).read_text()) or {}
-        for key in ("calibration", "/**"):
-            value = ((content.get(key) or {}).get("ros__parameters") or {}).get("backlog")
-            if value is not None:
-                return int(value)
-    return CalibrationNode.DEFAULT_BACKLOG
+    value = _configured(options.params_file, "calibration", "backlog")
+    return CalibrationNode.DEFAULT_BACKLOG if value is None else int(value)
 
 
 def _first_pass(
@@ -364,18 +380,15 @@ def _first_pass(
 ) -> PipelineSummary:
     """Every camera through detection, calibration and labelling; the summary so far."""
     cameras = rig.names
-    images = set(rig.image_topics)
     progress = tqdm(total=rig.frames * len(cameras), desc="pipeline", unit="image")
-    sent = [0]
-
-    def pace(log_time_ns: int, topic: str) -> None:
-        if topic not in images:
-            return
-        window = 2 * len(cameras) - 1  # the detector's queue holds 2 frames per camera
-        if not _wait(lambda: monitor.poses >= sent[0] - window, timeout_s=10):
-            monitor.get_logger().warning("the detector did not answer for 10 s; going on")
-        sent[0] += 1
-        progress.update(1)
+    pace = _Lockstep(
+        rig.image_topics,
+        lambda: monitor.poses,
+        2 * len(cameras) - 1,  # the detector's queue holds 2 frames per camera
+        "detector",
+        monitor.get_logger(),
+        progress,
+    )
 
     player = session.add(
         BagPlayer(
@@ -392,7 +405,7 @@ def _first_pass(
     _wait(lambda: wanted <= set(recorder.recorded_topics), timeout_s=10)
     _wait(lambda: all(player.count_subscribers(topic) > 0 for topic in player.topics), 10)
     player.play()
-    sent_total = sent[0] if not options.rate else rig.frames * len(cameras)
+    sent_total = pace.sent if not options.rate else rig.frames * len(cameras)
     _wait(lambda: detector.stats()["handled"] >= sent_total, timeout_s=120)
     _wait(lambda: calibration.counts["poses"] >= detector.stats()["published"])
     progress.close()
@@ -499,18 +512,11 @@ def _inference_pass(
         )
     )
     progress = tqdm(total=rig.frames, desc=f"inference on {camera}", unit="image")
-    sent = [0]
 
     def answered() -> int:
         return inference.published + inference.errors
 
-    def pace(log_time_ns: int, topic: str) -> None:
-        if topic != image_topic:
-            return
-        if not _wait(lambda: answered() >= sent[0] - 1, timeout_s=10):
-            monitor.get_logger().warning("the inference node did not answer for 10 s; going on")
-        sent[0] += 1
-        progress.update(1)
+    pace = _Lockstep([image_topic], answered, 1, "inference node", monitor.get_logger(), progress)
 
     player = session.add(
         BagPlayer(
@@ -524,7 +530,7 @@ def _inference_pass(
     _wait(lambda: f"/{camera}/pose3d" in recorder.recorded_topics, timeout_s=10)
     _wait(lambda: all(player.count_subscribers(topic) > 0 for topic in played), 10)
     player.play()
-    _wait(lambda: answered() >= sent[0], timeout_s=60)
+    _wait(lambda: answered() >= pace.sent, timeout_s=60)
     progress.close()
     _wait(lambda: recorder.message_counts.get(f"/{camera}/pose3d", 0) >= inference.published)
     report = {
