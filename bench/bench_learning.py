@@ -28,12 +28,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import torch  # noqa: E402
 
 from epipose_core.geometry import similarity_transform  # noqa: E402
 from epipose_core.geometry.rotations import apply_similarity  # noqa: E402
-from epipose_core.training.dataset import CropDataset, LabelCache  # noqa: E402
-from epipose_core.training.targets import Crop, joints_from_targets  # noqa: E402
+from epipose_core.training.dataset import LabelCache  # noqa: E402
+from epipose_core.training.predict import poses_from_targets, predict_targets  # noqa: E402
 from epipose_core.training.trainer import TrainingOptions, train  # noqa: E402
 from epipose_ros.label_cache import build_label_cache  # noqa: E402
 from epipose_ros.recordings import SynthOptions, synthesize_bag  # noqa: E402
@@ -48,30 +47,11 @@ def _pmpjpe_mm(predicted: np.ndarray, truth: np.ndarray) -> np.ndarray:
     return np.array(errors)
 
 
-def _poses(targets: np.ndarray, cache: LabelCache, indices: np.ndarray) -> np.ndarray:
-    from epipose_core.camera import Camera
-
-    arrays = cache.arrays
-    poses = []
-    for row, index in enumerate(indices):
-        crop = Crop(arrays["crop_corner"][index], float(arrays["crop_side"][index]), cache.size)
-        camera = Camera(arrays["K"][index])
-        depth = float(arrays["truth_camera"][index][0, 2])
-        poses.append(joints_from_targets(targets[row], camera, crop, root_depth=depth))
-    return np.stack(poses)
-
-
 def _predict(model, cache: LabelCache, indices: np.ndarray) -> np.ndarray:
-    """(N, 17, 3) the model's poses on the cache's crops, in metres in the camera frame."""
-    dataset = CropDataset(cache, indices, "truth")
-    outputs = []
-    with torch.no_grad():
-        for start in range(0, len(dataset), 64):
-            batch = torch.stack(
-                [dataset[i][0] for i in range(start, min(start + 64, len(dataset)))]
-            )
-            outputs.append(model(batch).numpy())
-    return _poses(np.concatenate(outputs).astype(float), cache, indices)
+    """(N, 17, 3) the model's poses on the crops, metres in the camera frame, each root at the
+    truth's depth (PMPJPE does not see it)."""
+    depths = cache.arrays["truth_camera"][indices][:, 0, 2]
+    return poses_from_targets(predict_targets(model, cache, indices), cache, indices, depths)
 
 
 def main() -> None:
@@ -116,7 +96,9 @@ def main() -> None:
                 "train_seconds": round(seconds, 1),
             }
         mean_targets = np.nanmean(train_cache.arrays["truth_targets"][training], axis=0)
-        mean_pose = _poses(np.repeat(mean_targets[None], len(testing), 0), test_cache, testing)
+        mean_pose = poses_from_targets(
+            np.repeat(mean_targets[None], len(testing), 0), test_cache, testing, truth[:, 0, 2]
+        )
         results["mean_pose"] = {"pmpjpe_mm": float(_pmpjpe_mm(mean_pose, truth).mean())}
         if arguments.out:
             np.savez(
