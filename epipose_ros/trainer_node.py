@@ -17,6 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
+from typing import NamedTuple
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
@@ -38,6 +39,13 @@ from .spin import spin_node
 __all__ = ["TrainerNode", "main"]
 
 _RUNTIME = ("training_enabled", "max_steps", "min_samples")
+
+
+class _Uncropped(NamedTuple):
+    """An image and its pose2d that came before camera_info: cropped once the label is in."""
+
+    image: object
+    pose: PointCloud2
 
 
 class TrainerNode(Node):
@@ -181,14 +189,17 @@ class TrainerNode(Node):
             if cropped is None:
                 # Without camera_info yet the pair waits whole, and is cropped with its label.
                 cropped = (
-                    self._crop(camera, image, pose) if camera in self._info else (image, pose)
+                    self._crop(camera, image, pose)
+                    if camera in self._info
+                    else _Uncropped(image, pose)
                 )
+                if cropped is None:
+                    return  # nobody, or several people
                 with self._lock:
-                    if cropped is None or stamp not in self._pending[camera]["label"]:
-                        if cropped is not None:
-                            self._pending[camera]["crop"][stamp] = cropped
+                    label = self._pending[camera]["label"].pop(stamp, None)
+                    if label is None:
+                        self._pending[camera]["crop"][stamp] = cropped
                         return
-                    label = self._pending[camera]["label"].pop(stamp)
             self._store(camera, stamp, cropped, label)
         except Exception as error:  # a bad sample must not stop the node
             self.errors += 1
@@ -212,8 +223,8 @@ class TrainerNode(Node):
         return crop_image(pixels, crop), crop, conversions.camera_info_to_camera(info, camera)
 
     def _store(self, camera: str, stamp: int, cropped, label) -> None:
-        if len(cropped) == 2:  # an image and its pose2d that came before camera_info
-            cropped = self._crop(camera, *cropped)
+        if isinstance(cropped, _Uncropped):
+            cropped = self._crop(camera, cropped.image, cropped.pose)
             if cropped is None:
                 return
         pixels, crop, model_camera = cropped
