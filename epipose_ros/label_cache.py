@@ -5,11 +5,12 @@ pseudo-label per frame, and writes for every camera that saw the person:
 
 - ``DIR/images/000123.jpg``: the square person crop (``--size`` pixels) around its 2D pose;
 - ``DIR/labels.npz``: per crop ``targets`` (17, 3) in the scale-free normalisation of
-  ``epipose_core.training.targets``, ``confidence`` (17,), ``keypoints`` (17, 2) the 2D pose in
-  crop pixels, ``camera`` index, ``stamp`` (ns), ``crop_corner`` (2,), ``crop_side``, ``K``
-  (3, 3), ``label_camera`` (17, 3) the pseudo-label in the camera's frame, and, when the bag has
-  ground truth, ``truth_targets`` and ``truth_camera`` (NaN otherwise): the fully supervised
-  mode and the evaluation use those;
+  ``epipose_core.training.targets``, ``confidence`` (17,) (0 for a joint without a finite label,
+  whose target is 0: see ``epipose_core.training.samples``), ``keypoints`` (17, 2) the 2D pose
+  in crop pixels, ``keypoint_confidence`` (17,), ``camera`` index, ``stamp`` (ns),
+  ``crop_corner`` (2,), ``crop_side``, ``K`` (3, 3), ``label_camera`` (17, 3) the pseudo-label
+  in the camera's frame, and, when the bag has ground truth, ``truth_targets`` and
+  ``truth_camera`` (NaN otherwise): the fully supervised mode and the evaluation use those;
 - ``DIR/meta.json``: the bag, cameras, detector, sizes, counts and the calibration's quality.
 
 The arrays are written atomically after the crops, so an interrupted run leaves no labels that
@@ -27,7 +28,8 @@ import numpy as np
 from tqdm import tqdm
 
 from epipose_core.labeling import N_H36M, LabelingOptions, label_frame
-from epipose_core.training.targets import Crop, crop_around, crop_image, targets_from_joints
+from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
+from epipose_core.training.targets import Crop, crop_image, targets_from_joints
 
 from . import conversions
 from .bag import BagReader
@@ -67,29 +69,38 @@ def build_label_cache(
     cameras = result.cameras
     samples: dict[tuple[int, int], dict] = {}
     rejected = 0
+    skipped = dict.fromkeys(SKIP_REASONS, 0)
     for frame in frames:
         label = label_frame(
             cameras, frame.points2d[:, :N_H36M], frame.confidence[:, :N_H36M], options
         )
-        if not label.accepted or not np.isfinite(label.points3d[0]).all():
-            rejected += 1  # no label, or no pelvis to normalise the depth by
+        if not label.accepted:
+            rejected += 1
             continue
         for index in label.cameras:
-            keypoints = frame.points2d[index, :N_H36M]
-            crop = crop_around(keypoints, frame.confidence[index, :N_H36M], size)
-            if crop is None:
+            try:
+                built = build_sample(
+                    frame.points2d[index, :N_H36M],
+                    frame.confidence[index, :N_H36M],
+                    label.in_camera(cameras[index]),
+                    label.confidence,
+                    cameras[index],
+                    size,
+                )
+            except SampleSkippedError as skip:
+                skipped[skip.reason] += 1
                 continue
-            in_camera = label.in_camera(cameras[index])
             sample = {
-                "targets": targets_from_joints(in_camera, cameras[index], crop),
-                "confidence": label.confidence,
-                "keypoints": crop.to_crop(keypoints),
+                "targets": built.targets,
+                "confidence": built.weights,
+                "keypoints": built.keypoints,
+                "keypoint_confidence": built.keypoint_confidence,
                 "camera": index,
                 "stamp": frame.stamps[index],
-                "crop_corner": crop.corner,
-                "crop_side": crop.side,
+                "crop_corner": built.crop.corner,
+                "crop_side": built.crop.side,
                 "K": cameras[index].K,
-                "label_camera": in_camera,
+                "label_camera": built.joints_camera,
                 "truth_targets": np.full((N_H36M, 3), np.nan),
                 "truth_camera": np.full((N_H36M, 3), np.nan),
             }
@@ -98,7 +109,7 @@ def build_label_cache(
                 truth_camera = rig.reference[index].to_camera_frame(truth[0])
                 sample["truth_camera"] = truth_camera
                 sample["truth_targets"] = targets_from_joints(
-                    truth_camera, rig.reference[index], crop
+                    truth_camera, rig.reference[index], built.crop
                 )
             samples[(index, frame.stamps[index])] = sample
     order = sorted(samples, key=lambda key: (key[1], key[0]))
@@ -129,6 +140,7 @@ def build_label_cache(
         "crops": len(order),
         "frames": len(frames),
         "frames_rejected": rejected,
+        "samples_skipped": skipped,
         "reprojection_px": [round(float(v), 3) for v in result.reprojection_error_px],
         "scale": result.scale,
         "has_ground_truth": bool(rig.ground_truth),

@@ -27,9 +27,10 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 
 from epipose_core.labeling import N_H36M
-from epipose_core.models import ModelConfig
+from epipose_core.models import CheckpointError, ModelConfig
 from epipose_core.training.online import OnlineTrainer, SampleStore
-from epipose_core.training.targets import crop_around, crop_image, targets_from_joints
+from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
+from epipose_core.training.targets import crop_around, crop_image
 
 from . import conversions
 from .parameters import declare
@@ -113,6 +114,7 @@ class TrainerNode(Node):
         self._stop = threading.Event()
         self._done = threading.Event()
         self.errors = 0
+        self.skipped = dict.fromkeys(SKIP_REASONS, 0)  # labels that gave no sample, by cause
         self.checkpoints = 0
         self.received = {"image": 0, "pose": 0, "label": 0}
         image_type, suffix = conversions.image_topic(transport)
@@ -208,7 +210,8 @@ class TrainerNode(Node):
             )
 
     def _crop(self, camera: str, image, pose):
-        """(crop pixels, Crop, Camera) of the one person in the image, or None."""
+        """(crop pixels, (keypoints (J, 2), confidences (J,)), Camera) of the one person in
+        the image, or None. The sample's crop is made again from the same keypoints."""
         info = self._info.get(camera)
         if info is None:
             raise ValueError(f"no camera_info on {camera}/camera_info yet")
@@ -220,19 +223,26 @@ class TrainerNode(Node):
         if crop is None:
             return None
         pixels = conversions.image_message_to_array(image, info)
-        return crop_image(pixels, crop), crop, conversions.camera_info_to_camera(info, camera)
+        keypoints = (points2d[0, :N_H36M], confidence2d[0, :N_H36M])
+        return crop_image(pixels, crop), keypoints, conversions.camera_info_to_camera(info, camera)
 
     def _store(self, camera: str, stamp: int, cropped, label) -> None:
         if isinstance(cropped, _Uncropped):
             cropped = self._crop(camera, cropped.image, cropped.pose)
             if cropped is None:
                 return
-        pixels, crop, model_camera = cropped
+        pixels, keypoints, model_camera = cropped
         joints, confidence = conversions.cloud_to_pose3d(label)
         if joints.shape[0] != 1:
             return
-        targets = targets_from_joints(joints[0], model_camera, crop)
-        self.store.append(pixels, targets, confidence[0], self.cameras.index(camera), stamp)
+        try:
+            sample = build_sample(
+                *keypoints, joints[0], confidence[0], model_camera, self._config.input_size
+            )
+        except SampleSkippedError as skip:
+            self.skipped[skip.reason] += 1
+            return
+        self.store.append(pixels, sample, self.cameras.index(camera), stamp, model_camera.K)
 
     # ------------------------------------------------------------ training
 
@@ -302,7 +312,12 @@ class TrainerNode(Node):
 
     def _save(self) -> None:
         self._save_requested.clear()
-        self.trainer.save()
+        try:
+            self.trainer.save()
+        except (CheckpointError, OSError) as error:  # the last good checkpoint stays
+            self.errors += 1
+            self.get_logger().error(f"checkpoint not written: {error}")
+            return
         self.checkpoints += 1
         self.get_logger().info(f"checkpoint at step {self.trainer.step_count}")
 
@@ -318,6 +333,9 @@ class TrainerNode(Node):
         values = {
             "step": trainer.step_count,
             "loss": round(trainer.last_loss, 6),
+            "skipped_steps": trainer.skipped_steps,
+            "labels_without_pelvis": self.skipped["no_pelvis"],
+            "labels_without_crop": self.skipped["no_crop"],
             "images_per_s": round(trainer.images_per_s, 2),
             "samples": len(self.store),
             "checkpoint": str(trainer.checkpoint),

@@ -242,3 +242,67 @@ def test_trainer_refuses_at_start_a_run_folder_of_another_model(trained, tmp_pat
         assert read_checkpoint(tmp_path / "run" / "last.pt")["config"]["depth_bins"] == 8
     finally:
         ros.close()
+
+
+def test_a_label_with_a_gated_joint_does_not_make_the_loss_nan(tmp_path):
+    """Real detections leave joints the reprojection gate rejects: NaN in the label with
+    confidence 0. They must train as weight 0, not turn the loss and the weights NaN."""
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+    from epipose_core.models import load_checkpoint, non_finite_tensors
+    from epipose_core.render import render_person_view
+    from epipose_core.synthetic import ring_of_cameras, walking_person
+    from epipose_ros import conversions
+    from epipose_ros.qos import RESULT_QOS
+
+    ros = RosHarness()
+    try:
+        overrides = _parameters(
+            tmp_path,
+            cameras=["cam0"],
+            image_transport="raw",
+            batch_size=4,
+            min_samples=4,
+            max_steps=3,
+        )
+        node = ros.add(
+            TrainerNode(
+                context=ros.context,
+                parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+            )
+        )
+        source = ros.node("source")
+        publishers = {
+            "image": source.create_publisher(Image, "cam0/image_raw", RESULT_QOS),
+            "info": source.create_publisher(CameraInfo, "cam0/camera_info", 10),
+            "pose": source.create_publisher(PointCloud2, "cam0/pose2d", RESULT_QOS),
+            "label": source.create_publisher(PointCloud2, "cam0/pose3d_label", RESULT_QOS),
+        }
+        assert wait_for(lambda: all(p.get_subscription_count() > 0 for p in publishers.values()))
+        camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+        motion = walking_person(6)
+        for frame, joints in enumerate(motion):
+            header = conversions.header(1_000 + frame, "cam0_optical_frame")
+            label = camera.to_camera_frame(joints)
+            confidence = np.ones(17)
+            label[13], confidence[13] = np.nan, 0.0  # the left wrist failed the gate
+            publishers["info"].publish(conversions.camera_to_camera_info(camera, header))
+            publishers["image"].publish(
+                conversions.array_to_image(render_person_view(camera, joints), header)
+            )
+            publishers["pose"].publish(
+                conversions.pose2d_to_cloud(camera.project(joints)[None], np.ones((1, 17)), header)
+            )
+            publishers["label"].publish(
+                conversions.pose3d_to_cloud(label[None], confidence[None], header)
+            )
+            time.sleep(0.05)
+        assert wait_for(lambda: node.done, 60), (len(node.store), node.errors)
+        assert np.isfinite(node.trainer.last_loss), node.trainer.last_loss
+        assert node.trainer.skipped_steps == 0
+        _, targets, weights = node.store.sample(0)
+        assert np.isfinite(targets).all() and weights[13] == 0 and (weights[:13] > 0).all()
+        model = load_checkpoint(tmp_path / "run" / "last.pt")
+        assert non_finite_tensors(model.state_dict()) == []
+    finally:
+        ros.close()

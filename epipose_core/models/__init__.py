@@ -4,6 +4,7 @@ from .checkpoints import (
     CheckpointError,
     config_from_state_dict,
     load_checkpoint,
+    non_finite_tensors,
     read_checkpoint,
     save_checkpoint,
 )
@@ -24,6 +25,7 @@ __all__ = [
     "config_from_state_dict",
     "joint_probability",
     "load_checkpoint",
+    "non_finite_tensors",
     "normalise_image",
     "read_checkpoint",
     "save_checkpoint",

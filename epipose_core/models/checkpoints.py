@@ -32,6 +32,7 @@ __all__ = [
     "CheckpointError",
     "config_from_state_dict",
     "load_checkpoint",
+    "non_finite_tensors",
     "read_checkpoint",
     "restore_rng_state",
     "rng_state",
@@ -61,14 +62,30 @@ def restore_rng_state(state: dict) -> None:
     random.setstate(state["python"])
 
 
+def non_finite_tensors(state_dict: dict) -> list[str]:
+    """The names of the floating-point tensors of ``state_dict`` that hold a NaN or inf."""
+    return [
+        name
+        for name, value in state_dict.items()
+        if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all()
+    ]
+
+
 def save_checkpoint(
     path: str | Path,
     model: IntegralPoseNet,
     training: dict | None = None,
 ) -> Path:
     """Write ``model`` (and optional training state) to ``path`` atomically: a crash while
-    writing leaves the previous checkpoint, never half a file."""
+    writing leaves the previous checkpoint, never half a file. A model with non-finite weights
+    is refused (CheckpointError), so the file on disk stays the last good one."""
     path = Path(path)
+    broken = non_finite_tensors(model.state_dict())
+    if broken:
+        raise CheckpointError(
+            f"{path}: not written: the model has non-finite weights in {len(broken)} tensors "
+            f"({', '.join(broken[:3])}); the previous checkpoint is kept"
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT,
@@ -162,6 +179,12 @@ def _load_weights(model: IntegralPoseNet, state_dict: dict, path: Path) -> None:
             f"{path}: does not fit a {model.config.backbone}-layer model with "
             f"{model.config.n_joints} joints x {model.config.depth_bins} bins: "
             f"missing {missing[:4]}, unexpected {unexpected[:4]}, wrong shapes {wrong[:4]}"
+        )
+    broken = non_finite_tensors(state_dict)
+    if broken:
+        raise CheckpointError(
+            f"{path}: non-finite weights (NaN or inf) in {len(broken)} tensors "
+            f"({', '.join(broken[:3])}): the training that wrote it diverged"
         )
     model.load_state_dict(state_dict)
 

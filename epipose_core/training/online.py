@@ -3,9 +3,10 @@ takes one step at a time from it and checkpoints so that a kill loses no more th
 since the last checkpoint.
 
 The store is a folder of ``0000042.jpg`` (the person crop) + ``0000042.npz`` (targets (17, 3),
-confidence (17,), camera, stamp) pairs. The ``.npz`` is written last and atomically, so a
-sample without one was cut off by a crash and is ignored; memory holds only the sample
-numbers, however long the node runs.
+confidence (17,), camera, stamp, and what a keypoint lifter trains on: keypoints (17, 2) in crop
+pixels with their confidence, the label in the camera's frame, the crop and K) pairs. The
+``.npz`` is written last and atomically, so a sample without one was cut off by a crash and is
+ignored; memory holds only the sample numbers, however long the node runs.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from ..models import IntegralPoseNet, ModelConfig, read_checkpoint, save_checkpo
 from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
 from ..models.integral import normalise_image
 from .dataset import Augmentation
-from .trainer import weighted_smooth_l1
+from .samples import Sample
+from .trainer import apply_if_finite, weighted_smooth_l1
 
 __all__ = ["OnlineTrainer", "SampleStore"]
 
@@ -42,12 +44,7 @@ class SampleStore:
         return len(self._numbers)
 
     def append(
-        self,
-        crop_bgr: np.ndarray,
-        targets: np.ndarray,
-        confidence: np.ndarray,
-        camera: int,
-        stamp_ns: int,
+        self, crop_bgr: np.ndarray, sample: Sample, camera: int, stamp_ns: int, K: np.ndarray
     ) -> int:
         number = self._next
         self._next += 1
@@ -58,19 +55,37 @@ class SampleStore:
             raise OSError(f"could not write {stem.with_suffix('.jpg')}")
         descriptor, temporary = tempfile.mkstemp(dir=self.folder, suffix=".partial")
         with os.fdopen(descriptor, "wb") as stream:
-            np.savez(stream, targets=targets, confidence=confidence, camera=camera, stamp=stamp_ns)
+            np.savez(
+                stream,
+                targets=sample.targets,
+                confidence=sample.weights,
+                keypoints=sample.keypoints,
+                keypoint_confidence=sample.keypoint_confidence,
+                label_camera=sample.joints_camera,
+                crop_corner=sample.crop.corner,
+                crop_side=sample.crop.side,
+                K=K,
+                camera=camera,
+                stamp=stamp_ns,
+            )
         os.replace(temporary, stem.with_suffix(".npz"))
         self._numbers.append(number)
         return number
 
-    def sample(self, position: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def arrays(self, position: int) -> dict[str, np.ndarray]:
+        """Everything the ``.npz`` of the sample at ``position`` holds."""
         stem = self.folder / f"{self._numbers[position]:07d}"
         with np.load(stem.with_suffix(".npz")) as arrays:
-            targets, confidence = arrays["targets"], arrays["confidence"]
+            return {name: arrays[name] for name in arrays.files}
+
+    def sample(self, position: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(crop pixels, targets (J, 3), weights (J,)) of the sample at ``position``."""
+        arrays = self.arrays(position)
+        stem = self.folder / f"{self._numbers[position]:07d}"
         image = cv2.imread(str(stem.with_suffix(".jpg")), cv2.IMREAD_COLOR)
         if image is None:
             raise ValueError(f"{stem}.jpg is missing or damaged")
-        return image, targets, confidence
+        return image, arrays["targets"], arrays["confidence"]
 
 
 class OnlineTrainer:
@@ -96,6 +111,7 @@ class OnlineTrainer:
         self.augmentation = Augmentation()
         self.rng = np.random.default_rng(seed)
         self.step_count, self.last_loss, self.images_per_s = 0, float("nan"), 0.0
+        self.skipped_steps = 0  # steps whose loss or gradients were not finite
         if self.checkpoint.exists():
             self._resume()
 
@@ -109,10 +125,13 @@ class OnlineTrainer:
         self.optimizer.load_state_dict(saved["training"]["optimizer"])
         restore_rng_state(saved["training"]["rng"])
         self.step_count = saved["training"]["step"]
+        self.skipped_steps = saved["training"].get("skipped_steps", 0)
         self.rng = np.random.default_rng(saved["training"]["seed_sequence"])
         logger.info("resumed %s at step %d", self.checkpoint, self.step_count)
 
     def step(self) -> float:
+        """One step on a random batch; returns its loss. A step whose loss or gradients are
+        not finite is counted in ``skipped_steps`` and not applied."""
         if len(self.store) < self.batch_size:
             raise ValueError(
                 f"{len(self.store)} samples is fewer than one batch of {self.batch_size}"
@@ -132,11 +151,11 @@ class OnlineTrainer:
             torch.stack(targets).to(self.device),
             torch.stack(weights).to(self.device),
         )
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
+        if apply_if_finite(loss, self.model, self.optimizer):
+            self.last_loss = float(loss.detach())
+        else:
+            self.skipped_steps += 1
         self.step_count += 1
-        self.last_loss = float(loss.detach())
         self.images_per_s = self.batch_size / (time.perf_counter() - started)
         return self.last_loss
 
@@ -147,6 +166,7 @@ class OnlineTrainer:
             {
                 "optimizer": self.optimizer.state_dict(),
                 "step": self.step_count,
+                "skipped_steps": self.skipped_steps,
                 "rng": rng_state(),
                 "seed_sequence": int(self.rng.integers(2**31)),
             },

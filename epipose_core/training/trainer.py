@@ -41,7 +41,7 @@ from .distributed import (
     wrap_model,
 )
 
-__all__ = ["TrainingOptions", "train", "weighted_smooth_l1"]
+__all__ = ["TrainingOptions", "apply_if_finite", "train", "weighted_smooth_l1"]
 
 logger = logging.getLogger(__name__)
 MILESTONES = (90 / 140, 120 / 140)
@@ -181,7 +181,7 @@ def _train_in_group(
             num_workers=options.workers,
         )
         network.train()
-        total, count, started = 0.0, 0, time.perf_counter()
+        total, count, skipped, started = 0.0, 0, 0, time.perf_counter()
         bar = tqdm(
             loader,
             desc=f"epoch {epoch + 1}/{options.epochs}",
@@ -192,20 +192,21 @@ def _train_in_group(
         for images, targets, weights in bar:
             images, targets, weights = images.to(device), targets.to(device), weights.to(device)
             loss = weighted_smooth_l1(network(images), targets, weights)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
+            if not apply_if_finite(loss, network, optimizer):
+                skipped += 1
+                continue
             value = float(loss.detach())
             total, count = total + value * len(images), count + len(images)
             bar.set_postfix(loss=f"{value:.4f}")
         scheduler.step()
-        total, count = sum_over_processes([total, count], device, launch)
+        total, count, skipped = sum_over_processes([total, count, skipped], device, launch)
         seconds = time.perf_counter() - started
         rows.append(
             {
                 "epoch": epoch + 1,
-                "loss": total / count,
+                "loss": total / count if count else float("nan"),
                 "images_per_s": count / seconds,
+                "skipped_steps": int(skipped),
                 "lr": optimizer.param_groups[0]["lr"],
             }
         )
@@ -228,8 +229,33 @@ def _train_in_group(
     return model.eval()
 
 
+def apply_if_finite(loss: torch.Tensor, model: torch.nn.Module, optimizer) -> bool:
+    """Backpropagate ``loss`` and step ``optimizer`` only if the loss and every gradient are
+    finite; returns whether the step was applied. One NaN step would otherwise write NaN into
+    every weight through Adam's moments. The backward pass runs even for a non-finite loss:
+    under DDP it is where gradients are averaged, so every process sees the NaN and skips the
+    same step (and none waits for another that skipped its backward)."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    finite = bool(torch.isfinite(loss.detach()))
+    finite = finite and all(
+        bool(torch.isfinite(p.grad).all()) for p in model.parameters() if p.grad is not None
+    )
+    if finite:
+        optimizer.step()
+    else:
+        optimizer.zero_grad(set_to_none=True)
+    return finite
+
+
 def weighted_smooth_l1(predicted, targets, weights) -> torch.Tensor:
-    """Mean smooth L1 over joints and axes, each joint weighted by its label confidence."""
+    """Mean smooth L1 over joints and axes, each joint weighted by its label confidence.
+
+    A joint with weight 0 or a non-finite target adds nothing, not even a NaN gradient (its
+    target is replaced before the loss, since NaN x 0 is NaN)."""
+    usable = (weights > 0) & torch.isfinite(targets).all(-1)
+    targets = torch.where(usable[..., None], targets, torch.zeros_like(targets))
+    weights = torch.where(usable, weights, torch.zeros_like(weights))
     per_joint = torch.nn.functional.smooth_l1_loss(predicted, targets, reduction="none").sum(-1)
     return (per_joint * weights).sum() / weights.sum().clamp_min(1e-6)
 
