@@ -7,7 +7,8 @@ keywords:
   triangulation could not see). Left-out joints may hold NaN; a NaN or inf at a joint that is
   not left out raises ValueError, so a missing joint is never averaged in silently.
 - ``joints``: None (every joint of any skeleton), a protocol name from :data:`PROTOCOLS`
-  (``"h36m17"``, ``"h36m14"``; both need H36M-17 input) or a sequence of joint indices.
+  (``"h36m17"``, ``"h36m14"``, ``"limbs12"``; all need H36M-17 input) or a sequence of joint
+  indices.
 - ``reduce``: ``"mean"`` (a float, over all scored joints of all poses), ``"per_pose"`` (N,),
   ``"per_joint"`` (J',) or ``"none"`` (N, J'), where J' is the number of selected joints.
   Poses or joints with nothing to score come out NaN. :func:`per_sequence` gives the mean per
@@ -35,6 +36,7 @@ __all__ = [
     "DEFAULT_CLUSTER_COUNTS",
     "H36M_14_JOINTS",
     "H36M_17_JOINTS",
+    "H36M_LIMB_JOINTS",
     "PCK_THRESHOLD_MM",
     "PROTOCOLS",
     "PoseStructureScore",
@@ -62,7 +64,23 @@ H36M_17_JOINTS: tuple[int, ...] = tuple(range(len(H36M_JOINTS)))
 H36M_14_JOINTS: tuple[int, ...] = tuple(
     H36M_JOINTS.index(name) for name in H36M_JOINTS if name not in ("hip", "spine", "neck_nose")
 )
-PROTOCOLS: dict[str, tuple[int, ...]] = {"h36m17": H36M_17_JOINTS, "h36m14": H36M_14_JOINTS}
+# The 12 limb joints that BlazePose (and COCO) detect as themselves: hips, knees, ankles (H36M's
+# feet), shoulders, elbows, wrists. A 2D detector's H36M pelvis, spine, thorax, nose and head
+# are made from other keypoints (skeleton.FROM_BLAZEPOSE), so on real footage scoring them
+# measures that mapping more than the pose. In H36M order: 1-6, 11-16.
+H36M_LIMB_JOINTS: tuple[int, ...] = tuple(
+    H36M_JOINTS.index(name)
+    for name in (
+        "right_hip", "right_knee", "right_foot", "left_hip", "left_knee", "left_foot",
+        "left_shoulder", "left_elbow", "left_wrist", "right_shoulder", "right_elbow",
+        "right_wrist",
+    )
+)  # fmt: skip
+PROTOCOLS: dict[str, tuple[int, ...]] = {
+    "h36m17": H36M_17_JOINTS,
+    "h36m14": H36M_14_JOINTS,
+    "limbs12": H36M_LIMB_JOINTS,
+}
 
 PCK_THRESHOLD_MM = 150.0
 # MPI-INF-3DHP's protocol (Mehta et al., 3DV 2017): the AUC is the mean PCK over the thresholds

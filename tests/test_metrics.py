@@ -16,6 +16,7 @@ from epipose_core.metrics import (
     DEFAULT_CLUSTER_COUNTS,
     H36M_14_JOINTS,
     H36M_17_JOINTS,
+    H36M_LIMB_JOINTS,
     PoseStructureScore,
     auc,
     cluster_stability,
@@ -199,6 +200,22 @@ def test_the_14_joint_protocol_drops_pelvis_spine_and_nose():
     names = {H36M_JOINTS[index] for index in H36M_14_JOINTS}
     assert names == set(H36M_JOINTS) - {"hip", "spine", "neck_nose"}
     assert len(H36M_14_JOINTS) == 14 and H36M_17_JOINTS == tuple(range(17))
+
+
+def test_the_limb_protocol_is_the_12_joints_blazepose_detects_as_themselves():
+    assert H36M_LIMB_JOINTS == (1, 2, 3, 4, 5, 6, 11, 12, 13, 14, 15, 16)
+    names = {H36M_JOINTS[index] for index in H36M_LIMB_JOINTS}
+    assert names == set(H36M_JOINTS) - {"hip", "spine", "thorax", "neck_nose", "head"}
+
+
+def test_the_limb_protocol_ignores_the_made_up_joints(poses):
+    gt = poses[:10]
+    pred = _noisy(gt, 15.0, seed=3)
+    pred[:, [0, 7, 8, 9, 10]] += 300.0  # pelvis, spine, thorax, nose, head: not limbs
+    assert pmpjpe(pred, gt, joints="limbs12") == pytest.approx(
+        pmpjpe(pred[:, H36M_LIMB_JOINTS], gt[:, H36M_LIMB_JOINTS])
+    )
+    assert pmpjpe(pred, gt, joints="limbs12") < 0.2 * pmpjpe(pred, gt, joints="h36m14")
 
 
 def test_errors_on_joints_outside_a_protocol_do_not_count(poses):
