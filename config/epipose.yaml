@@ -24,6 +24,7 @@ calibration:
     person_height: 1.7          # metres; 0 keeps the unit baseline
     calibration_keypoints: auto # auto | h36m | all
     min_confidence: 0.3
+    triangulation: robust       # labels: robust | dlt | median | polynomial
     slop_ms: 15.0
     partial_timeout_ms: 100.0
     camera_stopped_ms: 100.0

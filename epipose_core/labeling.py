@@ -18,10 +18,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Camera
+from .geometry import METHODS as TRIANGULATION_METHODS
 from .geometry import CalibrationResult, calibrate, triangulate
 from .skeleton import H36M_JOINTS, height_scale
 
 __all__ = [
+    "TRIANGULATION_METHODS",
     "LabelingOptions",
     "CorrespondenceBuffer",
     "PseudoLabel",
@@ -53,6 +55,10 @@ class LabelingOptions:
         columns: 'auto' (the detector's extra keypoints when it has them, else the H36M
             joints), 'h36m' or 'all': which keypoint columns calibrate.
         min_confidence: keypoints below this confidence are ignored.
+        triangulation: how a label is triangulated (``epipose_core.geometry.triangulate``):
+            'robust' (the default: a view that disagrees by more than ``max_reprojection_px``
+            is left out, so one wrong detection cannot drag a joint), 'dlt', 'median' or
+            'polynomial' (the last two: the paper's, two or more views).
     """
 
     min_frames: int = 100
@@ -63,8 +69,13 @@ class LabelingOptions:
     person_height: float = 1.7
     columns: str = "auto"
     min_confidence: float = 0.3
+    triangulation: str = "robust"
 
     def __post_init__(self):
+        if self.triangulation not in TRIANGULATION_METHODS:
+            raise ValueError(
+                f"triangulation must be one of {TRIANGULATION_METHODS}, got '{self.triangulation}'"
+            )
         if self.columns not in ("auto", "h36m", "all"):
             raise ValueError(f"columns must be 'auto', 'h36m' or 'all', got '{self.columns}'")
         if self.min_frames < 1 or self.max_frames < self.min_frames:
@@ -256,7 +267,13 @@ def label_frame(
     if len(views) < options.min_cameras:
         return PseudoLabel(np.full((n_joints, 3), np.nan), np.zeros(n_joints), empty, False, views)
     masked = np.where(confidence[..., None] > 0, points2d, np.nan)
-    points3d = triangulate(masked, cameras, confidence, method="dlt")
+    points3d = triangulate(
+        masked,
+        cameras,
+        confidence,
+        method=options.triangulation,
+        threshold_px=options.max_reprojection_px,
+    )
     reprojected = np.stack([camera.project(points3d) for camera in cameras])
     errors = np.linalg.norm(reprojected - masked, axis=-1)  # (C, J), NaN where unseen
     with np.errstate(all="ignore"):
@@ -265,8 +282,13 @@ def label_frame(
     weight = np.where(confidence > 0, confidence, np.nan)
     with np.errstate(all="ignore"):
         joint_confidence = np.where(good, np.nanmean(weight, axis=0), 0.0)
-    accepted = bool(good.any()) and float(np.nanmedian(per_joint[good])) <= (
-        options.max_reprojection_px
+    # The robust method leaves out disagreeing views, so its kept joints reproject well by
+    # construction; most of the seen joints must survive too, or two views of garbage that
+    # agree at a joint or two by chance would make a label.
+    seen_by_two = (confidence > 0).sum(axis=0) >= 2
+    accepted = bool(
+        good.sum() >= max(1, 0.5 * seen_by_two.sum())
+        and float(np.nanmedian(per_joint[good])) <= options.max_reprojection_px
     )
     points3d = np.where(good[:, None], points3d, np.nan)
     return PseudoLabel(points3d, np.nan_to_num(joint_confidence), per_joint, accepted, views)

@@ -106,6 +106,12 @@ class CalibrationNode(Node):
                 minimum=0.0,
                 maximum=1.0,
             ),
+            triangulation=declare(
+                self,
+                "triangulation",
+                defaults.triangulation,
+                "labels: 'robust' (drops disagreeing views), 'dlt', 'median' or 'polynomial'",
+            ),
         )
         slop_ms = declare(self, "slop_ms", 15.0, "stamps within this are one frame", minimum=0.1)
         timeout_ms = declare(

@@ -124,3 +124,20 @@ def test_drop_oldest_queue():
     assert results == [None] and not worker.is_alive()
     with pytest.raises(ValueError, match="capacity"):
         DropOldestQueue(0)
+
+
+def test_the_labels_triangulation_is_an_option_and_robust_by_default():
+    scene = make_scene(n_cameras=4, n_frames=1, noise_px=0.5)
+    points, confidence = _frames(scene)
+    points = points[0].copy()
+    points[2, 5] += 80  # one wrong detection of the left knee
+    errors = {}
+    for method in ("robust", "dlt", "median"):
+        label = label_frame(
+            scene.cameras, points, confidence[0], LabelingOptions(triangulation=method)
+        )
+        errors[method] = np.linalg.norm(label.points3d[5] - scene.points3d[0, 5])
+    assert LabelingOptions().triangulation == "robust"
+    assert errors["robust"] < 0.02 and (errors["dlt"] > 0.05 or np.isnan(errors["dlt"]))
+    with pytest.raises(ValueError, match="triangulation must be one of"):
+        LabelingOptions(triangulation="guess")
