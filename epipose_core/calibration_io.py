@@ -9,7 +9,9 @@ The epipose JSON format (``"format": "epipose.calibration"``, version 1)::
 
     {
       "format": "epipose.calibration", "version": 1,
-      "units": "unit_baseline" | "m" | ...,   # what one unit of t is
+      "units": "m" | "baseline" | "unknown" | ...,   # what one unit of t is
+      "scale": "height" | "bone_lengths" | "baseline" | "unit_baseline" | ...,
+      "scale_description": "metric: the triangulated person ...",   # how the scale was set
       "world_frame": "cam0",                  # the camera whose frame is the world
       "cameras": [
         {"name": "cam0", "width": 640, "height": 480,
@@ -18,6 +20,14 @@ The epipose JSON format (``"format": "epipose.calibration"``, version 1)::
          "R": [[...], [...], [...]], "t": [tx, ty, tz]}   # world to camera
       ]
     }
+
+``units`` is ``"m"`` when the scale has a metric reference (the person's height, bone
+lengths, a measured baseline), ``"baseline"`` when it has none (one unit is the distance
+between cameras 0 and 1), ``"unknown"`` when the writer was not told. ``scale`` names how it
+was obtained, a :attr:`CalibrationResult.scale <epipose_core.geometry.CalibrationResult>` or
+the writer's own words. Files written before ``scale`` existed say ``"units":
+"unit_baseline"`` whatever their scale (height-scaled ones too); they still load, and
+:func:`calibration_units` reports their units as ``"unknown"``.
 """
 
 from __future__ import annotations
@@ -35,10 +45,14 @@ import cv2
 import numpy as np
 import yaml
 
+from . import strict_json
 from .camera import Camera
 
 __all__ = [
+    "SCALE_UNITS",
     "CalibrationFileError",
+    "calibration_units",
+    "describe_scale",
     "load_calibration",
     "save_calibration",
     "read_epipose_json",
@@ -53,6 +67,19 @@ __all__ = [
 
 FORMAT_NAME = "epipose.calibration"
 FORMAT_VERSION = 1
+UNKNOWN_UNITS = "unknown"
+# What one unit of translation is, by how self-calibration set the scale (CalibrationResult.scale).
+SCALE_UNITS = {"height": "m", "bone_lengths": "m", "baseline": "m", "unit_baseline": "baseline"}
+_SCALE_DESCRIPTIONS = {
+    "height": "metric: the triangulated person was scaled to the given height (average body "
+    "proportions)",
+    "bone_lengths": "metric: the triangulated bones were scaled to the given bone lengths",
+    "baseline": "metric: the distance between cameras 0 and 1 was set to the measured baseline",
+    "unit_baseline": "no metric reference: one unit is the distance between cameras 0 and 1",
+    "known_extrinsics": "the extrinsics were given, in their own units",
+}
+# Written before files said how their scale was set, whether or not they were metric.
+_LEGACY_UNITS = "unit_baseline"
 
 
 class CalibrationFileError(ValueError):
@@ -151,11 +178,61 @@ def read_epipose_json(path) -> list[Camera]:
     return cameras
 
 
-def write_epipose_json(path, cameras: list[Camera], units: str = "unit_baseline") -> None:
+def describe_scale(scale: str | None, units: str | None = None) -> tuple[str, str]:
+    """The ``units`` a calibration file states and the sentence saying how its scale was set.
+
+    Args:
+        scale: a :attr:`CalibrationResult.scale` ('height', 'bone_lengths', 'baseline',
+            'unit_baseline', 'known_extrinsics'), the writer's own words, or None (not known).
+        units: what one unit of t is, when the writer knows it; None: what ``scale`` implies
+            (:data:`SCALE_UNITS`), else ``"unknown"``.
+
+    Raises:
+        ValueError: ``units`` that contradict ``scale`` ('m' for 'unit_baseline', ...).
+    """
+    implied = SCALE_UNITS.get(scale)
+    if units is not None and implied is not None and units != implied:
+        raise ValueError(
+            f"a calibration scaled by {scale!r} is in {implied!r}, not in units {units!r}"
+        )
+    units = units or implied or UNKNOWN_UNITS
+    if scale is None:
+        return units, f"not stated by the writer; units: {units}"
+    return units, _SCALE_DESCRIPTIONS.get(scale, scale)
+
+
+def calibration_units(path) -> str:
+    """What one unit of a calibration file's translations is: ``"m"``, ``"baseline"``,
+    ``"unknown"``, or what an epipose JSON says.
+
+    Pose2Sim TOML and Qualisys files are in metres; an epipose JSON says (``"unknown"`` for one
+    written before epipose said how the scale was set); OpenCV and camera_info YAML do not say.
+    """
+    reader = _reader_for(Path(path))
+    if reader in (read_pose2sim_toml, read_qualisys):
+        return "m"
+    if reader is not read_epipose_json:
+        return UNKNOWN_UNITS
+    read_epipose_json(path)  # refuses what is not an epipose calibration
+    document = json.loads(Path(path).read_text())
+    units = document.get("units")
+    if not isinstance(units, str) or (units == _LEGACY_UNITS and "scale" not in document):
+        return UNKNOWN_UNITS
+    return units
+
+
+def write_epipose_json(
+    path, cameras: list[Camera], units: str | None = None, scale: str | None = None
+) -> None:
+    """The epipose JSON (see the module's docstring); ``units`` and ``scale`` as in
+    :func:`describe_scale`."""
+    units, description = describe_scale(scale, units)
     document = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
         "units": units,
+        "scale": scale,
+        "scale_description": description,
         "world_frame": cameras[0].name,
         "cameras": [
             {
@@ -170,7 +247,7 @@ def write_epipose_json(path, cameras: list[Camera], units: str = "unit_baseline"
             for camera in cameras
         ],
     }
-    _atomic_write(path, json.dumps(document, indent=2) + "\n")
+    _atomic_write(path, strict_json.dumps(document, indent=2) + "\n")
 
 
 def _matrix_entry(node, rows: int, cols: int, path, key: str) -> np.ndarray:
@@ -437,38 +514,54 @@ def read_qualisys(path) -> list[Camera]:
     return cameras
 
 
-def load_calibration(path) -> list[Camera]:
-    """Read any supported calibration file, choosing the reader by name and content."""
-    path = Path(path)
+def _reader_for(path: Path):
+    """The reader of a calibration file, chosen by its name and first bytes."""
     if not path.is_file():
         raise CalibrationFileError(f"{path}: no such file")
     name = path.name.lower()
     if name.endswith(".json"):
-        return read_epipose_json(path)
+        return read_epipose_json
     if name.endswith(".toml"):
-        return read_pose2sim_toml(path)
+        return read_pose2sim_toml
     if name.endswith(".qca.txt") or name.endswith(".qca") or name.endswith(".xml"):
         text_start = path.read_text(errors="replace")[:2000]
-        if "<calibration" in text_start:
-            return read_qualisys(path)
-        return read_opencv_yaml(path)
+        return read_qualisys if "<calibration" in text_start else read_opencv_yaml
     if name.endswith((".yaml", ".yml")):
         head = path.read_text(errors="replace")[:200]
-        if head.lstrip().startswith("%YAML"):
-            return read_opencv_yaml(path)
-        return read_camera_info_yaml(path)
+        return read_opencv_yaml if head.lstrip().startswith("%YAML") else read_camera_info_yaml
     raise CalibrationFileError(
         f"{path}: unknown calibration format; expected .json (epipose), .toml (Pose2Sim), "
         ".qca.txt (Qualisys), or .yaml (ROS camera_info or OpenCV)"
     )
 
 
-def save_calibration(path, cameras: list[Camera], units: str = "unit_baseline") -> None:
-    """Write by extension: .json (epipose), .toml (Pose2Sim) or .yaml (one camera_info)."""
+def load_calibration(path) -> list[Camera]:
+    """Read any supported calibration file, choosing the reader by name and content."""
+    path = Path(path)
+    return _reader_for(path)(path)
+
+
+def save_calibration(
+    path, cameras: list[Camera], units: str | None = None, scale: str | None = None
+) -> None:
+    """Write by extension: .json (epipose), .toml (Pose2Sim) or .yaml (one camera_info).
+
+    Args:
+        units: what one unit of t is ('m', 'baseline', ...); None: what ``scale`` implies.
+        scale: how the scale was set (:attr:`CalibrationResult.scale`, or words); only the
+            epipose JSON records these, but a Pose2Sim TOML, which is metric by definition,
+            refuses a calibration known to be in baselines.
+    """
     name = str(path).lower()
     if name.endswith(".json"):
-        write_epipose_json(path, cameras, units)
+        write_epipose_json(path, cameras, units, scale)
     elif name.endswith(".toml"):
+        stated, _ = describe_scale(scale, units)
+        if stated not in ("m", UNKNOWN_UNITS):
+            raise ValueError(
+                f"{path}: Pose2Sim calibrations are in metres, this one is in {stated!r}; give "
+                "calibrate a person height, bone lengths or a measured baseline"
+            )
         write_pose2sim_toml(path, cameras)
     elif name.endswith((".yaml", ".yml")):
         if len(cameras) != 1:

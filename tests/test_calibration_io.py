@@ -10,8 +10,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from epipose_core import strict_json
 from epipose_core.calibration_io import (
+    SCALE_UNITS,
     CalibrationFileError,
+    calibration_units,
     load_calibration,
     read_camera_info_yaml,
     read_epipose_json,
@@ -142,6 +145,68 @@ def test_load_and_save_calibration_dispatch_on_the_extension(tmp_path):
             _assert_same_camera(read_camera, camera)
     save_calibration(tmp_path / "one.yml", cameras[:1])
     _assert_same_camera(load_calibration(tmp_path / "one.yml")[0], cameras[0], pose=False)
+
+
+# --- units and scale -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "scale, units, words",
+    [
+        ("height", "m", "person was scaled to the given height"),
+        ("bone_lengths", "m", "bone lengths"),
+        ("baseline", "m", "measured baseline"),
+        ("unit_baseline", "baseline", "no metric reference"),
+    ],
+)
+def test_a_calibration_says_its_units_and_how_its_scale_was_set(tmp_path, scale, units, words):
+    path = tmp_path / "rig.json"
+    save_calibration(path, [_camera(0), _camera(1)], scale=scale)
+    document = strict_json.loads(path.read_text())
+    assert (document["units"], document["scale"]) == (units, scale) == (SCALE_UNITS[scale], scale)
+    assert words in document["scale_description"]
+    assert calibration_units(path) == units
+    assert len(load_calibration(path)) == 2
+
+
+def test_units_given_without_a_scale_are_written_and_none_means_unknown(tmp_path):
+    save_calibration(tmp_path / "given.json", [_camera(0)], units="mm", scale="from a tape")
+    document = json.loads((tmp_path / "given.json").read_text())
+    assert (document["units"], document["scale_description"]) == ("mm", "from a tape")
+    save_calibration(tmp_path / "bare.json", [_camera(0)])
+    document = json.loads((tmp_path / "bare.json").read_text())
+    assert (document["units"], document["scale"]) == ("unknown", None)
+    assert calibration_units(tmp_path / "bare.json") == "unknown"
+
+
+def test_units_that_contradict_the_scale_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="'unit_baseline' is in 'baseline', not in units 'm'"):
+        save_calibration(tmp_path / "rig.json", [_camera(0)], units="m", scale="unit_baseline")
+    with pytest.raises(ValueError, match="Pose2Sim calibrations are in metres"):
+        save_calibration(tmp_path / "rig.toml", [_camera(0)], scale="unit_baseline")
+    save_calibration(tmp_path / "rig.toml", [_camera(0)], scale="height")
+    assert calibration_units(tmp_path / "rig.toml") == "m"
+
+
+def test_a_file_written_before_the_scale_was_recorded_still_loads_with_unknown_units(tmp_path):
+    camera = _camera(1)
+    path = tmp_path / "old.json"
+    entry = {"name": "cam1", "width": 640, "height": 480}
+    entry |= {key: getattr(camera, key).tolist() for key in ("K", "dist", "R", "t")}
+    old = {"format": "epipose.calibration", "version": 1, "units": "unit_baseline",
+           "world_frame": "cam1", "cameras": [entry]}  # fmt: skip
+    path.write_text(json.dumps(old))
+    _assert_same_camera(load_calibration(path)[0], camera)
+    # Such files said 'unit_baseline' even when the person's height had made them metric.
+    assert calibration_units(path) == "unknown"
+
+
+def test_foreign_formats_report_their_units(tmp_path):
+    qualisys = tmp_path / "Calib_qualisys.qca.txt"
+    qualisys.write_text(_qualisys_text())
+    assert calibration_units(qualisys) == "m"
+    write_camera_info_yaml(tmp_path / "one.yaml", _camera(0))
+    assert calibration_units(tmp_path / "one.yaml") == "unknown"
 
 
 def test_save_calibration_rejects_unknown_extensions_and_multi_camera_yaml(tmp_path):
