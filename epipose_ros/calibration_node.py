@@ -25,7 +25,7 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from epipose_core.calibration_io import load_calibration, save_calibration
+from epipose_core.calibration_io import calibration_units, load_calibration, save_calibration
 from epipose_core.camera import Camera
 from epipose_core.labeling import (
     N_H36M,
@@ -317,7 +317,8 @@ class CalibrationNode(Node):
         missing = [camera for camera in self.cameras if camera not in by_name]
         if missing:
             raise ValueError(f"{path} has no camera(s) {missing}; it has {sorted(by_name)}")
-        self.quality = {"source": path}
+        units = calibration_units(path)
+        self.quality = {"source": path, "scale": "known_extrinsics", "units": units}
         self._install([by_name[camera] for camera in self.cameras])
 
     def _install(self, cameras: list[Camera]) -> None:
@@ -330,7 +331,8 @@ class CalibrationNode(Node):
         )
         if self.calibration_file:
             try:
-                save_calibration(self.calibration_file, cameras)
+                units, scale = self.quality.get("units"), self.quality.get("scale")
+                save_calibration(self.calibration_file, cameras, units=units, scale=scale)
                 self.get_logger().info(f"wrote {self.calibration_file}")
             except (OSError, ValueError) as error:
                 self.get_logger().error(f"could not write {self.calibration_file}: {error}")

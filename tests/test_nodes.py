@@ -103,7 +103,9 @@ def test_calibration_node_self_calibrates_labels_backlog_and_recalibrates(ros, s
         np.stack([R for R, _ in estimated]), np.stack([c.R for c in scene.cameras])
     )
     assert max(errors.values()) < 1.0
-    assert json.loads(written.read_text())["cameras"][0]["name"] == "cam0"
+    document = json.loads(written.read_text())
+    assert document["cameras"][0]["name"] == "cam0"
+    assert (document["units"], document["scale"]) == ("m", "height")  # the file says so
     # labels are in each camera's own frame, with the stamp of that camera's pose
     label = source.labels["cam2"][10]
     points, confidence = conversions.cloud_to_pose3d(label)
