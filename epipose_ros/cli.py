@@ -138,7 +138,7 @@ def _calibrate(arguments: argparse.Namespace) -> int:
             f"against the bag's reference: median {report['median_deg']:.2f} deg, "
             f"max {report['max_deg']:.2f} deg over {len(report['pairs'])} pairs"
         )
-    save_calibration(arguments.out, result.cameras)
+    save_calibration(arguments.out, result.cameras, scale=result.scale)  # the file says its units
     print(f"wrote {arguments.out}")
     return 0
 
