@@ -19,7 +19,6 @@ point at missing images.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from epipose_core import strict_json
 from epipose_core.labeling import N_H36M, LabelingOptions, label_frame
 from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
 from epipose_core.training.targets import Crop, crop_image, targets_from_joints
@@ -149,5 +149,5 @@ def build_label_cache(
     }
     if rig.reference is not None:
         meta["against_reference"] = rotation_report(cameras, rig.reference)
-    (out / "meta.json").write_text(json.dumps(meta, indent=2))
+    (out / "meta.json").write_text(strict_json.dumps(meta, indent=2))
     return meta
