@@ -21,10 +21,8 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import subprocess
 import sys
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from naive_calibration import naive_calibrate, naive_extrinsics  # noqa: E402
+from pose2sim_demo import CACHE, POSE2SIM_VERSION, pose2sim_demo  # noqa: E402
 
 from epipose_core.calibration_io import load_calibration  # noqa: E402
 from epipose_core.camera import Camera  # noqa: E402
@@ -48,8 +47,6 @@ from epipose_core.skeleton import FROM_BLAZEPOSE  # noqa: E402
 from epipose_core.synthetic import make_scene, observe  # noqa: E402
 
 SHARED_DATA = ROOT.parent / "shared" / "data"
-CACHE = ROOT / "bench" / ".cache"
-POSE2SIM_VERSION = "0.10.49"
 # BlazePose landmarks 11-32: shoulders to feet, hands included. The face landmarks (0-10) are
 # left out: BlazePose places them even when the face is turned away from the camera.
 BLAZEPOSE_BODY = list(range(11, 33))
@@ -71,23 +68,6 @@ def _rotation_row(name: str, estimated, reference) -> tuple[str, dict]:
 
 
 # ---------------------------------------------------------------- pose2sim (real footage)
-
-
-def _pose2sim_demo() -> Path | None:
-    demo = CACHE / "Pose2Sim" / "Demo_SinglePerson"
-    if demo.is_dir():
-        return demo
-    CACHE.mkdir(parents=True, exist_ok=True)
-    wheel = CACHE / f"pose2sim-{POSE2SIM_VERSION}-py3-none-any.whl"
-    if not wheel.exists():
-        command = [sys.executable, "-m", "pip", "download", "--no-deps", "--quiet",
-                   f"pose2sim=={POSE2SIM_VERSION}", "-d", str(CACHE)]  # fmt: skip
-        if subprocess.run(command, capture_output=True).returncode != 0 or not wheel.exists():
-            return None
-    with zipfile.ZipFile(wheel) as archive:
-        members = [m for m in archive.namelist() if m.startswith("Pose2Sim/Demo_SinglePerson/")]
-        archive.extractall(CACHE, members)
-    return demo if demo.is_dir() else None
 
 
 def _blazepose_2d(video: Path) -> tuple[np.ndarray, np.ndarray, float]:
@@ -125,7 +105,7 @@ def bench_pose2sim() -> list[str]:
         import mediapipe  # noqa: F401
     except ImportError:
         return ["pose2sim: skipped (mediapipe is not installed: pip install -e '.[mediapipe]')"]
-    demo = _pose2sim_demo()
+    demo = pose2sim_demo()
     if demo is None:
         return [f"pose2sim: skipped (could not get pose2sim=={POSE2SIM_VERSION} from PyPI)"]
     reference = load_calibration(demo / "calibration" / "Calib.qca.txt")
