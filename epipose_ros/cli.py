@@ -72,6 +72,7 @@ def _bag_from_videos(arguments: argparse.Namespace) -> int:
         fps=arguments.fps,
         jpeg_quality=arguments.quality,
         max_frames=arguments.max_frames,
+        scale=arguments.scale,
     )
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
     return 0
@@ -246,7 +247,13 @@ def _add_bag_commands(commands) -> None:
     videos.add_argument("--out", required=True)
     videos.add_argument("--fps", type=float, help="override the videos' frame rate")
     videos.add_argument("--quality", type=int, default=90, help="JPEG quality")
-    videos.add_argument("--max-frames", type=int)
+    videos.add_argument("--max-frames", type=int, help="stop after this many frames")
+    videos.add_argument(
+        "--scale",
+        type=float,
+        default=1.0,
+        help="resize the images by this factor (0-1]; camera_info's intrinsics follow",
+    )
     videos.set_defaults(handler=_bag_from_videos)
     for verb, handler, text in (
         ("play", _bag_play, "publish a bag (BAG [--rate R] [--loop] [--clock] [--topics ...])"),

@@ -177,6 +177,23 @@ def _camera_for_video(video: Path, index: int, calibration: list[Camera] | None,
     return Camera(camera.K, camera.dist, camera.R, camera.t, width, height, name)
 
 
+def _resized(camera: Camera, width: int, height: int) -> Camera:
+    """The camera whose images are its own resized to ``width`` x ``height``.
+
+    Pixel centres sit at integer coordinates (OpenCV), so a resize by s maps u to
+    s (u + 0.5) - 0.5: focal lengths scale by s, the principal point by that map. Distortion
+    acts on normalised coordinates and stays as it is.
+    """
+    scale_u, scale_v = width / camera.width, height / camera.height
+    fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
+    intrinsics = [
+        [scale_u * fx, scale_u * camera.K[0, 1], scale_u * (cx + 0.5) - 0.5],
+        [0.0, scale_v * fy, scale_v * (cy + 0.5) - 0.5],
+        [0.0, 0.0, 1.0],
+    ]
+    return Camera(intrinsics, camera.dist, camera.R, camera.t, width, height, camera.name)
+
+
 def bag_from_videos(
     videos: Sequence[str | Path],
     path: str | Path,
@@ -184,12 +201,19 @@ def bag_from_videos(
     fps: float | None = None,
     jpeg_quality: int = 90,
     max_frames: int | None = None,
+    scale: float = 1.0,
 ) -> Path:
     """Synchronised videos of a real rig (frame k of every video is one instant) into a bag.
 
     Cameras are named after the videos' file stems, in the order given; the calibration's
     intrinsics go into camera_info and its extrinsics into ``epipose/reference_extrinsics``.
+    ``scale`` < 1 writes smaller images (each side times ``scale``, rounded) with camera_info's
+    intrinsics and size scaled to match; the distortion coefficients are unchanged.
     """
+    if not 0 < scale <= 1:
+        raise ValueError(f"scale must be in (0, 1], got {scale}")
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"max_frames must be >= 1, got {max_frames}")
     videos = [Path(video) for video in videos]
     if len(videos) < 2:
         raise ValueError(f"a rig needs at least 2 videos, got {len(videos)}")
@@ -217,6 +241,13 @@ def bag_from_videos(
         )
         for index, (video, c) in enumerate(zip(videos, captures, strict=True))
     ]
+    if scale != 1:
+        cameras = [
+            _resized(
+                camera, max(1, round(camera.width * scale)), max(1, round(camera.height * scale))
+            )
+            for camera in cameras
+        ]
     path = Path(path)
     with BagWriter(path) as writer:
         if rig is not None:
@@ -227,6 +258,9 @@ def bag_from_videos(
                 ok, pixels = capture.read()
                 if not ok:
                     raise ValueError(f"{camera.name}: video ended early at frame {frame}")
+                if pixels.shape[:2] != (camera.height, camera.width):
+                    size = (camera.width, camera.height)
+                    pixels = cv2.resize(pixels, size, interpolation=cv2.INTER_AREA)
                 _write_frame(writer, camera, pixels, stamp_ns, True, jpeg_quality)
     for capture in captures:
         capture.release()
