@@ -14,11 +14,10 @@ rig would deliver it.
 
 from __future__ import annotations
 
-import json
 import shutil
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -276,7 +275,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
     finally:
         session.close()
     summary.seconds = time.perf_counter() - started
-    Path(out).with_suffix(".summary.json").write_text(json.dumps(asdict(summary), indent=2))
+    Path(out).with_suffix(".summary.json").write_text(summary.to_json())
     return summary
 
 

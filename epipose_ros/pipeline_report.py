@@ -3,11 +3,11 @@ bag's reference calibration and ground truth."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from epipose_core import metrics
+from epipose_core import metrics, strict_json
 from epipose_core.geometry import similarity_transform
 from epipose_core.geometry.rotations import apply_similarity
 
@@ -38,6 +38,11 @@ class PipelineSummary:
     against_ground_truth: dict | None = None
     training: dict | None = None
     monocular: dict | None = None
+
+    def to_json(self) -> str:
+        """The summary file's text: strict JSON, where a NaN (a diverged training's loss) is
+        null and counted in ``nonfinite_count`` (:mod:`epipose_core.strict_json`)."""
+        return strict_json.dumps(asdict(self), indent=2)
 
     def text(self) -> str:
         lines = [
