@@ -7,13 +7,17 @@ protocols and the Pose Structure Score of a :class:`PssReference`; :func:`format
 the results; :func:`pose_set_from_file` reads a user's own predictions. Nothing here draws.
 
 Which poses are scored: a pose needs its pelvis (every measure but PMPJPE is pelvis-centred)
-and at least 3 of the 14 protocol joints (PMPJPE's alignment); other poses are counted as
-dropped. mPSS needs complete poses, so it scores the complete ones among those.
+and at least 3 joints of each protocol scored (PMPJPE's alignment); other poses are counted as
+dropped. A joint counts where the prediction has it and, for a reference that may miss joints
+(a triangulation, ``PoseSet.gt_valid``), the reference too. mPSS needs complete poses, so it
+scores the complete ones among those.
+
+The numbers are plain Python values with NaN where nothing could be scored (a joint never
+predicted); :mod:`epipose_core.strict_json` writes them as null and counts them.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,11 +29,13 @@ from .pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore
 from .skeleton import H36M_BONES, H36M_JOINTS
 
 __all__ = [
+    "DEFAULT_PROTOCOLS",
     "MIN_POSES_PER_CLUSTER",
     "PROTOCOL_NAMES",
     "PoseSet",
     "PssReference",
     "SetEvaluation",
+    "check_protocols",
     "evaluate_pose_set",
     "fit_pss_reference",
     "format_table",
@@ -44,7 +50,12 @@ ROOT_JOINT = 0  # the H36M pelvis
 # (the rule of bench/bench_pss.py).
 MIN_POSES_PER_CLUSTER = 5
 PSS_SEED = 0
-PROTOCOL_NAMES = {"h36m17": "17 joints", "h36m14": "14 joints (no pelvis, spine, nose)"}
+PROTOCOL_NAMES = {
+    "h36m17": "17 joints",
+    "h36m14": "14 joints (no pelvis, spine, nose)",
+    "limbs12": "12 limb joints (hips, knees, ankles, shoulders, elbows, wrists)",
+}
+DEFAULT_PROTOCOLS = ("h36m17", "h36m14")
 MILLIMETRES_PER_UNIT = {"mm": 1.0, "m": 1000.0}
 # A human bone is 0.05-0.5 m; a median bone outside this range (in mm) means the unit is wrong.
 _PLAUSIBLE_BONE_MM = (10.0, 2000.0)
@@ -61,6 +72,8 @@ class PoseSet:
         valid: (N, 17) bool, False for joints the prediction does not have.
         sequence: (N,) a label per pose (the camera, a file's sequence id).
         time_s: (N,) seconds since the recording's first ground truth, or frame indices.
+        gt_valid: (N, 17) bool, False for joints the reference lacks (a triangulation that
+            did not see them; NaN allowed there); None: the ground truth is complete.
     """
 
     name: str
@@ -69,6 +82,7 @@ class PoseSet:
     valid: np.ndarray
     sequence: np.ndarray
     time_s: np.ndarray
+    gt_valid: np.ndarray | None = None
 
     def __post_init__(self):
         pred = np.asarray(self.pred, dtype=float)
@@ -87,12 +101,15 @@ class PoseSet:
         if len(pred) == 0:
             raise ValueError(f"{self.name}: no poses to score")
         valid = np.asarray(self.valid)
-        if valid.dtype != bool or valid.shape != pred.shape[:2]:
-            raise ValueError(
-                f"{self.name}: valid must be a {pred.shape[:2]} bool mask, got "
-                f"{valid.dtype} {valid.shape}"
-            )
-        for name, poses, where in (("pred", pred, valid), ("gt", gt, np.ones_like(valid))):
+        gt_valid = np.ones(pred.shape[:2], bool) if self.gt_valid is None else self.gt_valid
+        gt_valid = np.asarray(gt_valid)
+        for name, mask in (("valid", valid), ("gt_valid", gt_valid)):
+            if mask.dtype != bool or mask.shape != pred.shape[:2]:
+                raise ValueError(
+                    f"{self.name}: {name} must be a {pred.shape[:2]} bool mask, got "
+                    f"{mask.dtype} {mask.shape}"
+                )
+        for name, poses, where in (("pred", pred, valid), ("gt", gt, gt_valid)):
             bad = where & ~np.isfinite(poses).all(axis=-1)
             if bad.any():
                 pose, joint = np.argwhere(bad)[0]
@@ -112,9 +129,15 @@ class PoseSet:
         object.__setattr__(self, "pred", pred)
         object.__setattr__(self, "gt", gt)
         object.__setattr__(self, "valid", valid)
+        object.__setattr__(self, "gt_valid", gt_valid)
 
     def __len__(self) -> int:
         return len(self.pred)
+
+    @property
+    def scored(self) -> np.ndarray:
+        """(N, 17) bool: the joints both the prediction and the reference have."""
+        return self.valid & self.gt_valid
 
 
 @dataclass(frozen=True)
@@ -136,9 +159,10 @@ class SetEvaluation:
 
     Attributes:
         name: the set's name.
-        numbers: JSON-ready results (see :func:`evaluate_pose_set`).
+        numbers: the results (see :func:`evaluate_pose_set`), NaN where nothing was scored.
         kept: (N,) bool, the poses that were scored.
-        per_pose_mpjpe_mm: (M,) pelvis-centred 17-joint MPJPE of each scored pose.
+        per_pose_mpjpe_mm: (M,) pelvis-centred MPJPE of each scored pose on the first
+            protocol's joints.
         per_joint_mpjpe_mm: (17,) pelvis-centred MPJPE per H36M joint (NaN: never valid).
         per_joint_pmpjpe_mm: (17,) PMPJPE per joint.
     """
@@ -245,23 +269,26 @@ def pss_cluster_counts(n_poses: int) -> tuple[list[int], str]:
     )
 
 
-def fit_pss_reference(gt_poses: np.ndarray, seed: int = PSS_SEED) -> PssReference:
+def fit_pss_reference(
+    gt_poses: np.ndarray, seed: int = PSS_SEED, kind: str = "ground-truth"
+) -> PssReference:
     """k-means on the evaluated ground truth itself, with the k it supports.
 
     Args:
         gt_poses: (N, 17, 3) complete true poses (any unit, any frame).
         seed: k-means ``random_state``.
+        kind: what the poses are, for the description ("ground-truth", "reference").
     """
     ks, note = pss_cluster_counts(len(gt_poses))
     scores = {k: PoseStructureScore.fit(gt_poses, k, seed) for k in ks}
     description = (
-        f"k-means (seed {seed}) on the {len(gt_poses)} evaluated ground-truth poses, "
+        f"k-means (seed {seed}) on the {len(gt_poses)} evaluated {kind} poses, "
         f"k = {', '.join(map(str, ks)) or 'none'}" + (f" ({note})" if note else "")
     )
     return PssReference(
         scores,
         description,
-        {"source": "fitted on the evaluated ground truth", "seed": seed, "note": note,
+        {"source": f"fitted on the evaluated {kind} poses", "seed": seed, "note": note,
          "n_reference_poses": len(gt_poses), "ks": ks},
     )  # fmt: skip
 
@@ -290,20 +317,29 @@ def load_pss_reference(paths: Sequence[str]) -> PssReference:
     return PssReference(scores, description, settings)
 
 
-def scorable_poses(valid: np.ndarray) -> np.ndarray:
-    """(N,) bool: poses with their pelvis and at least 3 of the 14 protocol joints."""
+def check_protocols(protocols: Sequence[str]) -> tuple[str, ...]:
+    """``protocols`` as a tuple without repeats, or ValueError naming the known ones."""
+    protocols = tuple(protocols)
+    unknown = [name for name in protocols if name not in metrics.PROTOCOLS]
+    if unknown or not protocols:
+        raise ValueError(
+            f"joint protocols must be some of {sorted(metrics.PROTOCOLS)}, got {list(protocols)}"
+        )
+    return tuple(dict.fromkeys(protocols))
+
+
+def scorable_poses(valid: np.ndarray, protocols: Sequence[str] = DEFAULT_PROTOCOLS) -> np.ndarray:
+    """(N,) bool: poses with their pelvis and at least 3 joints of every protocol given."""
     valid = np.asarray(valid, dtype=bool)
-    in_14 = valid[:, list(metrics.H36M_14_JOINTS)].sum(axis=1)
-    return valid[:, ROOT_JOINT] & (in_14 >= 3)
+    enough = [
+        valid[:, list(metrics.PROTOCOLS[name])].sum(axis=1) >= 3
+        for name in check_protocols(protocols)
+    ]
+    return valid[:, ROOT_JOINT] & np.logical_and.reduce(enough)
 
 
-def _json_number(value: float) -> float | None:
-    value = float(value)
-    return None if math.isnan(value) else value
-
-
-def _per_joint(values: np.ndarray, joints: Sequence[int]) -> dict[str, float | None]:
-    return {H36M_JOINTS[joint]: _json_number(value) for joint, value in zip(joints, values)}
+def _per_joint(values: np.ndarray, joints: Sequence[int]) -> dict[str, float]:
+    return {H36M_JOINTS[joint]: float(value) for joint, value in zip(joints, values)}
 
 
 def _protocol_numbers(pred, gt, valid, protocol: str) -> dict:
@@ -325,12 +361,17 @@ def _protocol_numbers(pred, gt, valid, protocol: str) -> dict:
     }
 
 
-def evaluate_pose_set(pose_set: PoseSet, reference: PssReference | None) -> SetEvaluation:
+def evaluate_pose_set(
+    pose_set: PoseSet,
+    reference: PssReference | None,
+    protocols: Sequence[str] = DEFAULT_PROTOCOLS,
+) -> SetEvaluation:
     """Every metric of the table for one set of poses.
 
     MPJPE, PCK@150 mm and AUC (0..150 mm) are pelvis-centred, NMPJPE scales each centred
-    prediction to its truth, PMPJPE aligns each by a similarity; all under both protocols.
-    mPSS@k uses the 17-joint skeleton (the Pose Structure Score compares whole poses).
+    prediction to its truth, PMPJPE aligns each by a similarity; all under each protocol of
+    ``protocols`` (names of :data:`epipose_core.metrics.PROTOCOLS`). mPSS@k uses the 17-joint
+    skeleton (the Pose Structure Score compares whole poses); None for ``reference`` skips it.
 
     Returns:
         numbers: {"poses", "scored_poses", "dropped_poses", "protocols": {"h36m17": {...},
@@ -338,14 +379,15 @@ def evaluate_pose_set(pose_set: PoseSet, reference: PssReference | None) -> SetE
         "mpjpe_mm": {label: value}, "pmpjpe_mm": {...}}}, each protocol with the five means and
         "per_joint" {metric: {joint name: value}}; and the arrays the plots use.
     """
-    kept = scorable_poses(pose_set.valid)
+    protocols = check_protocols(protocols)
+    kept = scorable_poses(pose_set.scored, protocols)
     if not kept.any():
         raise ValueError(
-            f"{pose_set.name}: none of its {len(pose_set)} poses has a pelvis and 3 joints to "
-            "score"
+            f"{pose_set.name}: none of its {len(pose_set)} poses has a pelvis and 3 joints of "
+            f"{', '.join(protocols)} to score"
         )
-    pred, gt, valid = pose_set.pred[kept], pose_set.gt[kept], pose_set.valid[kept]
-    protocols = {name: _protocol_numbers(pred, gt, valid, name) for name in metrics.PROTOCOLS}
+    pred, gt, valid = pose_set.pred[kept], pose_set.gt[kept], pose_set.scored[kept]
+    protocols = {name: _protocol_numbers(pred, gt, valid, name) for name in protocols}
     complete = valid.all(axis=1)
     mpss = {}
     if reference is not None and complete.any():
@@ -353,12 +395,14 @@ def evaluate_pose_set(pose_set: PoseSet, reference: PssReference | None) -> SetE
             mpss[str(k)] = reference.scores[k].score(
                 pred[complete], gt[complete], joint_names=H36M_JOINTS
             )
+    # Per sequence and per pose on the first protocol's joints (the figures' time series).
+    primary = next(iter(protocols))
     sequences = pose_set.sequence[kept]
     per_sequence = {
         name: {
             str(label): value
             for label, value in metrics.per_sequence(
-                metric, pred, gt, sequences, valid=valid, **options
+                metric, pred, gt, sequences, valid=valid, joints=primary, **options
             ).items()
         }
         for name, metric, options in (
@@ -373,6 +417,7 @@ def evaluate_pose_set(pose_set: PoseSet, reference: PssReference | None) -> SetE
         "protocols": protocols,
         "mpss_percent": mpss,
         "mpss_poses": int(complete.sum()) if mpss else 0,
+        "per_sequence_protocol": primary,
         "per_sequence": per_sequence,
     }
     centred = {"valid": valid, "root_joint": ROOT_JOINT}
@@ -380,7 +425,7 @@ def evaluate_pose_set(pose_set: PoseSet, reference: PssReference | None) -> SetE
         pose_set.name,
         numbers,
         kept,
-        metrics.mpjpe(pred, gt, **centred, reduce="per_pose"),
+        metrics.mpjpe(pred, gt, **centred, joints=primary, reduce="per_pose"),
         metrics.mpjpe(pred, gt, **centred, reduce="per_joint"),
         metrics.pmpjpe(pred, gt, valid=valid, reduce="per_joint"),
     )
@@ -415,9 +460,14 @@ def format_table(evaluations: Sequence[SetEvaluation], reference: PssReference |
             lines.append(row)
     lines.append(
         "  MPJPE, PCK@150 mm and AUC (0-150 mm) pelvis-centred; NMPJPE: scaled to the truth;\n"
-        "  PMPJPE: Procrustes-aligned; mPSS: same nearest cluster centre, on 17 joints"
+        "  PMPJPE: Procrustes-aligned"
+        + ("; mPSS: same nearest cluster centre, on 17 joints" if reference else "")
     )
-    lines.append(f"  PSS reference: {reference.description if reference else 'none'}")
+    shown = {protocol for e in evaluations for protocol in e.numbers["protocols"]}
+    if "limbs12" in shown:
+        lines.append(f"  12 joints: {PROTOCOL_NAMES['limbs12']}")
+    if reference is not None:
+        lines.append(f"  PSS reference: {reference.description}")
     for evaluation in evaluations:
         numbers = evaluation.numbers
         notes = []

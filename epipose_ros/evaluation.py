@@ -9,6 +9,13 @@ Each skeleton or label is compared with the first true person at the same stamp,
 the same camera's frame by the reference extrinsics; the recovered extrinsics are compared with
 the reference per camera pair and, after one similarity, by camera position.
 
+Without ground truth (real footage), a reference calibration (a mocap system's) serves instead
+(``reference_calibration``): the recorded 2D detections ``/<cam>/pose2d`` of all cameras,
+synchronised and triangulated through it (:mod:`epipose_core.triangulated_reference`), are the
+reference joints, and its cameras the reference extrinsics. That reference is in the
+calibration's units (metres for a mocap system) while labels and skeletons may have another
+scale, so PMPJPE and NMPJPE are what it measures best.
+
 The scoring is :mod:`epipose_core.evaluation`, the figures :mod:`epipose_core.plots`; this
 module reads the bag, pairs poses with their truth and writes ``eval.json`` and the PNGs.
 """
@@ -17,17 +24,22 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from epipose_core import metrics, plots
+from epipose_core import metrics, plots, strict_json
+from epipose_core.calibration_io import calibration_units, load_calibration
 from epipose_core.camera import Camera
 from epipose_core.evaluation import (
+    DEFAULT_PROTOCOLS,
+    PROTOCOL_NAMES,
     PoseSet,
     PssReference,
     SetEvaluation,
+    check_protocols,
     evaluate_pose_set,
     fit_pss_reference,
     format_table,
@@ -36,7 +48,15 @@ from epipose_core.evaluation import (
 )
 from epipose_core.geometry import similarity_transform
 from epipose_core.geometry.rotations import apply_similarity
+from epipose_core.labeling import single_person_frame
 from epipose_core.skeleton import H36M_JOINTS
+from epipose_core.sync import ApproximateTimeSync
+from epipose_core.triangulated_reference import (
+    DEFAULT_METHOD,
+    DEFAULT_THRESHOLD_PX,
+    match_reference_cameras,
+    triangulate_reference,
+)
 
 from . import conversions
 from .bag import BagReader
@@ -50,6 +70,7 @@ __all__ = [
     "evaluate_prediction_file",
     "evaluate_recording",
     "read_recorded_run",
+    "truth_from_calibration",
 ]
 
 EXTRINSICS_TOPIC = "/epipose/extrinsics"
@@ -58,6 +79,8 @@ MILLIMETRES_PER_METRE = 1000.0
 # recovered camera pose that maps camera 0's labels further than this off is another camera.
 _LABEL_CONSISTENCY_M = 0.01
 _SKELETON_FRAMES = 3  # rows of the skeleton figures: the best, median and worst frame
+# Detections of one frame, as the calibration node and `epipose calibrate` group them.
+_SLOP_MS = 15.0
 
 
 @dataclass
@@ -73,6 +96,8 @@ class RecordedRun:
         extrinsics: the last recovered world-to-camera (R, t) per camera, or None.
         ground_truth: {stamp_ns: (P, 17, 3) world metres} recorded into OUT.
         reference: the reference world-to-camera (R, t) per camera, or None.
+        detections: {name: {stamp_ns: ((P, 17, 2) pixels, (P, 17) confidences)}}: the H36M
+            columns of ``<cam>/pose2d``, read only when asked for.
     """
 
     path: Path
@@ -83,15 +108,38 @@ class RecordedRun:
     extrinsics: list[tuple[np.ndarray, np.ndarray]] | None = None
     ground_truth: dict[int, np.ndarray] = field(default_factory=dict)
     reference: list[tuple[np.ndarray, np.ndarray]] | None = None
+    detections: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
 class Truth:
-    """Reference cameras (posed, in the world frame) and true world joints by stamp."""
+    """Reference cameras (posed, in the world frame) and the reference world joints.
+
+    Attributes:
+        source: what the reference is, for the printed header and eval.json.
+        cameras: {name: posed reference camera}.
+        ground_truth: {stamp_ns: (P, 17, 3)} world joints; the first person is scored.
+        by_camera: {name: {stamp_ns: (17, 3)}} where each camera's stamps differ (a
+            triangulation: one synchronised frame under each member's stamp); None: every
+            camera looks up ``ground_truth``.
+        complete: False when reference joints may be NaN (not triangulated): those joints are
+            left out of the scores instead of refused.
+        details: how the reference was made, for eval.json.
+    """
 
     source: str
     cameras: dict[str, Camera]
     ground_truth: dict[int, np.ndarray]
+    by_camera: dict[str, dict[int, np.ndarray]] | None = None
+    complete: bool = True
+    details: dict = field(default_factory=dict)
+
+    def joints_at(self, camera: str, stamp: int) -> np.ndarray | None:
+        """(17, 3) world joints for ``camera``'s pose stamped ``stamp``, or None."""
+        if self.by_camera is not None:
+            return self.by_camera.get(camera, {}).get(stamp)
+        people = self.ground_truth.get(stamp)
+        return None if people is None else people[0]
 
 
 @dataclass
@@ -126,8 +174,9 @@ def _camera_order(path: Path, names: list[str]) -> list[str]:
     return names
 
 
-def read_recorded_run(path: str | Path) -> RecordedRun:
-    """Read a pipeline output's skeletons, labels, extrinsics, ground truth and cameras."""
+def read_recorded_run(path: str | Path, with_detections: bool = False) -> RecordedRun:
+    """Read a pipeline output's skeletons, labels, extrinsics, ground truth and cameras, and
+    with ``with_detections`` its 2D detections."""
     path = Path(path)
     reader = BagReader(path)
     topics = {topic.name: topic for topic in reader.topics()}
@@ -140,8 +189,10 @@ def read_recorded_run(path: str | Path) -> RecordedRun:
     wanted = {GROUND_TRUTH_TOPIC, REFERENCE_TOPIC, EXTRINSICS_TOPIC}
     for name in cameras:
         wanted |= {f"/{name}/camera_info", f"/{name}/pose3d", f"/{name}/pose3d_label"}
+        wanted |= {f"/{name}/pose2d"} if with_detections else set()
     run = RecordedRun(path, cameras, {}, {name: {} for name in cameras},
                       {name: {} for name in cameras})  # fmt: skip
+    run.detections = {name: {} for name in cameras} if with_detections else {}
     infos = {}
     for item in reader.messages(topics=[topic for topic in wanted if topic in topics]):
         message = item.message
@@ -158,6 +209,11 @@ def read_recorded_run(path: str | Path) -> RecordedRun:
                 infos.setdefault(camera, message)
                 continue
             stamp = conversions.stamp_to_ns(message.header.stamp)
+            if kind == "pose2d":
+                points, confidence = conversions.cloud_to_pose2d(message)
+                joints = len(H36M_JOINTS)
+                run.detections[camera][stamp] = (points[:, :joints], confidence[:, :joints])
+                continue
             target = run.skeletons if kind == "pose3d" else run.labels
             target[camera][stamp] = _first_person(message)
     run.intrinsics = {
@@ -201,6 +257,117 @@ def truth_from_bag(path: str | Path, run: RecordedRun) -> Truth:
     return Truth(str(path), {c.name: c for c in rig.reference}, dict(rig.ground_truth))
 
 
+def _synchronised_detections(run: RecordedRun) -> tuple[list, int]:
+    """The recorded detections grouped into frames of one person seen by 2+ cameras.
+
+    Returns:
+        ([({camera: stamp}, (C, 17, 2) pixels NaN where unseen, (C, 17) confidences)], the
+        number of frames left out because a camera saw several people).
+    """
+    sync = ApproximateTimeSync(run.cameras, int(_SLOP_MS * 1e6), min_sources=2)
+    events = sorted(
+        (stamp, index, name)
+        for index, name in enumerate(run.cameras)
+        for stamp in run.detections[name]
+    )
+    sets = []
+    for stamp, _, name in events:
+        sets += sync.add(name, stamp, run.detections[name][stamp])
+    sets += sync.flush()
+    frames, crowded = [], 0
+    for synced in sets:
+        views = {run.cameras.index(name): item for name, (_, item) in synced.members.items()}
+        frame = single_person_frame(len(run.cameras), views)
+        if frame is None:
+            crowded += 1
+            continue
+        frames.append(({name: stamp for name, (stamp, _) in synced.members.items()}, *frame))
+    return frames, crowded
+
+
+def truth_from_calibration(
+    run: RecordedRun,
+    calibration: str | Path,
+    method: str = DEFAULT_METHOD,
+    threshold_px: float = DEFAULT_THRESHOLD_PX,
+) -> Truth:
+    """A reference from the recorded detections, triangulated through ``calibration``.
+
+    ``run`` must have been read with its detections. The calibration's cameras are matched to
+    the run's by name (else by order) and resized to its camera_info's image size; each
+    synchronised frame of one person seen by two or more cameras gives one reference pose.
+    """
+    if not run.detections or not any(run.detections.values()):
+        raise ValueError(
+            f"no 2D detections (/<cam>/pose2d) in {run.path}: the reference calibration "
+            "triangulates them; record OUT with a recent epipose pipeline"
+        )
+    missing = [name for name in run.cameras if name not in run.intrinsics]
+    if missing:
+        raise ValueError(f"{run.path} has no camera_info for {missing}")
+    sizes = {
+        name: (run.intrinsics[name].width, run.intrinsics[name].height) for name in run.cameras
+    }
+    cameras, matched = match_reference_cameras(load_calibration(calibration), run.cameras, sizes)
+    frames, crowded = _synchronised_detections(run)
+    if not frames:
+        raise ValueError(
+            f"no frame of {run.path} has one person detected by two or more cameras within "
+            f"{_SLOP_MS:.0f} ms: nothing to triangulate"
+        )
+    points2d = np.stack([points for _, points, _ in frames], axis=1)  # (C, F, 17, 2)
+    confidence = np.stack([weights for _, _, weights in frames], axis=1)
+    reference = triangulate_reference(points2d, cameras, confidence, method, threshold_px)
+    ground_truth, by_camera = {}, {name: {} for name in run.cameras}
+    for frame, (members, _, _) in enumerate(frames):
+        ground_truth[min(members.values())] = reference.world[frame][None]
+        for name, stamp in members.items():
+            by_camera[name][stamp] = reference.world[frame]
+    units = calibration_units(calibration)
+    by_order = any(name != original for name, original in matched.items())
+    details = {
+        "kind": "triangulated detections",
+        "calibration": str(calibration),
+        "units": units,
+        "cameras": matched,
+        "matched_by": "order" if by_order else "name",
+        "detections": "/<cam>/pose2d, the 17 H36M columns, frames of one person",
+        "frames_with_several_people": crowded,
+        **reference.summary(),
+    }
+    source = (
+        f"the 2D detections in {run.path} (<cam>/pose2d) triangulated ({method}) through "
+        f"{calibration} (units: {units})"
+    )
+    camera_by_name = {camera.name: camera for camera in cameras}
+    return Truth(source, camera_by_name, ground_truth, by_camera, complete=False, details=details)
+
+
+def _reference_lines(truth: Truth) -> list[str]:
+    """What a triangulated reference is and how far it can be trusted, for the header."""
+    details = truth.details
+    if details.get("kind") != "triangulated detections":
+        return []
+    cameras = ", ".join(
+        name if name == original else f"{name}={original}"
+        for name, original in details["cameras"].items()
+    )
+    units = details["units"]
+    wording = {"m": "metric", "baseline": "in camera 0-1 distances", "unknown": "of unknown scale"}
+    scale = wording.get(units, f"in {units}")
+    return [
+        f"  reference: {details['frames']} frames of one person seen by 2+ cameras "
+        f"({details['frames_with_several_people']} with several people left out), "
+        f"{100 * details['joints_triangulated_fraction']:.0f} % of joints triangulated, "
+        f"{details['views_per_joint_mean']:.1f} views per joint, detections reprojected "
+        f"within {details['reprojection_median_px']:.1f} px (median), "
+        f"{details['reprojection_p95_px']:.1f} px (95 %)",
+        f"  reference cameras matched by {details['matched_by']}: {cameras}",
+        f"  the reference is {scale} (the calibration's scale); labels and monocular skeletons "
+        "may have another, so read PMPJPE and NMPJPE",
+    ]
+
+
 def _check_extrinsics_order(run: RecordedRun) -> None:
     """Camera i of the recovered extrinsics must map camera 0's labels onto camera i's."""
     if run.extrinsics is None:
@@ -233,24 +400,27 @@ def _pose_set(
     pred, gt, valid, sequence, times, without_truth = [], [], [], [], [], 0
     for camera, by_stamp in poses.items():
         for stamp in sorted(by_stamp):
-            if stamp not in truth.ground_truth:
+            joints = truth.joints_at(camera, stamp)
+            if joints is None:
                 without_truth += 1
                 continue
             points, joints_valid = by_stamp[stamp]
             pred.append(points)
             valid.append(joints_valid)
-            gt.append(truth.cameras[camera].to_camera_frame(truth.ground_truth[stamp][0]))
+            gt.append(truth.cameras[camera].to_camera_frame(joints))
             sequence.append(camera)
             times.append((stamp - start_ns) / 1e9)
     if not pred:
         return None, without_truth
+    gt = MILLIMETRES_PER_METRE * np.stack(gt)
     pose_set = PoseSet(
         name,
         MILLIMETRES_PER_METRE * np.stack(pred),
-        MILLIMETRES_PER_METRE * np.stack(gt),
+        gt,
         np.stack(valid),
         np.array(sequence),
         np.array(times),
+        None if truth.complete else np.isfinite(gt).all(axis=-1),
     )
     return pose_set, without_truth
 
@@ -273,9 +443,10 @@ def _extrinsics_numbers(run: RecordedRun, truth: Truth) -> tuple[dict, list[Came
     source, target, stamps = [], [], []
     for camera in estimated:
         for stamp, (points, _) in run.labels[camera.name].items():
-            if stamp in truth.ground_truth:
+            joints = truth.joints_at(camera.name, stamp)
+            if joints is not None:
                 source.append((points - camera.t) @ camera.R)  # camera frame -> recovered world
-                target.append(truth.ground_truth[stamp][0])
+                target.append(joints)
                 stamps.append(stamp)
     if not source:
         return numbers, [], None
@@ -300,15 +471,27 @@ def _extrinsics_numbers(run: RecordedRun, truth: Truth) -> tuple[dict, list[Came
     return numbers, aligned, (skeletons, target[chosen])
 
 
-def _reference_for(sets: list[PoseSet], pss_files: list[str] | None) -> PssReference | None:
+def _reference_for(
+    sets: list[PoseSet], pss_files: list[str] | None, protocols: Sequence[str], kind: str
+) -> PssReference | None:
+    """The PSS centres: from the files, else fitted on the complete reference poses; None
+    when the 17 joints (which the PSS compares) are not scored."""
+    if "h36m17" not in protocols:
+        if pss_files:
+            raise ValueError("--pss scores the 17 joints: add h36m17 to --joints")
+        return None
     if pss_files:
         return load_pss_reference(pss_files)
     # Each true pose once: labels and skeletons of one camera share their stamps' truth.
     unique: dict[tuple, np.ndarray] = {}
     for pose_set in sets:
-        for sequence, time_s, gt in zip(pose_set.sequence, pose_set.time_s, pose_set.gt):
+        complete = pose_set.gt_valid.all(axis=1)
+        for sequence, time_s, gt in zip(
+            pose_set.sequence[complete], pose_set.time_s[complete], pose_set.gt[complete]
+        ):
             unique.setdefault((str(sequence), float(time_s)), gt)
-    return fit_pss_reference(np.stack(list(unique.values())))
+    poses = np.stack(list(unique.values())) if unique else np.zeros((0, len(H36M_JOINTS), 3))
+    return fit_pss_reference(poses, kind=kind)
 
 
 def _skeleton_rows(pose_set: PoseSet, evaluation: SetEvaluation):
@@ -335,6 +518,7 @@ def _figures(
     evaluations: list[SetEvaluation],
     reference: PssReference | None,
     rig_figure: tuple | None,
+    truth_kind: str,
 ) -> list[Path]:
     figures = [
         plots.plot_joint_errors(
@@ -356,9 +540,12 @@ def _figures(
                 times[members],
                 evaluation.per_pose_mpjpe_mm[members],
             )
+    protocol = evaluations[0].numbers["per_sequence_protocol"]
     figures.append(
         plots.plot_errors_over_time(
-            out_dir / "errors_over_time.png", series, "MPJPE (mm, pelvis-centred, 17 joints)"
+            out_dir / "errors_over_time.png",
+            series,
+            f"MPJPE (mm, pelvis-centred, {PROTOCOL_NAMES[protocol]})",
         )
     )
     for pose_set, evaluation in zip(sets, evaluations):
@@ -369,8 +556,8 @@ def _figures(
                 pred,
                 gt,
                 titles,
-                f"{pose_set.name}: predicted (colour) vs true (grey), pelvis-centred, in the "
-                "camera's frame",
+                f"{pose_set.name}: predicted (colour) vs {truth_kind} (grey), pelvis-centred, in "
+                "the camera's frame",
             )
         )
     for k in reference.ks if reference else []:
@@ -396,18 +583,6 @@ def _figures(
     return figures
 
 
-def _json_ready(value):
-    if isinstance(value, dict):
-        return {str(key): _json_ready(item) for key, item in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_ready(item) for item in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
-
-
 def _finish(
     sets: list[PoseSet],
     notes: dict[str, str],
@@ -417,10 +592,12 @@ def _finish(
     settings: dict,
     extrinsics: tuple[dict, tuple | None] | None,
     started: float,
+    protocols: Sequence[str],
 ) -> EvaluationReport:
     """Score the sets, draw, write eval.json and compose the printed text."""
-    reference = _reference_for(sets, pss_files)
-    evaluations = [evaluate_pose_set(pose_set, reference) for pose_set in sets]
+    kind = "reference" if settings.get("reference") else "ground-truth"
+    reference = _reference_for(sets, pss_files, protocols, kind)
+    evaluations = [evaluate_pose_set(pose_set, reference, protocols) for pose_set in sets]
     lines = header + [format_table(evaluations, reference)]
     numbers = {"settings": settings, "sets": {}}
     for pose_set, evaluation in zip(sets, evaluations):
@@ -433,7 +610,11 @@ def _finish(
                 "mpjpe_mm": evaluation.per_pose_mpjpe_mm.tolist(),
             },
         }
-    numbers["settings"]["pss"] = {"description": reference.description, **reference.settings}
+    numbers["settings"]["pss"] = (
+        {"description": reference.description, **reference.settings}
+        if reference
+        else {"description": "none: the 17 joints are not scored"}
+    )
     rig_figure = None
     if extrinsics is not None:
         report, rig_figure = extrinsics
@@ -450,24 +631,24 @@ def _finish(
                 f"{100 * report['position_error_max_m']:.1f} cm"
             )
     out_dir.mkdir(parents=True, exist_ok=True)
-    figures = _figures(out_dir, sets, evaluations, reference, rig_figure)
+    truth_kind = "reference" if kind == "reference" else "true"
+    figures = _figures(out_dir, sets, evaluations, reference, rig_figure, truth_kind)
     numbers["figures"] = [figure.name for figure in figures]
     numbers["seconds"] = time.perf_counter() - started
     json_path = out_dir / "eval.json"
-    json_path.write_text(json.dumps(_json_ready(numbers), indent=2))
+    json_path.write_text(strict_json.dumps(numbers, indent=2))
     lines.append(
         f"wrote {json_path} and {len(figures)} figures in {out_dir} ({numbers['seconds']:.1f} s)"
     )
     return EvaluationReport("\n".join(lines), numbers, figures, json_path)
 
 
-def _settings(**extra) -> dict:
+def _settings(protocols: Sequence[str], **extra) -> dict:
     return {
         "units": "mm",
         "root_joint": H36M_JOINTS[0],
         "protocols": {
-            name: [H36M_JOINTS[joint] for joint in joints]
-            for name, joints in metrics.PROTOCOLS.items()
+            name: [H36M_JOINTS[joint] for joint in metrics.PROTOCOLS[name]] for name in protocols
         },
         "pck_threshold_mm": metrics.PCK_THRESHOLD_MM,
         "auc_thresholds_mm": list(metrics.AUC_THRESHOLDS_MM),
@@ -481,6 +662,8 @@ def evaluate_recording(
     truth_bag: str | Path | None = None,
     pss_files: list[str] | None = None,
     camera: str | None = None,
+    reference_calibration: str | Path | None = None,
+    protocols: Sequence[str] = DEFAULT_PROTOCOLS,
 ) -> EvaluationReport:
     """Evaluate a pipeline output: monocular skeletons, labels and extrinsics vs the truth.
 
@@ -490,10 +673,18 @@ def evaluate_recording(
         truth_bag: the input bag, for its ground truth (default: what OUT recorded of it).
         pss_files: PSS centre files (``epipose pss fit``); None fits them on the truth.
         camera: evaluate only this camera's skeletons and labels.
+        reference_calibration: a calibration of the rig (any format ``load_calibration``
+            reads) to score against instead of ground truth: OUT's 2D detections triangulated
+            through it (:func:`truth_from_calibration`), its cameras the reference extrinsics.
+        protocols: the joint protocols scored (``metrics.PROTOCOLS`` names); mPSS needs
+            'h36m17'.
     """
     started = time.perf_counter()
+    protocols = check_protocols(protocols)
     out = Path(out)
-    run = read_recorded_run(out)
+    if truth_bag and reference_calibration:
+        raise ValueError("--truth and --reference-calibration are two references: give one")
+    run = read_recorded_run(out, with_detections=reference_calibration is not None)
     if camera is not None and camera not in run.cameras:
         raise ValueError(f"--camera {camera} is not in {out}; it has {', '.join(run.cameras)}")
     with_skeletons = [name for name in run.cameras if run.skeletons[name]]
@@ -508,14 +699,19 @@ def evaluate_recording(
             f"no monocular skeletons of {camera} in {out}; it has them for "
             f"{', '.join(with_skeletons)}"
         )
-    truth = truth_from_bag(truth_bag, run) if truth_bag else truth_from_run(run)
+    if reference_calibration is not None:
+        truth = truth_from_calibration(run, reference_calibration)
+    else:
+        truth = truth_from_bag(truth_bag, run) if truth_bag else truth_from_run(run)
     if truth is None:
         raise ValueError(
             f"no ground truth in {out} ({GROUND_TRUTH_TOPIC} and {REFERENCE_TOPIC}) and no "
-            "--truth BAG: give the input bag, if it has ground truth, with --truth"
+            "--truth BAG: give the input bag, if it has ground truth, with --truth, or a "
+            "calibration of the rig (a mocap system's) with --reference-calibration"
         )
     _check_extrinsics_order(run)
     start_ns = min(truth.ground_truth)
+    lacking = "truth" if truth.complete else "a reference"
     sets, header_parts, notes = [], [], {}
     for name, source in (("monocular", run.skeletons), ("labels", run.labels)):
         selected = {c: source[c] for c in chosen if source[c]}
@@ -524,15 +720,17 @@ def evaluate_recording(
         if pose_set is None:
             if name == "monocular":
                 raise ValueError(
-                    f"none of the {total} monocular skeletons in {out} has ground truth at its "
+                    f"none of the {total} monocular skeletons in {out} has {lacking} at its "
                     f"stamp in {truth.source}: is it the bag the pipeline ran on?"
                 )
-            header_parts.append(f"{name}: none with ground truth")
+            header_parts.append(f"{name}: none with {lacking}")
             continue
-        notes[name] = f"{total} poses from {', '.join(selected)}, {without_truth} without truth"
+        notes[name] = (
+            f"{total} poses from {', '.join(selected)}, {without_truth} without {lacking}"
+        )
         header_parts.append(f"{name}: {notes[name]}")
         sets.append(pose_set)
-    header = [f"epipose eval: {out} against {truth.source}"]
+    header = [f"epipose eval: {out} against {truth.source}", *_reference_lines(truth)]
     header += [f"  {part}" for part in header_parts]
     extrinsics = None
     if run.extrinsics is not None and all(name in run.intrinsics for name in run.cameras):
@@ -545,11 +743,11 @@ def evaluate_recording(
     else:
         header.append("  extrinsics: none recorded in OUT (no calibration?)")
     settings = _settings(
-        out=str(out), truth=truth.source, cameras=run.cameras, camera=camera,
-        person="the first person of each message",
+        protocols, out=str(out), truth=truth.source, cameras=run.cameras, camera=camera,
+        person="the first person of each message", reference=truth.details or None,
     )  # fmt: skip
     return _finish(sets, notes, pss_files, Path(out_dir or out.with_name(f"{out.stem}_eval")),
-                   header, settings, extrinsics, started)  # fmt: skip
+                   header, settings, extrinsics, started, protocols)  # fmt: skip
 
 
 def evaluate_prediction_file(
@@ -557,9 +755,11 @@ def evaluate_prediction_file(
     out_dir: str | Path | None = None,
     units: str | None = None,
     pss_files: list[str] | None = None,
+    protocols: Sequence[str] = DEFAULT_PROTOCOLS,
 ) -> EvaluationReport:
     """Evaluate cached predictions (see :func:`epipose_core.evaluation.pose_set_from_file`)."""
     started = time.perf_counter()
+    protocols = check_protocols(protocols)
     path = Path(path)
     pose_set = pose_set_from_file(path, units)
     sequences = len(set(pose_set.sequence.tolist()))
@@ -567,6 +767,6 @@ def evaluate_prediction_file(
         f"epipose eval: {path} ({len(pose_set)} poses, {sequences} sequence(s); "
         "per-sequence values in eval.json)"
     ]
-    settings = _settings(predictions=str(path))
+    settings = _settings(protocols, predictions=str(path))
     return _finish([pose_set], {}, pss_files, Path(out_dir or path.with_name(f"{path.stem}_eval")),
-                   header, settings, None, started)  # fmt: skip
+                   header, settings, None, started, protocols)  # fmt: skip

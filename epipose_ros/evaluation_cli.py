@@ -19,18 +19,30 @@ _PAPER_MEAN_IOU = 0.78
 def _eval(arguments: argparse.Namespace) -> int:
     from .evaluation import evaluate_prediction_file, evaluate_recording
 
+    protocols = {"protocols": arguments.joints} if arguments.joints else {}
     source = Path(arguments.source)
     if not source.exists():
         raise ValueError(f"{source}: no such file")
     if source.suffix == ".npz":
-        if arguments.truth or arguments.camera:
-            raise ValueError("--truth and --camera are for a pipeline output, not an .npz")
-        report = evaluate_prediction_file(source, arguments.out, arguments.units, arguments.pss)
+        if arguments.truth or arguments.camera or arguments.reference_calibration:
+            raise ValueError(
+                "--truth, --camera and --reference-calibration are for a pipeline output, not "
+                "an .npz"
+            )
+        report = evaluate_prediction_file(
+            source, arguments.out, arguments.units, arguments.pss, **protocols
+        )
     else:
         if arguments.units:
             raise ValueError("--units is for an .npz of predictions; a bag is in metres")
         report = evaluate_recording(
-            source, arguments.out, arguments.truth, arguments.pss, arguments.camera
+            source,
+            arguments.out,
+            arguments.truth,
+            arguments.pss,
+            arguments.camera,
+            arguments.reference_calibration,
+            **protocols,
         )
     print(report.text)
     return 0
@@ -134,6 +146,20 @@ def add_evaluation_commands(commands) -> None:
         "--pss", nargs="+", help="PSS centre files of epipose pss fit (default: fit on the truth)"
     )
     evaluate.add_argument("--camera", help="only this camera's skeletons and labels")
+    evaluate.add_argument(
+        "--reference-calibration",
+        metavar="CALIBRATION",
+        help="score against OUT's 2D detections (<cam>/pose2d) triangulated through this "
+        "calibration of the rig (.qca.txt, .toml, .json, ...; cameras matched by name, else "
+        "order) instead of ground truth, and compare the extrinsics with its cameras",
+    )
+    evaluate.add_argument(
+        "--joints",
+        nargs="+",
+        metavar="PROTOCOL",
+        help="joint protocols to score: h36m17, h36m14 (the default: both), limbs12 (the 12 "
+        "limb joints BlazePose and H36M share, for real footage); mPSS needs h36m17",
+    )
     evaluate.add_argument(
         "--units", choices=["mm", "m"], help="an .npz's units when it has no 'units' key"
     )

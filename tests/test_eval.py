@@ -12,6 +12,7 @@ import os
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -22,9 +23,12 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
-from epipose_core import metrics
+from epipose_core import metrics, strict_json
+from epipose_core.calibration_io import load_calibration, write_epipose_json
 from epipose_core.pss import PoseStructureScore
 from epipose_ros.bag import BagReader, BagWriter
+from epipose_ros.evaluation import read_recorded_run, truth_from_run
+from epipose_ros.pipeline_report import PipelineSummary
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
@@ -122,9 +126,11 @@ def _read_back(out: Path) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]
     return arrays
 
 
-def _expected(pred, gt, valid, protocol: str) -> dict[str, float]:
-    # The evaluation scores poses with a pelvis and 3 of the 14 protocol joints.
-    kept = valid[:, 0] & (valid[:, list(metrics.H36M_14_JOINTS)].sum(1) >= 3)
+def _expected(pred, gt, valid, protocol: str, scored=("h36m17", "h36m14")) -> dict[str, float]:
+    # The evaluation scores poses with a pelvis and 3 joints of every protocol it scores.
+    kept = valid[:, 0]
+    for name in scored:
+        kept = kept & (valid[:, list(metrics.PROTOCOLS[name])].sum(1) >= 3)
     pred, gt, valid = pred[kept], gt[kept], valid[kept]
     centred = {"valid": valid, "joints": protocol, "root_joint": 0}
     return {
@@ -237,6 +243,168 @@ def test_predictions_file_in_metres_scores_like_the_metrics(tmp_path, rng):
     assert numbers["per_sequence"]["mpjpe_mm"] == pytest.approx(by_sequence)
     for name in ("errors_per_joint.png", "errors_over_time.png", "skeletons_mine.png"):
         assert cv2.imread(str(tmp_path / "eval" / name)) is not None
+
+
+# --- against a reference calibration --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def reference_calibration(pipeline_out, tmp_path_factory) -> Path:
+    """The synthetic rig's true cameras in a calibration file, as a mocap system gives them."""
+    run = read_recorded_run(pipeline_out)
+    cameras = truth_from_run(run).cameras
+    path = tmp_path_factory.mktemp("reference") / "mocap.json"
+    write_epipose_json(path, [cameras[name] for name in run.cameras], units="m", scale="mocap")
+    return path
+
+
+@pytest.fixture(scope="module")
+def against_calibration(pipeline_out, reference_calibration, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("eval_reference")
+    completed = _run(
+        "eval", pipeline_out, "--reference-calibration", reference_calibration, "--out", folder
+    )
+    assert completed.returncode == 0, completed.stderr
+    return completed, strict_json.loads((folder / "eval.json").read_text())
+
+
+def test_the_reference_calibration_says_what_the_reference_is(against_calibration):
+    completed, report = against_calibration
+    assert "(<cam>/pose2d) triangulated (robust) through" in completed.stdout
+    assert "reference cameras matched by name: cam0, cam1, cam2" in completed.stdout
+    assert "the reference is metric" in completed.stdout and "read PMPJPE" in completed.stdout
+    reference = report["settings"]["reference"]
+    assert reference["units"] == "m" and reference["method"] == "robust"
+    # 60 frames of 3 cameras seeing one person, projected truth with a little noise.
+    assert reference["frames"] == 60 and reference["joints_triangulated_fraction"] == 1.0
+    assert reference["reprojection_median_px"] < 3.0
+
+
+def test_labels_match_the_triangulation_through_the_true_calibration(against_calibration):
+    # The labels triangulate the same detections through the self-calibration: after
+    # Procrustes only the self-calibration's error remains, a few mm.
+    _, report = against_calibration
+    labels = report["sets"]["labels"]
+    assert labels["scored_poses"] == 180
+    assert labels["protocols"]["h36m17"]["pmpjpe_mm"] < 5.0
+    assert labels["protocols"]["h36m17"]["nmpjpe_mm"] < 10.0
+
+
+def test_the_reference_scores_like_the_ground_truth(against_calibration, evaluated):
+    _, report = against_calibration
+    truth = strict_json.loads((evaluated[1] / "eval.json").read_text())
+    assert report["extrinsics"]["pairs"] == truth["extrinsics"]["pairs"]
+    assert report["extrinsics"]["position_error_max_m"] == pytest.approx(
+        truth["extrinsics"]["position_error_max_m"], abs=0.02
+    )
+    monocular, expected = report["sets"]["monocular"], truth["sets"]["monocular"]
+    assert monocular["scored_poses"] == expected["scored_poses"]
+    for key in ("pmpjpe_mm", "nmpjpe_mm"):
+        assert monocular["protocols"]["h36m17"][key] == pytest.approx(
+            expected["protocols"]["h36m17"][key], abs=10.0
+        )
+
+
+def test_a_calibration_naming_cameras_otherwise_is_matched_by_order(
+    pipeline_out, reference_calibration, tmp_path
+):
+    # Mocap systems name cameras by serial number; bag from-videos then matches by order.
+    cameras = load_calibration(reference_calibration)
+    serials = tmp_path / "serials.json"
+    write_epipose_json(
+        serials, [replace(camera, name=f"2658{i}") for i, camera in enumerate(cameras)], "m"
+    )
+    completed = _run("eval", pipeline_out, "--reference-calibration", serials, "--out", tmp_path)
+    assert completed.returncode == 0, completed.stderr
+    assert "matched by order: cam0=26580, cam1=26581, cam2=26582" in completed.stdout
+    report = strict_json.loads((tmp_path / "eval.json").read_text())
+    assert report["sets"]["labels"]["protocols"]["h36m17"]["pmpjpe_mm"] < 5.0
+
+
+def test_only_the_limb_joints_are_scored_when_asked(pipeline_out, tmp_path):
+    completed = _run("eval", pipeline_out, "--joints", "limbs12", "--out", tmp_path)
+    assert completed.returncode == 0, completed.stderr
+    report = strict_json.loads((tmp_path / "eval.json").read_text())
+    assert list(report["settings"]["protocols"]) == ["limbs12"]
+    assert "mPSS" not in completed.stdout and report["sets"]["labels"]["mpss_percent"] == {}
+    for name, (pred, gt, valid) in _read_back(pipeline_out).items():
+        numbers = report["sets"][name]["protocols"]
+        assert list(numbers) == ["limbs12"]
+        expected = _expected(pred, gt, valid, "limbs12", scored=("limbs12",))
+        for key, value in expected.items():
+            assert numbers["limbs12"][key] == pytest.approx(value, rel=1e-6), (name, key)
+        row = re.search(rf"^\s+{name}\s+12\s+\d+ \|\s+([\d.]+)", completed.stdout, re.M)
+        assert row and float(row[1]) == round(numbers["limbs12"]["mpjpe_mm"], 1)
+    assert "12 joints: 12 limb joints (hips, knees, ankles" in completed.stdout
+
+
+def test_reference_calibration_mistakes_are_refused_in_one_line(
+    pipeline_out, reference_calibration, tmp_path
+):
+    both = _run("eval", pipeline_out, "--truth", TINY, "--reference-calibration",
+                reference_calibration)  # fmt: skip
+    _assert_one_line_error(both, "two references")
+    others = tmp_path / "others.json"
+    cameras = load_calibration(reference_calibration)
+    serials = [replace(camera, name=f"serial{index}") for index, camera in enumerate(cameras)]
+    write_epipose_json(others, serials[:2])
+    _assert_one_line_error(
+        _run("eval", pipeline_out, "--reference-calibration", others), "no camera(s)", "cam0"
+    )
+    _assert_one_line_error(
+        _run("eval", pipeline_out, "--joints", "elbows"), "joint protocols must be some of"
+    )
+    _assert_one_line_error(
+        _run("eval", pipeline_out, "--joints", "limbs12", "--pss", others), "add h36m17"
+    )
+    undetected = _copy_without(pipeline_out, tmp_path / "no_pose2d.mcap",
+                               lambda topic: topic.endswith("/pose2d"))  # fmt: skip
+    _assert_one_line_error(
+        _run("eval", undetected, "--reference-calibration", reference_calibration),
+        "no 2D detections",
+    )
+
+
+# --- strict JSON ---------------------------------------------------------------------------
+
+
+def test_the_pipeline_summary_is_strict_json(pipeline_out):
+    document = strict_json.loads(pipeline_out.with_suffix(".summary.json").read_text())
+    assert document["cameras"] and "nonfinite_count" not in document
+
+
+def test_a_summary_with_a_nan_loss_writes_null_and_counts_it():
+    training = {"steps": 40, "batch_size": 8, "samples": 100, "cameras": ["cam0"],
+                "seconds": 1.0, "loss": float("nan"), "checkpoint": "last.pt"}  # fmt: skip
+    summary = PipelineSummary(
+        "in.mcap", "out.mcap", "mediapipe", ["cam0"], 10, 2.0, training=training,
+        monocular={"camera": "cam0", "held_out": True, "skeletons": 10,
+                   "mpjpe_mm": float("inf"), "pmpjpe_mm": 80.0},
+    )  # fmt: skip
+    document = strict_json.loads(summary.to_json())
+    assert document["training"]["loss"] is None and document["monocular"]["mpjpe_mm"] is None
+    assert document["nonfinite_count"] == 2
+    assert document["nonfinite_paths"] == ["training.loss", "monocular.mpjpe_mm"]
+    assert "last loss nan" in summary.text()
+
+
+def test_an_eval_with_a_joint_never_predicted_writes_null_and_counts_it(tmp_path, rng):
+    gt = rng.normal(0.0, 250.0, (40, 17, 3))
+    pred = gt + rng.normal(0.0, 10.0, gt.shape)
+    valid = np.ones((40, 17), dtype=bool)
+    valid[:, 13] = False  # the left wrist: never predicted, so its per-joint errors are NaN
+    pred[:, 13] = np.nan
+    path = tmp_path / "wristless.npz"
+    np.savez(path, pred=pred, gt=gt, valid=valid, units="mm")
+    completed = _run("eval", path, "--out", tmp_path / "eval")
+    assert completed.returncode == 0, completed.stderr
+    document = strict_json.loads((tmp_path / "eval" / "eval.json").read_text())
+    per_joint = document["sets"]["wristless"]["protocols"]["h36m17"]["per_joint"]
+    assert per_joint["mpjpe_mm"]["left_wrist"] is None
+    assert per_joint["mpjpe_mm"]["right_wrist"] > 0
+    paths = document["nonfinite_paths"]
+    assert "sets.wristless.protocols.h36m17.per_joint.mpjpe_mm.left_wrist" in paths
+    assert document["nonfinite_count"] == len(paths)
 
 
 # --- bad input -----------------------------------------------------------------------------
