@@ -77,7 +77,7 @@ def run_geometry_demo(
     print(f"triangulated joints vs truth after one similarity: "
           f"{report['mpjpe_mm_after_similarity']:.1f} mm mean per-joint error")  # fmt: skip
     calibration_path = out_dir / "calibration.json"
-    write_epipose_json(calibration_path, result.cameras, units="m (from person height)")
+    write_epipose_json(calibration_path, result.cameras, scale=result.scale)
     # The picture is drawn in the scene's own frame (z up), the recovered rig mapped onto it.
     to_world = similarity_transform(result.points3d.reshape(-1, 3), scene.points3d.reshape(-1, 3))
     shown = slice(0, n_frames, max(1, n_frames // 3))
