@@ -1,7 +1,9 @@
 """The monocular 3D pose network and its checkpoints (needs the ``learn`` extra: torch)."""
 
 from .checkpoints import (
+    KINDS,
     CheckpointError,
+    MonocularModel,
     config_from_state_dict,
     load_checkpoint,
     non_finite_tensors,
@@ -16,14 +18,20 @@ from .integral import (
     normalise_image,
     soft_argmax,
 )
+from .lifter import KeypointLifter, LifterConfig, lifter_inputs
 
 __all__ = [
     "BACKBONES",
+    "KINDS",
     "CheckpointError",
+    "KeypointLifter",
+    "LifterConfig",
+    "MonocularModel",
     "IntegralPoseNet",
     "ModelConfig",
     "config_from_state_dict",
     "joint_probability",
+    "lifter_inputs",
     "load_checkpoint",
     "non_finite_tensors",
     "normalise_image",

@@ -1,9 +1,11 @@
 """Checkpoints: the project's own (config + weights + training state, written atomically) and
 the EpipolarPose authors' released files.
 
-Ours is a dict ``{"format": "epipose-checkpoint", "version": 1, "config": ModelConfig fields,
-"model": state dict, "training": {...} or None}``. The training part holds what resuming needs:
-optimizer and scheduler state, epoch, step and the RNG states of torch, numpy and Python.
+Ours is a dict ``{"format": "epipose-checkpoint", "version": 1, "kind": "image" or "lifter",
+"config": ModelConfig or LifterConfig fields, "model": state dict, "training": {...} or None}``
+(a file without "kind" is an image model, as every file before the lifter was). The training
+part holds what resuming needs: optimizer and scheduler state, epoch, step and the RNG states
+of torch, numpy and Python.
 
 The authors' files are a bare state dict or one under ``"state_dict"``, with or without
 DataParallel's ``module.`` prefix; the architecture is read off the weights: Bottleneck blocks
@@ -27,9 +29,15 @@ import numpy as np
 import torch
 
 from .integral import IntegralPoseNet, ModelConfig
+from .lifter import KeypointLifter, LifterConfig
+
+MonocularModel = IntegralPoseNet | KeypointLifter
+KINDS = {"image": (IntegralPoseNet, ModelConfig), "lifter": (KeypointLifter, LifterConfig)}
 
 __all__ = [
+    "KINDS",
     "CheckpointError",
+    "MonocularModel",
     "config_from_state_dict",
     "load_checkpoint",
     "non_finite_tensors",
@@ -73,7 +81,7 @@ def non_finite_tensors(state_dict: dict) -> list[str]:
 
 def save_checkpoint(
     path: str | Path,
-    model: IntegralPoseNet,
+    model: MonocularModel,
     training: dict | None = None,
 ) -> Path:
     """Write ``model`` (and optional training state) to ``path`` atomically: a crash while
@@ -90,6 +98,7 @@ def save_checkpoint(
     payload = {
         "format": FORMAT,
         "version": VERSION,
+        "kind": model.kind,
         "config": model.config.to_dict(),
         "model": model.state_dict(),
         "training": training,
@@ -165,7 +174,7 @@ def config_from_state_dict(state_dict: dict, input_size: int = 256) -> ModelConf
     )
 
 
-def _load_weights(model: IntegralPoseNet, state_dict: dict, path: Path) -> None:
+def _load_weights(model: MonocularModel, state_dict: dict, path: Path) -> None:
     expected = model.state_dict()
     missing = [key for key in expected if key not in state_dict]
     unexpected = [key for key in state_dict if key not in expected]
@@ -176,8 +185,7 @@ def _load_weights(model: IntegralPoseNet, state_dict: dict, path: Path) -> None:
     ]
     if missing or unexpected or wrong:
         raise CheckpointError(
-            f"{path}: does not fit a {model.config.backbone}-layer model with "
-            f"{model.config.n_joints} joints x {model.config.depth_bins} bins: "
+            f"{path}: does not fit a {model.kind} model {model.config}: "
             f"missing {missing[:4]}, unexpected {unexpected[:4]}, wrong shapes {wrong[:4]}"
         )
     broken = non_finite_tensors(state_dict)
@@ -193,20 +201,27 @@ def load_checkpoint(
     path: str | Path,
     map_location: str | torch.device = "cpu",
     expected: ModelConfig | None = None,
-) -> IntegralPoseNet:
-    """A ready model (eval mode) from one of our checkpoints or an authors' file.
+) -> MonocularModel:
+    """A ready model (eval mode) from one of our checkpoints (either kind) or an authors' file.
 
-    ``expected``: refuse a checkpoint whose joints, depth bins or backbone differ from it.
+    ``expected``: refuse a checkpoint whose kind, joints, depth bins or backbone differ from it.
     """
     path = Path(path)
     content = read_checkpoint(path, map_location)
+    kind = "image"
     if isinstance(content, dict) and content.get("format") == FORMAT:
         if content.get("version") != VERSION:
             raise CheckpointError(
                 f"{path}: checkpoint version {content.get('version')} is not "
                 f"{VERSION}; this epipose cannot read it"
             )
-        config = ModelConfig(**content["config"])
+        kind = content.get("kind", "image")
+        if kind not in KINDS:
+            raise CheckpointError(f"{path}: unknown model kind {kind!r} (known: {list(KINDS)})")
+        try:
+            config = KINDS[kind][1](**content["config"])
+        except (TypeError, ValueError) as error:
+            raise CheckpointError(f"{path}: a {kind} model with a bad config: {error}") from error
         state_dict = content["model"]
     elif isinstance(content, dict):
         state_dict = _strip_module_prefix(content.get("state_dict", content))
@@ -214,6 +229,8 @@ def load_checkpoint(
     else:
         raise CheckpointError(f"{path}: holds a {type(content).__name__}, not a state dict")
     if expected is not None:
+        if kind != "image":
+            raise CheckpointError(f"{path}: a {kind} model, expected an image model")
         differences = {
             field: (getattr(config, field), getattr(expected, field))
             for field in ("backbone", "n_joints", "depth_bins")
@@ -223,7 +240,7 @@ def load_checkpoint(
             raise CheckpointError(
                 f"{path}: made for another model, (file, expected): {differences}"
             )
-    model = IntegralPoseNet(config)
+    model = KINDS[kind][0](config)
     _load_weights(model, state_dict, path)
     model.to(map_location)
     return model.eval()

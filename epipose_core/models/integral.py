@@ -133,6 +133,8 @@ class IntegralPoseNet(nn.Module):
     weights, so their state dicts load as they are.
     """
 
+    kind = "image"
+
     def __init__(self, config: ModelConfig = ModelConfig()):
         super().__init__()
         self.config = config

@@ -1,0 +1,392 @@
+"""Training the keypoint lifter (``epipose_core.models.lifter``) on the rig's pseudo-labels.
+
+A rig of three or four cameras sees each pose from three or four directions; a monocular model
+must work from any. So most training pairs are made from virtual cameras: each pseudo-label is
+turned about the vertical through its pelvis (by up to ``yaw_deg``), tilted about the camera's
+x axis (``pitch_deg``: a camera higher or lower), moved nearer or farther (``depth_scale``),
+mirrored half of the time (left and right swapped, a valid pose too), and projected with the
+camera's intrinsics; noise of ``noise`` x the crop's side is added to the 2D and keypoints are
+dropped at random (``dropout``), as a detector does. The rest (``real_fraction``) are the real
+detections with their labels, so the detector's own error pattern is learned too.
+
+The vertical is each camera's median spine direction (pelvis to thorax) over its labels: the
+person stands upright on average, whatever the camera's tilt.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..models import KeypointLifter, LifterConfig, read_checkpoint, save_checkpoint
+from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
+from ..models.lifter import MIN_CONFIDENCE, lifter_inputs
+from ..skeleton import H36M_FLIP_PERMUTATION
+from .targets import CROP_MARGIN, ROOT_JOINT
+from .trainer import apply_if_finite, weighted_smooth_l1
+
+__all__ = [
+    "LifterTrainer",
+    "LiftingAugmentation",
+    "LiftingSamples",
+    "StoreSamples",
+    "train_lifter",
+]
+
+logger = logging.getLogger(__name__)
+THORAX = 8  # H36M
+DEFAULT_LIFTER = LifterConfig()
+
+
+@dataclass(frozen=True)
+class LiftingAugmentation:
+    """How training pairs are made (see the module's docstring)."""
+
+    real_fraction: float = 0.25
+    yaw_deg: float = 180.0
+    pitch_deg: float = 15.0
+    depth_scale: tuple[float, float] = (0.8, 1.25)
+    mirror_probability: float = 0.5
+    noise: float = 0.01
+    dropout: float = 0.05
+
+
+@dataclass
+class LiftingSamples:
+    """The arrays a lifter trains on, N samples of J joints.
+
+    Attributes:
+        keypoints: (N, J, 2) detections in crop pixels (NaN where missing).
+        keypoint_confidence: (N, J).
+        crop_size: (N,) the crop's side in crop pixels.
+        targets: (N, J, 3) the labels' normalised targets, weights: (N, J) (0: no label).
+        label_camera: (N, J, 3) the labels in the camera's frame (NaN where missing).
+        K: (N, 3, 3) intrinsics. camera: (N,) camera index.
+    """
+
+    keypoints: np.ndarray
+    keypoint_confidence: np.ndarray
+    crop_size: np.ndarray
+    targets: np.ndarray
+    weights: np.ndarray
+    label_camera: np.ndarray
+    K: np.ndarray
+    camera: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.targets)
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, crop_size: float) -> LiftingSamples:
+        """From a label cache's ``labels.npz`` (or stacked store samples)."""
+        keypoints = np.asarray(arrays["keypoints"], dtype=float)
+        if "keypoint_confidence" in arrays:
+            keypoint_confidence = np.asarray(arrays["keypoint_confidence"], dtype=float)
+        else:  # caches written before the lifter: the detected keypoints are the finite ones
+            keypoint_confidence = np.isfinite(keypoints).all(-1).astype(float)
+        weights = np.asarray(arrays["confidence"], dtype=float)
+        targets = np.asarray(arrays["targets"], dtype=float)
+        usable = np.isfinite(targets).all(-1) & (weights > 0)
+        return cls(
+            keypoints=keypoints,
+            keypoint_confidence=keypoint_confidence,
+            crop_size=np.full(len(keypoints), float(crop_size)),
+            targets=np.where(usable[..., None], targets, 0.0),
+            weights=np.where(usable, weights, 0.0),
+            label_camera=np.asarray(arrays["label_camera"], dtype=float),
+            K=np.asarray(arrays["K"], dtype=float),
+            camera=np.asarray(arrays["camera"], dtype=int),
+        )
+
+    def up_directions(self) -> np.ndarray:
+        """(N, 3) unit vertical in each sample's camera frame: its camera's median spine."""
+        spine = self.label_camera[:, THORAX] - self.label_camera[:, ROOT_JOINT]
+        spine /= np.linalg.norm(spine, axis=-1, keepdims=True)
+        up = np.tile([0.0, -1.0, 0.0], (len(self), 1))  # optical frame: y points down
+        for camera in np.unique(self.camera):
+            mine = (self.camera == camera) & np.isfinite(spine).all(-1)
+            if mine.any():
+                direction = np.median(spine[mine], axis=0)
+                up[self.camera == camera] = direction / np.linalg.norm(direction)
+        return up
+
+
+def _rotations(axes: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(B, 3, 3) rotations by (B,) angles about (B, 3) unit axes (Rodrigues)."""
+    x, y, z = axes[:, 0], axes[:, 1], axes[:, 2]
+    zero = np.zeros_like(x)
+    cross = np.stack(
+        [np.stack([zero, -z, y], -1), np.stack([z, zero, -x], -1), np.stack([-y, x, zero], -1)],
+        axis=1,
+    )
+    sin, cos = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
+    return np.eye(3) + sin * cross + (1 - cos) * cross @ cross
+
+
+def _batched_crop(pixels: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, 2) corners and (B,) sides of the crops ``crop_around`` makes of (B, J, 2) pixels."""
+    low = np.where(seen[..., None], pixels, np.inf).min(1)
+    high = np.where(seen[..., None], pixels, -np.inf).max(1)
+    side = np.maximum((high - low).max(-1) * CROP_MARGIN, 1.0)
+    return (low + high) / 2 - side[:, None] / 2, side
+
+
+def virtual_joints(
+    samples: LiftingSamples,
+    indices: np.ndarray,
+    augmentation: LiftingAugmentation,
+    rng: np.random.Generator,
+    up: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(B, J, 3) labels ``indices`` as random virtual cameras see them (turned about the
+    vertical, tilted, moved in depth, mirrored), in those cameras' frames, and their (B, J)
+    weights (mirroring swaps left and right)."""
+    joints = samples.label_camera[indices]
+    weights = samples.weights[indices].copy()
+    count = len(indices)
+    root = joints[:, ROOT_JOINT : ROOT_JOINT + 1]
+    yaw = _rotations(up[indices], np.radians(rng.uniform(-1, 1, count) * augmentation.yaw_deg))
+    pitch = _rotations(
+        np.tile([1.0, 0.0, 0.0], (count, 1)),
+        np.radians(rng.uniform(-1, 1, count) * augmentation.pitch_deg),
+    )
+    moved = np.einsum("bij,bkj->bki", pitch @ yaw, joints - root)
+    moved += root * rng.uniform(*augmentation.depth_scale, size=(count, 1, 1))
+    mirror = rng.random(count) < augmentation.mirror_probability
+    moved[mirror, :, 0] *= -1
+    moved[mirror] = moved[mirror][:, H36M_FLIP_PERMUTATION]
+    weights[mirror] = weights[mirror][:, H36M_FLIP_PERMUTATION]
+    return moved, weights
+
+
+def pairs_from_joints(
+    joints: np.ndarray,
+    weights: np.ndarray,
+    K: np.ndarray,
+    keypoint_confidence: np.ndarray,
+    augmentation: LiftingAugmentation,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(B, J, 2) inputs, (B, J) confidences, (B, J, 3) targets, (B, J) weights of (B, J, 3)
+    joints in pinhole cameras (B, 3, 3): projected, with detector-like noise and dropout on
+    the inputs, and the targets in the crop ``crop_around`` makes of the noisy keypoints."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        projected = np.einsum("bij,bkj->bki", K, joints)
+        pixels = projected[..., :2] / projected[..., 2:]
+    seen = np.isfinite(pixels).all(-1) & (joints[..., 2] > 0) & (weights > 0)
+    seen &= rng.random(seen.shape) >= augmentation.dropout
+    _, side = _batched_crop(pixels, seen)
+    noisy = pixels + rng.normal(size=pixels.shape) * augmentation.noise * side[:, None, None]
+    corner, side = _batched_crop(noisy, seen)
+    inputs = np.where(seen[..., None], (noisy - corner[:, None]) / side[:, None, None] - 0.5, 0)
+    focal = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+    root_depth = joints[:, ROOT_JOINT, 2]
+    xy = (pixels - corner[:, None]) / side[:, None, None] - 0.5
+    z = (joints[..., 2] - root_depth[:, None]) / (side * root_depth / focal)[:, None]
+    targets = np.concatenate([xy, z[..., None]], axis=-1)
+    usable = np.isfinite(targets).all(-1) & (weights > 0)
+    detected = np.maximum(keypoint_confidence, MIN_CONFIDENCE)
+    return (
+        np.nan_to_num(inputs).astype(np.float32),
+        np.where(seen, detected, 0.0).astype(np.float32),
+        np.where(usable[..., None], targets, 0.0).astype(np.float32),
+        np.where(usable, weights, 0.0).astype(np.float32),
+    )
+
+
+def virtual_pairs(
+    samples: LiftingSamples,
+    indices: np.ndarray,
+    augmentation: LiftingAugmentation,
+    rng: np.random.Generator,
+    up: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`pairs_from_joints` of the labels ``indices`` seen from virtual cameras."""
+    joints, weights = virtual_joints(samples, indices, augmentation, rng, up)
+    return pairs_from_joints(
+        joints,
+        weights,
+        samples.K[indices],
+        samples.keypoint_confidence[indices],
+        augmentation,
+        rng,
+    )
+
+
+def real_pairs(samples: LiftingSamples, indices: np.ndarray):
+    """The same four arrays for the real detections of ``indices``."""
+    inputs, confidence = lifter_inputs(
+        samples.keypoints[indices],
+        samples.keypoint_confidence[indices],
+        samples.crop_size[indices, None, None],
+    )
+    return (
+        inputs,
+        confidence,
+        samples.targets[indices].astype(np.float32),
+        samples.weights[indices].astype(np.float32),
+    )
+
+
+class LifterTrainer:
+    """Adam steps on batches of real and virtual pairs; ``save`` checkpoints, a run folder
+    with a ``last.pt`` resumes. ``samples`` may grow between steps (the trainer node's store):
+    call ``set_samples``."""
+
+    def __init__(
+        self,
+        run_folder: str | Path,
+        config: LifterConfig = DEFAULT_LIFTER,
+        batch_size: int = 128,
+        learning_rate: float = 1e-3,
+        augmentation: LiftingAugmentation = LiftingAugmentation(),
+        device: str = "cpu",
+        seed: int = 0,
+    ):
+        self.checkpoint = Path(run_folder) / "last.pt"
+        self.batch_size = batch_size
+        self.augmentation = augmentation
+        self.device = torch.device(device)
+        torch.manual_seed(seed)
+        self.model = KeypointLifter(config).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=learning_rate)
+        self.rng = np.random.default_rng(seed)
+        self.samples: LiftingSamples | None = None
+        self._up: np.ndarray | None = None
+        self.step_count, self.skipped_steps = 0, 0
+        self.last_loss, self.images_per_s = float("nan"), 0.0
+        if self.checkpoint.exists():
+            self._resume()
+
+    def _resume(self) -> None:
+        saved = read_checkpoint(self.checkpoint, map_location=self.device)
+        if saved.get("kind") != "lifter" or not saved.get("training"):
+            raise CheckpointError(
+                f"{self.checkpoint} was made for another model; use another run folder"
+            )
+        if LifterConfig(**saved["config"]) != self.model.config:
+            raise CheckpointError(
+                f"{self.checkpoint} was made for another lifter; use another run folder"
+            )
+        self.model.load_state_dict(saved["model"])
+        self.optimizer.load_state_dict(saved["training"]["optimizer"])
+        restore_rng_state(saved["training"]["rng"])
+        self.step_count = saved["training"]["step"]
+        self.skipped_steps = saved["training"].get("skipped_steps", 0)
+        self.rng = np.random.default_rng(saved["training"]["seed_sequence"])
+        logger.info("resumed %s at step %d", self.checkpoint, self.step_count)
+
+    min_samples = 1  # batches are drawn with replacement, so any store size will do
+
+    def set_samples(self, samples: LiftingSamples) -> None:
+        self.samples, self._up = samples, samples.up_directions()
+
+    def step(self) -> float:
+        """One step; returns its loss. A non-finite loss or gradient skips (and counts) it."""
+        if self.samples is None or len(self.samples) == 0:
+            raise ValueError("no samples to train the lifter on")
+        started = time.perf_counter()
+        indices = self.rng.integers(len(self.samples), size=self.batch_size)
+        real = self.rng.random(self.batch_size) < self.augmentation.real_fraction
+        parts = [
+            real_pairs(self.samples, indices[real]),
+            virtual_pairs(self.samples, indices[~real], self.augmentation, self.rng, self._up),
+        ]
+        inputs, confidence, targets, weights = (
+            torch.from_numpy(np.concatenate([part[k] for part in parts])).to(self.device)
+            for k in range(4)
+        )
+        self.model.train()
+        loss = weighted_smooth_l1(self.model(inputs, confidence), targets, weights)
+        if apply_if_finite(loss, self.model, self.optimizer):
+            self.last_loss = float(loss.detach())
+        else:
+            self.skipped_steps += 1
+        self.step_count += 1
+        self.images_per_s = self.batch_size / (time.perf_counter() - started)
+        return self.last_loss
+
+    def save(self) -> Path:
+        return save_checkpoint(
+            self.checkpoint,
+            self.model,
+            {
+                "optimizer": self.optimizer.state_dict(),
+                "step": self.step_count,
+                "skipped_steps": self.skipped_steps,
+                "rng": rng_state(),
+                "seed_sequence": int(self.rng.integers(2**31)),
+                "augmentation": asdict(self.augmentation),
+            },
+        )
+
+
+def train_lifter(
+    samples: LiftingSamples,
+    run_folder: str | Path,
+    steps: int = 3000,
+    config: LifterConfig = DEFAULT_LIFTER,
+    augmentation: LiftingAugmentation = LiftingAugmentation(),
+    batch_size: int = 128,
+    learning_rate: float = 1e-3,
+    device: str = "cpu",
+    seed: int = 0,
+    progress: bool = True,
+) -> KeypointLifter:
+    """Train (or resume) a lifter for ``steps`` steps in all; writes ``last.pt`` and
+    ``loss.csv`` (one row per 100 steps) into ``run_folder``; returns the model in eval mode."""
+    run = Path(run_folder)
+    run.mkdir(parents=True, exist_ok=True)
+    trainer = LifterTrainer(
+        run, config, batch_size, learning_rate, augmentation, device=device, seed=seed
+    )
+    trainer.set_samples(samples)
+    rows, losses = [], []
+    bar = tqdm(range(trainer.step_count, steps), desc="lifter", unit="step", disable=not progress)
+    for _ in bar:
+        losses.append(trainer.step())
+        if trainer.step_count % 100 == 0 or trainer.step_count == steps:
+            rows.append(
+                {
+                    "step": trainer.step_count,
+                    "loss": float(np.nanmean(losses)),
+                    "skipped_steps": trainer.skipped_steps,
+                }
+            )
+            bar.set_postfix(loss=f"{rows[-1]['loss']:.4f}")
+            losses = []
+    trainer.save()
+    if rows:
+        with open(run / "loss.csv", "a", newline="") as stream:
+            writer = csv.DictWriter(stream, fieldnames=list(rows[0]))
+            if stream.tell() == 0:
+                writer.writeheader()
+            writer.writerows(rows)
+    return trainer.model.eval()
+
+
+class StoreSamples:
+    """The lifter's view of a growing ``SampleStore``: each sample's arrays are read once."""
+
+    def __init__(self, store, crop_size: int):
+        self.store, self.crop_size = store, crop_size
+        self._arrays: list[dict[str, np.ndarray]] = []
+
+    def refresh(self) -> LiftingSamples | None:
+        """The samples now in the store, or None when none came since the last call."""
+        if len(self.store) == len(self._arrays):
+            return None
+        for position in range(len(self._arrays), len(self.store)):
+            self._arrays.append(self.store.arrays(position))
+        names = ("keypoints", "keypoint_confidence", "targets", "confidence", "label_camera")
+        stacked = {name: np.stack([a[name] for a in self._arrays]) for name in names}
+        stacked["K"] = np.stack([a["K"] for a in self._arrays])
+        stacked["camera"] = np.array([int(a["camera"]) for a in self._arrays])
+        return LiftingSamples.from_arrays(stacked, self.crop_size)
