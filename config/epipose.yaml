@@ -37,11 +37,12 @@ trainer:
     cameras: [cam0, cam1, cam2, cam3]
     dataset_dir: epipose_dataset  # the on-disk sample store (grows; never held in memory)
     run_dir: epipose_run          # last.pt goes here
+    model_kind: lifter            # lifter (2D keypoints to 3D) | image (the paper's network)
     input_size: 128               # crop side; 256 as in the paper on a GPU
     backbone: 18                  # ResNet 18 | 34 | 50
     depth_bins: 64
     min_samples: 64               # samples before training starts
-    batch_size: 32
+    batch_size: 32                # image network; the lifter draws 256 pairs a step
     max_steps: 0                  # 0: train as long as the node runs
     training_enabled: true        # false: collect samples only (settable while running)
     checkpoint_period_s: 60.0
@@ -49,6 +50,7 @@ trainer:
     image_transport: raw
     reliable_images: false
     device: cpu
+    init_checkpoint: ""           # image model: start from these weights (e.g. synthetic)
 inference:
   ros__parameters:
     camera: cam0

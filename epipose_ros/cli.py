@@ -105,7 +105,9 @@ def _pipeline(arguments: argparse.Namespace) -> int:
         record_images=arguments.record_images,
         checkpoint=arguments.checkpoint,
         learn=not arguments.no_learn,
+        model_kind=arguments.model,
         train_steps=arguments.train_steps,
+        init_checkpoint=arguments.init_checkpoint,
         inference_camera=arguments.inference_camera,
         training_dir=arguments.training_dir,
     )
@@ -158,7 +160,9 @@ def _label(arguments: argparse.Namespace) -> int:
     )
     print(
         f"wrote {meta['crops']} crops of {meta['frames']} frames to {arguments.out} "
-        f"({meta['frames_rejected']} frames without a label)"
+        f"({meta['frames_rejected']} frames without a label; samples skipped: "
+        f"{meta['samples_skipped']['no_pelvis']} without a pelvis, "
+        f"{meta['samples_skipped']['no_crop']} without a crop)"
     )
     return 0
 
@@ -167,6 +171,8 @@ def _train(arguments: argparse.Namespace) -> int:
     from epipose_core.training.distributed import launch_from_environment
     from epipose_core.training.trainer import TrainingOptions, train
 
+    if arguments.model == "lifter":
+        return _train_lifter(arguments)
     options = TrainingOptions(
         epochs=arguments.epochs,
         batch_size=arguments.batch_size,
@@ -185,6 +191,18 @@ def _train(arguments: argparse.Namespace) -> int:
         if launch.distributed:
             where = f"{launch.world_size} processes (rank 0 on {where})"
         print(f"trained on {where}; wrote {arguments.out}/last.pt, loss.csv and loss.png")
+    return 0
+
+
+def _train_lifter(arguments: argparse.Namespace) -> int:
+    from epipose_core.training.dataset import LabelCache
+    from epipose_core.training.lifting import LiftingSamples, train_lifter
+
+    cache = LabelCache(arguments.cache)
+    samples = LiftingSamples.from_arrays(cache.arrays, cache.size)
+    device = "cpu" if arguments.device == "auto" else arguments.device
+    train_lifter(samples, arguments.out, steps=arguments.steps, device=device, seed=arguments.seed)
+    print(f"trained the lifter {arguments.steps} steps; wrote {arguments.out}/last.pt, loss.csv")
     return 0
 
 
@@ -319,7 +337,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-learn", action="store_true", help="detect, calibrate and label only (no training)"
     )
     pipeline.add_argument(
-        "--train-steps", type=int, default=40, help="training steps before inference"
+        "--model",
+        choices=["lifter", "image"],
+        help="the monocular model kind (default: the params file's, else lifter: 2D keypoints "
+        "to 3D; image: the paper's network on the crops)",
+    )
+    pipeline.add_argument(
+        "--init-checkpoint",
+        help="the image network's starting weights (e.g. a model trained on synthetic bags)",
+    )
+    pipeline.add_argument(
+        "--train-steps",
+        type=int,
+        help="training steps before inference (default: 2000 for the lifter, 40 for the "
+        "image network)",
     )
     pipeline.add_argument(
         "--inference-camera", help="the camera the monocular model runs on (default: the last)"
@@ -356,7 +387,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     training.add_argument("cache", help="the folder `epipose label` wrote")
     training.add_argument("--out", required=True, help="the run folder (checkpoints, curves)")
-    training.add_argument("--epochs", type=int, default=140)
+    training.add_argument(
+        "--model",
+        default="image",
+        choices=["image", "lifter"],
+        help="image: the paper's network on the crops; lifter: the keypoints to 3D",
+    )
+    training.add_argument("--epochs", type=int, default=140, help="image network")
+    training.add_argument("--steps", type=int, default=3000, help="lifter steps (batch 256)")
     training.add_argument(
         "--batch-size",
         type=int,

@@ -50,6 +50,9 @@ _WAIT_S = 30.0
 _STEP_TIMEOUT_S = 120.0  # one training step on a slow CPU, with room
 
 
+DEFAULT_TRAIN_STEPS = {"lifter": 2000, "image": 40}
+
+
 @dataclass(frozen=True)
 class PipelineOptions:
     """Settings of one pipeline run.
@@ -65,7 +68,11 @@ class PipelineOptions:
         record_images: also copy the images into OUT (large).
         checkpoint: the 2D checkpoint of the 'torch' detector.
         learn: run the trainer and inference nodes (False: detect and calibrate only).
-        train_steps: the trainer's steps before the inference pass.
+        model_kind: 'lifter' or 'image' (None: the params file's trainer.model_kind, else the
+            trainer node's default, the lifter).
+        train_steps: the trainer's steps before the inference pass (None: 2000 for the lifter,
+            whose steps take milliseconds, 40 for the image network).
+        init_checkpoint: the image network's starting weights (the trainer's init_checkpoint).
         inference_camera: the camera the monocular model runs on (default: the last one,
             held out of training when the rig has three or more cameras).
         training_dir: the trainer's store and checkpoints (default: OUT's name + '_training'
@@ -81,7 +88,9 @@ class PipelineOptions:
     record_images: bool = False
     checkpoint: str | None = None
     learn: bool = True
-    train_steps: int = 40
+    model_kind: str | None = None
+    train_steps: int | None = None
+    init_checkpoint: str | None = None
     inference_camera: str | None = None
     training_dir: str | None = None
 
@@ -350,13 +359,31 @@ def _trainer_overrides(
         Parameter("run_dir", value=str(folder / "run")),
         Parameter("image_transport", value="compressed" if rig.compressed else "raw"),
         Parameter("reliable_images", value=True),
-        Parameter("max_steps", value=int(options.train_steps)),
+        Parameter("model_kind", value=_model_kind(options)),
+        Parameter("max_steps", value=_train_steps(options)),
+        *(
+            [Parameter("init_checkpoint", value=str(options.init_checkpoint))]
+            if options.init_checkpoint
+            else []
+        ),
         # Labels come after calibration: a crop may wait for its label as long as the
         # calibration node keeps frames in its backlog (the trainer keeps crops, not images).
         Parameter("pairing_window", value=min(rig.frames, _backlog(options)) + 10),
         # Collect the whole first pass, then train on all of it.
         Parameter("training_enabled", value=False),
     ]
+
+
+def _model_kind(options: PipelineOptions) -> str:
+    return (
+        options.model_kind or _configured(options.params_file, "trainer", "model_kind") or "lifter"
+    )
+
+
+def _train_steps(options: PipelineOptions) -> int:
+    if options.train_steps is not None:
+        return int(options.train_steps)
+    return DEFAULT_TRAIN_STEPS[_model_kind(options)]
 
 
 def _backlog(options: PipelineOptions) -> int:
@@ -446,7 +473,7 @@ def _train(trainer: TrainerNode, label_messages: int, options: PipelineOptions) 
     """Let the trainer learn ``train_steps`` from what it stored; what it did, or 'error'."""
     # The trainer hears the same labels the recorder wrote (one executor, one DDS graph).
     _wait(lambda: trainer.received["label"] >= label_messages, timeout_s=10)
-    needed = max(trainer.min_samples, trainer.trainer.batch_size)
+    needed = max(trainer.min_samples, trainer.trainer.min_samples)
     samples = len(trainer.store)
     if samples < needed:
         return {
@@ -457,7 +484,7 @@ def _train(trainer: TrainerNode, label_messages: int, options: PipelineOptions) 
     (result,) = trainer.set_parameters([Parameter("training_enabled", value=True)])
     if not result.successful:
         return {"error": f"the trainer refused training_enabled: {result.reason}"}
-    progress = tqdm(total=options.train_steps, desc="training", unit="step")
+    progress = tqdm(total=_train_steps(options), desc="training", unit="step")
     last_step, last_change = 0, time.monotonic()
     while not trainer.done:
         step = trainer.trainer.step_count
@@ -473,6 +500,8 @@ def _train(trainer: TrainerNode, label_messages: int, options: PipelineOptions) 
     return {
         "steps": trainer.trainer.step_count,
         "batch_size": trainer.trainer.batch_size,
+        "model_kind": trainer.model_kind,
+        "skipped_steps": trainer.trainer.skipped_steps,
         "samples": samples,
         "cameras": list(trainer.cameras),
         "seconds": time.perf_counter() - begun,

@@ -4,7 +4,9 @@ For every camera in ``cameras`` it keeps recent images, pose2d and ``<cam>/pose3
 stamp; when all three of one stamp are in, it crops the person around the pose2d, turns the
 label (camera frame) into the scale-free targets of ``epipose_core.training.targets`` and appends
 the sample to the on-disk store in ``dataset_dir`` (memory stays bounded). Once the store holds
-``min_samples`` a background thread trains (``epipose_core.training.online``), publishes
+``min_samples`` a background thread trains the ``model_kind``: 'lifter' (the keypoint lifter on
+the stored 2D poses and labels with virtual cameras, ``epipose_core.training.lifting``) or
+'image' (the paper's image network on the crops, ``epipose_core.training.online``), publishes
 progress on /diagnostics (step, loss, images/s, checkpoint), writes ``run_dir/last.pt`` every
 ``checkpoint_period_s``, on the ``epipose/save_checkpoint`` Trigger and once ``max_steps`` (when
 set) are done. Killed and started again it resumes from the last checkpoint with the store
@@ -27,7 +29,8 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 
 from epipose_core.labeling import N_H36M
-from epipose_core.models import CheckpointError, ModelConfig
+from epipose_core.models import KINDS, CheckpointError, ModelConfig
+from epipose_core.training.lifting import LifterTrainer, StoreSamples
 from epipose_core.training.online import OnlineTrainer, SampleStore
 from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
 from epipose_core.training.targets import crop_around, crop_image
@@ -75,7 +78,14 @@ class TrainerNode(Node):
         self.period_s = declare(
             self, "checkpoint_period_s", 60.0, "seconds between checkpoints", minimum=0.1
         )
-        batch = declare(self, "batch_size", 32, "images per step", minimum=1)
+        batch = declare(self, "batch_size", 32, "images per step (image model)", minimum=1)
+        self.model_kind = declare(
+            self, "model_kind", "lifter", "'lifter' (2D keypoints to 3D) or 'image' (crops)"
+        )
+        if self.model_kind not in KINDS:
+            raise ValueError(
+                f"parameter 'model_kind' must be one of {list(KINDS)}, got '{self.model_kind}'"
+            )
         self.max_steps = declare(
             self,
             "max_steps",
@@ -91,6 +101,13 @@ class TrainerNode(Node):
         transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
         reliable = declare(self, "reliable_images", False, "subscribe to images reliably")
         device = declare(self, "device", "cpu", "'cpu' or 'cuda[:N]'")
+        self._init_checkpoint = declare(
+            self,
+            "init_checkpoint",
+            "",
+            "image model: weights to start from when run_dir has none (e.g. trained on "
+            "synthetic bags); empty: random",
+        )
         self.training_enabled = declare(
             self,
             "training_enabled",
@@ -101,7 +118,7 @@ class TrainerNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.store = SampleStore(dataset)
         self._config = config
-        self.trainer: OnlineTrainer | None = None  # made in the training thread, see _train
+        self.trainer: OnlineTrainer | LifterTrainer | None = None  # made in _train's thread
         self._ready = threading.Event()
         self._start_error: Exception | None = None
         self._pending = {
@@ -276,9 +293,19 @@ class TrainerNode(Node):
         # The model is made (and resumed) in this thread: once another thread had run a torch
         # op, torch ran this thread's work on one core of two (measured for the inference node).
         try:
-            self.trainer = OnlineTrainer(
-                self.store, run, self._config, batch_size=batch_size, device=device
-            )
+            if self.model_kind == "lifter":
+                self.trainer = LifterTrainer(run, device=device)
+                lifting = StoreSamples(self.store, self._config.input_size)
+            else:
+                self.trainer = OnlineTrainer(
+                    self.store,
+                    run,
+                    self._config,
+                    batch_size=batch_size,
+                    device=device,
+                    init_checkpoint=self._init_checkpoint or None,
+                )
+                lifting = None
         except Exception as error:  # reported by __init__: the node does not start
             self._start_error = error
             return
@@ -295,11 +322,14 @@ class TrainerNode(Node):
                 self._stop.wait(0.5)
                 continue
             if not self.training_enabled or len(self.store) < max(
-                self.min_samples, self.trainer.batch_size
+                self.min_samples, self.trainer.min_samples
             ):
                 self._stop.wait(0.5)
                 continue
             try:
+                grown = lifting.refresh() if lifting is not None else None
+                if grown is not None:
+                    self.trainer.set_samples(grown)
                 self.trainer.step()
             except Exception as error:
                 self.errors += 1

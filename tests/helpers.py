@@ -76,10 +76,12 @@ def pixel_reprojection_sq(
     return ((projected - pixels) ** 2).sum(axis=(0, 2))
 
 
-# A params file with a small trainer, so a four-node pipeline run trains in seconds on a CPU.
+# A params file with a small trainer (the image network), so a four-node pipeline run trains in
+# seconds on a CPU.
 SMALL_TRAINER_PARAMS = """
 trainer:
   ros__parameters:
+    model_kind: image
     input_size: 64
     depth_bins: 8
     batch_size: 8

@@ -32,8 +32,9 @@ MEDIAN_DEG, MAX_DEG = 1.5, 2.5
 TRAIN_STEPS = 4
 
 
-@pytest.fixture(scope="module")
-def real_run(tmp_path_factory):
+@pytest.fixture(scope="module", params=["lifter", "image"])
+def real_run(tmp_path_factory, request):
+    """The pipeline with each monocular model kind (the lifter is the default)."""
     pytest.importorskip("mediapipe", reason="the real bag needs the mediapipe detector")
     pytest.importorskip("torch", reason="the trainer and inference nodes need torch")
     folder = tmp_path_factory.mktemp("real")
@@ -41,7 +42,10 @@ def real_run(tmp_path_factory):
     params.write_text(SMALL_TRAINER_PARAMS)
     out = folder / "out.mcap"
     options = PipelineOptions(
-        detector="mediapipe", params_file=str(params), train_steps=TRAIN_STEPS
+        detector="mediapipe",
+        params_file=str(params),
+        model_kind=request.param,
+        train_steps=TRAIN_STEPS,
     )
     return run_pipeline(REAL, out, options), out
 

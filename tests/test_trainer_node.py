@@ -27,7 +27,14 @@ from epipose_ros.trainer_node import TrainerNode  # noqa: E402
 
 TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 CAMERAS = ["cam0", "cam1", "cam2"]
-SMALL = {"input_size": 64, "backbone": 18, "depth_bins": 8, "batch_size": 8, "min_samples": 16}
+SMALL = {
+    "model_kind": "image",
+    "input_size": 64,
+    "backbone": 18,
+    "depth_bins": 8,
+    "batch_size": 8,
+    "min_samples": 16,
+}
 
 
 @pytest.fixture(scope="module")
@@ -244,7 +251,8 @@ def test_trainer_refuses_at_start_a_run_folder_of_another_model(trained, tmp_pat
         ros.close()
 
 
-def test_a_label_with_a_gated_joint_does_not_make_the_loss_nan(tmp_path):
+@pytest.mark.parametrize("kind", ["image", "lifter"])
+def test_a_label_with_a_gated_joint_does_not_make_the_loss_nan(tmp_path, kind):
     """Real detections leave joints the reprojection gate rejects: NaN in the label with
     confidence 0. They must train as weight 0, not turn the loss and the weights NaN."""
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -264,6 +272,7 @@ def test_a_label_with_a_gated_joint_does_not_make_the_loss_nan(tmp_path):
             batch_size=4,
             min_samples=4,
             max_steps=3,
+            model_kind=kind,
         )
         node = ros.add(
             TrainerNode(

@@ -21,7 +21,13 @@ import cv2
 import numpy as np
 import torch
 
-from ..models import IntegralPoseNet, ModelConfig, read_checkpoint, save_checkpoint
+from ..models import (
+    IntegralPoseNet,
+    ModelConfig,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
 from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
 from ..models.integral import normalise_image
 from .dataset import Augmentation
@@ -100,7 +106,10 @@ class OnlineTrainer:
         learning_rate: float = 1e-3,
         device: str = "cpu",
         seed: int = 0,
+        init_checkpoint: str | Path | None = None,
     ):
+        """``init_checkpoint``: weights to start from (a model of the same config, e.g. one
+        trained on synthetic bags) when ``run_folder`` holds no checkpoint to resume."""
         self.store = store
         self.checkpoint = Path(run_folder) / "last.pt"
         self.batch_size = batch_size
@@ -114,6 +123,15 @@ class OnlineTrainer:
         self.skipped_steps = 0  # steps whose loss or gradients were not finite
         if self.checkpoint.exists():
             self._resume()
+        elif init_checkpoint:
+            start = load_checkpoint(init_checkpoint, map_location=self.device, expected=config)
+            if start.config != config:
+                raise CheckpointError(
+                    f"{init_checkpoint}: made for {start.config}, not {config}; start from a "
+                    "model of the same input size and joint order"
+                )
+            self.model.load_state_dict(start.state_dict())
+            logger.info("starting from the weights of %s", init_checkpoint)
 
     def _resume(self) -> None:
         saved = read_checkpoint(self.checkpoint, map_location=self.device)
@@ -128,6 +146,11 @@ class OnlineTrainer:
         self.skipped_steps = saved["training"].get("skipped_steps", 0)
         self.rng = np.random.default_rng(saved["training"]["seed_sequence"])
         logger.info("resumed %s at step %d", self.checkpoint, self.step_count)
+
+    @property
+    def min_samples(self) -> int:
+        """Samples needed before a step: one batch, drawn without replacement."""
+        return self.batch_size
 
     def step(self) -> float:
         """One step on a random batch; returns its loss. A step whose loss or gradients are
