@@ -1,14 +1,20 @@
-"""Inference node: one camera's images in, the monocular 3D skeleton out.
+"""Inference node: one camera's images (or only its 2D poses) in, the monocular 3D skeleton out.
 
-Subscribes to ``<camera>/image_raw`` (or ``/compressed``), ``<camera>/camera_info`` and
-``<camera>/pose2d``; crops the person around the pose2d with the image's stamp (or the last
-crop when none came), runs the model in a worker thread behind a drop-oldest queue and
-publishes ``<camera>/pose3d`` (PointCloud2 ``x, y, z, confidence`` in metres in the camera's
-optical frame, the scale from ``person_height``) and ``<camera>/skeleton`` (MarkerArray). Its
-worker checks ``checkpoint`` every ``reload_period_s`` and loads a newer one (a trainer writes
+Serves both monocular model kinds, by what ``checkpoint`` holds. The image network
+(``IntegralPoseNet``) subscribes to ``<camera>/image_raw`` (or ``/compressed``),
+``<camera>/camera_info`` and ``<camera>/pose2d``, and crops the person around the pose2d of the
+image's own stamp; the keypoint lifter (``KeypointLifter``) needs only the pose2d and
+camera_info. Either runs in a worker thread behind a drop-oldest queue and publishes
+``<camera>/pose3d`` (PointCloud2 ``x, y, z, confidence`` in metres in the camera's optical
+frame, the scale from ``person_height``) and ``<camera>/skeleton`` (MarkerArray). Its worker
+checks ``checkpoint`` every ``reload_period_s`` and loads a newer one (a trainer writes
 them atomically); a checkpoint that fails to load is reported and the current model kept. With
 ``refinement`` set to a file from ``epipose refine``, the paper's refinement unit corrects each
 pose before it is published.
+
+A frame gives no skeleton, rather than an old or a broken one, when its pose2d does not come
+(image network), holds nobody, has too few keypoints for a crop, or the model's output is not
+finite: each is counted in /diagnostics (``skipped_*``) and warned about once.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from epipose_core.labeling import N_H36M
-from epipose_core.models import CheckpointError, load_checkpoint, normalise_image
+from epipose_core.models import CheckpointError, lifter_inputs, load_checkpoint, normalise_image
 from epipose_core.refinement import load_refinement, refine
 from epipose_core.training.targets import (
     crop_around,
@@ -45,6 +51,20 @@ __all__ = ["InferenceNode", "main"]
 
 _POSES_KEPT = 120
 _POSE_WAIT_S = 0.2
+_SKIP_CAUSES = {
+    "no_pose2d": "no pose2d came with the image's stamp",
+    "nobody": "its pose2d holds nobody",
+    "no_crop": "too few keypoints for a person crop",
+    "non_finite": "the model gave a non-finite pose",
+}
+
+
+class _SkippedFrameError(Exception):
+    """A frame that gives no skeleton; ``cause`` is a key of _SKIP_CAUSES."""
+
+    def __init__(self, cause: str):
+        super().__init__(_SKIP_CAUSES[cause])
+        self.cause = cause
 
 
 class InferenceNode(Node):
@@ -70,6 +90,7 @@ class InferenceNode(Node):
         self._model, self._loaded_mtime = None, None
         self._load_error = f"{self.checkpoint}: not loaded yet"
         self.reloads, self.published, self.errors = 0, 0, 0
+        self.skipped = dict.fromkeys(_SKIP_CAUSES, 0)
         self._forward_s = 0.0  # model time over the published frames, for diagnostics
         self._reload_period_s = period
         self._queue: DropOldestQueue = DropOldestQueue(2)
@@ -85,21 +106,27 @@ class InferenceNode(Node):
         self._info: CameraInfo | None = None
         self._poses: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._poses_ready = threading.Condition()
-        self._last_crop = None
-        image_type, suffix = conversions.image_topic(transport)
-        self.create_subscription(
-            image_type,
-            f"{self.camera}/{suffix}",
-            self._queue.put,
-            RESULT_QOS if reliable else SENSOR_QOS,
-        )
+        self.kind = self._model.kind  # a reload of the other kind is refused
+        if self.kind == "image":
+            image_type, suffix = conversions.image_topic(transport)
+            self.create_subscription(
+                image_type,
+                f"{self.camera}/{suffix}",
+                self._queue.put,
+                RESULT_QOS if reliable else SENSOR_QOS,
+            )
         self.create_subscription(
             CameraInfo,
             f"{self.camera}/camera_info",
             lambda message: setattr(self, "_info", message),
             SENSOR_QOS,
         )
-        self.create_subscription(PointCloud2, f"{self.camera}/pose2d", self._on_pose2d, RESULT_QOS)
+        self.create_subscription(
+            PointCloud2,
+            f"{self.camera}/pose2d",
+            self._on_pose2d if self.kind == "image" else self._queue.put,
+            RESULT_QOS,
+        )
         self._pose3d = self.create_publisher(PointCloud2, f"{self.camera}/pose3d", RESULT_QOS)
         self._skeleton = self.create_publisher(MarkerArray, f"{self.camera}/skeleton", 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -122,7 +149,16 @@ class InferenceNode(Node):
             self._loaded_mtime = mtime  # report a bad file once, not every period
             self.get_logger().error(f"keeping the current model: {error}")
             return
-        if model.config.n_joints != N_H36M or model.config.depth_bins < 2:
+        current = self._model.kind if self._model is not None else model.kind
+        if model.kind != current:
+            self._load_error = (
+                f"{self.checkpoint}: a {model.kind} model, but this node serves a {current} "
+                "model; start it again to change kinds"
+            )
+            self._loaded_mtime = mtime
+            self.get_logger().error(self._load_error)
+            return
+        if model.config.n_joints != N_H36M or getattr(model.config, "depth_bins", 2) < 2:
             self._load_error = f"{self.checkpoint}: not a 17-joint 3D model ({model.config})"
             self._loaded_mtime = mtime
             self.get_logger().error(self._load_error)
@@ -130,7 +166,7 @@ class InferenceNode(Node):
         with self._model_lock:
             self._model, self._loaded_mtime = model, mtime
         self.reloads += 1
-        self.get_logger().info(f"loaded {self.checkpoint} ({model.config.backbone} layers)")
+        self.get_logger().info(f"loaded {self.checkpoint} ({model.kind}: {model.config})")
 
     # ------------------------------------------------------------ input
 
@@ -146,15 +182,14 @@ class InferenceNode(Node):
                 self._poses.popitem(last=False)
             self._poses_ready.notify_all()
 
-    def _crop_for(self, stamp_ns: int, size: int):
+    def _pose_for(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """The pose2d with exactly this stamp (waiting briefly for it), or _SkippedFrameError."""
         with self._poses_ready:
             self._poses_ready.wait_for(lambda: stamp_ns in self._poses, _POSE_WAIT_S)
-            pose = self._poses.get(stamp_ns)
-        if pose is not None and pose[0].shape[0] >= 1:
-            crop = crop_around(pose[0][0, :N_H36M], pose[1][0, :N_H36M], size)
-            if crop is not None:
-                self._last_crop = crop
-        return self._last_crop
+            pose = self._poses.pop(stamp_ns, None)
+        if pose is None:
+            raise _SkippedFrameError("no_pose2d")
+        return pose
 
     # ------------------------------------------------------------ worker
 
@@ -182,30 +217,51 @@ class InferenceNode(Node):
                 continue
             try:
                 self._infer(message)
+            except _SkippedFrameError as skip:
+                self.skipped[skip.cause] += 1
+                if self.skipped[skip.cause] == 1:  # once per cause; the count is in diagnostics
+                    self.get_logger().warning(f"a frame gave no skeleton: {skip}")
             except Exception as error:  # a bad frame must not stop the node
                 self.errors += 1
                 self.get_logger().warning(f"frame skipped: {error}", throttle_duration_sec=2)
 
     def _infer(self, message) -> None:
+        """One image (image network) or pose2d (lifter) to one published skeleton."""
         if self._info is None:
             raise ValueError(f"no camera_info on {self.camera}/camera_info yet")
         camera = conversions.camera_info_to_camera(self._info, self.camera)
-        pixels = conversions.image_message_to_array(message, self._info)
         with self._model_lock:
             model = self._model
         stamp_ns = conversions.stamp_to_ns(message.header.stamp)
-        crop = self._crop_for(stamp_ns, model.config.input_size)
+        if model.kind == "image":
+            points, confidence = self._pose_for(stamp_ns)
+        else:
+            points, confidence = conversions.cloud_to_pose2d(message)
+        if points.shape[0] == 0:
+            raise _SkippedFrameError("nobody")
+        keypoints, keypoint_confidence = points[0, :N_H36M], confidence[0, :N_H36M]
+        size = model.config.input_size if model.kind == "image" else 1.0
+        crop = crop_around(keypoints, keypoint_confidence, size)
         if crop is None:
-            raise ValueError("no pose2d has given a person crop yet")
-        batch = normalise_image(crop_image(pixels, crop))[None].to(self.device)
+            raise _SkippedFrameError("no_crop")
         started = time.perf_counter()
+        if model.kind == "image":
+            pixels = conversions.image_message_to_array(message, self._info)
+            batch = (normalise_image(crop_image(pixels, crop))[None].to(self.device),)
+        else:
+            inputs = lifter_inputs(crop.to_crop(keypoints), keypoint_confidence, crop.size)
+            batch = tuple(torch.from_numpy(array[None]).to(self.device) for array in inputs)
         with torch.no_grad():
-            targets = model(batch)[0].cpu().numpy().astype(float)
+            targets = model(*batch)[0].cpu().numpy().astype(float)
         self._forward_s += time.perf_counter() - started
+        if not np.isfinite(targets).all():
+            raise _SkippedFrameError("non_finite")
         depth = metric_root_depth(targets, camera, crop, self.person_height)
         joints = joints_from_targets(targets, camera, crop, root_depth=depth)[None]
         if self._refinement is not None:
             joints = refine(self._refinement, joints)
+        if not np.isfinite(joints).all():
+            raise _SkippedFrameError("non_finite")
         self._pose3d.publish(conversions.pose3d_to_cloud(joints, None, message.header))
         self._skeleton.publish(
             conversions.skeleton_markers(joints, message.header, f"epipose/{self.camera}")
@@ -218,7 +274,9 @@ class InferenceNode(Node):
             "published": self.published,
             "dropped_oldest": self._queue.dropped,
             "errors": self.errors,
+            **{f"skipped_{cause}": count for cause, count in self.skipped.items()},
             "reloads": self.reloads,
+            "model_kind": self.kind,
             "checkpoint": str(self.checkpoint),
             "forward_ms": round(1000 * self._forward_s / max(1, self.published), 2),
         }

@@ -163,3 +163,115 @@ def test_inference_applies_the_refinement_unit_when_given_one(ros, tmp_path):
     (tmp_path / "bad.pt").write_bytes(b"not a unit")
     with pytest.raises(ValueError, match="bad.pt: not a readable refinement file"):
         _one_skeleton(ros, checkpoint, str(tmp_path / "bad.pt"))
+
+
+def _publishers(ros, name: str = "feeder"):
+    source = ros.node(name)
+    publishers = {
+        "image": source.create_publisher(Image, "cam0/image_raw", RESULT_QOS),
+        "info": source.create_publisher(CameraInfo, "cam0/camera_info", 10),
+        "pose": source.create_publisher(PointCloud2, "cam0/pose2d", RESULT_QOS),
+    }
+    received: list[PointCloud2] = []
+    source.create_subscription(PointCloud2, "cam0/pose3d", received.append, RESULT_QOS)
+    return publishers, received
+
+
+def _node(ros, checkpoint) -> InferenceNode:
+    return ros.add(
+        InferenceNode(
+            context=ros.context,
+            parameter_overrides=[
+                Parameter("camera", value="cam0"),
+                Parameter("checkpoint", value=str(checkpoint)),
+                Parameter("reliable_images", value=True),
+            ],
+        )
+    )
+
+
+def test_an_image_without_its_own_pose2d_gives_no_skeleton(ros, tmp_path):
+    """No old crop stamped anew: an image whose pose2d is missing or empty is skipped."""
+    node = _node(ros, save_checkpoint(tmp_path / "model.pt", _model(0)))
+    publishers, received = _publishers(ros)
+    assert wait_for(lambda: all(p.get_subscription_count() > 0 for p in publishers.values()))
+    camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+    joints = walking_person(2)[0]
+    image = render_person_view(camera, joints)
+
+    def send(stamp_ns: int, people: int | None) -> None:
+        header = conversions.header(stamp_ns, "cam0_optical_frame")
+        publishers["info"].publish(conversions.camera_to_camera_info(camera, header))
+        assert wait_for(lambda: node._info is not None)
+        if people is not None:
+            points = np.repeat(camera.project(joints)[None], people, axis=0)
+            publishers["pose"].publish(
+                conversions.pose2d_to_cloud(points, np.ones((people, 17)), header)
+            )
+        publishers["image"].publish(conversions.array_to_image(image, header))
+
+    send(1_000, 1)
+    assert wait_for(lambda: len(received) == 1, 30)
+    send(2_000, None)  # the detector never answered this image
+    assert wait_for(lambda: node.skipped["no_pose2d"] == 1, 10)
+    send(3_000, 0)  # nobody in it
+    assert wait_for(lambda: node.skipped["nobody"] == 1, 10)
+    send(4_000, 1)
+    assert wait_for(lambda: len(received) == 2, 30)
+    stamps = [conversions.stamp_to_ns(message.header.stamp) for message in received]
+    assert stamps == [1_000, 4_000]
+
+
+def test_a_lifter_checkpoint_serves_skeletons_from_pose2d_alone(ros, tmp_path):
+    from epipose_core.models import KeypointLifter, LifterConfig
+
+    torch.manual_seed(0)
+    checkpoint = save_checkpoint(tmp_path / "lifter.pt", KeypointLifter(LifterConfig(hidden=32)))
+    node = _node(ros, checkpoint)
+    assert node.kind == "lifter"
+    publishers, received = _publishers(ros)
+    assert wait_for(lambda: publishers["pose"].get_subscription_count() > 0)
+    assert publishers["image"].get_subscription_count() == 0  # no image needed
+    camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+    for frame, joints in enumerate(walking_person(3)):
+        header = conversions.header(1_000 + frame, "cam0_optical_frame")
+        publishers["info"].publish(conversions.camera_to_camera_info(camera, header))
+        assert wait_for(lambda: node._info is not None)  # camera_info is best effort
+        publishers["pose"].publish(
+            conversions.pose2d_to_cloud(camera.project(joints)[None], np.ones((1, 17)), header)
+        )
+        if frame == 0:
+            assert wait_for(lambda: len(received) == 1, 30)
+    assert wait_for(lambda: len(received) == 3, 30)
+    skeleton, _ = conversions.cloud_to_pose3d(received[-1])
+    assert skeleton.shape == (1, 17, 3) and np.isfinite(skeleton).all()
+    assert (skeleton[0, :, 2] > 0).all()
+    # an image model written over it is refused: the node serves one kind
+    _replace(checkpoint, lambda path: save_checkpoint(path, _model(0)), 10**18)
+    assert wait_for(lambda: "this node serves a lifter model" in node._load_error, 10)
+
+
+def test_a_model_that_outputs_nan_publishes_nothing(ros, tmp_path):
+    from epipose_core.models import KeypointLifter, LifterConfig
+
+    lifter = KeypointLifter(LifterConfig(hidden=32))
+    checkpoint = save_checkpoint(tmp_path / "lifter.pt", lifter)
+    payload = torch.load(checkpoint, weights_only=False)
+    # huge (finite) weights overflow to inf and NaN in float32 at the first layers
+    payload["model"] = {
+        k: v * 1e30 if v.is_floating_point() else v for k, v in payload["model"].items()
+    }
+    torch.save(payload, checkpoint)
+    node = _node(ros, checkpoint)
+    publishers, received = _publishers(ros)
+    assert wait_for(lambda: publishers["pose"].get_subscription_count() > 0)
+    camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+    joints = walking_person(1)[0]
+    header = conversions.header(1_000, "cam0_optical_frame")
+    publishers["info"].publish(conversions.camera_to_camera_info(camera, header))
+    assert wait_for(lambda: node._info is not None)
+    publishers["pose"].publish(
+        conversions.pose2d_to_cloud(camera.project(joints)[None], np.ones((1, 17)), header)
+    )
+    assert wait_for(lambda: node.skipped["non_finite"] == 1, 30)
+    assert received == []
