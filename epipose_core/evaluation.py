@@ -40,6 +40,8 @@ __all__ = [
     "fit_pss_reference",
     "format_table",
     "load_pss_reference",
+    "mean_pose_set",
+    "oracle_mean_pose",
     "pose_set_from_file",
     "pss_cluster_counts",
     "scorable_poses",
@@ -138,6 +140,36 @@ class PoseSet:
     def scored(self) -> np.ndarray:
         """(N, 17) bool: the joints both the prediction and the reference have."""
         return self.valid & self.gt_valid
+
+
+def oracle_mean_pose(gt: np.ndarray, gt_valid: np.ndarray | None = None) -> np.ndarray:
+    """(17, 3) the mean of (N, 17, 3) reference poses, each centred on its limb joints: the
+    baseline that knows the test set's average pose but nothing of each frame. Only poses
+    whose limb joints are all present are averaged; a joint is averaged where present."""
+    gt = np.asarray(gt, dtype=float)
+    present = np.isfinite(gt).all(-1) if gt_valid is None else gt_valid & np.isfinite(gt).all(-1)
+    limbs = list(metrics.H36M_LIMB_JOINTS)
+    complete = present[:, limbs].all(-1)
+    if not complete.any():
+        raise ValueError("no reference pose has all 12 limb joints: no mean pose to compare")
+    centred = gt[complete] - gt[complete][:, limbs].mean(axis=1, keepdims=True)
+    centred = np.where(present[complete][..., None], centred, np.nan)
+    with np.errstate(invalid="ignore"):
+        return np.nan_to_num(np.nanmean(centred, axis=0))
+
+
+def mean_pose_set(poses: PoseSet) -> PoseSet:
+    """The oracle mean pose of ``poses``' references, predicted for every one of them."""
+    mean = oracle_mean_pose(poses.gt, poses.gt_valid)
+    return PoseSet(
+        "mean pose",
+        np.repeat(mean[None], len(poses.gt), axis=0),
+        poses.gt,
+        np.ones(poses.gt.shape[:2], dtype=bool),
+        poses.sequence,
+        poses.time_s,
+        poses.gt_valid,
+    )
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ from epipose_core.evaluation import (
     fit_pss_reference,
     format_table,
     load_pss_reference,
+    mean_pose_set,
     pose_set_from_file,
 )
 from epipose_core.geometry import similarity_transform
@@ -549,6 +550,8 @@ def _figures(
         )
     )
     for pose_set, evaluation in zip(sets, evaluations):
+        if pose_set.name == "mean pose":
+            continue  # one pose drawn again and again says nothing
         pred, gt, titles = _skeleton_rows(pose_set, evaluation)
         figures.append(
             plots.plot_skeleton_views(
@@ -730,6 +733,9 @@ def evaluate_recording(
         )
         header_parts.append(f"{name}: {notes[name]}")
         sets.append(pose_set)
+        if name == "monocular":  # the baseline a model must beat: the references' mean pose
+            sets.append(mean_pose_set(pose_set))
+            notes["mean pose"] = "the oracle: the monocular references' own mean pose"
     header = [f"epipose eval: {out} against {truth.source}", *_reference_lines(truth)]
     header += [f"  {part}" for part in header_parts]
     extrinsics = None

@@ -498,3 +498,18 @@ def test_pss_stability_prints_the_matched_iou(tmp_path, rng):
     assert completed.returncode == 0, completed.stderr
     iou = re.search(r"k=6: matched cluster IoU mean ([\d.]+)", completed.stdout)
     assert iou and 0.0 < float(iou[1]) <= 1.0
+
+
+def test_the_oracle_mean_pose_is_the_references_average_shape():
+    from epipose_core.evaluation import PoseSet, evaluate_pose_set, mean_pose_set
+    from epipose_core.synthetic import walking_person
+
+    shape = 1000 * walking_person(1)[0]
+    moved = np.stack([shape + offset for offset in ([0, 0, 0], [500, 0, 0], [0, 0, 3000])])
+    moved[1, 10] = np.nan  # a joint the reference lacks in one pose
+    present = np.isfinite(moved).all(-1)
+    poses = PoseSet("monocular", moved, moved, present, np.zeros(3), np.arange(3.0), present)
+    baseline = mean_pose_set(poses)
+    assert baseline.name == "mean pose" and np.isfinite(baseline.pred).all()
+    numbers = evaluate_pose_set(baseline, None, protocols=("h36m17",)).numbers
+    assert numbers["protocols"]["h36m17"]["pmpjpe_mm"] < 1e-6
