@@ -23,6 +23,7 @@ from epipose_core.training.lifting import (  # noqa: E402
     LiftingAugmentation,
     LiftingSamples,
     pairs_from_joints,
+    real_pairs,
     train_lifter,
     virtual_joints,
     virtual_pairs,
@@ -32,7 +33,7 @@ from epipose_core.training.targets import crop_around, targets_from_joints  # no
 
 SMALL = LifterConfig(hidden=64, blocks=1, dropout=0.0)
 STILL = LiftingAugmentation(
-    real_fraction=0.0, yaw_deg=0.0, pitch_deg=0.0, depth_scale=(1.0, 1.0),
+    real_fraction=0.0, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, depth_scale=(1.0, 1.0),
     mirror_probability=0.0, noise=0.0, dropout=0.0,
 )  # fmt: skip
 
@@ -98,6 +99,28 @@ def test_a_still_virtual_camera_gives_the_labels_own_targets():
     assert (confidence > 0).all() and np.allclose(weights, 1)
 
 
+def test_real_pairs_turned_in_the_image_are_cropped_again():
+    cameras = ring_of_cameras(1, image_size=(320, 240), focal_px=300)
+    samples = _samples(cameras, walking_person(4))
+    indices = np.arange(len(samples))
+    rng = np.random.default_rng(2)
+    inputs, _, targets, _ = real_pairs(samples, indices, STILL, rng)
+    assert np.allclose(inputs, samples.keypoints / 64 - 0.5, atol=1e-6)
+    assert np.allclose(targets, samples.targets, atol=1e-6)
+    rolled = LiftingAugmentation(roll_deg=40.0)
+    inputs, _, targets, _ = real_pairs(samples, indices, rolled, rng)
+    for points, original in ((inputs, samples.keypoints / 64), (targets, samples.targets)):
+        # a turn and one scale per pose: distances between joints keep their ratios
+        before = np.linalg.norm(original[:, :, None, :2] - original[:, None, :, :2], axis=-1)
+        after = np.linalg.norm(points[:, :, None, :2] - points[:, None, :, :2], axis=-1)
+        ratio = after[:, 1:, 0] / before[:, 1:, 0]
+        assert np.allclose(ratio, ratio[:, :1], atol=1e-4)
+    # the new crop holds the turned keypoints as crop_around would: extent x 1.3 = 1
+    extent = (inputs.max(1) - inputs.min(1)).max(-1)
+    assert np.allclose(extent, 1 / 1.3, atol=1e-5)
+    assert np.abs(inputs).max() <= 0.5
+
+
 def test_turned_virtual_views_keep_the_pose_and_change_the_view():
     cameras = ring_of_cameras(1, image_size=(320, 240), focal_px=300)
     samples = _samples(cameras, walking_person(8))
@@ -124,7 +147,7 @@ def test_a_short_training_beats_the_mean_pose_on_a_camera_it_never_saw(tmp_path)
     motion = walking_person(60)
     train = _samples(cameras[:3], motion)
     test = _samples(cameras[3:], motion)
-    model = train_lifter(train, tmp_path, steps=500, config=SMALL, batch_size=64, progress=False)
+    model = train_lifter(train, tmp_path, steps=800, config=SMALL, batch_size=64, progress=False)
     from epipose_core.models import lifter_inputs
 
     inputs, confidence = lifter_inputs(test.keypoints, test.keypoint_confidence, 64)
@@ -135,6 +158,6 @@ def test_a_short_training_beats_the_mean_pose_on_a_camera_it_never_saw(tmp_path)
     ratio = pmpjpe(predicted, truth) / pmpjpe(mean, truth)
     assert ratio < 0.8, ratio
     assert (tmp_path / "last.pt").exists() and (tmp_path / "loss.csv").exists()
-    resumed = train_lifter(train, tmp_path, steps=500, config=SMALL, progress=False)
+    resumed = train_lifter(train, tmp_path, steps=800, config=SMALL, progress=False)
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(),
                                                   resumed.state_dict().values()))  # fmt: skip

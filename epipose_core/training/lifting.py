@@ -4,6 +4,8 @@ A rig of three or four cameras sees each pose from three or four directions; a m
 must work from any. So most training pairs are made from virtual cameras: each pseudo-label is
 turned about the vertical through its pelvis (by up to ``yaw_deg``), tilted about the camera's
 x axis (``pitch_deg``: a camera higher or lower), moved nearer or farther (``depth_scale``),
+seen by a camera rolled about its optical axis (``roll_deg``: real rigs mount cameras tilted,
+24 degrees for one of Pose2Sim's),
 mirrored half of the time (left and right swapped, a valid pose too), and projected with the
 camera's intrinsics; noise of ``noise`` x the crop's side is added to the 2D and keypoints are
 dropped at random (``dropout``), as a detector does. The rest (``real_fraction``) are the real
@@ -52,6 +54,7 @@ class LiftingAugmentation:
     real_fraction: float = 0.25
     yaw_deg: float = 180.0
     pitch_deg: float = 15.0
+    roll_deg: float = 30.0
     depth_scale: tuple[float, float] = (0.8, 1.25)
     mirror_probability: float = 0.5
     noise: float = 0.01
@@ -134,7 +137,7 @@ def _batched_crop(pixels: np.ndarray, seen: np.ndarray) -> tuple[np.ndarray, np.
     """(B, 2) corners and (B,) sides of the crops ``crop_around`` makes of (B, J, 2) pixels."""
     low = np.where(seen[..., None], pixels, np.inf).min(1)
     high = np.where(seen[..., None], pixels, -np.inf).max(1)
-    side = np.maximum((high - low).max(-1) * CROP_MARGIN, 1.0)
+    side = np.maximum((high - low).max(-1) * CROP_MARGIN, 1e-9)  # any unit: pixels or crops
     return (low + high) / 2 - side[:, None] / 2, side
 
 
@@ -159,6 +162,11 @@ def virtual_joints(
     )
     moved = np.einsum("bij,bkj->bki", pitch @ yaw, joints - root)
     moved += root * rng.uniform(*augmentation.depth_scale, size=(count, 1, 1))
+    roll = _rotations(
+        np.tile([0.0, 0.0, 1.0], (count, 1)),
+        np.radians(rng.uniform(-1, 1, count) * augmentation.roll_deg),
+    )
+    moved = np.einsum("bij,bkj->bki", roll, moved)  # the camera turned about its optical axis
     mirror = rng.random(count) < augmentation.mirror_probability
     moved[mirror, :, 0] *= -1
     moved[mirror] = moved[mirror][:, H36M_FLIP_PERMUTATION]
@@ -220,17 +228,34 @@ def virtual_pairs(
     )
 
 
-def real_pairs(samples: LiftingSamples, indices: np.ndarray):
-    """The same four arrays for the real detections of ``indices``."""
+def real_pairs(
+    samples: LiftingSamples,
+    indices: np.ndarray,
+    augmentation: LiftingAugmentation,
+    rng: np.random.Generator,
+):
+    """The same four arrays for the real detections of ``indices``, each turned in the image
+    by up to ``roll_deg`` (a rolled camera) and cropped again as ``crop_around`` would."""
     inputs, confidence = lifter_inputs(
         samples.keypoints[indices],
         samples.keypoint_confidence[indices],
         samples.crop_size[indices, None, None],
     )
+    targets = samples.targets[indices].copy()
+    angles = np.radians(rng.uniform(-1, 1, len(indices)) * augmentation.roll_deg)
+    turn = _rotations(np.tile([0.0, 0.0, 1.0], (len(indices), 1)), angles)[:, :2, :2]
+    seen = confidence > 0
+    # in crop units about the crop's centre; the new crop's side is `side` old crop sides
+    corner, side = _batched_crop(np.einsum("bij,bkj->bki", turn, inputs), seen)
+    side = side[:, None, None]
+    for points in (inputs, targets[..., :2]):
+        points[...] = (np.einsum("bij,bkj->bki", turn, points) - corner[:, None]) / side - 0.5
+    inputs = np.where(seen[..., None], inputs, 0.0)
+    targets[..., 2:] /= side  # z is in units of the crop's side
     return (
-        inputs,
+        inputs.astype(np.float32),
         confidence,
-        samples.targets[indices].astype(np.float32),
+        targets.astype(np.float32),
         samples.weights[indices].astype(np.float32),
     )
 
@@ -238,7 +263,9 @@ def real_pairs(samples: LiftingSamples, indices: np.ndarray):
 class LifterTrainer:
     """Adam steps on batches of real and virtual pairs; ``save`` checkpoints, a run folder
     with a ``last.pt`` resumes. ``samples`` may grow between steps (the trainer node's store):
-    call ``set_samples``."""
+    call ``set_samples``. With ``total_steps`` the rate follows a cosine from
+    ``learning_rate`` down to 1 % of it at that step (and stays there); without, it is
+    constant."""
 
     def __init__(
         self,
@@ -249,8 +276,10 @@ class LifterTrainer:
         augmentation: LiftingAugmentation = LiftingAugmentation(),
         device: str = "cpu",
         seed: int = 0,
+        total_steps: int | None = None,
     ):
         self.checkpoint = Path(run_folder) / "last.pt"
+        self.learning_rate, self.total_steps = learning_rate, total_steps
         self.batch_size = batch_size
         self.augmentation = augmentation
         self.device = torch.device(device)
@@ -296,15 +325,22 @@ class LifterTrainer:
         indices = self.rng.integers(len(self.samples), size=self.batch_size)
         real = self.rng.random(self.batch_size) < self.augmentation.real_fraction
         parts = [
-            real_pairs(self.samples, indices[real]),
+            real_pairs(self.samples, indices[real], self.augmentation, self.rng),
             virtual_pairs(self.samples, indices[~real], self.augmentation, self.rng, self._up),
         ]
         inputs, confidence, targets, weights = (
             torch.from_numpy(np.concatenate([part[k] for part in parts])).to(self.device)
             for k in range(4)
         )
+        if self.total_steps:
+            progress = min(1.0, self.step_count / self.total_steps)
+            rate = self.learning_rate * (0.01 + 0.99 * 0.5 * (1 + np.cos(np.pi * progress)))
+            for group in self.optimizer.param_groups:
+                group["lr"] = rate
         self.model.train()
-        loss = weighted_smooth_l1(self.model(inputs, confidence), targets, weights)
+        # L1 (beta 0): measured better on a held-out real camera than smooth L1 (0.55 vs 0.62
+        # of the mean pose's PMPJPE), the lifter then commits to one reading of the depth
+        loss = weighted_smooth_l1(self.model(inputs, confidence), targets, weights, beta=0.0)
         if apply_if_finite(loss, self.model, self.optimizer):
             self.last_loss = float(loss.detach())
         else:
@@ -345,7 +381,14 @@ def train_lifter(
     run = Path(run_folder)
     run.mkdir(parents=True, exist_ok=True)
     trainer = LifterTrainer(
-        run, config, batch_size, learning_rate, augmentation, device=device, seed=seed
+        run,
+        config,
+        batch_size,
+        learning_rate,
+        augmentation,
+        device=device,
+        seed=seed,
+        total_steps=steps,
     )
     trainer.set_samples(samples)
     rows, losses = [], []

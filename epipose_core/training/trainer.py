@@ -248,15 +248,19 @@ def apply_if_finite(loss: torch.Tensor, model: torch.nn.Module, optimizer) -> bo
     return finite
 
 
-def weighted_smooth_l1(predicted, targets, weights) -> torch.Tensor:
-    """Mean smooth L1 over joints and axes, each joint weighted by its label confidence.
+def weighted_smooth_l1(predicted, targets, weights, beta: float = 1.0) -> torch.Tensor:
+    """Mean smooth L1 over joints and axes, each joint weighted by its label confidence
+    (``beta`` 0: plain L1, which picks one of two depth readings of an ambiguous 2D pose
+    rather than their average).
 
     A joint with weight 0 or a non-finite target adds nothing, not even a NaN gradient (its
     target is replaced before the loss, since NaN x 0 is NaN)."""
     usable = (weights > 0) & torch.isfinite(targets).all(-1)
     targets = torch.where(usable[..., None], targets, torch.zeros_like(targets))
     weights = torch.where(usable, weights, torch.zeros_like(weights))
-    per_joint = torch.nn.functional.smooth_l1_loss(predicted, targets, reduction="none").sum(-1)
+    per_joint = torch.nn.functional.smooth_l1_loss(
+        predicted, targets, reduction="none", beta=beta
+    ).sum(-1)
     return (per_joint * weights).sum() / weights.sum().clamp_min(1e-6)
 
 
