@@ -6,10 +6,15 @@ INSTALLED := $(VENV)/.installed
 # This machine keeps these torch builds on disk; elsewhere set TORCH_SPEC (e.g. TORCH_SPEC=torch).
 TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
 EXTRAS ?= ros,learn,mediapipe,dev,bench
-DEMO_BAG ?= bags/demo.mcap
+# The main job: real footage (Pose2Sim's demo, 4 cameras) with the real BlazePose detector,
+# scored against the rig's Qualisys calibration. `make demo-synthetic`: the rendered demo bag.
+DEMO_BAG ?= bags/real.mcap
+DEMO_REFERENCE ?= bags/real_Calib.qca.txt
 DEMO_OUT ?= out/demo
+SYNTHETIC_BAG ?= bags/demo.mcap
+SYNTHETIC_OUT ?= out/demo_synthetic
 
-.PHONY: demo test venv clean
+.PHONY: demo demo-synthetic test venv clean
 
 venv: $(INSTALLED)
 
@@ -22,8 +27,13 @@ $(INSTALLED): setup.py setup.cfg
 
 demo: $(INSTALLED)
 	mkdir -p $(DEMO_OUT)
-	$(VENV)/bin/epipose pipeline $(DEMO_BAG) --out $(DEMO_OUT)/pipeline.mcap --calibration-out $(DEMO_OUT)/calibration.json
-	$(VENV)/bin/epipose eval $(DEMO_OUT)/pipeline.mcap --out $(DEMO_OUT)/eval
+	$(VENV)/bin/epipose pipeline $(DEMO_BAG) --out $(DEMO_OUT)/pipeline.mcap --detector mediapipe --calibration-out $(DEMO_OUT)/calibration.json
+	$(VENV)/bin/epipose eval $(DEMO_OUT)/pipeline.mcap --reference-calibration $(DEMO_REFERENCE) --joints limbs12 --out $(DEMO_OUT)/eval
+
+demo-synthetic: $(INSTALLED)
+	mkdir -p $(SYNTHETIC_OUT)
+	$(VENV)/bin/epipose pipeline $(SYNTHETIC_BAG) --out $(SYNTHETIC_OUT)/pipeline.mcap --calibration-out $(SYNTHETIC_OUT)/calibration.json
+	$(VENV)/bin/epipose eval $(SYNTHETIC_OUT)/pipeline.mcap --out $(SYNTHETIC_OUT)/eval
 
 test: $(INSTALLED)
 	$(PYTHON) -m pytest -q

@@ -8,12 +8,14 @@ David Pagnon): ``pip download --no-deps`` into ``bench/.cache`` once, only the d
 unzipped, never installed (``bench/pose2sim_demo.py``, shared with the benchmarks). The bag is
 ``epipose bag from-videos`` of the four videos: images downscaled and JPEG-compressed,
 camera_info with the Qualisys intrinsics scaled to match, and the Qualisys extrinsics as
-``/epipose/reference_extrinsics``.
+``/epipose/reference_extrinsics``. The calibration file itself is copied beside the bag
+(``real_Calib.qca.txt``): ``epipose eval --reference-calibration`` scores against it.
 """
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from pathlib import Path
 
@@ -50,7 +52,10 @@ def main(argv: list[str] | None = None) -> int:
         max_frames=arguments.max_frames,
         scale=arguments.scale,
     )
-    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    calibration = shutil.copyfile(
+        demo / "calibration" / "Calib.qca.txt", arguments.out.with_name("real_Calib.qca.txt")
+    )
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB) and {calibration}")
     return 0
 
 
