@@ -282,6 +282,8 @@ class TrainerNode(Node):
             setattr(self, name, value)
         if "max_steps" in changes:
             self._done.clear()  # a new budget: trained and saved again when it is reached
+            if isinstance(self.trainer, LifterTrainer):
+                self.trainer.total_steps = self.max_steps or None
         return SetParametersResult(successful=True)
 
     @property
@@ -294,7 +296,9 @@ class TrainerNode(Node):
         # op, torch ran this thread's work on one core of two (measured for the inference node).
         try:
             if self.model_kind == "lifter":
-                self.trainer = LifterTrainer(run, device=device)
+                # with a step budget the rate decays over it (cosine), else it stays constant
+                budget = self.max_steps or None
+                self.trainer = LifterTrainer(run, device=device, total_steps=budget)
                 lifting = StoreSamples(self.store, self._config.input_size)
             else:
                 self.trainer = OnlineTrainer(
