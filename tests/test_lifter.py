@@ -161,3 +161,23 @@ def test_a_short_training_beats_the_mean_pose_on_a_camera_it_never_saw(tmp_path)
     resumed = train_lifter(train, tmp_path, steps=800, config=SMALL, progress=False)
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(),
                                                   resumed.state_dict().values()))  # fmt: skip
+
+
+def test_an_upright_lifter_turns_its_output_with_a_rolled_camera():
+    torch.manual_seed(0)
+    model = KeypointLifter(LifterConfig(hidden=32, blocks=1)).eval()
+    camera = ring_of_cameras(1, image_size=(320, 240), focal_px=300)[0]
+    keypoints = torch.from_numpy(camera.project(walking_person(1)[0]) / 320 - 0.5).float()
+    confidence = torch.ones(1, 17)
+    angle = np.radians(35)
+    turn = torch.tensor([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]).float()
+    with torch.no_grad():
+        straight = model(keypoints[None], confidence)[0]
+        rolled = model((keypoints @ turn.T)[None], confidence)[0]
+    assert torch.allclose(rolled[:, :2], straight[:, :2] @ turn.T, atol=1e-5)
+    assert torch.allclose(rolled[:, 2], straight[:, 2], atol=1e-5)
+    plain = KeypointLifter(LifterConfig(hidden=32, blocks=1, upright=False)).eval()
+    with torch.no_grad():
+        depth_rolled = plain((keypoints @ turn.T)[None], confidence)[0, :, 2]
+        depth_straight = plain(keypoints[None], confidence)[0, :, 2]
+    assert not torch.allclose(depth_rolled, depth_straight, atol=1e-3)

@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..training.targets import CROP_MARGIN
+
 __all__ = ["KeypointLifter", "LifterConfig", "lifter_inputs"]
 
 MIN_CONFIDENCE = 0.3  # as crop_around: keypoints below it are treated as missing
@@ -36,12 +38,16 @@ class LifterConfig:
         hidden: width of the linear layers.
         blocks: residual blocks.
         dropout: dropout probability in training.
+        upright: turn each input in the image so that the person stands upright (hips below
+            shoulders) before the network sees it, and the output back: a camera's roll about
+            its optical axis then changes nothing.
     """
 
     n_joints: int = 17
     hidden: int = 512
     blocks: int = 2
     dropout: float = 0.25
+    upright: bool = True
 
     def __post_init__(self):
         if self.n_joints < 1 or self.hidden < 1 or self.blocks < 0:
@@ -92,6 +98,19 @@ class KeypointLifter(nn.Module):
         self.head = nn.Linear(width, joints * 3)
 
     def forward(self, keypoints: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+        if not self.config.upright:
+            return self._lift(keypoints, confidence)
+        seen = confidence > 0
+        turn = _upright_turn(keypoints, seen)
+        turned = torch.einsum("nij,nkj->nki", turn, keypoints)
+        centre, side = _crop_of(turned, seen)
+        inputs = torch.where(seen[..., None], (turned - centre[:, None]) / side[:, None, None], 0)
+        lifted = self._lift(inputs, confidence)
+        xy = lifted[..., :2] * side[:, None, None] + centre[:, None]
+        xy = torch.einsum("nji,nkj->nki", turn, xy)  # turned back: the transpose
+        return torch.cat([xy, lifted[..., 2:] * side[:, None, None]], dim=-1)
+
+    def _lift(self, keypoints: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
         if (
             keypoints.shape[1:] != (self.config.n_joints, 2)
             or confidence.shape != (keypoints.shape[:2])
@@ -107,6 +126,45 @@ class KeypointLifter(nn.Module):
         seen = (confidence > 0).to(keypoints.dtype)[..., None]
         base = torch.cat([keypoints * seen, torch.zeros_like(keypoints[..., :1])], dim=-1)
         return base + offsets
+
+
+# H36M joints whose 2D direction says which way is up in the image
+_HIPS, _SHOULDERS, _PELVIS, _THORAX = (1, 4), (11, 14), 0, 8
+
+
+def _upright_turn(keypoints: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+    """(N, 2, 2) rotations that turn the hips-to-shoulders direction of (N, J, 2) keypoints
+    (else pelvis-to-thorax) to image up (0, -1); the identity where neither is seen."""
+
+    def middle(indices) -> tuple[torch.Tensor, torch.Tensor]:
+        indices = list(indices)
+        return keypoints[:, indices].mean(1), seen[:, indices].all(1)
+
+    hips, hips_seen = middle(_HIPS)
+    shoulders, shoulders_seen = middle(_SHOULDERS)
+    pelvis, pelvis_seen = middle([_PELVIS])
+    thorax, thorax_seen = middle([_THORAX])
+    both = hips_seen & shoulders_seen
+    up = torch.where(both[:, None], shoulders - hips, thorax - pelvis)
+    usable = both | (pelvis_seen & thorax_seen)
+    length = up.norm(dim=-1)
+    usable &= length > 1e-6
+    cos = torch.where(usable, -up[:, 1] / length.clamp_min(1e-6), torch.ones_like(length))
+    sin = torch.where(usable, -up[:, 0] / length.clamp_min(1e-6), torch.zeros_like(length))
+    return torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], dim=1)
+
+
+def _crop_of(points: torch.Tensor, seen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 2) centres and (N,) sides of the crops ``crop_around`` makes of (N, J, 2) points
+    (in any unit): the seen points' extent x CROP_MARGIN, at least a tiny side."""
+    inf = torch.tensor(float("inf"), dtype=points.dtype, device=points.device)
+    low = torch.where(seen[..., None], points, inf).amin(1)
+    high = torch.where(seen[..., None], points, -inf).amax(1)
+    some = seen.any(1)
+    low = torch.where(some[:, None], low, torch.zeros_like(low))
+    high = torch.where(some[:, None], high, torch.zeros_like(high))
+    side = ((high - low).amax(-1) * CROP_MARGIN).clamp_min(1e-6)
+    return (low + high) / 2, torch.where(some, side, torch.ones_like(side))
 
 
 def lifter_inputs(
