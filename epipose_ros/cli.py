@@ -195,9 +195,12 @@ def _train(arguments: argparse.Namespace) -> int:
 
 
 def _train_lifter(arguments: argparse.Namespace) -> int:
+    import torch
+
     from epipose_core.training.dataset import LabelCache
     from epipose_core.training.lifting import LiftingSamples, train_lifter
 
+    torch.set_num_threads(1)  # small matrices: one thread is as fast, and never waits on another
     cache = LabelCache(arguments.cache)
     samples = LiftingSamples.from_arrays(cache.arrays, cache.size)
     device = "cpu" if arguments.device == "auto" else arguments.device

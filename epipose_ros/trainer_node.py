@@ -21,6 +21,7 @@ import time
 from collections import OrderedDict
 from typing import NamedTuple
 
+import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
@@ -296,6 +297,10 @@ class TrainerNode(Node):
         # op, torch ran this thread's work on one core of two (measured for the inference node).
         try:
             if self.model_kind == "lifter":
+                # The lifter's matrices are small: one thread does a step as fast as two on a
+                # quiet machine (29 ms), and two threads of a busy one wait on each other (0.45
+                # s a step measured beside another training job).
+                torch.set_num_threads(1)
                 # with a step budget the rate decays over it (cosine), else it stays constant
                 budget = self.max_steps or None
                 self.trainer = LifterTrainer(run, device=device, total_steps=budget)
