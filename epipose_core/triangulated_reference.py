@@ -28,6 +28,8 @@ from .metrics import H36M_LIMB_JOINTS
 __all__ = [
     "DEFAULT_METHOD",
     "DEFAULT_THRESHOLD_PX",
+    "THRESHOLD_IMAGE_SIDE_PX",
+    "threshold_for_images",
     "LIMB_JOINTS",
     "TriangulatedReference",
     "camera_at_image_size",
@@ -41,6 +43,10 @@ LIMB_JOINTS: tuple[int, ...] = H36M_LIMB_JOINTS
 # camera) instead of letting it drag the point; the threshold is geometry.triangulate's.
 DEFAULT_METHOD = "robust"
 DEFAULT_THRESHOLD_PX = 8.0
+# ... for images up to this side; larger images scale it (detections err in proportion to the
+# person's size in pixels: 8 px on Pose2Sim's full 1920-row videos dropped good views and made
+# the reference disagree with every labelling in 20 of 100 frames; 32 px did not).
+THRESHOLD_IMAGE_SIDE_PX = 480
 # Image sizes this close are one image whose encoder added or cropped padding (Pose2Sim's demo:
 # a 1088-wide calibration, 1080-wide videos): the intrinsics hold as they are.
 _PADDING_FRACTION = 0.02
@@ -148,6 +154,13 @@ def triangulate_reference(
         method,
         float(threshold_px),
     )
+
+
+def threshold_for_images(sizes: list[tuple[int, int]]) -> float:
+    """The robust threshold in pixels for cameras of (width, height) ``sizes``:
+    DEFAULT_THRESHOLD_PX per THRESHOLD_IMAGE_SIDE_PX of the largest side, never less."""
+    largest = max((max(size) for size in sizes), default=THRESHOLD_IMAGE_SIDE_PX)
+    return DEFAULT_THRESHOLD_PX * max(1.0, largest / THRESHOLD_IMAGE_SIDE_PX)
 
 
 def camera_at_image_size(camera: Camera, width: int, height: int) -> Camera:

@@ -54,8 +54,8 @@ from epipose_core.skeleton import H36M_JOINTS
 from epipose_core.sync import ApproximateTimeSync
 from epipose_core.triangulated_reference import (
     DEFAULT_METHOD,
-    DEFAULT_THRESHOLD_PX,
     match_reference_cameras,
+    threshold_for_images,
     triangulate_reference,
 )
 
@@ -290,9 +290,10 @@ def truth_from_calibration(
     run: RecordedRun,
     calibration: str | Path,
     method: str = DEFAULT_METHOD,
-    threshold_px: float = DEFAULT_THRESHOLD_PX,
+    threshold_px: float | None = None,
 ) -> Truth:
-    """A reference from the recorded detections, triangulated through ``calibration``.
+    """A reference from the recorded detections, triangulated through ``calibration``
+    (``threshold_px`` None: scaled to the images, see ``threshold_for_images``).
 
     ``run`` must have been read with its detections. The calibration's cameras are matched to
     the run's by name (else by order) and resized to its camera_info's image size; each
@@ -318,6 +319,8 @@ def truth_from_calibration(
         )
     points2d = np.stack([points for _, points, _ in frames], axis=1)  # (C, F, 17, 2)
     confidence = np.stack([weights for _, _, weights in frames], axis=1)
+    if threshold_px is None:
+        threshold_px = threshold_for_images(list(sizes.values()))
     reference = triangulate_reference(points2d, cameras, confidence, method, threshold_px)
     ground_truth, by_camera = {}, {name: {} for name in run.cameras}
     for frame, (members, _, _) in enumerate(frames):

@@ -135,3 +135,11 @@ def test_a_camera_calibrated_at_full_size_is_resized_to_the_recordings_images(sc
         camera_at_image_size(camera, 480, 480)
     matched, _ = match_reference_cameras([camera], [camera.name], {camera.name: (320, 240)})
     np.testing.assert_allclose(matched[0].K, half.K)
+
+
+def test_the_robust_threshold_grows_with_the_images_not_below_its_default():
+    from epipose_core.triangulated_reference import DEFAULT_THRESHOLD_PX, threshold_for_images
+
+    assert threshold_for_images([(160, 120), (320, 240)]) == DEFAULT_THRESHOLD_PX
+    assert threshold_for_images([(270, 480), (272, 480)]) == DEFAULT_THRESHOLD_PX
+    assert threshold_for_images([(1088, 1920), (1080, 1920)]) == 4 * DEFAULT_THRESHOLD_PX
