@@ -44,6 +44,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 THORAX = 8  # H36M
+DETECTION_AGREEMENT = 0.05  # crop sides between a detection and its label's projection
 DEFAULT_LIFTER = LifterConfig()
 
 
@@ -97,6 +98,14 @@ class LiftingSamples:
         weights = np.asarray(arrays["confidence"], dtype=float)
         targets = np.asarray(arrays["targets"], dtype=float)
         usable = np.isfinite(targets).all(-1) & (weights > 0)
+        # A detection far from its label's projection (a left/right swap the label's
+        # triangulation outvoted) would teach the lifter a wrong pair: it is left out of the
+        # real pairs, as a missing keypoint. Virtual pairs use only the labels.
+        with np.errstate(invalid="ignore"):
+            apart = np.linalg.norm(keypoints / crop_size - 0.5 - targets[..., :2], axis=-1)
+        keypoint_confidence = np.where(
+            usable & (apart > DETECTION_AGREEMENT), 0.0, keypoint_confidence
+        )
         return cls(
             keypoints=keypoints,
             keypoint_confidence=keypoint_confidence,
