@@ -50,7 +50,7 @@ _WAIT_S = 30.0
 _STEP_TIMEOUT_S = 120.0  # one training step on a slow CPU, with room
 
 
-DEFAULT_TRAIN_STEPS = {"lifter": 2000, "image": 40}
+DEFAULT_TRAIN_STEPS = {"lifter": 4000, "image": 40}
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ class PipelineOptions:
         learn: run the trainer and inference nodes (False: detect and calibrate only).
         model_kind: 'lifter' or 'image' (None: the params file's trainer.model_kind, else the
             trainer node's default, the lifter).
-        train_steps: the trainer's steps before the inference pass (None: 2000 for the lifter,
+        train_steps: the trainer's steps before the inference pass (None: 4000 for the lifter,
             whose steps take milliseconds, 40 for the image network).
         init_checkpoint: the image network's starting weights (the trainer's init_checkpoint).
         inference_camera: the camera the monocular model runs on (default: the last one,
