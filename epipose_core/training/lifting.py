@@ -27,12 +27,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..models import KeypointLifter, LifterConfig, read_checkpoint, save_checkpoint
-from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
+from ..models import KeypointLifter, LifterConfig
 from ..models.lifter import MIN_CONFIDENCE, lifter_inputs
 from ..skeleton import H36M_FLIP_PERMUTATION
+from .online import StepwiseTrainer
 from .targets import CROP_MARGIN, ROOT_JOINT
-from .trainer import apply_if_finite, weighted_smooth_l1
+from .trainer import weighted_smooth_l1
 
 __all__ = [
     "LifterTrainer",
@@ -269,7 +269,7 @@ def real_pairs(
     )
 
 
-class LifterTrainer:
+class LifterTrainer(StepwiseTrainer):
     """Adam steps on batches of real and virtual pairs; ``save`` checkpoints, a run folder
     with a ``last.pt`` resumes. ``samples`` may grow between steps (the trainer node's store):
     call ``set_samples``. With ``total_steps`` the rate follows a cosine from
@@ -287,39 +287,15 @@ class LifterTrainer:
         seed: int = 0,
         total_steps: int | None = None,
     ):
-        self.checkpoint = Path(run_folder) / "last.pt"
-        self.learning_rate, self.total_steps = learning_rate, total_steps
-        self.batch_size = batch_size
-        self.augmentation = augmentation
-        self.device = torch.device(device)
         torch.manual_seed(seed)
-        self.model = KeypointLifter(config).to(self.device)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=learning_rate)
-        self.rng = np.random.default_rng(seed)
+        model = KeypointLifter(config).to(torch.device(device))
+        super().__init__(model, run_folder, batch_size, learning_rate, seed)
+        self.learning_rate, self.total_steps = learning_rate, total_steps
+        self.augmentation = augmentation
         self.samples: LiftingSamples | None = None
         self._up: np.ndarray | None = None
-        self.step_count, self.skipped_steps = 0, 0
-        self.last_loss, self.images_per_s = float("nan"), 0.0
         if self.checkpoint.exists():
             self._resume()
-
-    def _resume(self) -> None:
-        saved = read_checkpoint(self.checkpoint, map_location=self.device)
-        if saved.get("kind") != "lifter" or not saved.get("training"):
-            raise CheckpointError(
-                f"{self.checkpoint} was made for another model; use another run folder"
-            )
-        if LifterConfig(**saved["config"]) != self.model.config:
-            raise CheckpointError(
-                f"{self.checkpoint} was made for another lifter; use another run folder"
-            )
-        self.model.load_state_dict(saved["model"])
-        self.optimizer.load_state_dict(saved["training"]["optimizer"])
-        restore_rng_state(saved["training"]["rng"])
-        self.step_count = saved["training"]["step"]
-        self.skipped_steps = saved["training"].get("skipped_steps", 0)
-        self.rng = np.random.default_rng(saved["training"]["seed_sequence"])
-        logger.info("resumed %s at step %d", self.checkpoint, self.step_count)
 
     min_samples = 1  # batches are drawn with replacement, so any store size will do
 
@@ -350,27 +326,10 @@ class LifterTrainer:
         # L1 (beta 0): measured better on a held-out real camera than smooth L1 (0.55 vs 0.62
         # of the mean pose's PMPJPE), the lifter then commits to one reading of the depth
         loss = weighted_smooth_l1(self.model(inputs, confidence), targets, weights, beta=0.0)
-        if apply_if_finite(loss, self.model, self.optimizer):
-            self.last_loss = float(loss.detach())
-        else:
-            self.skipped_steps += 1
-        self.step_count += 1
-        self.images_per_s = self.batch_size / (time.perf_counter() - started)
-        return self.last_loss
+        return self._finish_step(loss, started)
 
     def save(self) -> Path:
-        return save_checkpoint(
-            self.checkpoint,
-            self.model,
-            {
-                "optimizer": self.optimizer.state_dict(),
-                "step": self.step_count,
-                "skipped_steps": self.skipped_steps,
-                "rng": rng_state(),
-                "seed_sequence": int(self.rng.integers(2**31)),
-                "augmentation": asdict(self.augmentation),
-            },
-        )
+        return super().save(augmentation=asdict(self.augmentation))
 
 
 def train_lifter(

@@ -34,7 +34,7 @@ from .dataset import Augmentation
 from .samples import Sample
 from .trainer import apply_if_finite, weighted_smooth_l1
 
-__all__ = ["OnlineTrainer", "SampleStore"]
+__all__ = ["OnlineTrainer", "SampleStore", "StepwiseTrainer"]
 
 logger = logging.getLogger(__name__)
 
@@ -94,8 +94,65 @@ class SampleStore:
         return image, arrays["targets"], arrays["confidence"]
 
 
-class OnlineTrainer:
-    """One Adam step at a time on random batches of a growing store; ``save`` checkpoints."""
+class StepwiseTrainer:
+    """What both step-at-a-time trainers share: a model and its Adam optimizer, the run
+    folder's ``last.pt`` (resumed when present, written by ``save``), and the step's
+    bookkeeping (a non-finite step is counted in ``skipped_steps``, never applied)."""
+
+    def __init__(
+        self, model, run_folder: str | Path, batch_size: int, learning_rate: float, seed: int
+    ):
+        self.checkpoint = Path(run_folder) / "last.pt"
+        self.batch_size = batch_size
+        self.model = model
+        self.device = next(model.parameters()).device
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=learning_rate)
+        self.rng = np.random.default_rng(seed)
+        self.step_count, self.last_loss, self.images_per_s = 0, float("nan"), 0.0
+        self.skipped_steps = 0  # steps whose loss or gradients were not finite
+
+    def _resume(self) -> None:
+        saved = read_checkpoint(self.checkpoint, map_location=self.device)
+        same = saved.get("kind", "image") == self.model.kind and saved.get("training")
+        if not same or type(self.model.config)(**saved["config"]) != self.model.config:
+            raise CheckpointError(
+                f"{self.checkpoint} was made for another model; use another run folder"
+            )
+        self.model.load_state_dict(saved["model"])
+        self.optimizer.load_state_dict(saved["training"]["optimizer"])
+        restore_rng_state(saved["training"]["rng"])
+        self.step_count = saved["training"]["step"]
+        self.skipped_steps = saved["training"].get("skipped_steps", 0)
+        self.rng = np.random.default_rng(saved["training"]["seed_sequence"])
+        logger.info("resumed %s at step %d", self.checkpoint, self.step_count)
+
+    def _finish_step(self, loss: torch.Tensor, started: float) -> float:
+        """Apply ``loss``'s step if it is finite; the counters; the last applied loss."""
+        if apply_if_finite(loss, self.model, self.optimizer):
+            self.last_loss = float(loss.detach())
+        else:
+            self.skipped_steps += 1
+        self.step_count += 1
+        self.images_per_s = self.batch_size / (time.perf_counter() - started)
+        return self.last_loss
+
+    def save(self, **training) -> Path:
+        return save_checkpoint(
+            self.checkpoint,
+            self.model,
+            {
+                "optimizer": self.optimizer.state_dict(),
+                "step": self.step_count,
+                "skipped_steps": self.skipped_steps,
+                "rng": rng_state(),
+                "seed_sequence": int(self.rng.integers(2**31)),
+                **training,
+            },
+        )
+
+
+class OnlineTrainer(StepwiseTrainer):
+    """The image network, one Adam step at a time on random batches of a growing store."""
 
     def __init__(
         self,
@@ -110,17 +167,11 @@ class OnlineTrainer:
     ):
         """``init_checkpoint``: weights to start from (a model of the same config, e.g. one
         trained on synthetic bags) when ``run_folder`` holds no checkpoint to resume."""
-        self.store = store
-        self.checkpoint = Path(run_folder) / "last.pt"
-        self.batch_size = batch_size
-        self.device = torch.device(device)
         torch.manual_seed(seed)
-        self.model = IntegralPoseNet(config).to(self.device)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=learning_rate)
+        model = IntegralPoseNet(config).to(torch.device(device))
+        super().__init__(model, run_folder, batch_size, learning_rate, seed)
+        self.store = store
         self.augmentation = Augmentation()
-        self.rng = np.random.default_rng(seed)
-        self.step_count, self.last_loss, self.images_per_s = 0, float("nan"), 0.0
-        self.skipped_steps = 0  # steps whose loss or gradients were not finite
         if self.checkpoint.exists():
             self._resume()
         elif init_checkpoint:
@@ -132,20 +183,6 @@ class OnlineTrainer:
                 )
             self.model.load_state_dict(start.state_dict())
             logger.info("starting from the weights of %s", init_checkpoint)
-
-    def _resume(self) -> None:
-        saved = read_checkpoint(self.checkpoint, map_location=self.device)
-        if ModelConfig(**saved["config"]) != self.model.config or not saved.get("training"):
-            raise CheckpointError(
-                f"{self.checkpoint} was made for another model; use another run folder"
-            )
-        self.model.load_state_dict(saved["model"])
-        self.optimizer.load_state_dict(saved["training"]["optimizer"])
-        restore_rng_state(saved["training"]["rng"])
-        self.step_count = saved["training"]["step"]
-        self.skipped_steps = saved["training"].get("skipped_steps", 0)
-        self.rng = np.random.default_rng(saved["training"]["seed_sequence"])
-        logger.info("resumed %s at step %d", self.checkpoint, self.step_count)
 
     @property
     def min_samples(self) -> int:
@@ -174,23 +211,4 @@ class OnlineTrainer:
             torch.stack(targets).to(self.device),
             torch.stack(weights).to(self.device),
         )
-        if apply_if_finite(loss, self.model, self.optimizer):
-            self.last_loss = float(loss.detach())
-        else:
-            self.skipped_steps += 1
-        self.step_count += 1
-        self.images_per_s = self.batch_size / (time.perf_counter() - started)
-        return self.last_loss
-
-    def save(self) -> Path:
-        return save_checkpoint(
-            self.checkpoint,
-            self.model,
-            {
-                "optimizer": self.optimizer.state_dict(),
-                "step": self.step_count,
-                "skipped_steps": self.skipped_steps,
-                "rng": rng_state(),
-                "seed_sequence": int(self.rng.integers(2**31)),
-            },
-        )
+        return self._finish_step(loss, started)
