@@ -184,8 +184,8 @@ def main() -> None:
             for name, cache in (("train", train_cache), ("test", test_cache))
         }
         labels = {
-            "train_cameras_0_3": _label_quality(train_cache, training),
-            "test_camera_4": _label_quality(test_cache, testing),
+            "train cameras 0-3": _label_quality(train_cache, training),
+            f"test camera {TEST_CAMERA}": _label_quality(test_cache, testing),
         }
         if arguments.out:
             np.savez(
@@ -195,6 +195,7 @@ def main() -> None:
                 **saved,
             )
     ratio = results["pseudo"]["pmpjpe_mm"] / results["truth"]["pmpjpe_mm"]
+    print(file=sys.stderr)  # the progress bars' last line ends without a newline
     steps = arguments.epochs * (len(training) // BATCH_SIZE)
     print(
         json.dumps(
@@ -236,7 +237,7 @@ def main() -> None:
         )
     for name, row in labels.items():
         print(
-            f"pseudo-labels vs truth, {name.replace('_', ' ')}: PMPJPE {row['pmpjpe_mm']:.1f} mm"
+            f"pseudo-labels vs truth, {name}: PMPJPE {row['pmpjpe_mm']:.1f} mm"
             f" (median pose {row['median_pose_mm']:.1f}), {row['joints_without_label']} of"
             f" {row['joints']} joints without a label"
         )
