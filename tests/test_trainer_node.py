@@ -176,14 +176,29 @@ def test_trainer_parameters_pause_and_budget_training_at_run_time(trained, tmp_p
         ros.close()
 
 
+def _cam0_publishers(ros) -> dict:
+    """What a rig publishes for cam0, matched by the trainer node's subscriptions."""
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+    from epipose_ros.qos import RESULT_QOS
+
+    source = ros.node("source")
+    publishers = {
+        "image": source.create_publisher(Image, "cam0/image_raw", RESULT_QOS),
+        "info": source.create_publisher(CameraInfo, "cam0/camera_info", 10),
+        "pose": source.create_publisher(PointCloud2, "cam0/pose2d", RESULT_QOS),
+        "label": source.create_publisher(PointCloud2, "cam0/pose3d_label", RESULT_QOS),
+    }
+    assert wait_for(lambda: all(p.get_subscription_count() > 0 for p in publishers.values()))
+    return publishers
+
+
 @pytest.mark.parametrize("order", ["label_first", "camera_info_last"])
 def test_trainer_pairs_messages_in_any_order(tmp_path, order):
-    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
     from epipose_core.render import render_person_view
     from epipose_core.synthetic import ring_of_cameras, walking_person
     from epipose_ros import conversions
-    from epipose_ros.qos import RESULT_QOS
 
     ros = RosHarness()
     try:
@@ -198,14 +213,7 @@ def test_trainer_pairs_messages_in_any_order(tmp_path, order):
                 ],
             )
         )
-        source = ros.node("source")
-        publishers = {
-            "image": source.create_publisher(Image, "cam0/image_raw", RESULT_QOS),
-            "info": source.create_publisher(CameraInfo, "cam0/camera_info", 10),
-            "pose": source.create_publisher(PointCloud2, "cam0/pose2d", RESULT_QOS),
-            "label": source.create_publisher(PointCloud2, "cam0/pose3d_label", RESULT_QOS),
-        }
-        assert wait_for(lambda: all(p.get_subscription_count() > 0 for p in publishers.values()))
+        publishers = _cam0_publishers(ros)
         camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
         joints = walking_person(2)[0]
         header = conversions.header(1_000, "cam0_optical_frame")
@@ -255,13 +263,11 @@ def test_trainer_refuses_at_start_a_run_folder_of_another_model(trained, tmp_pat
 def test_a_label_with_a_gated_joint_does_not_make_the_loss_nan(tmp_path, kind):
     """Real detections leave joints the reprojection gate rejects: NaN in the label with
     confidence 0. They must train as weight 0, not turn the loss and the weights NaN."""
-    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
     from epipose_core.models import load_checkpoint, non_finite_tensors
     from epipose_core.render import render_person_view
     from epipose_core.synthetic import ring_of_cameras, walking_person
     from epipose_ros import conversions
-    from epipose_ros.qos import RESULT_QOS
 
     ros = RosHarness()
     try:
@@ -280,14 +286,7 @@ def test_a_label_with_a_gated_joint_does_not_make_the_loss_nan(tmp_path, kind):
                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
             )
         )
-        source = ros.node("source")
-        publishers = {
-            "image": source.create_publisher(Image, "cam0/image_raw", RESULT_QOS),
-            "info": source.create_publisher(CameraInfo, "cam0/camera_info", 10),
-            "pose": source.create_publisher(PointCloud2, "cam0/pose2d", RESULT_QOS),
-            "label": source.create_publisher(PointCloud2, "cam0/pose3d_label", RESULT_QOS),
-        }
-        assert wait_for(lambda: all(p.get_subscription_count() > 0 for p in publishers.values()))
+        publishers = _cam0_publishers(ros)
         camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
         motion = walking_person(6)
         for frame, joints in enumerate(motion):
