@@ -21,8 +21,7 @@ from tqdm import tqdm
 
 from epipose_core.calibration_io import load_calibration
 from epipose_core.camera import Camera
-from epipose_core.render import Room, render_person_view
-from epipose_core.synthetic import ring_of_cameras, walking_person
+from epipose_core.synthetic import Room, render_person_view, ring_of_cameras, walking_person
 
 from . import conversions
 from .bag import BagWriter

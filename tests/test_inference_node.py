@@ -14,8 +14,11 @@ from ros_fixtures import RosHarness, wait_for  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
 
 from epipose_core.models import IntegralPoseNet, ModelConfig, save_checkpoint  # noqa: E402
-from epipose_core.render import render_person_view  # noqa: E402
-from epipose_core.synthetic import ring_of_cameras, walking_person  # noqa: E402
+from epipose_core.synthetic import (  # noqa: E402
+    render_person_view,  # noqa: E402
+    ring_of_cameras,
+    walking_person,
+)
 from epipose_ros import conversions  # noqa: E402
 from epipose_ros.inference_node import InferenceNode  # noqa: E402
 from epipose_ros.qos import RESULT_QOS  # noqa: E402

@@ -17,8 +17,7 @@ from rosbags.highlevel import AnyReader
 from epipose_core.calibration_io import save_calibration
 from epipose_core.geometry import relative_rotation_errors_deg
 from epipose_core.models import load_checkpoint
-from epipose_core.render import render_person_view
-from epipose_core.synthetic import ring_of_cameras, walking_person
+from epipose_core.synthetic import render_person_view, ring_of_cameras, walking_person
 from epipose_ros import conversions
 from epipose_ros.bag import BagError, BagReader
 from epipose_ros.offline import calibrate_bag, read_rig

@@ -14,8 +14,7 @@ import pytest
 from helpers import SMALL_TRAINER_PARAMS
 
 from epipose_core.calibration_io import save_calibration
-from epipose_core.render import render_person_view
-from epipose_core.synthetic import ring_of_cameras, walking_person
+from epipose_core.synthetic import render_person_view, ring_of_cameras, walking_person
 from epipose_ros import conversions
 from epipose_ros.bag import BagReader
 from epipose_ros.cli import main

@@ -6,14 +6,16 @@ import numpy as np
 import pytest
 
 from epipose_core.camera import Camera
-from epipose_core.render import (
+from epipose_core.synthetic import (
     BODY_PART_COLOURS,
     Room,
+    cameras_at,
     render_person_view,
     render_room,
     render_views,
+    ring_of_cameras,
+    walking_person,
 )
-from epipose_core.synthetic import cameras_at, ring_of_cameras, walking_person
 
 SIZE = (320, 240)
 

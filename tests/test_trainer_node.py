@@ -196,8 +196,7 @@ def _cam0_publishers(ros) -> dict:
 @pytest.mark.parametrize("order", ["label_first", "camera_info_last"])
 def test_trainer_pairs_messages_in_any_order(tmp_path, order):
 
-    from epipose_core.render import render_person_view
-    from epipose_core.synthetic import ring_of_cameras, walking_person
+    from epipose_core.synthetic import render_person_view, ring_of_cameras, walking_person
     from epipose_ros import conversions
 
     ros = RosHarness()
@@ -265,8 +264,7 @@ def test_a_label_with_a_gated_joint_does_not_make_the_loss_nan(tmp_path, kind):
     confidence 0. They must train as weight 0, not turn the loss and the weights NaN."""
 
     from epipose_core.models import load_checkpoint, non_finite_tensors
-    from epipose_core.render import render_person_view
-    from epipose_core.synthetic import ring_of_cameras, walking_person
+    from epipose_core.synthetic import render_person_view, ring_of_cameras, walking_person
     from epipose_ros import conversions
 
     ros = RosHarness()
