@@ -15,6 +15,7 @@ instance serves one camera, because video backends track the person from frame t
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -26,13 +27,15 @@ from .skeleton import FROM_BLAZEPOSE, H36M_JOINTS
 __all__ = [
     "BACKENDS",
     "BLAZEPOSE_BODY",
+    "Backend",
+    "DetectorSettings",
     "GroundTruthDetector",
     "MediapipeDetector",
     "PoseDetector",
+    "backend_named",
     "make_detector",
 ]
 
-BACKENDS = ("mediapipe", "ground_truth", "torch")
 BLAZEPOSE_BODY = tuple(range(11, 33))
 
 
@@ -110,18 +113,88 @@ class GroundTruthDetector:
         pass
 
 
-def make_detector(backend: str, camera: Camera | None = None, **options) -> PoseDetector:
-    """One camera's detector; ``camera`` (with its true pose) only for ``ground_truth``."""
-    if backend == "mediapipe":
-        return MediapipeDetector(**options)
-    if backend == "torch":
-        from .models.teacher import TorchDetector  # torch is an optional extra
+@dataclass(frozen=True)
+class DetectorSettings:
+    """What a backend may need to serve one camera; each backend reads its own fields.
 
-        if not options.get("checkpoint"):
-            raise ValueError("the torch backend needs a checkpoint file (parameter 'checkpoint')")
-        return TorchDetector(**options)
-    if backend == "ground_truth":
-        if camera is None:
-            raise ValueError("the ground_truth backend needs the camera's true pose")
-        return GroundTruthDetector(camera, **options)
-    raise ValueError(f"unknown detector backend '{backend}'; choose one of {BACKENDS}")
+    Attributes:
+        camera: the camera with its true pose (``ground_truth`` only).
+        noise_px: Gaussian pixel noise of ``ground_truth``.
+        seed: its noise seed.
+        checkpoint: the 2D model file of ``torch``.
+        device: where ``torch`` runs, 'cpu' or 'cuda[:N]'.
+    """
+
+    camera: Camera | None = None
+    noise_px: float = 0.0
+    seed: int = 0
+    checkpoint: str = ""
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class Backend:
+    """A 2D backend as the node, the CLI and the offline path see it.
+
+    Attributes:
+        name: the ``backend`` parameter's / ``--detector`` value.
+        summary: one line for help texts.
+        needs_truth: it projects the bag's ground truth through the true camera.
+        needs_checkpoint: it needs ``DetectorSettings.checkpoint``.
+    """
+
+    name: str
+    summary: str
+    build: Callable[[DetectorSettings], PoseDetector]
+    needs_truth: bool = False
+    needs_checkpoint: bool = False
+
+
+def _mediapipe(settings: DetectorSettings) -> PoseDetector:
+    return MediapipeDetector()
+
+
+def _ground_truth(settings: DetectorSettings) -> PoseDetector:
+    if settings.camera is None:
+        raise ValueError("the ground_truth backend needs the camera's true pose")
+    return GroundTruthDetector(settings.camera, settings.noise_px, settings.seed)
+
+
+def _torch(settings: DetectorSettings) -> PoseDetector:
+    from .models.teacher import TorchDetector  # torch is an optional extra
+
+    return TorchDetector(settings.checkpoint, device=settings.device)
+
+
+BACKENDS: dict[str, Backend] = {
+    backend.name: backend
+    for backend in (
+        Backend("mediapipe", "BlazePose from the mediapipe wheel, one person", _mediapipe),
+        Backend(
+            "ground_truth",
+            "the bag's true joints projected through the true camera (synthetic bags)",
+            _ground_truth,
+            needs_truth=True,
+        ),
+        Backend("torch", "a 2D pose checkpoint (ours or the MPII model)", _torch,
+                needs_checkpoint=True),
+    )
+}  # fmt: skip
+
+
+def backend_named(name: str) -> Backend:
+    """The registered backend ``name``; ValueError listing the choices otherwise."""
+    if name not in BACKENDS:
+        raise ValueError(f"unknown detector backend '{name}'; choose one of {list(BACKENDS)}")
+    return BACKENDS[name]
+
+
+def make_detector(name: str, settings: DetectorSettings | None = None) -> PoseDetector:
+    """One camera's detector of backend ``name``; ValueError naming what is missing."""
+    backend = backend_named(name)
+    settings = settings or DetectorSettings()
+    if backend.needs_checkpoint and not settings.checkpoint:
+        raise ValueError(
+            f"the {name} backend needs a checkpoint file (parameter 'checkpoint', --checkpoint)"
+        )
+    return backend.build(settings)

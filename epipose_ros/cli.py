@@ -6,6 +6,8 @@ import argparse
 import logging
 import sys
 
+from epipose_core.detectors import BACKENDS
+
 from .evaluation_cli import add_evaluation_commands
 
 
@@ -321,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline.add_argument(
         "--detector",
         default="auto",
-        choices=["auto", "mediapipe", "ground_truth", "torch"],
+        choices=["auto", *BACKENDS],
         help="auto: ground_truth if the bag has it",
     )
     pipeline.add_argument(
@@ -367,7 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("bag")
     calibrate.add_argument("--out", default="calibration.json", help=".json, .toml or .yaml")
     calibrate.add_argument(
-        "--detector", default="mediapipe", choices=["mediapipe", "ground_truth"]
+        "--detector",
+        default="mediapipe",
+        choices=[name for name, backend in BACKENDS.items() if not backend.needs_checkpoint],
     )
     calibrate.add_argument("--noise", type=float, default=1.0, help="ground_truth noise, px")
     calibrate.set_defaults(handler=_calibrate)
@@ -377,9 +381,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     label.add_argument("bag")
     label.add_argument("--out", required=True, help="the folder for images/ and labels.npz")
-    label.add_argument(
-        "--detector", default="mediapipe", choices=["mediapipe", "ground_truth", "torch"]
-    )
+    label.add_argument("--detector", default="mediapipe", choices=list(BACKENDS))
     label.add_argument("--checkpoint", help="the torch detector's 2D checkpoint")
     label.add_argument("--size", type=int, default=256, help="crop side in pixels")
     label.add_argument("--noise", type=float, default=1.0, help="ground_truth noise, px")

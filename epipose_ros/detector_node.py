@@ -21,7 +21,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from epipose_core.camera import Camera
-from epipose_core.detectors import BACKENDS, make_detector
+from epipose_core.detectors import BACKENDS, DetectorSettings, backend_named, make_detector
 
 from . import conversions
 from .parameters import declare
@@ -41,9 +41,8 @@ class DetectorNode(Node):
         self.cameras = declare(self, "cameras", [], "camera names: topic namespaces <cam>/...")
         if not self.cameras:
             raise ValueError("parameter 'cameras' is empty: name the cameras, e.g. [cam0, cam1]")
-        self.backend = declare(self, "backend", "mediapipe", f"2D pose backend: {BACKENDS}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"parameter 'backend' is '{self.backend}'; use one of {BACKENDS}")
+        self.backend = declare(self, "backend", "mediapipe", f"2D pose backend: {list(BACKENDS)}")
+        self._backend = backend_named(self.backend)
         transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
         reliable = declare(
             self, "reliable_images", False, "subscribe to images reliably (bag replay)"
@@ -53,8 +52,10 @@ class DetectorNode(Node):
         self.seed = declare(self, "seed", 0, "ground_truth: noise seed")
         self.checkpoint = declare(self, "checkpoint", "", "torch: the 2D model's checkpoint")
         self.device = declare(self, "device", "cpu", "torch: 'cpu' or 'cuda[:N]'")
-        if self.backend == "torch" and not self.checkpoint:
-            raise ValueError("backend 'torch' needs parameter 'checkpoint' (a 2D model file)")
+        if self._backend.needs_checkpoint and not self.checkpoint:
+            raise ValueError(
+                f"backend '{self.backend}' needs parameter 'checkpoint' (a 2D model file)"
+            )
 
         self._queue: DropOldestQueue = DropOldestQueue(capacity * len(self.cameras))
         self._camera_info: dict[str, CameraInfo] = {}
@@ -84,7 +85,7 @@ class DetectorNode(Node):
             self._pose_publishers[camera] = self.create_publisher(
                 PointCloud2, f"{camera}/pose2d", RESULT_QOS
             )
-        if self.backend == "ground_truth":
+        if self._backend.needs_truth:
             self.create_subscription(
                 PointCloud2, "epipose/ground_truth", self._on_truth, RESULT_QOS
             )
@@ -156,7 +157,7 @@ class DetectorNode(Node):
         pixels = conversions.image_message_to_array(message, info)
         stamp_ns = conversions.stamp_to_ns(message.header.stamp)
         detector = self._detector(camera, info)
-        truth = self._truth_at(stamp_ns) if self.backend == "ground_truth" else None
+        truth = self._truth_at(stamp_ns) if self._backend.needs_truth else None
         points2d, confidence = detector.detect(pixels, stamp_ns, truth)
         self._pose_publishers[camera].publish(
             conversions.pose2d_to_cloud(points2d, confidence, message.header)
@@ -164,38 +165,38 @@ class DetectorNode(Node):
         self._published[camera] += 1
 
     def _detector(self, camera: str, info: CameraInfo | None):
-        if camera in self._detectors:
-            return self._detectors[camera]
-        if self.backend == "ground_truth":
-            with self._arrivals:  # topics arrive in any order: give the others a moment
-                self._arrivals.wait_for(
-                    lambda: camera in self._camera_info and self._reference_poses is not None,
-                    _TRUTH_WAIT_S,
-                )
-            info = self._camera_info.get(camera)
-            if info is None or self._reference_poses is None:
-                raise ValueError(
-                    "the ground_truth backend needs camera_info and epipose/reference_extrinsics"
-                )
-            index = self.cameras.index(camera)
-            if index >= len(self._reference_poses):
-                raise ValueError(
-                    f"epipose/reference_extrinsics has {len(self._reference_poses)} poses, "
-                    f"none for camera {index} ({camera})"
-                )
-            intrinsics = conversions.camera_info_to_camera(info, camera)
-            R, t = self._reference_poses[index]
-            true_camera = Camera(intrinsics.K, intrinsics.dist, R, t, info.width, info.height)
-            self._detectors[camera] = make_detector(
-                "ground_truth", true_camera, noise_px=self.noise_px, seed=self.seed + index
+        if camera not in self._detectors:
+            settings = DetectorSettings(
+                camera=self._true_camera(camera) if self._backend.needs_truth else None,
+                noise_px=self.noise_px,
+                seed=self.seed + self.cameras.index(camera),
+                checkpoint=self.checkpoint,
+                device=self.device,
             )
-        elif self.backend == "torch":
-            self._detectors[camera] = make_detector(
-                "torch", checkpoint=self.checkpoint, device=self.device
-            )
-        else:
-            self._detectors[camera] = make_detector(self.backend)
+            self._detectors[camera] = make_detector(self.backend, settings)
         return self._detectors[camera]
+
+    def _true_camera(self, camera: str) -> Camera:
+        """The camera with its true pose, from camera_info and epipose/reference_extrinsics."""
+        with self._arrivals:  # topics arrive in any order: give the others a moment
+            self._arrivals.wait_for(
+                lambda: camera in self._camera_info and self._reference_poses is not None,
+                _TRUTH_WAIT_S,
+            )
+        info = self._camera_info.get(camera)
+        if info is None or self._reference_poses is None:
+            raise ValueError(
+                f"the {self.backend} backend needs camera_info and epipose/reference_extrinsics"
+            )
+        index = self.cameras.index(camera)
+        if index >= len(self._reference_poses):
+            raise ValueError(
+                f"epipose/reference_extrinsics has {len(self._reference_poses)} poses, "
+                f"none for camera {index} ({camera})"
+            )
+        intrinsics = conversions.camera_info_to_camera(info, camera)
+        R, t = self._reference_poses[index]
+        return Camera(intrinsics.K, intrinsics.dist, R, t, info.width, info.height)
 
     def _truth_at(self, stamp_ns: int) -> np.ndarray:
         """The ground truth with this stamp, waiting briefly: topics arrive in any order."""

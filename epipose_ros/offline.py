@@ -14,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from epipose_core.camera import Camera
-from epipose_core.detectors import make_detector
+from epipose_core.detectors import DetectorSettings, backend_named, make_detector
 from epipose_core.geometry import relative_rotation_errors_deg
 from epipose_core.labeling import (
     CorrespondenceBuffer,
@@ -136,9 +136,8 @@ def _detections(path, rig: BagRig, backend: str, noise_px: float, **detector_opt
     detectors = []
     for index in range(len(rig.cameras)):
         true_camera = rig.reference[index] if rig.reference else None
-        options = {"noise_px": noise_px, "seed": index} if backend == "ground_truth" else {}
-        options |= detector_options
-        detectors.append(make_detector(backend, true_camera, **options))
+        settings = DetectorSettings(true_camera, noise_px, index, **detector_options)
+        detectors.append(make_detector(backend, settings))
     index_of = {topic: index for index, topic in enumerate(rig.image_topics)}
     detections: dict[int, dict[int, tuple]] = {}
     reader = BagReader(path)
@@ -181,8 +180,8 @@ def synchronised_frames(
     **detector_options,
 ) -> list[SyncedFrame]:
     """Detect every image of a bag and synchronise the detections into single-person frames."""
-    if backend == "ground_truth" and (rig.reference is None or not rig.ground_truth):
-        raise ValueError(f"{path} has no ground truth: use --detector mediapipe")
+    if backend_named(backend).needs_truth and (rig.reference is None or not rig.ground_truth):
+        raise ValueError(f"{path} has no ground truth for the {backend} detector: use mediapipe")
     detections = _detections(path, rig, backend, noise_px, **detector_options)
     sync = ApproximateTimeSync(rig.names, int(slop_ms * 1e6), min_sources=min_cameras)
     sets = []

@@ -32,6 +32,8 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from tqdm import tqdm
 
+from epipose_core.detectors import backend_named
+
 from . import conversions
 from .calibration_node import CalibrationNode
 from .detector_node import DetectorNode
@@ -292,10 +294,11 @@ def _backend(bag: str | Path, rig: BagRig, options: PipelineOptions) -> str:
     backend = options.detector
     if backend == "auto":
         backend = "ground_truth" if rig.ground_truth and rig.reference else "mediapipe"
-    if backend == "ground_truth" and not (rig.ground_truth and rig.reference):
-        raise ValueError(f"{bag} has no ground truth for the ground_truth detector")
-    if backend == "torch" and not options.checkpoint:
-        raise ValueError("--detector torch needs --checkpoint (a 2D model file)")
+    chosen = backend_named(backend)
+    if chosen.needs_truth and not (rig.ground_truth and rig.reference):
+        raise ValueError(f"{bag} has no ground truth for the {backend} detector")
+    if chosen.needs_checkpoint and not options.checkpoint:
+        raise ValueError(f"--detector {backend} needs --checkpoint (a 2D model file)")
     return backend
 
 

@@ -7,7 +7,7 @@ import threading
 import numpy as np
 import pytest
 
-from epipose_core.detectors import GroundTruthDetector, make_detector
+from epipose_core.detectors import DetectorSettings, GroundTruthDetector, make_detector
 from epipose_core.geometry import relative_rotation_errors_deg
 from epipose_core.labeling import (
     CorrespondenceBuffer,
@@ -97,7 +97,7 @@ def test_ground_truth_detector_projects_and_drops_outside():
     scene = make_scene(n_cameras=2, n_frames=3, noise_px=0.0)
     camera = scene.cameras[0]
     image = np.zeros((camera.height, camera.width, 3), np.uint8)
-    detector = make_detector("ground_truth", camera)
+    detector = make_detector("ground_truth", DetectorSettings(camera))
     points, confidence = detector.detect(image, 0, scene.points3d[0])
     assert points.shape == (1, 17, 2) and (confidence == 1).all()
     assert np.allclose(points[0], camera.project(scene.points3d[0]))

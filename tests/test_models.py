@@ -211,13 +211,13 @@ def test_letterbox_round_trip():
 def test_torch_backend_runs_an_mpii_2d_checkpoint(tmp_path):
     import numpy as np
 
-    from epipose_core.detectors import make_detector
+    from epipose_core.detectors import DetectorSettings, make_detector
 
     mpii = IntegralPoseNet(
         ModelConfig(backbone=18, n_joints=16, depth_bins=1, input_size=64, joint_order="mpii")
     )
     torch.save({"state_dict": mpii.state_dict()}, tmp_path / "mpii.pth")  # the authors' layout
-    detector = make_detector("torch", checkpoint=str(tmp_path / "mpii.pth"))
+    detector = make_detector("torch", DetectorSettings(checkpoint=str(tmp_path / "mpii.pth")))
     image = np.random.default_rng(0).integers(0, 255, (90, 160, 3), dtype=np.uint8)
     points, confidence = detector.detect(image, 0)
     assert points.shape == (1, 17 + 16, 2) and confidence.shape == (1, 33)
