@@ -12,7 +12,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-__all__ = ["Camera", "as_cameras"]
+__all__ = ["Camera", "as_cameras", "check_distortion"]
 
 # OpenCV 4 has undistortPointsIter; OpenCV 5 folded its criteria into undistortPoints.
 _UNDISTORT_ITERATIVE = getattr(cv2, "undistortPointsIter", cv2.undistortPoints)
@@ -189,3 +189,40 @@ def as_cameras(cameras) -> list[Camera]:
                 f"got {len(parts)} items"
             )
     return result
+
+
+def check_distortion(camera: Camera, max_factor: float = 10.0) -> None:
+    """Raise ValueError when the camera's distortion moves image points implausibly far.
+
+    The distortion is applied to a grid of normalized points over the image (its size, or twice
+    the principal point when the size is unknown, through K): every point must stay finite and
+    within a factor ``max_factor`` of its distance from the optical axis. Real lenses, wide ones
+    included, stay far inside that; a coefficient such as k1 = 1e6 does not, and would make
+    undistortion and calibration return NaN.
+
+    Raises:
+        ValueError: naming the coefficients and the factor found.
+    """
+    if camera.dist.size == 0 or not np.any(camera.dist):
+        return
+    fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
+    width = camera.width or 2 * cx
+    height = camera.height or 2 * cy
+    if width <= 0 or height <= 0:
+        width, height = 2 * fx, 2 * fy  # no idea of the image: the central 90 degrees
+    xs = np.linspace(-cx / fx, (width - cx) / fx, 9)
+    ys = np.linspace(-cy / fy, (height - cy) / fy, 9)
+    grid = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+    radius = np.linalg.norm(grid, axis=1)
+    grid, radius = grid[radius > 1e-6], radius[radius > 1e-6]
+    points = np.column_stack([grid, np.ones(len(grid))])
+    with np.errstate(all="ignore"):
+        distorted, _ = cv2.projectPoints(points, _ZERO3, _ZERO3, np.eye(3), camera.dist)
+        factor = np.linalg.norm(distorted.reshape(-1, 2), axis=1) / radius
+    worst = float(np.nanmax(np.abs(np.log(factor)))) if np.isfinite(factor).all() else np.inf
+    if not worst <= np.log(max_factor):
+        found = "non-finite points" if not np.isfinite(worst) else f"a factor {np.exp(worst):.3g}"
+        raise ValueError(
+            f"distortion {camera.dist.tolist()} moves points of the image by {found} in their "
+            f"distance from the optical axis (more than {max_factor:g} is not a real lens)"
+        )

@@ -17,6 +17,7 @@ Topic and frame conventions (README, "Topics and frames"):
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -28,31 +29,39 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, Poi
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from epipose_core.camera import Camera
+from epipose_core.camera import Camera, check_distortion
 from epipose_core.skeleton import H36M_BONES, H36M_JOINTS
 
 __all__ = [
+    "IMAGE_TRANSPORTS",
     "POSE2D_FIELDS",
     "POSE3D_FIELDS",
     "MessageError",
+    "PoseReading",
     "array_to_compressed",
     "array_to_image",
     "camera_info_to_camera",
     "camera_to_camera_info",
+    "check_image_message",
     "cloud_to_pose2d",
     "cloud_to_pose3d",
+    "compressed_image_size",
     "compressed_to_array",
     "diagnostic_array",
+    "diagnostic_values",
     "extrinsics_to_pose_array",
     "header",
     "image_message_to_array",
     "image_to_array",
     "image_topic",
+    "message_stamp_ns",
     "ns_to_stamp",
     "optical_frame",
     "pose2d_to_cloud",
     "pose3d_to_cloud",
     "pose_array_to_extrinsics",
+    "read_pose2d",
+    "read_pose3d",
     "skeleton_markers",
     "stamp_to_ns",
 ]
@@ -83,11 +92,33 @@ _ENCODINGS = {
     "yuyv": (2, np.uint8, cv2.COLOR_YUV2BGR_YUY2),
     "yuv422_yuy2": (2, np.uint8, cv2.COLOR_YUV2BGR_YUY2),
 }
-_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial", "")
+# Coefficient counts per distortion model (ROS: plumb_bob k1 k2 t1 t2 k3, rational_polynomial
+# adds k4 k5 k6; OpenCV's thin prism and tilt terms extend the rational model). An empty model
+# name takes whatever OpenCV accepts.
+_DISTORTION_MODELS = {
+    "plumb_bob": (0, 4, 5),
+    "rational_polynomial": (0, 8, 12, 14),
+    "": (0, 4, 5, 8, 12, 14),
+}
+IMAGE_TRANSPORTS = ("raw", "compressed")
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic); C4, C8 and CC are
+# other segments with the same high nibble.
+_JPEG_FRAME_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 
 
 class MessageError(ValueError):
-    """A message that cannot be converted; the text names the field and what to fix."""
+    """A message that cannot be converted; the text names the field and what to fix.
+
+    ``cause`` is a short key for counting (``rejected_<cause>`` in a node's diagnostics):
+    'stamp', 'cloud_fields', 'cloud_layout', 'image_encoding', 'image_layout', 'image_size',
+    'image_too_large', 'compressed_format', 'compressed_decode', 'camera_info', 'extrinsics' or
+    'pose_shape'.
+    """
+
+    def __init__(self, text: str, cause: str = "malformed"):
+        super().__init__(text)
+        self.cause = cause
 
 
 # ---------------------------------------------------------------- stamps and headers
@@ -95,6 +126,18 @@ class MessageError(ValueError):
 
 def stamp_to_ns(stamp: Time) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def message_stamp_ns(message_header: Header) -> int:
+    """An incoming message's stamp in nanoseconds, refused when it is not a valid time."""
+    nanosec = int(message_header.stamp.nanosec)
+    if nanosec >= 1_000_000_000:
+        raise MessageError(
+            f"header.stamp.nanosec is {nanosec}, but it must be below 1e9 (sec "
+            f"{message_header.stamp.sec}): not a valid time",
+            "stamp",
+        )
+    return stamp_to_ns(message_header.stamp)
 
 
 def ns_to_stamp(nanoseconds: int) -> Time:
@@ -110,11 +153,13 @@ def optical_frame(camera_name: str) -> str:
 
 
 def image_topic(transport: str) -> tuple[type, str]:
-    """The message type and the topic below ``<cam>/`` of a camera's images: 'compressed' is
-    image_transport's JPEG/PNG topic, anything else the raw Image."""
+    """The message type and the topic below ``<cam>/`` of a camera's images: 'raw' is the
+    Image, 'compressed' image_transport's JPEG/PNG topic."""
     if transport == "compressed":
         return CompressedImage, "image_raw/compressed"
-    return Image, "image_raw"
+    if transport == "raw":
+        return Image, "image_raw"
+    raise ValueError(f"image transport '{transport}' is not one of {list(IMAGE_TRANSPORTS)}")
 
 
 # ---------------------------------------------------------------- point clouds
@@ -147,25 +192,44 @@ def _cloud_values(message: PointCloud2, names: Sequence[str]) -> np.ndarray:
     missing = [name for name in names if name not in offsets]
     if missing:
         present = [field.name for field in message.fields]
-        raise MessageError(f"PointCloud2 lacks field(s) {missing}; it has {present}")
+        raise MessageError(
+            f"PointCloud2 lacks field(s) {missing}; it has {present}", "cloud_fields"
+        )
     byte_order = ">" if message.is_bigendian else "<"
     dtype_fields = {}
     for name in names:
         field = offsets[name]
         if field.datatype not in _NUMPY_OF_DATATYPE:
-            raise MessageError(f"PointCloud2 field '{name}' has unknown datatype {field.datatype}")
-        dtype_fields[name] = (byte_order + _NUMPY_OF_DATATYPE[field.datatype], field.offset)
+            raise MessageError(
+                f"PointCloud2 field '{name}' has unknown datatype {field.datatype}",
+                "cloud_fields",
+            )
+        if field.count < 1:
+            raise MessageError(
+                f"PointCloud2 field '{name}' has count {field.count}: it holds no value",
+                "cloud_fields",
+            )
+        dtype = np.dtype(byte_order + _NUMPY_OF_DATATYPE[field.datatype])
+        if field.offset + dtype.itemsize > message.point_step:
+            raise MessageError(
+                f"PointCloud2 field '{name}' ({dtype.itemsize} bytes at offset {field.offset}) "
+                f"does not fit in point_step {message.point_step}",
+                "cloud_layout",
+            )
+        dtype_fields[name] = (dtype.str, field.offset)
     if message.point_step <= 0 or message.row_step < message.point_step * message.width:
         raise MessageError(
             f"PointCloud2 point_step {message.point_step} / row_step {message.row_step} do not "
-            f"fit width {message.width}"
+            f"fit width {message.width}",
+            "cloud_layout",
         )
     expected = message.row_step * message.height
-    data = bytes(message.data)
-    if len(data) != expected:
+    if len(message.data) != expected:
         raise MessageError(
-            f"PointCloud2 holds {len(data)} bytes, but height x row_step = {expected}"
+            f"PointCloud2 holds {len(message.data)} bytes, but height x row_step = {expected}",
+            "cloud_layout",
         )
+    data = bytes(message.data)
     dtype = np.dtype(
         {
             "names": list(dtype_fields),
@@ -196,14 +260,33 @@ def pose2d_to_cloud(
     )
 
 
-def cloud_to_pose2d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
+class PoseReading(NamedTuple):
+    """A pose cloud read: (P, J, D) points, (P, J) confidences, and how many keypoints had a
+    non-finite value where a finite one was due (a coordinate of a confident keypoint, or the
+    confidence itself); those come out missing (NaN, confidence 0)."""
+
+    points: np.ndarray
+    confidence: np.ndarray
+    non_finite: int
+
+
+def read_pose2d(message: PointCloud2) -> PoseReading:
     """(P, J, 2) pixels and (P, J) confidences of a pose2d cloud. Non-finite keypoints come out
-    as NaN with confidence 0, so that a detector's NaN never reaches the geometry."""
+    as NaN with confidence 0, so that a detector's NaN never reaches the geometry; a NaN with
+    confidence 0 is how a detector says 'missing', any other non-finite value is counted."""
     values = _cloud_values(message, POSE2D_FIELDS)
     points2d, confidence = values[..., :2], values[..., 2]
-    valid = np.isfinite(points2d).all(-1) & np.isfinite(confidence) & (confidence > 0)
+    finite = np.isfinite(points2d).all(-1) & np.isfinite(confidence)
+    valid = finite & (confidence > 0)
+    non_finite = int((~finite & ~(confidence == 0)).sum())
     points2d = np.where(valid[..., None], points2d, np.nan)
-    return points2d, np.where(valid, np.clip(confidence, 0.0, 1.0), 0.0)
+    return PoseReading(points2d, np.where(valid, np.clip(confidence, 0.0, 1.0), 0.0), non_finite)
+
+
+def cloud_to_pose2d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
+    """(P, J, 2) pixels and (P, J) confidences of a pose2d cloud (see :func:`read_pose2d`)."""
+    reading = read_pose2d(message)
+    return reading.points, reading.confidence
 
 
 def pose3d_to_cloud(
@@ -223,14 +306,27 @@ def pose3d_to_cloud(
     )
 
 
-def cloud_to_pose3d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
-    """(P, J, 3) metres and (P, J) confidences of a pose3d cloud (confidence 1 if absent)."""
+def read_pose3d(message: PointCloud2) -> PoseReading:
+    """(P, J, 3) metres and (P, J) confidences of a pose3d cloud (confidence 1 if absent). A
+    joint with a non-finite coordinate or confidence comes out as NaN with confidence 0 (a
+    label's gated joint); one that claimed a confidence above 0 is counted."""
     names = [field.name for field in message.fields]
     if "confidence" in names:
         values = _cloud_values(message, POSE3D_FIELDS)
-        return values[..., :3], values[..., 3]
-    values = _cloud_values(message, POSE3D_FIELDS[:3])
-    return values, np.isfinite(values).all(-1).astype(float)
+        points3d, confidence = values[..., :3], values[..., 3]
+    else:
+        points3d = _cloud_values(message, POSE3D_FIELDS[:3])
+        confidence = np.isfinite(points3d).all(-1).astype(float)
+    finite = np.isfinite(points3d).all(-1) & np.isfinite(confidence)
+    non_finite = int((~finite & ~(confidence == 0)).sum())
+    points3d = np.where(finite[..., None], points3d, np.nan)
+    return PoseReading(points3d, np.where(finite, confidence, 0.0), non_finite)
+
+
+def cloud_to_pose3d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
+    """(P, J, 3) metres and (P, J) confidences of a pose3d cloud (see :func:`read_pose3d`)."""
+    reading = read_pose3d(message)
+    return reading.points, reading.confidence
 
 
 # ---------------------------------------------------------------- cameras
@@ -242,20 +338,40 @@ def camera_info_to_camera(message: CameraInfo, name: str) -> Camera:
     if model not in _DISTORTION_MODELS:
         raise MessageError(
             f"camera_info of '{name}': distortion model '{model}' is not supported "
-            f"(use plumb_bob or rational_polynomial)"
+            f"(use plumb_bob or rational_polynomial)",
+            "camera_info",
         )
     intrinsics = np.asarray(message.k, dtype=float).reshape(3, 3)
-    if not np.all(np.isfinite(intrinsics)) or intrinsics[0, 0] <= 0 or intrinsics[1, 1] <= 0:
-        raise MessageError(f"camera_info of '{name}' has no valid K: {intrinsics.tolist()}")
+    if (
+        not np.all(np.isfinite(intrinsics))
+        or intrinsics[0, 0] <= 0
+        or intrinsics[1, 1] <= 0
+        or not np.array_equal(intrinsics[2], [0.0, 0.0, 1.0])
+        or intrinsics[1, 0] != 0
+    ):
+        raise MessageError(
+            f"camera_info of '{name}' has no valid K (fx, fy > 0, finite, last row 0 0 1): "
+            f"{intrinsics.tolist()}",
+            "camera_info",
+        )
     distortion = np.asarray(message.d, dtype=float)
+    if distortion.size not in _DISTORTION_MODELS[model]:
+        raise MessageError(
+            f"camera_info of '{name}': distortion model '{model or '(none)'}' takes "
+            f"{' or '.join(map(str, _DISTORTION_MODELS[model][1:]))} coefficients, d has "
+            f"{distortion.size}",
+            "camera_info",
+        )
     if distortion.size and not np.any(distortion):
         distortion = np.zeros(0)
     try:
-        return Camera(
+        camera = Camera(
             intrinsics, distortion, width=message.width, height=message.height, name=name
         )
+        check_distortion(camera)
     except ValueError as error:
-        raise MessageError(f"camera_info of '{name}': {error}") from error
+        raise MessageError(f"camera_info of '{name}': {error}", "camera_info") from error
+    return camera
 
 
 def camera_to_camera_info(camera: Camera, message_header: Header) -> CameraInfo:
@@ -306,9 +422,16 @@ def pose_array_to_extrinsics(message: PoseArray) -> list[tuple[np.ndarray, np.nd
             pose.orientation.w,
         ]
         if not np.isfinite(quaternion).all() or np.linalg.norm(quaternion) < 1e-9:
-            raise MessageError(f"extrinsics pose {index} has an invalid orientation {quaternion}")
-        camera_to_world = Rotation.from_quat(quaternion).as_matrix()
+            raise MessageError(
+                f"extrinsics pose {index} has an invalid orientation {quaternion}", "extrinsics"
+            )
         position = np.array([pose.position.x, pose.position.y, pose.position.z])
+        if not np.isfinite(position).all():
+            raise MessageError(
+                f"extrinsics pose {index} has a non-finite position {position.tolist()}",
+                "extrinsics",
+            )
+        camera_to_world = Rotation.from_quat(quaternion).as_matrix()
         extrinsics.append((camera_to_world.T, -camera_to_world.T @ position))
     return extrinsics
 
@@ -316,53 +439,162 @@ def pose_array_to_extrinsics(message: PoseArray) -> list[tuple[np.ndarray, np.nd
 # ---------------------------------------------------------------- images
 
 
-def image_to_array(message: Image, camera_info: CameraInfo | None = None) -> np.ndarray:
+def image_to_array(
+    message: Image, camera_info: CameraInfo | None = None, max_pixels: int | None = None
+) -> np.ndarray:
     """(H, W, 3) uint8 BGR pixels of a sensor_msgs/Image, checked against its camera_info."""
+    channels, row_bytes, conversion = _check_raw(message, camera_info, max_pixels)
+    rows = np.frombuffer(bytes(message.data), np.uint8).reshape(message.height, message.step)
+    pixels = rows[:, :row_bytes].reshape(message.height, message.width, channels)
+    if conversion is None:
+        return np.ascontiguousarray(pixels)
+    return cv2.cvtColor(pixels if channels > 1 else pixels[..., 0], conversion)
+
+
+def _check_raw(
+    message: Image, camera_info: CameraInfo | None, max_pixels: int | None
+) -> tuple[int, int, int | None]:
+    """(channels, bytes of a row's pixels, OpenCV conversion) of a well-formed Image."""
     encoding = message.encoding.lower()
     if encoding not in _ENCODINGS:
         raise MessageError(
             f"image encoding '{message.encoding}' is not supported; use one of "
-            f"{sorted(_ENCODINGS)}"
+            f"{sorted(_ENCODINGS)}",
+            "image_encoding",
         )
     channels, dtype, conversion = _ENCODINGS[encoding]
     row_bytes = message.width * channels * np.dtype(dtype).itemsize
     if message.width == 0 or message.height == 0 or message.step < row_bytes:
         raise MessageError(
             f"image {message.width}x{message.height} with step {message.step} is empty or its "
-            f"step is shorter than a row of {row_bytes} bytes"
+            f"step is shorter than a row of {row_bytes} bytes",
+            "image_layout",
         )
-    data = bytes(message.data)
-    if len(data) != message.step * message.height:
+    _check_pixels(message.width, message.height, max_pixels)
+    if len(message.data) != message.step * message.height:
         raise MessageError(
-            f"image holds {len(data)} bytes, but step x height = {message.step * message.height}"
+            f"image holds {len(message.data)} bytes, but step x height = "
+            f"{message.step * message.height}",
+            "image_layout",
         )
     _check_size(message.width, message.height, camera_info)
-    rows = np.frombuffer(data, np.uint8).reshape(message.height, message.step)[:, :row_bytes]
-    pixels = rows.reshape(message.height, message.width, channels)
-    if conversion is None:
-        return np.ascontiguousarray(pixels)
-    return cv2.cvtColor(pixels if channels > 1 else pixels[..., 0], conversion)
+    return channels, row_bytes, conversion
+
+
+def compressed_image_size(data: bytes) -> tuple[int, int]:
+    """(width, height) that a PNG or JPEG declares in its header, read without decoding.
+
+    Raises:
+        MessageError: for bytes that are neither, or whose header is cut short or declares
+            an empty image.
+    """
+    if data.startswith(_PNG_SIGNATURE):
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise MessageError("PNG without an IHDR header chunk", "compressed_format")
+        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    elif data.startswith(b"\xff\xd8"):
+        width, height = _jpeg_size(data)
+    else:
+        raise MessageError(
+            f"compressed image is neither PNG nor JPEG (it starts with {data[:8].hex(' ')})",
+            "compressed_format",
+        )
+    if width == 0 or height == 0:
+        raise MessageError(f"compressed image declares size {width}x{height}", "compressed_format")
+    return width, height
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    """The frame size of a JPEG: its first start-of-frame segment's (width, height)."""
+    position = 2
+    while position + 4 <= len(data):
+        if data[position] != 0xFF:
+            break
+        marker = data[position + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            position += 1
+            continue
+        if marker in (0x01, *range(0xD0, 0xD8)):  # markers without a length
+            position += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image, start of scan: no frame header before
+            break
+        length = int.from_bytes(data[position + 2 : position + 4], "big")
+        if marker in _JPEG_FRAME_MARKERS:
+            if length < 7 or position + 9 > len(data):
+                break
+            height = int.from_bytes(data[position + 5 : position + 7], "big")
+            width = int.from_bytes(data[position + 7 : position + 9], "big")
+            return width, height
+        if length < 2:
+            break
+        position += 2 + length
+    raise MessageError(
+        f"JPEG without a readable frame header (SOF) in its {len(data)} bytes",
+        "compressed_format",
+    )
 
 
 def compressed_to_array(
-    message: CompressedImage, camera_info: CameraInfo | None = None
+    message: CompressedImage,
+    camera_info: CameraInfo | None = None,
+    max_pixels: int | None = None,
 ) -> np.ndarray:
-    """(H, W, 3) uint8 BGR pixels of a JPEG or PNG sensor_msgs/CompressedImage."""
+    """(H, W, 3) uint8 BGR pixels of a JPEG or PNG sensor_msgs/CompressedImage; its size is
+    checked from its header (against ``max_pixels`` and the camera_info) before decoding."""
+    width, height = _check_compressed(message, camera_info, max_pixels)
     pixels = cv2.imdecode(np.frombuffer(bytes(message.data), np.uint8), cv2.IMREAD_COLOR)
     if pixels is None:
         raise MessageError(
             f"compressed image (format '{message.format}', {len(message.data)} bytes) does not "
-            "decode as JPEG or PNG"
+            "decode as JPEG or PNG",
+            "compressed_decode",
         )
-    _check_size(pixels.shape[1], pixels.shape[0], camera_info)
+    if pixels.shape[:2] != (height, width):
+        raise MessageError(
+            f"compressed image declares {width}x{height} but decodes to "
+            f"{pixels.shape[1]}x{pixels.shape[0]}",
+            "compressed_decode",
+        )
     return pixels
 
 
-def image_message_to_array(message, camera_info: CameraInfo | None = None) -> np.ndarray:
+def _check_compressed(
+    message: CompressedImage, camera_info: CameraInfo | None, max_pixels: int | None
+) -> tuple[int, int]:
+    width, height = compressed_image_size(bytes(message.data[:65536]))
+    _check_pixels(width, height, max_pixels)
+    _check_size(width, height, camera_info)
+    return width, height
+
+
+def check_image_message(
+    message, camera_info: CameraInfo | None = None, max_pixels: int | None = None
+) -> None:
+    """What can be checked of an Image or CompressedImage without decoding it: the raw layout,
+    or the compressed header's format and declared size; MessageError otherwise."""
+    if isinstance(message, CompressedImage):
+        _check_compressed(message, camera_info, max_pixels)
+    else:
+        _check_raw(message, camera_info, max_pixels)
+
+
+def image_message_to_array(
+    message, camera_info: CameraInfo | None = None, max_pixels: int | None = None
+) -> np.ndarray:
     """Image or CompressedImage to (H, W, 3) BGR."""
     if isinstance(message, CompressedImage):
-        return compressed_to_array(message, camera_info)
-    return image_to_array(message, camera_info)
+        return compressed_to_array(message, camera_info, max_pixels)
+    return image_to_array(message, camera_info, max_pixels)
+
+
+def _check_pixels(width: int, height: int, max_pixels: int | None) -> None:
+    if max_pixels is not None and width * height > max_pixels:
+        raise MessageError(
+            f"image of {width}x{height} = {width * height} pixels is larger than "
+            f"max_image_pixels {max_pixels}",
+            "image_too_large",
+        )
 
 
 def _check_size(width: int, height: int, camera_info: CameraInfo | None) -> None:
@@ -371,7 +603,8 @@ def _check_size(width: int, height: int, camera_info: CameraInfo | None) -> None
     if (width, height) != (camera_info.width, camera_info.height):
         raise MessageError(
             f"image is {width}x{height} but its camera_info says "
-            f"{camera_info.width}x{camera_info.height}; the intrinsics would not fit it"
+            f"{camera_info.width}x{camera_info.height}; the intrinsics would not fit it",
+            "image_size",
         )
 
 
@@ -379,7 +612,7 @@ def array_to_image(pixels: np.ndarray, message_header: Header) -> Image:
     """A bgr8 Image from (H, W, 3) uint8 pixels."""
     pixels = np.ascontiguousarray(pixels, dtype=np.uint8)
     if pixels.ndim != 3 or pixels.shape[2] != 3:
-        raise MessageError(f"pixels must be (H, W, 3) uint8 BGR, got {pixels.shape}")
+        raise MessageError(f"pixels must be (H, W, 3) uint8 BGR, got {pixels.shape}", "pose_shape")
     height, width = pixels.shape[:2]
     return Image(
         header=message_header,
@@ -472,3 +705,8 @@ def diagnostic_array(
         values=[KeyValue(key=key, value=str(value)) for key, value in values.items()],
     )
     return DiagnosticArray(header=header(stamp_ns, ""), status=[status])
+
+
+def diagnostic_values(message: DiagnosticArray) -> dict[str, dict[str, str]]:
+    """{status name: {key: value}} of a DiagnosticArray (values as the strings sent)."""
+    return {status.name: {kv.key: kv.value for kv in status.values} for status in message.status}

@@ -280,3 +280,14 @@ def test_as_cameras_accepts_a_calibration_result():
     converted = as_cameras(result)
     assert len(converted) == 2
     assert all(a is b for a, b in zip(converted, cameras))
+
+
+def test_check_distortion_accepts_real_lenses_and_refuses_absurd_coefficients():
+    from epipose_core.camera import check_distortion
+
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    for real in ([-0.4, 0.2, 0, 0, 0], [-0.05, 0.14, 0.001, 0.001, 0.0], [0.1, 0.01, 0, 0] * 2):
+        check_distortion(Camera(K, real, width=640, height=480))
+    for absurd, found in (([1e6, 0, 0, 0, 0], "a factor"), ([0, 0, 1e6, 0, 0], "a factor")):
+        with pytest.raises(ValueError, match=found):
+            check_distortion(Camera(K, absurd, width=640, height=480))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
@@ -89,6 +90,13 @@ def test_cloud_reader_honours_offsets_float64_and_padding():
         (lambda m: setattr(m, "data", bytes(m.data)[:-4]), "holds"),
         (lambda m: setattr(m, "point_step", 0), "point_step"),
         (lambda m: setattr(m.fields[0], "datatype", 42), "unknown datatype"),
+        (lambda m: setattr(m.fields[2], "offset", 12), "does not fit in point_step 12"),
+        (lambda m: setattr(m.fields[1], "count", 0), "count 0"),
+        # float64 fields in a 12-byte point: confidence at 8 would reach byte 16
+        (
+            lambda m: [setattr(f, "datatype", PointField.FLOAT64) for f in m.fields],
+            "8 bytes at offset 8",
+        ),
     ],
 )
 def test_malformed_pose2d_is_named(change, message_part):
@@ -98,6 +106,25 @@ def test_malformed_pose2d_is_named(change, message_part):
     change(message)
     with pytest.raises(MessageError, match=message_part):
         conversions.cloud_to_pose2d(message)
+
+
+def test_non_finite_keypoints_are_counted_unless_marked_missing():
+    points = np.ones((1, 4, 2))
+    confidence = np.ones((1, 4))
+    message = conversions.pose2d_to_cloud(points, confidence, conversions.header(0, "f"))
+    values = np.frombuffer(bytes(message.data), "<f4").copy().reshape(4, 3)
+    values[0] = [np.nan, 1, 0]  # missing, as a detector marks it: not counted
+    values[1] = [np.inf, 1, 0.9]  # a confident keypoint at infinity
+    values[2] = [1, 1, np.nan]  # a NaN confidence
+    message.data = values.tobytes()
+    reading = conversions.read_pose2d(message)
+    assert reading.non_finite == 2 and reading.confidence.tolist() == [[0, 0, 0, 1]]
+    label = conversions.pose3d_to_cloud(np.ones((1, 2, 3)), np.ones((1, 2)), message.header)
+    values = np.frombuffer(bytes(label.data), "<f4").copy().reshape(2, 4)
+    values[1, 2] = np.nan
+    label.data = values.tobytes()
+    reading = conversions.read_pose3d(label)
+    assert reading.non_finite == 1 and reading.confidence.tolist() == [[1, 0]]
 
 
 def test_pose3d_round_trip(rng):
@@ -121,6 +148,21 @@ def test_camera_info_problems_are_named():
     info = CameraInfo(k=[500.0, 0, 320, 0, 500, 240, 0, 0, 1], distortion_model="equidistant")
     with pytest.raises(MessageError, match="equidistant"):
         conversions.camera_info_to_camera(info, "cam3")
+    k = [500.0, 0, 320, 0, 500, 240, 0, 0, 1]
+    problems = {
+        "no valid K": CameraInfo(k=[float("nan")] * 9),
+        "last row 0 0 1": CameraInfo(k=k[:6] + [0.0, 0.0, 0.0]),
+        "takes 4 or 5 coefficients, d has 3": CameraInfo(
+            k=k, distortion_model="plumb_bob", d=[0.1, 0.0, 0.0]
+        ),
+        "not a real lens": CameraInfo(
+            k=k, width=640, height=480, distortion_model="plumb_bob", d=[1e6, 0, 0, 0, 0]
+        ),
+    }
+    for text, message in problems.items():
+        with pytest.raises(MessageError, match=text) as caught:
+            conversions.camera_info_to_camera(message, "cam3")
+        assert caught.value.cause == "camera_info"
 
 
 def test_extrinsics_round_trip_is_relative_to_camera_zero():
@@ -186,8 +228,58 @@ def test_bad_images_are_named():
         conversions.image_to_array(
             Image(height=2, width=1, encoding="mono8", step=1, data=bytes(2)), info
         )
-    with pytest.raises(MessageError, match="does not decode"):
+    with pytest.raises(MessageError, match="neither PNG nor JPEG"):
         conversions.compressed_to_array(CompressedImage(format="jpeg", data=b"not a jpeg"))
+    with pytest.raises(MessageError, match="does not decode") as caught:
+        header = _png(4, 4)[:33]  # a PNG's header, then no image data
+        conversions.compressed_to_array(CompressedImage(format="png", data=header + b"junk"))
+    assert caught.value.cause == "compressed_decode"
+
+
+def _png(width: int, height: int) -> bytes:
+    ok, encoded = cv2.imencode(".png", np.zeros((height, width, 3), np.uint8))
+    assert ok
+    return encoded.tobytes()
+
+
+def test_compressed_size_comes_from_the_header_before_decoding():
+    for extension in (".png", ".jpg"):
+        ok, encoded = cv2.imencode(extension, np.zeros((37, 53, 3), np.uint8))
+        assert conversions.compressed_image_size(encoded.tobytes()) == (53, 37)
+    # A PNG that declares 12000 x 12000 (a decompression bomb) in 33 bytes: refused unread.
+    bomb = bytearray(_png(4, 4)[:33])
+    bomb[16:24] = (12000).to_bytes(4, "big") * 2
+    message = CompressedImage(format="png", data=bytes(bomb))
+    with pytest.raises(MessageError, match="12000x12000 = 144000000 pixels") as caught:
+        conversions.compressed_to_array(message, max_pixels=40_000_000)
+    assert caught.value.cause == "image_too_large"
+    info = CameraInfo(width=640, height=480)
+    with pytest.raises(MessageError, match="camera_info says 640x480"):
+        conversions.check_image_message(message, info)  # no decoding to learn that either
+    with pytest.raises(MessageError, match="frame header"):
+        conversions.compressed_image_size(b"\xff\xd8\xff\xe0\x00\x10" + bytes(20))
+
+
+def test_a_huge_raw_image_is_refused_by_its_size():
+    image = Image(height=5000, width=10000, encoding="mono8", step=10000, data=bytes(10))
+    with pytest.raises(MessageError, match="larger than max_image_pixels") as caught:
+        conversions.image_to_array(image, max_pixels=40_000_000)
+    assert caught.value.cause == "image_too_large"
+
+
+def test_stamps_with_nanoseconds_past_a_second_are_refused():
+    message_header = conversions.header(5, "f")
+    assert conversions.message_stamp_ns(message_header) == 5
+    message_header.stamp.nanosec = 1_500_000_000
+    with pytest.raises(MessageError, match="nanosec is 1500000000") as caught:
+        conversions.message_stamp_ns(message_header)
+    assert caught.value.cause == "stamp"
+
+
+def test_image_transports_are_named():
+    assert conversions.image_topic("compressed")[1] == "image_raw/compressed"
+    with pytest.raises(ValueError, match="'compresed' is not one of"):
+        conversions.image_topic("compresed")
 
 
 def test_skeleton_markers_skip_missing_joints(rng):
