@@ -28,6 +28,12 @@ Semantics (``slop`` is ``slop_ns``, ``timeout`` is ``timeout_ns``):
   source was missing from it (late: it arrived after the candidate timed out).
 - Each source buffers at most ``max_buffer`` messages; beyond that its oldest is dropped and
   counted, so memory stays bounded when one source floods or its clock runs ahead.
+- With ``max_lead_ns`` set, a message stamped more than that ahead of the newest stamp accepted
+  from any *other* source is rejected as implausible and counted, without moving any clock: one
+  message stamped a day ahead would otherwise make every later set of the real time late. A
+  real jump of the rig's clock is accepted as soon as messages from ``min(2, len(sources))``
+  sources agree on it (each within ``max_lead_ns`` of the other's rejected stamp); before
+  another source has been heard there is nothing to compare with, and every stamp is taken.
 
 Choosing the parameters: ``slop`` must cover the spread of one frame's stamps (about twice the
 jitter's amplitude) and stay below half the shortest frame period, so that neighbouring frames
@@ -74,7 +80,7 @@ class SyncStatistics:
 
     Every received message ends up in exactly one place, so ``received`` equals the members of
     all emitted sets plus ``dropped_overflow + dropped_unmatched + rejected_out_of_order +
-    rejected_late`` plus the messages still buffered.
+    rejected_late + rejected_implausible`` plus the messages still buffered.
 
     Attributes:
         received: messages passed to ``add``.
@@ -84,6 +90,8 @@ class SyncStatistics:
         dropped_unmatched: messages dropped because their set had fewer than ``min_sources``.
         rejected_out_of_order: messages not newer than the previous one from their source.
         rejected_late: messages that could only have joined a set already decided.
+        rejected_implausible: messages stamped more than ``max_lead_ns`` ahead of the other
+            sources.
         missing_by_source: source name -> number of emitted partial sets it was missing from.
     """
 
@@ -94,6 +102,7 @@ class SyncStatistics:
     dropped_unmatched: int = 0
     rejected_out_of_order: int = 0
     rejected_late: int = 0
+    rejected_implausible: int = 0
     missing_by_source: dict[str, int] = field(default_factory=dict)
 
 
@@ -113,6 +122,12 @@ class ApproximateTimeSync:
         stopped_after_ns: when set, a source whose newest stamp is more than this many
             nanoseconds older than a set's stamp is presumed stopped and sets no longer wait
             for it (until it sends again); > 0. None (the default) waits for ``timeout_ns``.
+        max_lead_ns: when set, how far a stamp may lead the other sources' newest before it
+            is rejected as implausible; >= timeout_ns. None (the default) takes any stamp.
+
+    Attributes:
+        last_rejection: why the latest :meth:`add` rejected its message ('out_of_order',
+            'late' or 'implausible'), None when it was accepted.
 
     Raises:
         ValueError: for an invalid argument, with the reason.
@@ -126,6 +141,7 @@ class ApproximateTimeSync:
         max_buffer: int = 32,
         timeout_ns: int | None = None,
         stopped_after_ns: int | None = None,
+        max_lead_ns: int | None = None,
     ):
         names = tuple(sources)
         if not names:
@@ -152,6 +168,14 @@ class ApproximateTimeSync:
             stopped_after_ns = operator.index(stopped_after_ns)
             if stopped_after_ns <= 0:
                 raise ValueError(f"stopped_after_ns must be > 0 or None, got {stopped_after_ns}")
+        if max_lead_ns is not None:
+            max_lead_ns = operator.index(max_lead_ns)
+            if max_lead_ns < timeout_ns:
+                # Any lead a set may wait for must be plausible.
+                raise ValueError(
+                    f"max_lead_ns must be >= timeout_ns ({timeout_ns} ns) or None, "
+                    f"got {max_lead_ns}"
+                )
 
         self.sources: tuple[str, ...] = names
         self.slop_ns: int = slop_ns
@@ -159,6 +183,8 @@ class ApproximateTimeSync:
         self.max_buffer: int = max_buffer
         self.timeout_ns: int = timeout_ns
         self.stopped_after_ns: int | None = stopped_after_ns
+        self.max_lead_ns: int | None = max_lead_ns
+        self.last_rejection: str | None = None
         self.statistics = SyncStatistics(missing_by_source=dict.fromkeys(names, 0))
 
         self._index = {name: position for position, name in enumerate(names)}
@@ -169,6 +195,9 @@ class ApproximateTimeSync:
         # Per source, the newest stamp received (accepted or rejected late): later stamps from
         # that source must be newer, which is what lets a missing source count as settled.
         self._newest: list[int | None] = [None] * len(self.sources)
+        # Per source, the stamp of its latest message rejected as implausible: a second source
+        # near it confirms a jump of the rig's clock.
+        self._implausible: list[int | None] = [None] * len(self.sources)
         self._newest_accepted: int | None = None
         # Sources never heard from count as silent since the first stamp, so that a camera that
         # never comes up can be presumed stopped too.
@@ -202,10 +231,16 @@ class ApproximateTimeSync:
         stamp = operator.index(stamp_ns)
         statistics = self.statistics
         statistics.received += 1
+        self.last_rejection = None
 
         newest = self._newest[index]
         if newest is not None and stamp <= newest:
             statistics.rejected_out_of_order += 1
+            self.last_rejection = "out_of_order"
+            return []
+        if self.max_lead_ns is not None and self._implausible_lead(index, stamp):
+            statistics.rejected_implausible += 1
+            self.last_rejection = "implausible"
             return []
         self._newest[index] = stamp
 
@@ -215,6 +250,7 @@ class ApproximateTimeSync:
             or (stamp <= decided + self.slop_ns and index not in self._decided_members)
         ):
             statistics.rejected_late += 1
+            self.last_rejection = "late"
             return []
 
         buffer = self._buffers[index]
@@ -227,6 +263,27 @@ class ApproximateTimeSync:
         if self._first_accepted is None:
             self._first_accepted = stamp
         return self._decide(force=False)
+
+    def _implausible_lead(self, index: int, stamp: int) -> bool:
+        """Whether ``stamp`` leads every other source by more than ``max_lead_ns`` with no
+        other source to confirm it; remembers it for the confirmation of a real jump."""
+        others = [
+            newest
+            for position, newest in enumerate(self._newest)
+            if position != index and newest is not None
+        ]
+        if not others or stamp <= max(others) + self.max_lead_ns:
+            return False
+        confirmed = any(
+            rejected is not None and abs(stamp - rejected) <= self.max_lead_ns
+            for position, rejected in enumerate(self._implausible)
+            if position != index
+        )
+        if confirmed:
+            self._implausible = [None] * len(self.sources)
+            return False
+        self._implausible[index] = stamp
+        return True
 
     def flush(self) -> list[SyncedSet]:
         """Decide every buffered message now, as if all missing sources had timed out.

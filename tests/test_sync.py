@@ -55,6 +55,7 @@ def _accounted(sync: ApproximateTimeSync, sets: list[SyncedSet]) -> int:
         + statistics.dropped_unmatched
         + statistics.rejected_out_of_order
         + statistics.rejected_late
+        + statistics.rejected_implausible
         + sum(sync.pending().values())
     )
 
@@ -80,6 +81,7 @@ def test_unknown_source_names_it_and_the_known_ones():
         ({"sources": CAMERAS, "slop_ns": 5, "max_buffer": 0}, "max_buffer must be >= 1"),
         ({"sources": CAMERAS, "slop_ns": 5, "timeout_ns": 4}, r"timeout_ns must be >= slop_ns"),
         ({"sources": CAMERAS, "slop_ns": 5, "stopped_after_ns": 0}, "stopped_after_ns"),
+        ({"sources": CAMERAS, "slop_ns": 5, "max_lead_ns": 14}, r"max_lead_ns must be >= timeout"),
     ],
 )
 def test_invalid_arguments_raise_with_the_reason(arguments, message):
@@ -259,6 +261,36 @@ def test_out_of_order_and_late_stamps_are_rejected_and_counted():
     assert _accounted(sync, [first, second]) == 10
 
 
+DAY = 86_400 * 10**9
+
+
+@pytest.mark.parametrize("bad_stamp", [START + DAY, START + 10**18])
+def test_a_stamp_far_ahead_of_the_other_cameras_is_rejected_and_moves_no_clock(bad_stamp):
+    sync = ApproximateTimeSync(("a", "b", "c"), slop_ns=5 * MS, max_lead_ns=5_000 * MS)
+    frames = _frames(("a", "b", "c"), 20, MS, seed=3)
+    sets = [synced for _, synced in _feed(sync, [m for frame in frames[:10] for m in frame])]
+    assert sync.add("b", bad_stamp, ("b", "future")) == []
+    assert sync.last_rejection == "implausible"
+    assert sync.statistics.rejected_implausible == 1
+    sets += [synced for _, synced in _feed(sync, [m for frame in frames[10:] for m in frame])]
+    assert [_frame_of(synced) for synced in sets] == list(range(20))
+    assert all(synced.complete for synced in sets) and sync.last_rejection is None
+    assert _accounted(sync, sets) == sync.statistics.received
+
+
+def test_a_jump_of_the_whole_rigs_clock_is_accepted_once_two_cameras_agree():
+    sync = ApproximateTimeSync(("a", "b", "c"), slop_ns=5 * MS, max_lead_ns=5_000 * MS)
+    before = _frames(("a", "b", "c"), 5, MS, seed=4)
+    after = _frames(("a", "b", "c"), 10, MS, seed=5)
+    jumped = [[(name, stamp + DAY, item) for name, stamp, item in frame] for frame in after]
+    sets = [synced for _, synced in _feed(sync, [m for frame in before for m in frame])]
+    sets += [synced for _, synced in _feed(sync, [m for frame in jumped for m in frame])]
+    # only the first message after the jump is lost: the second camera confirms the new time
+    assert sync.statistics.rejected_implausible == 1
+    assert [_frame_of(synced) for synced in sets] == list(range(5)) + list(range(10))
+    assert sum(synced.complete for synced in sets) == 14
+
+
 def test_a_flooding_source_keeps_its_buffer_bounded():
     sync = ApproximateTimeSync(("flood", "quiet"), slop_ns=MS, max_buffer=8, timeout_ns=10**9)
     for step in range(100):
@@ -320,9 +352,10 @@ _SOURCES = ("a", "b", "c", "d")
     min_sources=st.integers(1, 4),
     max_buffer=st.integers(1, 6),
     stopped_after=st.one_of(st.none(), st.integers(1, 200)),
+    lead_extra=st.one_of(st.none(), st.integers(0, 100)),
 )
 def test_invariants_hold_for_any_sequence(
-    steps, slop, timeout_extra, min_sources, max_buffer, stopped_after
+    steps, slop, timeout_extra, min_sources, max_buffer, stopped_after, lead_extra
 ):
     """Each step advances a shared clock and adds a message stamped near it (repeated or older
     stamps included), or flushes (one step in 16)."""
@@ -333,6 +366,7 @@ def test_invariants_hold_for_any_sequence(
         max_buffer=max_buffer,
         timeout_ns=slop + timeout_extra,
         stopped_after_ns=stopped_after,
+        max_lead_ns=None if lead_extra is None else slop + timeout_extra + lead_extra,
     )
     clock = 0
     received = 0
