@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..devices import check_device
 from .integral import IntegralPoseNet, ModelConfig
 from .lifter import KeypointLifter, LifterConfig
 
@@ -121,6 +122,11 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
+    if isinstance(map_location, str | torch.device):
+        try:  # a missing GPU would otherwise fail in the unpickler, like a corrupt file
+            check_device(str(map_location))
+        except ValueError as error:
+            raise CheckpointError(f"{path}: not loaded: {error}") from error
     try:
         # weights_only=False: our files hold numpy RNG state; only load files you trust.
         return torch.load(path, map_location=map_location, weights_only=False)
