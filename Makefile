@@ -23,6 +23,7 @@ $(INSTALLED): setup.py setup.cfg
 	$(PYTHON) -m pip install --quiet --upgrade pip
 	$(PYTHON) -m pip install --quiet $(TORCH_SPEC)
 	$(PYTHON) -m pip install --quiet -e '.[$(EXTRAS)]'
+	$(PYTHON) tools/build_interfaces.py  # tf2_msgs: no wheel on PyPI (see the script)
 	touch $(INSTALLED)
 
 demo: $(INSTALLED)
