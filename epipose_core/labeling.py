@@ -19,10 +19,11 @@ import numpy as np
 
 from .camera import Camera
 from .geometry import METHODS as TRIANGULATION_METHODS
-from .geometry import CalibrationResult, calibrate, triangulate
+from .geometry import CalibrationError, CalibrationResult, calibrate, triangulate
 from .skeleton import H36M_JOINTS, height_scale
 
 __all__ = [
+    "CALIBRATION_COLUMNS",
     "TRIANGULATION_METHODS",
     "LabelingOptions",
     "CorrespondenceBuffer",
@@ -34,6 +35,7 @@ __all__ = [
 ]
 
 N_H36M = len(H36M_JOINTS)
+CALIBRATION_COLUMNS = ("auto", "h36m", "all")
 logger = logging.getLogger(__name__)
 
 
@@ -76,7 +78,7 @@ class LabelingOptions:
             raise ValueError(
                 f"triangulation must be one of {TRIANGULATION_METHODS}, got '{self.triangulation}'"
             )
-        if self.columns not in ("auto", "h36m", "all"):
+        if self.columns not in CALIBRATION_COLUMNS:
             raise ValueError(f"columns must be 'auto', 'h36m' or 'all', got '{self.columns}'")
         if self.min_frames < 1 or self.max_frames < self.min_frames:
             raise ValueError(
@@ -193,6 +195,13 @@ def calibrate_from_buffer(
         person_height=options.person_height if use_height else None,
         **calibration_options,
     )
+    errors = np.asarray(result.reprojection_error_px, dtype=float)
+    if not np.isfinite(errors).all():
+        broken = [names[i] or f"camera {i}" for i in np.flatnonzero(~np.isfinite(errors))]
+        raise CalibrationError(
+            f"the reprojection error of {broken} is not finite ({errors.tolist()} px): their "
+            "intrinsics (camera_info K and distortion) cannot be those of the detections"
+        )
     if options.person_height > 0 and not use_height:
         result = _rescale_by_height(result, points2d, confidence, options.person_height)
     calibrated = [

@@ -141,3 +141,23 @@ def test_the_labels_triangulation_is_an_option_and_robust_by_default():
     assert errors["robust"] < 0.02 and (errors["dlt"] > 0.05 or np.isnan(errors["dlt"]))
     with pytest.raises(ValueError, match="triangulation must be one of"):
         LabelingOptions(triangulation="guess")
+
+
+def test_a_calibration_whose_reprojection_error_is_not_finite_is_an_error():
+    """camera_info with k1 = 1e6 used to calibrate 'fine' with a NaN reprojection error."""
+    from epipose_core.camera import Camera
+    from epipose_core.geometry import CalibrationError
+
+    scene = make_scene(n_cameras=3, n_frames=120, noise_px=1.0)
+    options = LabelingOptions(min_frames=80)
+    buffer = CorrespondenceBuffer(3, options)
+    for points, confidence in zip(*_frames(scene), strict=True):
+        buffer.add(points, confidence)
+    broken = [
+        Camera(c.K, [1e6, 0, 0, 0, 0], width=c.width, height=c.height, name=c.name)
+        if index == 1
+        else c
+        for index, c in enumerate(scene.cameras)
+    ]
+    with pytest.raises(CalibrationError, match=r"of \['cam2'\] is not finite"):
+        calibrate_from_buffer(buffer, broken, options)
