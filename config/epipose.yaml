@@ -57,7 +57,10 @@ inference:
     checkpoint: epipose_run/last.pt
     person_height: 1.7            # metres; the monocular model has no scale of its own
     reload_period_s: 1.0          # looks for a newer checkpoint this often
-    image_transport: raw
-    reliable_images: false
-    device: cpu
+    image_transport: raw          # raw | compressed
+    reliable_images: false        # true: reliable (lockstep replay); false: sensor-data QoS
+    image_queue_depth: 5          # images kept in the subscription (keep last)
+    max_image_pixels: 40000000    # larger images are refused (compressed: before decoding)
+    device: cpu                   # cpu | cuda | cuda:N | mps
     refinement: ""                # a refinement unit from `epipose refine`; empty: none
+    diagnostics_period_s: 1.0

@@ -14,7 +14,10 @@ pose before it is published.
 
 A frame gives no skeleton, rather than an old or a broken one, when its pose2d does not come
 (image network), holds nobody, has too few keypoints for a crop, or the model's output is not
-finite: each is counted in /diagnostics (``skipped_*``) and warned about once.
+finite: each is counted in /diagnostics (``skipped_*``) and warned about once. Malformed input
+(a cloud or image that does not convert, an invalid stamp, a camera_info without valid
+intrinsics) is refused where it arrives, counted as ``rejected_<cause>`` and warned about once
+per cause and then at most every 10 s; a refused camera_info leaves the last good one in use.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
+from epipose_core.camera import Camera
 from epipose_core.labeling import N_H36M
 from epipose_core.models import CheckpointError, lifter_inputs, load_checkpoint, normalise_image
 from epipose_core.refinement import load_refinement, refine
@@ -42,8 +46,9 @@ from epipose_core.training.targets import (
 )
 
 from . import conversions
-from .parameters import declare
+from .parameters import declare, declare_device, declare_diagnostics_period, declare_image_input
 from .qos import RESULT_QOS, SENSOR_QOS
+from .rejections import RejectionLog
 from .spin import spin_node
 from .work_queue import DropOldestQueue
 
@@ -74,18 +79,20 @@ class InferenceNode(Node):
         self.checkpoint = Path(declare(self, "checkpoint", "", "the model's checkpoint file"))
         if not str(self.checkpoint) or not self.checkpoint.name:
             raise ValueError("parameter 'checkpoint' is empty: give the model's file")
-        self.device = declare(self, "device", "cpu", "'cpu' or 'cuda[:N]'")
+        self.device = declare_device(self, "where the model runs: 'cpu' or 'cuda[:N]'")
         self.person_height = declare(
             self, "person_height", 1.7, "metres; sets the scale", minimum=0.5, maximum=2.5
         )
-        transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
-        reliable = declare(self, "reliable_images", False, "subscribe to images reliably")
+        images = declare_image_input(self)
+        self._max_pixels = images.max_pixels
         refinement = declare(
             self, "refinement", "", "a refinement unit file (epipose refine); empty: none"
         )
         period = declare(
             self, "reload_period_s", 1.0, "how often to look for a newer model", minimum=0.05
         )
+        diagnostics_period = declare_diagnostics_period(self)
+        self._rejections = RejectionLog(self.get_logger())
         self._model_lock = threading.Lock()
         self._model, self._loaded_mtime = None, None
         self._load_error = f"{self.checkpoint}: not loaded yet"
@@ -103,34 +110,26 @@ class InferenceNode(Node):
         self._ready.wait()
         if self._model is None:
             raise ValueError(f"cannot start: {self._load_error}")
-        self._info: CameraInfo | None = None
+        # The last good camera_info and its Camera, replaced as one (the worker reads both).
+        self._intrinsics: tuple[CameraInfo, Camera] | None = None
         self._poses: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._poses_ready = threading.Condition()
         self.kind = self._model.kind  # a reload of the other kind is refused
         if self.kind == "image":
-            image_type, suffix = conversions.image_topic(transport)
             self.create_subscription(
-                image_type,
-                f"{self.camera}/{suffix}",
-                self._queue.put,
-                RESULT_QOS if reliable else SENSOR_QOS,
+                images.message_type,
+                f"{self.camera}/{images.topic_suffix}",
+                self._on_image,
+                images.qos,
             )
         self.create_subscription(
-            CameraInfo,
-            f"{self.camera}/camera_info",
-            lambda message: setattr(self, "_info", message),
-            SENSOR_QOS,
+            CameraInfo, f"{self.camera}/camera_info", self._on_camera_info, SENSOR_QOS
         )
-        self.create_subscription(
-            PointCloud2,
-            f"{self.camera}/pose2d",
-            self._on_pose2d if self.kind == "image" else self._queue.put,
-            RESULT_QOS,
-        )
+        self.create_subscription(PointCloud2, f"{self.camera}/pose2d", self._on_pose2d, RESULT_QOS)
         self._pose3d = self.create_publisher(PointCloud2, f"{self.camera}/pose3d", RESULT_QOS)
         self._skeleton = self.create_publisher(MarkerArray, f"{self.camera}/skeleton", 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(diagnostics_period, self._publish_diagnostics)
 
     # ------------------------------------------------------------ model
 
@@ -172,15 +171,58 @@ class InferenceNode(Node):
 
     def _on_pose2d(self, message: PointCloud2) -> None:
         try:
-            points, confidence = conversions.cloud_to_pose2d(message)
+            stamp_ns = conversions.message_stamp_ns(message.header)
+            reading = conversions.read_pose2d(message)
+            if reading.points.shape[0] and reading.points.shape[1] < N_H36M:
+                raise conversions.MessageError(
+                    f"{reading.points.shape[1]} keypoints per person, but pose2d starts with "
+                    f"the {N_H36M} H36M joints",
+                    "keypoint_count",
+                )
         except conversions.MessageError as error:
-            self.get_logger().warning(f"pose2d ignored: {error}", throttle_duration_sec=5)
+            self._rejections.reject(error.cause, f"{self.camera}/pose2d ignored: {error}")
+            return
+        if reading.non_finite:
+            self._rejections.reject(
+                "non_finite_keypoints",
+                f"{self.camera}/pose2d: {reading.non_finite} keypoint(s) with a non-finite "
+                "value and a confidence above 0; taken as missing",
+            )
+        if self.kind == "lifter":  # the lifter needs nothing else: straight to the model
+            self._queue.put((message.header, reading.points, reading.confidence))
             return
         with self._poses_ready:
-            self._poses[conversions.stamp_to_ns(message.header.stamp)] = (points, confidence)
+            self._poses[stamp_ns] = (reading.points, reading.confidence)
             while len(self._poses) > _POSES_KEPT:
                 self._poses.popitem(last=False)
             self._poses_ready.notify_all()
+
+    def _on_image(self, message) -> None:
+        """Checks what it can without decoding (layout, or a compressed header's format and
+        size), so that a broken image is refused here rather than after a wait for its pose."""
+        try:
+            conversions.message_stamp_ns(message.header)
+            conversions.check_image_message(message, self._info, self._max_pixels)
+        except conversions.MessageError as error:
+            self._rejections.reject(error.cause, f"{self.camera} image ignored: {error}")
+            return
+        self._queue.put(message)
+
+    def _on_camera_info(self, message: CameraInfo) -> None:
+        try:
+            conversions.message_stamp_ns(message.header)
+            camera = conversions.camera_info_to_camera(message, self.camera)
+        except conversions.MessageError as error:
+            self._rejections.reject(
+                error.cause,
+                f"{self.camera}/camera_info ignored (the last good one is kept): {error}",
+            )
+            return
+        self._intrinsics = (message, camera)
+
+    @property
+    def _info(self) -> CameraInfo | None:
+        return None if self._intrinsics is None else self._intrinsics[0]
 
     def _pose_for(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """The pose2d with exactly this stamp (waiting briefly for it), or _SkippedFrameError."""
@@ -221,22 +263,27 @@ class InferenceNode(Node):
                 self.skipped[skip.cause] += 1
                 if self.skipped[skip.cause] == 1:  # once per cause; the count is in diagnostics
                     self.get_logger().warning(f"a frame gave no skeleton: {skip}")
+            except conversions.MessageError as error:  # found only once decoded
+                self._rejections.reject(error.cause, f"{self.camera} image ignored: {error}")
             except Exception as error:  # a bad frame must not stop the node
                 self.errors += 1
-                self.get_logger().warning(f"frame skipped: {error}", throttle_duration_sec=2)
+                self.get_logger().warning(
+                    f"frame skipped: {type(error).__name__}: {error}", throttle_duration_sec=2
+                )
 
     def _infer(self, message) -> None:
-        """One image (image network) or pose2d (lifter) to one published skeleton."""
-        if self._info is None:
+        """One image (image network) or a pose2d's (header, points, confidences) (lifter) to
+        one published skeleton."""
+        if self._intrinsics is None:
             raise ValueError(f"no camera_info on {self.camera}/camera_info yet")
-        camera = conversions.camera_info_to_camera(self._info, self.camera)
+        info, camera = self._intrinsics
         with self._model_lock:
             model = self._model
-        stamp_ns = conversions.stamp_to_ns(message.header.stamp)
         if model.kind == "image":
-            points, confidence = self._pose_for(stamp_ns)
+            message_header = message.header
+            points, confidence = self._pose_for(conversions.stamp_to_ns(message_header.stamp))
         else:
-            points, confidence = conversions.cloud_to_pose2d(message)
+            message_header, points, confidence = message
         if points.shape[0] == 0:
             raise _SkippedFrameError("nobody")
         keypoints, keypoint_confidence = points[0, :N_H36M], confidence[0, :N_H36M]
@@ -246,7 +293,7 @@ class InferenceNode(Node):
             raise _SkippedFrameError("no_crop")
         started = time.perf_counter()
         if model.kind == "image":
-            pixels = conversions.image_message_to_array(message, self._info)
+            pixels = conversions.image_message_to_array(message, info, self._max_pixels)
             batch = (normalise_image(crop_image(pixels, crop))[None].to(self.device),)
         else:
             inputs = lifter_inputs(crop.to_crop(keypoints), keypoint_confidence, crop.size)
@@ -262,9 +309,9 @@ class InferenceNode(Node):
             joints = refine(self._refinement, joints)
         if not np.isfinite(joints).all():
             raise _SkippedFrameError("non_finite")
-        self._pose3d.publish(conversions.pose3d_to_cloud(joints, None, message.header))
+        self._pose3d.publish(conversions.pose3d_to_cloud(joints, None, message_header))
         self._skeleton.publish(
-            conversions.skeleton_markers(joints, message.header, f"epipose/{self.camera}")
+            conversions.skeleton_markers(joints, message_header, f"epipose/{self.camera}")
         )
         self.published += 1
 
@@ -275,6 +322,7 @@ class InferenceNode(Node):
             "dropped_oldest": self._queue.dropped,
             "errors": self.errors,
             **{f"skipped_{cause}": count for cause, count in self.skipped.items()},
+            **self._rejections.diagnostic_values(),
             "reloads": self.reloads,
             "model_kind": self.kind,
             "checkpoint": str(self.checkpoint),

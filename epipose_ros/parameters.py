@@ -2,15 +2,45 @@
 
 The same YAML file serves ``ros2 run ... --ros-args --params-file`` and ``epipose pipeline
 --params``: see ``config/epipose.yaml``.
+
+A value outside a parameter's range or choices stops the node at start with a message that
+names the parameter and what it may be (as rclpy does for ranges); at run time rclpy refuses a
+read-only parameter, and a writable one with choices is refused with a
+``SetParametersResult`` reason that lists them.
 """
 
 from __future__ import annotations
 
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile
 
-__all__ = ["declare"]
+from epipose_core.devices import DEVICE_CHOICES, check_device
+
+from .conversions import IMAGE_TRANSPORTS, image_topic
+from .qos import DEFAULT_IMAGE_QUEUE_DEPTH, image_qos
+
+__all__ = [
+    "DEFAULT_MAX_IMAGE_PIXELS",
+    "ImageInput",
+    "declare",
+    "declare_choice",
+    "declare_device",
+    "declare_diagnostics_period",
+    "declare_image_input",
+]
+
+# 8K UHD is 33 MP; a compressed image that declares more is refused before it is decoded.
+DEFAULT_MAX_IMAGE_PIXELS = 40_000_000
 
 
 def declare(
@@ -40,3 +70,119 @@ def declare(
         value = node.declare_parameter(name, Parameter.Type.STRING_ARRAY, descriptor).value
         return list(value or [])
     return node.declare_parameter(name, default, descriptor).value
+
+
+def declare_choice(
+    node: Node,
+    name: str,
+    default,
+    choices: Sequence,
+    description: str,
+    read_only: bool = True,
+):
+    """Declare a parameter that takes one of ``choices`` and return its value.
+
+    The choices go into the descriptor's ``additional_constraints`` (``ros2 param describe``
+    shows them).
+
+    Raises:
+        ValueError: at start, for a value that is not one of the choices, listing them.
+    """
+    choices = tuple(choices)
+    listed = ", ".join(str(choice) for choice in choices)
+    descriptor = ParameterDescriptor(
+        description=description, read_only=read_only, additional_constraints=f"one of: {listed}"
+    )
+    value = node.declare_parameter(name, default, descriptor).value
+    if value not in choices:
+        raise ValueError(f"parameter '{name}' is {value!r}; choose one of: {listed}")
+    if not read_only:
+
+        def refuse_others(parameters: list[Parameter]) -> SetParametersResult:
+            for parameter in parameters:
+                if parameter.name == name and parameter.value not in choices:
+                    return SetParametersResult(
+                        successful=False,
+                        reason=f"parameter '{name}' cannot be {parameter.value!r}; "
+                        f"choose one of: {listed}",
+                    )
+            return SetParametersResult(successful=True)
+
+        node.add_on_set_parameters_callback(refuse_others)
+    return value
+
+
+def declare_device(node: Node, description: str, check_now: bool = True) -> str:
+    """The ``device`` parameter: 'cpu', 'cuda', 'cuda:N' or 'mps'.
+
+    Raises:
+        ValueError: at start, for another name, or (``check_now``) for a device this machine
+            does not have, saying so (e.g. 'CUDA is not available').
+    """
+    descriptor = ParameterDescriptor(
+        description=description,
+        read_only=True,
+        additional_constraints=f"one of: {', '.join(DEVICE_CHOICES)}",
+    )
+    device = node.declare_parameter("device", "cpu", descriptor).value
+    try:
+        check_device(device, require_available=check_now)
+    except ValueError as error:
+        raise ValueError(f"parameter 'device': {error}") from error
+    return device
+
+
+@dataclass(frozen=True)
+class ImageInput:
+    """How a node subscribes to its cameras' images (see :func:`declare_image_input`)."""
+
+    message_type: type
+    topic_suffix: str  # below <cam>/
+    qos: QoSProfile
+    max_pixels: int
+
+
+def declare_image_input(node: Node) -> ImageInput:
+    """The image parameters shared by the detector, trainer and inference nodes:
+    ``image_transport``, ``reliable_images``, ``image_queue_depth`` and ``max_image_pixels``."""
+    transport = declare_choice(
+        node,
+        "image_transport",
+        "raw",
+        IMAGE_TRANSPORTS,
+        "'raw' (sensor_msgs/Image on <cam>/image_raw) or 'compressed' (CompressedImage on "
+        "<cam>/image_raw/compressed)",
+    )
+    reliable = declare(
+        node,
+        "reliable_images",
+        False,
+        "subscribe to images reliably (a bag replayed in lockstep); false: sensor-data QoS",
+    )
+    depth = declare(
+        node,
+        "image_queue_depth",
+        DEFAULT_IMAGE_QUEUE_DEPTH,
+        "images kept per camera in the subscription (keep last); older ones are dropped",
+        minimum=1,
+    )
+    max_pixels = declare(
+        node,
+        "max_image_pixels",
+        DEFAULT_MAX_IMAGE_PIXELS,
+        "larger images are refused (a compressed one by its header, before it is decoded)",
+        minimum=1,
+    )
+    message_type, suffix = image_topic(transport)
+    return ImageInput(message_type, suffix, image_qos(depth, reliable), max_pixels)
+
+
+def declare_diagnostics_period(node: Node) -> float:
+    """``diagnostics_period_s``: how often the node publishes its /diagnostics status."""
+    return declare(
+        node,
+        "diagnostics_period_s",
+        1.0,
+        "seconds between the node's /diagnostics statuses",
+        minimum=0.01,
+    )

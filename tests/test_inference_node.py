@@ -278,3 +278,30 @@ def test_a_model_that_outputs_nan_publishes_nothing(ros, tmp_path):
     )
     assert wait_for(lambda: node.skipped["non_finite"] == 1, 30)
     assert received == []
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "message"),
+    [
+        ("image_transport", "compresed", "choose one of: raw, compressed"),
+        ("device", "gpu", "device 'gpu' is not one of"),
+        pytest.param(
+            "device",
+            "cuda",
+            "CUDA is not available",
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA"),
+        ),
+    ],
+)
+def test_a_bad_choice_stops_the_node_at_start_naming_it(ros, tmp_path, name, value, message):
+    """A typo in image_transport used to subscribe to raw images; cuda without a GPU read as a
+    corrupt checkpoint."""
+    checkpoint = save_checkpoint(tmp_path / "model.pt", _model(0))
+    with pytest.raises(ValueError, match=message):
+        InferenceNode(
+            context=ros.context,
+            parameter_overrides=[
+                Parameter("checkpoint", value=str(checkpoint)),
+                Parameter(name, value=value),
+            ],
+        )
