@@ -7,7 +7,8 @@ INSTALLED := $(VENV)/.installed
 TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
 EXTRAS ?= ros,learn,mediapipe,dev,bench
 # The main job: real footage (Pose2Sim's demo, 4 cameras) with the real BlazePose detector,
-# scored against the rig's Qualisys calibration. `make demo-synthetic`: the rendered demo bag.
+# scored against the rig's Qualisys calibration by the pipeline itself (epipose eval's code, the
+# same figures `epipose eval OUT` prints). `make demo-synthetic`: the rendered demo bag.
 DEMO_BAG ?= bags/real.mcap
 DEMO_REFERENCE ?= bags/real_Calib.qca.txt
 DEMO_OUT ?= out/demo
@@ -28,13 +29,11 @@ $(INSTALLED): setup.py setup.cfg
 
 demo: $(INSTALLED)
 	mkdir -p $(DEMO_OUT)
-	$(VENV)/bin/epipose pipeline $(DEMO_BAG) --out $(DEMO_OUT)/pipeline.mcap --detector mediapipe --calibration-out $(DEMO_OUT)/calibration.json
-	$(VENV)/bin/epipose eval $(DEMO_OUT)/pipeline.mcap --reference-calibration $(DEMO_REFERENCE) --joints limbs12 --out $(DEMO_OUT)/eval
+	$(VENV)/bin/epipose pipeline $(DEMO_BAG) --out $(DEMO_OUT)/pipeline.mcap --detector mediapipe --calibration-out $(DEMO_OUT)/calibration.json --reference-calibration $(DEMO_REFERENCE) --joints limbs12 --eval-dir $(DEMO_OUT)/eval
 
 demo-synthetic: $(INSTALLED)
 	mkdir -p $(SYNTHETIC_OUT)
-	$(VENV)/bin/epipose pipeline $(SYNTHETIC_BAG) --out $(SYNTHETIC_OUT)/pipeline.mcap --calibration-out $(SYNTHETIC_OUT)/calibration.json
-	$(VENV)/bin/epipose eval $(SYNTHETIC_OUT)/pipeline.mcap --out $(SYNTHETIC_OUT)/eval
+	$(VENV)/bin/epipose pipeline $(SYNTHETIC_BAG) --out $(SYNTHETIC_OUT)/pipeline.mcap --calibration-out $(SYNTHETIC_OUT)/calibration.json --eval-dir $(SYNTHETIC_OUT)/eval
 
 test: $(INSTALLED)
 	$(PYTHON) -m pytest -q

@@ -65,11 +65,13 @@ def bench_pose2sim(work: Path) -> list[str]:
         str(bag),
     )
     # calibration and labels only: the footage has no 3D truth to judge a monocular model by
+    reference = str(demo / "calibration" / "Calib.qca.txt")
     pipeline_s, _ = _epipose(
-        "pipeline", str(bag), "--out", str(out), "--detector", "mediapipe", "--no-learn"
-    )
+        "pipeline", str(bag), "--out", str(out), "--detector", "mediapipe", "--no-learn",
+        "--reference-calibration", reference, "--joints", "limbs12",
+    )  # fmt: skip
     summary = json.loads(out.with_suffix(".summary.json").read_text())
-    report = summary["against_reference"]
+    report = summary["evaluation"]["extrinsics"]
     print(json.dumps({"pose2sim": report, "seconds": pipeline_s}))
     return [
         "Real footage end to end (`epipose bag from-videos` on Pose2Sim's Demo_SinglePerson, "
@@ -90,18 +92,20 @@ def bench_demo(work: Path) -> list[str]:
     out = work / "demo_out.mcap"
     seconds, stdout = _epipose("pipeline", str(ROOT / "bags" / "demo.mcap"), "--out", str(out))
     summary = json.loads(out.with_suffix(".summary.json").read_text())
-    truth = summary["against_ground_truth"]
-    monocular, training = summary["monocular"], summary["training"]
-    print(json.dumps({"demo": {"seconds": seconds, **summary["against_reference"], **truth}}))
+    evaluation, training = summary["evaluation"], summary["training"]
+    extrinsics = evaluation["extrinsics"]
+    labels = evaluation["sets"]["labels"]["protocols"]["h36m17"]
+    monocular = evaluation["sets"]["monocular"]["protocols"]["h36m17"]
+    print(json.dumps({"demo": {"seconds": seconds, **extrinsics, "labels": labels}}))
     return [
         "The main job, `epipose pipeline bags/demo.mcap` (4 synthetic cameras x 150 frames, "
         "ground_truth detector with 1 px noise; all four nodes, 40 training steps):",
         "",
-        "| wall time | extrinsics median / max | labels after one similarity | training | "
+        "| wall time | extrinsics median / max | labels PMPJPE | training | "
         "monocular on the held-out camera, PMPJPE |",
         "| --- | --- | --- | --- | --- |",
-        f"| {seconds:.1f} s | {summary['against_reference']['median_deg']:.2f} / "
-        f"{summary['against_reference']['max_deg']:.2f} deg | {truth['aligned_mm']:.1f} mm | "
+        f"| {seconds:.1f} s | {extrinsics['median_deg']:.2f} / "
+        f"{extrinsics['max_deg']:.2f} deg | {labels['pmpjpe_mm']:.1f} mm | "
         f"{training['steps']} steps in {training['seconds']:.0f} s | "
         f"{monocular['pmpjpe_mm']:.0f} mm |",
         "",

@@ -10,10 +10,12 @@ pip, see pose2sim_demo.py) becomes a bag with ``epipose bag from-videos`` (Quali
 camera_info). Each model kind runs through ``epipose pipeline --detector mediapipe``: the rig
 self-calibrates, cam01-03 label and train, cam04 (held out) gets the monocular skeletons.
 
-Reference: the same mediapipe detections of all four cameras triangulated (robust) through the
-Qualisys calibration, in cam04's frame (``epipose_ros.evaluation.truth_from_calibration``).
-Scores: PMPJPE on the 12 limb joints BlazePose and H36M share, for the model and for the oracle
-mean pose (the mean of the reference poses themselves, centred, aligned to each frame by the same
+Each run is scored by the pipeline itself with ``epipose eval``'s code
+(``--reference-calibration Calib.qca.txt --joints limbs12``): the reference is the same
+mediapipe detections of all four cameras triangulated (robust) through the Qualisys calibration,
+in each scored camera's frame (``epipose_ros.evaluation.truth_from_calibration``). Scores:
+PMPJPE on the 12 limb joints BlazePose and H36M share, for the model and for the oracle mean
+pose (the mean of the reference poses themselves, centred, aligned to each frame by the same
 Procrustes). Labels of both triangulation methods are scored against the same reference.
 """
 
@@ -26,8 +28,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
@@ -35,9 +35,6 @@ sys.path.insert(0, str(ROOT / "bench"))
 from pose2sim_demo import CACHE, DEMO_NAMES, pose2sim_demo  # noqa: E402
 
 from epipose_core import strict_json  # noqa: E402
-from epipose_core.evaluation import oracle_mean_pose  # noqa: E402
-from epipose_core.metrics import H36M_LIMB_JOINTS, pmpjpe  # noqa: E402
-from epipose_ros.evaluation import read_recorded_run, truth_from_calibration  # noqa: E402
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 HELD_OUT = "cam04"
@@ -75,57 +72,31 @@ def _real_bag(demo: Path) -> Path:
     return bag
 
 
-def _pairs(run, truth, kind: str, camera: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N, 17, 3) predictions and references in ``camera``'s frame (mm) and (N, 17) valid."""
-    poses = getattr(run, kind)[camera]
-    reference_camera = truth.cameras[camera]
-    predicted, reference = [], []
-    for stamp, (joints, _) in sorted(poses.items()):
-        world = truth.joints_at(camera, stamp)
-        if world is not None:
-            predicted.append(joints)
-            reference.append(reference_camera.to_camera_frame(world))
-    predicted, reference = 1000 * np.array(predicted), 1000 * np.array(reference)
-    valid = np.isfinite(predicted).all(-1) & np.isfinite(reference).all(-1)
-    return np.nan_to_num(predicted), np.nan_to_num(reference), valid
+def _limbs(summary: dict, pose_set: str) -> dict | None:
+    """``epipose eval``'s numbers of one set on the 12 limb joints, from the run's summary."""
+    numbers = summary["evaluation"]["sets"].get(pose_set)
+    if numbers is None:
+        return None
+    return {"poses": numbers["poses"], "scored": numbers["scored_poses"],
+            **numbers["protocols"]["limbs12"]}  # fmt: skip
 
 
-def score(out: Path, calibration: Path) -> dict:
-    """Monocular (held-out camera) and label PMPJPE on the 12 limb joints vs the reference."""
-    run = read_recorded_run(out, with_detections=True)
-    truth = truth_from_calibration(run, calibration)
-    result: dict = {"reference": truth.details}
-    if run.skeletons.get(HELD_OUT):
-        skeletons = list(run.skeletons[HELD_OUT].values())
-        finite = sum(bool(np.isfinite(joints).all()) for joints, _ in skeletons)
-        predicted, reference, valid = _pairs(run, truth, "skeletons", HELD_OUT)
-        mean = np.repeat(oracle_mean_pose(reference, valid)[None], len(reference), axis=0)
-        model = pmpjpe(predicted, reference, valid=valid, joints="limbs12")
-        oracle = pmpjpe(mean, reference, valid=valid, joints="limbs12")
-        result["monocular"] = {
-            "camera": HELD_OUT,
-            "skeletons": len(skeletons),
-            "finite": finite,
-            "scored": len(reference),
-            "pmpjpe_mm": model,
-            "mean_pose_pmpjpe_mm": oracle,
-            "ratio": model / oracle,
-        }
-    labels = [_pairs(run, truth, "labels", camera) for camera in run.cameras]
-    predicted, reference, valid = (np.concatenate(parts) for parts in zip(*labels))
-    result["labels"] = {
-        "poses": len(predicted),
-        "joints_missing_pct": 100 * float(1 - valid[:, list(H36M_LIMB_JOINTS)].mean()),
-        "pmpjpe_mm": pmpjpe(predicted, reference, valid=valid, joints="limbs12"),
-    }
-    return result
-
-
-def _pipeline(bag: Path, out: Path, *options: str) -> dict:
-    arguments = ("pipeline", str(bag), "--out", str(out), "--detector", "mediapipe", *options)
-    seconds = _epipose(*arguments)
+def _pipeline(bag: Path, out: Path, calibration: Path, *options: str) -> dict:
+    """One pipeline run, scored by the pipeline itself (``epipose eval``'s code, limbs12)."""
+    scoring = ("--reference-calibration", str(calibration), "--joints", "limbs12")
+    arguments = ("pipeline", str(bag), "--out", str(out), "--detector", "mediapipe", *scoring)
+    seconds = _epipose(*arguments, *options)
     summary = strict_json.loads(out.with_suffix(".summary.json").read_text())
-    return {"seconds": seconds, "training": summary.get("training"), "calibration": summary}
+    if "error" in summary["evaluation"]:
+        raise RuntimeError(f"no evaluation of {out}: {summary['evaluation']['error']}")
+    row = {"seconds": seconds, "training": summary.get("training"),
+           "extrinsics": summary["evaluation"].get("extrinsics"),
+           "labels": _limbs(summary, "labels")}  # fmt: skip
+    model, oracle = _limbs(summary, "monocular"), _limbs(summary, "mean pose")
+    if model is not None:
+        row["monocular"] = {**model, "mean_pose_pmpjpe_mm": oracle["pmpjpe_mm"],
+                            "ratio": model["pmpjpe_mm"] / oracle["pmpjpe_mm"]}  # fmt: skip
+    return row
 
 
 def main() -> None:
@@ -162,15 +133,19 @@ def main() -> None:
             if arguments.init_checkpoint:
                 options += ["--init-checkpoint", arguments.init_checkpoint]
         out = work / f"{kind}.mcap"
-        run = _pipeline(bag, out, *options)
-        rows[kind] = {**run, **score(out, calibration)}
-        print(strict_json.dumps({kind: rows[kind]["monocular"], "training": run["training"]}))
+        rows[kind] = _pipeline(bag, out, calibration, *options)
+        print(
+            strict_json.dumps(
+                {kind: rows[kind].get("monocular"), "training": rows[kind]["training"]}
+            )
+        )
     if not arguments.no_labels:
         params = work / "dlt_params.yaml"
         params.write_text(DLT_PARAMS)
         out = work / "labels_dlt.mcap"
-        run = _pipeline(bag, out, "--no-learn", "--params", str(params))
-        rows["labels_dlt"] = {**run, **score(out, calibration)}
+        rows["labels_dlt"] = _pipeline(
+            bag, out, calibration, "--no-learn", "--params", str(params)
+        )
     _print(rows, arguments)
     (work / "bench_real.json").write_text(strict_json.dumps(rows))
     print(f"(outputs in {work})")
@@ -182,7 +157,7 @@ def _print(rows: dict, arguments) -> None:
         f"trained on cam01-03, scored on {HELD_OUT} (held out), PMPJPE on the 12 limb joints "
         "against the detections of all 4 cameras triangulated through the Qualisys calibration"
     )
-    print("\n| model | training | finite skeletons | PMPJPE mm | mean pose mm | ratio |")
+    print("\n| model | training | scored skeletons | PMPJPE mm | mean pose mm | ratio |")
     print("| --- | --- | --- | --- | --- | --- |")
     for kind in ("lifter", "image"):
         if kind not in rows:
@@ -195,20 +170,20 @@ def _print(rows: dict, arguments) -> None:
         )
         print(
             f"| {kind} | {training['steps']} steps in {training['seconds']:.0f} s{start} | "
-            f"{row['finite']} of {row['skeletons']} | {row['pmpjpe_mm']:.1f} | "
+            f"{row['scored']} of {row['poses']} | {row['pmpjpe_mm']:.1f} | "
             f"{row['mean_pose_pmpjpe_mm']:.1f} | {row['ratio']:.2f} |"
         )
-    print("\n| labels | triangulation | poses | limb joints missing | PMPJPE mm |")
+    print("\n| labels | triangulation | poses | scored | PMPJPE mm |")
     print("| --- | --- | --- | --- | --- |")
     for name, method in (("lifter", "robust"), ("image", "robust"), ("labels_dlt", "dlt")):
         if name in rows:
             labels = rows[name]["labels"]
             print(
                 f"| {name} run | {method} | {labels['poses']} | "
-                f"{labels['joints_missing_pct']:.1f} % | {labels['pmpjpe_mm']:.1f} |"
+                f"{labels['scored']} | {labels['pmpjpe_mm']:.1f} |"
             )
     for name, row in rows.items():
-        against = (row["calibration"] or {}).get("against_reference") or {}
+        against = row["extrinsics"] or {}
         if against:
             print(
                 f"extrinsics vs Qualisys ({name} run): median {against['median_deg']:.2f}, "

@@ -6,7 +6,8 @@
    self-calibrates in a worker thread (``epipose_core.labeling``), publishes
    ``epipose/extrinsics`` (PoseArray, transient local, ``poses[i]`` = camera i in camera 0's
    optical frame) and writes ``calibration_file``. ``epipose/recalibrate`` (std_srvs/Trigger)
-   calibrates again from what it has; ``extrinsics_file`` skips self-calibration.
+   calibrates again from what it has; ``epipose/flush`` (Trigger) says the input has ended
+   and emits the sets the synchroniser still holds; ``extrinsics_file`` skips self-calibration.
 3. Triangulates every synchronised set, gates it by reprojection error and publishes
    ``<cam>/pose3d_label`` in each camera's optical frame; sets that arrived before the
    calibration are labelled from a bounded backlog once it is done.
@@ -190,6 +191,7 @@ class CalibrationNode(Node):
         self._markers = self.create_publisher(MarkerArray, "epipose/skeleton", 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(Trigger, "epipose/recalibrate", self._on_recalibrate)
+        self.create_service(Trigger, "epipose/flush", self._on_flush)
         self.create_timer(1.0, self._publish_diagnostics)
         if extrinsics_file:
             self._use_known(extrinsics_file)
@@ -238,6 +240,15 @@ class CalibrationNode(Node):
         return None if frame is None else (*frame, stamps, frames)
 
     # ------------------------------------------------------------ calibration
+
+    def _on_flush(self, request, response):
+        """The input has ended (a bag played to its end): emit the sets still held back."""
+        flushed = list(self._sync.flush())
+        for synced in flushed:
+            self._on_set(synced)
+        response.success = True
+        response.message = f"{len(flushed)} sets flushed"
+        return response
 
     def _on_recalibrate(self, request, response):
         with self._lock:
@@ -394,6 +405,7 @@ class CalibrationNode(Node):
         level = DiagnosticStatus.OK if self._calibrated is not None else DiagnosticStatus.WARN
         values = {
             "state": self._state(),
+            "busy": self.busy,
             **self.counts,
             **self.quality,
             **{f"sync/{k}": v for k, v in vars(statistics).items()},

@@ -112,6 +112,9 @@ def _pipeline(arguments: argparse.Namespace) -> int:
         init_checkpoint=arguments.init_checkpoint,
         inference_camera=arguments.inference_camera,
         training_dir=arguments.training_dir,
+        reference_calibration=arguments.reference_calibration,
+        **({"protocols": tuple(arguments.joints)} if arguments.joints else {}),
+        eval_dir=arguments.eval_dir,
     )
     summary = run_pipeline(arguments.bag, arguments.out, options)
     print(summary.text())
@@ -363,6 +366,16 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline.add_argument(
         "--training-dir", help="the trainer's store and checkpoints (default: OUT_training/)"
     )
+    pipeline.add_argument(
+        "--reference-calibration",
+        metavar="CALIBRATION",
+        help="score against this calibration of the rig, as epipose eval does (default: the "
+        "bag's ground truth, when it has one)",
+    )
+    pipeline.add_argument(
+        "--joints", nargs="+", metavar="PROTOCOL", help="joint protocols scored (epipose eval)"
+    )
+    pipeline.add_argument("--eval-dir", help="eval.json and figures (default: OUT_eval/)")
     pipeline.set_defaults(handler=_pipeline)
 
     calibrate = commands.add_parser("calibrate", help="self-calibrate a bag's cameras offline")

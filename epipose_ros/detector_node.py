@@ -213,6 +213,7 @@ class DetectorNode(Node):
         level = DiagnosticStatus.OK if self._queue.dropped == 0 else DiagnosticStatus.WARN
         values = {
             "backend": self.backend,
+            "handled": self.stats()["handled"],
             "published": published,
             "dropped_oldest": self._queue.dropped,
             "errors": self._errors,

@@ -670,6 +670,7 @@ def evaluate_recording(
     camera: str | None = None,
     reference_calibration: str | Path | None = None,
     protocols: Sequence[str] = DEFAULT_PROTOCOLS,
+    require_skeletons: bool = True,
 ) -> EvaluationReport:
     """Evaluate a pipeline output: monocular skeletons, labels and extrinsics vs the truth.
 
@@ -684,6 +685,8 @@ def evaluate_recording(
             through it (:func:`truth_from_calibration`), its cameras the reference extrinsics.
         protocols: the joint protocols scored (``metrics.PROTOCOLS`` names); mPSS needs
             'h36m17'.
+        require_skeletons: an OUT without monocular skeletons is an error (False: the labels
+            and extrinsics alone are scored, as ``epipose pipeline --no-learn`` records them).
     """
     started = time.perf_counter()
     protocols = check_protocols(protocols)
@@ -694,7 +697,7 @@ def evaluate_recording(
     if camera is not None and camera not in run.cameras:
         raise ValueError(f"--camera {camera} is not in {out}; it has {', '.join(run.cameras)}")
     with_skeletons = [name for name in run.cameras if run.skeletons[name]]
-    if not with_skeletons:
+    if not with_skeletons and require_skeletons:
         raise ValueError(
             f"no monocular skeletons (/<cam>/pose3d) in {out}: run epipose pipeline without "
             "--no-learn, and check that its training ran"
@@ -721,6 +724,9 @@ def evaluate_recording(
     sets, header_parts, notes = [], [], {}
     for name, source in (("monocular", run.skeletons), ("labels", run.labels)):
         selected = {c: source[c] for c in chosen if source[c]}
+        if not selected and name == "monocular" and not require_skeletons:
+            header_parts.append("monocular: none recorded")
+            continue
         pose_set, without_truth = _pose_set(name, selected, truth, start_ns)
         total = sum(len(poses) for poses in selected.values())
         if pose_set is None:

@@ -10,49 +10,67 @@ over DDS like separate processes would (rclpy has no intra-process shortcut). By
 player moves in lockstep with the node it feeds, so an offline run loses no frame however slow
 the model; ``rate`` > 0 replays the first pass with the recorded timing instead, the way a live
 rig would deliver it.
+
+The pipeline drives the nodes the way a user's own code would drive those a launch file
+started: it hears their topics and /diagnostics, calls their services (``epipose/flush``,
+``epipose/recalibrate``) and sets their parameters over ROS (the trainer's
+``training_enabled``); it never reads their attributes. A wait that times out is an error that
+says what did not come. Its figures are :func:`epipose_ros.evaluation.evaluate_recording` on
+OUT, the numbers ``epipose eval OUT`` prints.
 """
 
 from __future__ import annotations
 
+import ast
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import rclpy
 import yaml
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from tqdm import tqdm
 
 from epipose_core.detectors import backend_named
+from epipose_core.evaluation import DEFAULT_PROTOCOLS
 
 from . import conversions
 from .calibration_node import CalibrationNode
 from .detector_node import DetectorNode
+from .evaluation import evaluate_recording
 from .inference_node import InferenceNode
-from .offline import BagRig, read_rig, rotation_report
-from .pipeline_report import PipelineSummary, label_errors, monocular_errors
+from .offline import BagRig, read_rig
+from .pipeline_report import PipelineSummary
 from .player import BagPlayer
 from .qos import LATCHED_QOS, RESULT_QOS
 from .recorder import BagRecorder
 from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TOPIC
 from .trainer_node import TrainerNode
 
-__all__ = ["PipelineOptions", "PipelineSummary", "run_pipeline"]
+__all__ = ["PipelineError", "PipelineOptions", "PipelineSummary", "run_pipeline"]
 
 _WAIT_S = 30.0
 _STEP_TIMEOUT_S = 120.0  # one training step on a slow CPU, with room
+_CALIBRATION_TIMEOUT_S = 600.0
+_DIAGNOSTICS_PERIOD_S = 1.0  # how often the nodes publish /diagnostics
 
 
 DEFAULT_TRAIN_STEPS = {"lifter": 4000, "image": 40}
+
+
+class PipelineError(RuntimeError):
+    """A node did not answer within its time: what was awaited, from which node."""
 
 
 @dataclass(frozen=True)
@@ -60,8 +78,8 @@ class PipelineOptions:
     """Settings of one pipeline run.
 
     Attributes:
-        detector: 'auto' (ground_truth when the bag has ground truth, else mediapipe),
-            'mediapipe', 'ground_truth' or 'torch'.
+        detector: 'auto' (ground_truth when the bag has ground truth, else mediapipe) or a
+            backend of :data:`epipose_core.detectors.BACKENDS`.
         rate: 0 for lockstep with the detector, else the replay speed factor.
         params_file: a ROS params YAML (config/epipose.yaml) for the nodes.
         calibration_file: where the calibration node writes its result.
@@ -79,6 +97,11 @@ class PipelineOptions:
             held out of training when the rig has three or more cameras).
         training_dir: the trainer's store and checkpoints (default: OUT's name + '_training'
             beside it; a run replaces what an earlier run left there).
+        reference_calibration: score against this calibration of the rig (a mocap system's)
+            as ``epipose eval --reference-calibration`` does; without it, against the bag's
+            ground truth when it has one.
+        protocols: the joint protocols scored (``epipose eval --joints``).
+        eval_dir: where eval.json and the figures go (default: OUT's name + '_eval').
     """
 
     detector: str = "auto"
@@ -95,49 +118,82 @@ class PipelineOptions:
     init_checkpoint: str | None = None
     inference_camera: str | None = None
     training_dir: str | None = None
+    reference_calibration: str | None = None
+    protocols: tuple[str, ...] = DEFAULT_PROTOCOLS
+    eval_dir: str | None = None
 
 
 class _Monitor(Node):
-    """Counts what the nodes publish, for lockstep and for the summary."""
+    """What the nodes say over ROS: message counts, the extrinsics and their /diagnostics."""
 
     def __init__(self, cameras: list[str], inference_camera: str | None, **node_options):
         super().__init__("epipose_pipeline_monitor", **node_options)
-        self.poses = 0
-        self.labels: dict[int, np.ndarray] = {}
-        self.skeletons: dict[int, np.ndarray] = {}
+        self.counts: dict[str, int] = {}
         self.extrinsics: PoseArray | None = None
+        self._statuses: dict[str, dict[str, str]] = {}
         self._lock = threading.Lock()
-        for camera in cameras:
-            self.create_subscription(PointCloud2, f"/{camera}/pose2d", self._on_pose, RESULT_QOS)
-        self.create_subscription(
-            PointCloud2, f"/{cameras[0]}/pose3d_label", self._on_label, RESULT_QOS
-        )
+        topics = [f"/{camera}/{kind}" for camera in cameras for kind in ("pose2d", "pose3d_label")]
         if inference_camera:
+            topics.append(f"/{inference_camera}/pose3d")
+        for topic in topics:
             self.create_subscription(
-                PointCloud2, f"/{inference_camera}/pose3d", self._on_skeleton, RESULT_QOS
+                PointCloud2, topic, lambda message, topic=topic: self._count(topic), RESULT_QOS
             )
         self.create_subscription(
             PoseArray, "/epipose/extrinsics", self._on_extrinsics, LATCHED_QOS
         )
+        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 100)
 
-    def _on_pose(self, message: PointCloud2) -> None:
+    def _count(self, topic: str) -> None:
         with self._lock:
-            self.poses += 1
+            self.counts[topic] = self.counts.get(topic, 0) + 1
 
-    def _on_label(self, message: PointCloud2) -> None:
-        self.labels[conversions.stamp_to_ns(message.header.stamp)] = _first_person(message)
-
-    def _on_skeleton(self, message: PointCloud2) -> None:
-        self.skeletons[conversions.stamp_to_ns(message.header.stamp)] = _first_person(message)
+    def count(self, suffix: str) -> int:
+        """Messages heard on every topic ending in ``suffix`` (e.g. '/pose2d')."""
+        with self._lock:
+            return sum(n for topic, n in self.counts.items() if topic.endswith(suffix))
 
     def _on_extrinsics(self, message: PoseArray) -> None:
         self.extrinsics = message
 
+    def _on_diagnostics(self, message: DiagnosticArray) -> None:
+        statuses = conversions.diagnostic_values(message)
+        with self._lock:
+            self._statuses.update(statuses)
 
-def _first_person(message: PointCloud2) -> np.ndarray:
-    """(17, 3) the first person's joints of a pose3d cloud, NaN where confidence is 0."""
-    points, confidence = conversions.cloud_to_pose3d(message)
-    return np.where(confidence[..., None] > 0, points, np.nan)[0]
+    def status(self, name: str) -> dict[str, str]:
+        """The last /diagnostics key-values of the status ``name`` ({} before the first)."""
+        with self._lock:
+            return dict(self._statuses.get(name, {}))
+
+    def number(self, name: str, key: str) -> float:
+        """A numeric value of status ``name`` (0 before the node has said it)."""
+        return float(self.status(name).get(key, 0))
+
+    def call(self, service: str, timeout_s: float = 10.0) -> Trigger.Response:
+        """Call a std_srvs/Trigger service; PipelineError when it does not answer."""
+        client = self.create_client(Trigger, service)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout_s):
+                raise PipelineError(f"{service} is not available after {timeout_s:.0f} s")
+            future = client.call_async(Trigger.Request())
+            if not _wait(future.done, timeout_s) or future.result() is None:
+                raise PipelineError(f"{service} did not answer within {timeout_s:.0f} s")
+            return future.result()
+        finally:
+            self.destroy_client(client)
+
+    def set_parameter(self, node: str, name: str, value) -> None:
+        """Set a parameter of ``node`` through its parameter services, as `ros2 param set`."""
+        client = AsyncParameterClient(self, node)
+        if not client.wait_for_services(timeout_sec=10):
+            raise PipelineError(f"the parameter services of {node} are not available")
+        future = client.set_parameters([Parameter(name, value=value)])
+        if not _wait(future.done, 10) or future.result() is None:
+            raise PipelineError(f"{node} did not answer setting {name}")
+        (result,) = future.result().results
+        if not result.successful:
+            raise PipelineError(f"{node} refused {name} = {value!r}: {result.reason}")
 
 
 class _Lockstep:
@@ -159,13 +215,19 @@ class _Lockstep:
         self.progress.update(1)
 
 
-def _wait(condition, timeout_s: float = _WAIT_S, period_s: float = 0.05) -> bool:
+def _wait(condition: Callable[[], bool], timeout_s: float = _WAIT_S, period_s=0.05) -> bool:
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
             return False
         time.sleep(period_s)
     return True
+
+
+def _await(condition: Callable[[], bool], what: str, timeout_s: float = _WAIT_S) -> None:
+    """Wait for ``condition``; PipelineError naming ``what`` did not happen in time."""
+    if not _wait(condition, timeout_s):
+        raise PipelineError(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
 def _configured(params_file: str | None, node: str, name: str):
@@ -185,6 +247,7 @@ def _recorded_topics(rig: BagRig, record_images: bool) -> list[str]:
         "/epipose/extrinsics",
         "/epipose/skeleton",
         "/diagnostics",
+        "/tf_static",
         GROUND_TRUTH_TOPIC,
         REFERENCE_TOPIC,
     ]
@@ -225,7 +288,11 @@ class _Session:
 
 
 def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> PipelineSummary:
-    """Play ``bag`` through the nodes, record their output into ``out``; returns the summary."""
+    """Play ``bag`` through the nodes, record their output into ``out``; returns the summary.
+
+    PipelineError when a node does not answer in time; what was recorded until then stays in
+    ``out``.
+    """
     started = time.perf_counter()
     rig = read_rig(bag)
     backend = _backend(bag, rig, options)
@@ -238,7 +305,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
     rclpy.init(args=ros_arguments, context=context)
     session = _Session(context)
     try:
-        detector = session.add(
+        session.add(
             DetectorNode(
                 context=context, parameter_overrides=_detector_overrides(rig, backend, options)
             )
@@ -265,26 +332,19 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
                 context=context,
             )
         )
-        summary = _first_pass(
-            session, bag, out, rig, backend, options, detector, calibration, monitor, recorder
-        )
+        summary = _first_pass(session, bag, out, rig, backend, options, monitor, recorder)
         if trainer is not None:
-            summary.training = _train(trainer, calibration.counts["label_messages"], options)
+            summary.training = _train(monitor, _training_cameras(rig, inference_camera), options)
             session.remove(calibration)
             session.remove(trainer)
             if "error" not in summary.training:
                 summary.monocular = _inference_pass(
-                    session,
-                    bag,
-                    rig,
-                    backend,
-                    inference_camera,
-                    summary.training,
-                    monitor,
+                    session, bag, rig, backend, inference_camera, summary.training, monitor,
                     recorder,
-                )
+                )  # fmt: skip
     finally:
         session.close()
+    summary.evaluation = _evaluate(out, rig, options)
     summary.seconds = time.perf_counter() - started
     Path(out).with_suffix(".summary.json").write_text(summary.to_json())
     return summary
@@ -395,6 +455,18 @@ def _backlog(options: PipelineOptions) -> int:
     return CalibrationNode.DEFAULT_BACKLOG if value is None else int(value)
 
 
+def _fresh(monitor: _Monitor, name: str, condition: Callable[[dict], bool]) -> Callable[[], bool]:
+    """A condition on the diagnostics of ``name`` that only a status newer than now can meet
+    (a node publishes them once a second)."""
+    begun = time.monotonic()
+
+    def met() -> bool:
+        status = monitor.status(name)
+        return time.monotonic() - begun > _DIAGNOSTICS_PERIOD_S and condition(status)
+
+    return met
+
+
 def _first_pass(
     session: _Session,
     bag: str | Path,
@@ -402,23 +474,25 @@ def _first_pass(
     rig: BagRig,
     backend: str,
     options: PipelineOptions,
-    detector: DetectorNode,
-    calibration: CalibrationNode,
     monitor: _Monitor,
     recorder: BagRecorder,
 ) -> PipelineSummary:
     """Every camera through detection, calibration and labelling; the summary so far."""
     cameras = rig.names
     progress = tqdm(total=rig.frames * len(cameras), desc="pipeline", unit="image")
+
+    def detector_answered() -> int:
+        # A pose2d per image; an image that fails is counted in the detector's diagnostics.
+        return monitor.count("/pose2d") + int(monitor.number("epipose/detector", "errors"))
+
     pace = _Lockstep(
         rig.image_topics,
-        lambda: monitor.poses,
-        2 * len(cameras) - 1,  # the detector's queue holds 2 frames per camera
+        detector_answered,
+        2 * len(cameras) - 1,  # the detector's queues hold 2 frames per camera
         "detector",
         monitor.get_logger(),
         progress,
     )
-
     player = session.add(
         BagPlayer(
             bag,
@@ -431,66 +505,101 @@ def _first_pass(
     recorded = set(_recorded_topics(rig, options.record_images))
     wanted = {topic for topic in recorded if topic in set(player.topics) or "/pose2d" in topic}
     wanted |= {topic for topic in recorded if "/pose3d_label" in topic}
-    _wait(lambda: wanted <= set(recorder.recorded_topics), timeout_s=10)
-    _wait(lambda: all(player.count_subscribers(topic) > 0 for topic in player.topics), 10)
-    player.play()
-    sent_total = pace.sent if not options.rate else rig.frames * len(cameras)
-    _wait(lambda: detector.stats()["handled"] >= sent_total, timeout_s=120)
-    _wait(lambda: calibration.counts["poses"] >= detector.stats()["published"])
-    progress.close()
-    calibration.finish()
-    if calibration.calibrated_cameras is None:
-        _trigger_recalibration(monitor)
-    _wait(lambda: not calibration.busy, timeout_s=600)
-    if calibration.calibrated_cameras is not None:
-        _wait(lambda: monitor.extrinsics is not None, 5)
-    label_topics = [f"/{camera}/pose3d_label" for camera in cameras]
-    _wait(
-        lambda: (
-            sum(recorder.message_counts.get(topic, 0) for topic in label_topics)
-            >= calibration.counts["label_messages"]
-        )
+    _await(lambda: wanted <= set(recorder.recorded_topics), "the recorder's subscriptions", 10)
+    _await(
+        lambda: all(player.count_subscribers(topic) > 0 for topic in player.topics),
+        "subscribers of every played topic",
+        10,
     )
-    summary = PipelineSummary(
+    player.play()  # returns at the bag's end
+    sent = rig.frames * len(cameras)
+    _await(
+        _fresh(monitor, "epipose/detector", lambda s: float(s.get("handled", 0)) >= sent),
+        f"the detector to handle {sent} images (epipose/detector diagnostics)",
+        120,
+    )
+    detector = monitor.status("epipose/detector")
+    published = int(detector.get("published", 0))
+    _await(lambda: monitor.count("/pose2d") >= published, f"{published} pose2d messages")
+    _await(
+        _fresh(monitor, "epipose/calibration", lambda s: float(s.get("poses", 0)) >= published),
+        f"the calibration node to take {published} poses (epipose/calibration diagnostics)",
+    )
+    progress.close()
+    monitor.call("/epipose/flush")
+    if "calibrated" not in monitor.status("epipose/calibration").get("state", ""):
+        response = monitor.call("/epipose/recalibrate")
+        log = monitor.get_logger().info if response.success else monitor.get_logger().error
+        log(f"recalibrate: {response.message}")
+    _await(
+        _fresh(monitor, "epipose/calibration", lambda s: s.get("busy") == "False"),
+        "the calibration node to finish calibrating and labelling its backlog",
+        _CALIBRATION_TIMEOUT_S,
+    )
+    status = monitor.status("epipose/calibration")
+    calibrated = status.get("state") == "calibrated"
+    if calibrated:
+        _await(lambda: monitor.extrinsics is not None, "/epipose/extrinsics", 5)
+    labels = int(status.get("label_messages", 0))
+    _await(lambda: monitor.count("/pose3d_label") >= labels, f"{labels} label messages")
+    label_topics = [f"/{camera}/pose3d_label" for camera in cameras]
+    _await(
+        lambda: sum(recorder.message_counts.get(topic, 0) for topic in label_topics) >= labels,
+        f"the recorder to write {labels} label messages",
+    )
+    return PipelineSummary(
         str(bag),
         str(out),
         backend,
         cameras,
         rig.frames,
         0.0,
-        detector.stats(),
-        calibration.quality,
-        dict(calibration.counts),
+        {key: _value(detector.get(key)) for key in ("published", "dropped_oldest", "errors")},
+        _quality(status) if calibrated else {},
+        {key: int(_value(status.get(key, 0))) for key in _LABEL_COUNTS},
     )
-    if monitor.extrinsics is not None and rig.reference is not None:
-        extrinsics = conversions.pose_array_to_extrinsics(monitor.extrinsics)
-        estimated = [
-            camera.with_pose(R, t) for camera, (R, t) in zip(rig.cameras, extrinsics, strict=True)
-        ]
-        summary.against_reference = rotation_report(estimated, rig.reference)
-    summary.against_ground_truth = label_errors(dict(monitor.labels), rig)
-    return summary
 
 
-def _train(trainer: TrainerNode, label_messages: int, options: PipelineOptions) -> dict:
+_LABEL_COUNTS = ("sets", "labels", "rejected", "partial_sets", "bad_messages", "label_messages")
+_QUALITY_KEYS = ("frames", "seconds", "reprojection_px", "inlier_fraction", "scale", "source")
+
+
+def _value(text: str | None):
+    """A diagnostics value back as the Python value it was written from (str() of it)."""
+    if text is None:
+        return None
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _quality(status: dict[str, str]) -> dict:
+    return {key: _value(status[key]) for key in _QUALITY_KEYS if key in status}
+
+
+def _train(monitor: _Monitor, cameras: list[str], options: PipelineOptions) -> dict:
     """Let the trainer learn ``train_steps`` from what it stored; what it did, or 'error'."""
-    # The trainer hears the same labels the recorder wrote (one executor, one DDS graph).
-    _wait(lambda: trainer.received["label"] >= label_messages, timeout_s=10)
-    needed = max(trainer.min_samples, trainer.trainer.min_samples)
-    samples = len(trainer.store)
+    name = "epipose/trainer"
+    # It hears the labels of its cameras that the monitor heard (one DDS graph).
+    labels = sum(monitor.count(f"/{camera}/pose3d_label") for camera in cameras)
+    _await(
+        _fresh(monitor, name, lambda s: float(s.get("received_label", -1)) >= labels),
+        f"the trainer to take {labels} labels (epipose/trainer diagnostics)",
+    )
+    status = monitor.status(name)
+    samples, needed = int(status["samples"]), int(status["samples_needed"])
     if samples < needed:
         return {
             "error": f"{samples} samples stored (images with a pose2d and a label), training "
             f"needs {needed} (min_samples / batch_size): a longer bag, or lower min_samples"
         }
     begun = time.perf_counter()
-    (result,) = trainer.set_parameters([Parameter("training_enabled", value=True)])
-    if not result.successful:
-        return {"error": f"the trainer refused training_enabled: {result.reason}"}
+    monitor.set_parameter("trainer", "training_enabled", True)
     progress = tqdm(total=_train_steps(options), desc="training", unit="step")
     last_step, last_change = 0, time.monotonic()
-    while not trainer.done:
-        step = trainer.trainer.step_count
+    while monitor.status(name).get("state") != "done":
+        step = int(monitor.number(name, "step"))
         if step != last_step:
             progress.update(step - last_step)
             last_step, last_change = step, time.monotonic()
@@ -498,18 +607,19 @@ def _train(trainer: TrainerNode, label_messages: int, options: PipelineOptions) 
             progress.close()
             return {"error": f"training made no step for {_STEP_TIMEOUT_S:.0f} s (see its log)"}
         time.sleep(0.2)
-    progress.update(trainer.trainer.step_count - last_step)
+    status = monitor.status(name)
+    progress.update(int(status["step"]) - last_step)
     progress.close()
     return {
-        "steps": trainer.trainer.step_count,
-        "batch_size": trainer.trainer.batch_size,
-        "model_kind": trainer.model_kind,
-        "skipped_steps": trainer.trainer.skipped_steps,
+        "steps": int(status["step"]),
+        "batch_size": int(status["batch_size"]),
+        "model_kind": status["model_kind"],
+        "skipped_steps": int(status["skipped_steps"]),
         "samples": samples,
-        "cameras": list(trainer.cameras),
+        "cameras": cameras,
         "seconds": time.perf_counter() - begun,
-        "loss": trainer.trainer.last_loss,
-        "checkpoint": str(trainer.trainer.checkpoint),
+        "loss": float(status["loss"]),
+        "checkpoint": status["checkpoint"],
     }
 
 
@@ -523,15 +633,16 @@ def _inference_pass(
     monitor: _Monitor,
     recorder: BagRecorder,
 ) -> dict:
-    """One camera through the detector and the inference node; its errors vs ground truth."""
+    """One camera through the detector and the inference node; what it published."""
     index = rig.names.index(camera)
     image_topic = rig.image_topics[index]
     played = [image_topic, f"/{camera}/camera_info"]
-    if backend == "ground_truth":
+    if backend_named(backend).needs_truth:
         played.append(GROUND_TRUTH_TOPIC)
     # The first pass recorded these already; the output keeps one copy.
     recorder.stop_recording([*played, f"/{camera}/pose2d"])
-    inference = session.add(
+    status_name = f"epipose/inference/{camera}"
+    session.add(
         InferenceNode(
             context=session.context,
             parameter_overrides=[
@@ -543,12 +654,19 @@ def _inference_pass(
         )
     )
     progress = tqdm(total=rig.frames, desc=f"inference on {camera}", unit="image")
+    skeletons_before = monitor.count(f"/{camera}/pose3d")
 
     def answered() -> int:
-        return inference.published + inference.errors
+        status = monitor.status(status_name)
+        skipped = sum(int(v) for k, v in status.items() if k.startswith("skipped_"))
+        return (
+            monitor.count(f"/{camera}/pose3d")
+            - skeletons_before
+            + skipped
+            + int(status.get("errors", 0))
+        )
 
     pace = _Lockstep([image_topic], answered, 1, "inference node", monitor.get_logger(), progress)
-
     player = session.add(
         BagPlayer(
             bag,
@@ -558,31 +676,44 @@ def _inference_pass(
             context=session.context,
         )
     )
-    _wait(lambda: f"/{camera}/pose3d" in recorder.recorded_topics, timeout_s=10)
-    _wait(lambda: all(player.count_subscribers(topic) > 0 for topic in played), 10)
-    player.play()
-    _wait(lambda: answered() >= pace.sent, timeout_s=60)
+    _await(lambda: f"/{camera}/pose3d" in recorder.recorded_topics, "the recorder", 10)
+    _await(
+        lambda: all(player.count_subscribers(topic) > 0 for topic in played),
+        f"subscribers of {played}",
+        10,
+    )
+    player.play()  # returns at the bag's end
+    _await(lambda: answered() >= pace.sent, f"the inference node to answer {pace.sent} images", 60)
     progress.close()
-    _wait(lambda: recorder.message_counts.get(f"/{camera}/pose3d", 0) >= inference.published)
-    report = {
+    published = monitor.count(f"/{camera}/pose3d") - skeletons_before
+    _await(
+        lambda: recorder.message_counts.get(f"/{camera}/pose3d", 0) >= published,
+        f"the recorder to write {published} skeletons",
+    )
+    return {
         "camera": camera,
         "held_out": camera not in training["cameras"],
-        "skeletons": inference.published,
-        "skipped": inference.errors,
+        "skeletons": published,
+        "skipped": pace.sent - published,
     }
-    report.update(monocular_errors(dict(monitor.skeletons), rig, index))
-    return report
 
 
-def _trigger_recalibration(node: Node) -> None:
-    """Ask the calibration node to calibrate from what it has, through its Trigger service."""
-    client = node.create_client(Trigger, "/epipose/recalibrate")
-    if not client.wait_for_service(timeout_sec=10):
-        node.get_logger().error("epipose/recalibrate is not available")
-        return
-    future = client.call_async(Trigger.Request())
-    _wait(future.done, 10)
-    if future.done() and future.result() is not None:
-        response = future.result()
-        log = node.get_logger().info if response.success else node.get_logger().error
-        log(f"recalibrate: {response.message}")
+def _evaluate(out: str | Path, rig: BagRig, options: PipelineOptions) -> dict | None:
+    """``epipose eval OUT``'s numbers and text, where there is something to score against."""
+    if options.reference_calibration is None and not (rig.ground_truth and rig.reference):
+        return None
+    try:
+        report = evaluate_recording(
+            out,
+            options.eval_dir,
+            reference_calibration=options.reference_calibration,
+            protocols=options.protocols,
+            require_skeletons=False,
+        )
+    except ValueError as error:
+        return {"error": str(error)}
+    sets = {
+        name: {key: value for key, value in numbers.items() if key != "per_pose"}
+        for name, numbers in report.numbers["sets"].items()
+    }  # the per-pose values stay in eval.json
+    return {"text": report.text, **report.numbers, "sets": sets, "json": str(report.json_path)}

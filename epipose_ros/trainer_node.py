@@ -366,11 +366,22 @@ class TrainerNode(Node):
         response.message = f"a checkpoint will be written after step {self.trainer.step_count}"
         return response
 
+    def _training_state(self) -> str:
+        if self.done:
+            return "done"
+        return "training" if self.training_enabled else "collecting"
+
     def _publish_diagnostics(self) -> None:
         trainer = self.trainer
         level = DiagnosticStatus.OK if self.errors == 0 else DiagnosticStatus.WARN
         values = {
+            "state": self._training_state(),
             "step": trainer.step_count,
+            "max_steps": self.max_steps,
+            "batch_size": trainer.batch_size,
+            "model_kind": self.model_kind,
+            "samples_needed": max(self.min_samples, trainer.min_samples),
+            **{f"received_{kind}": count for kind, count in self.received.items()},
             "loss": round(trainer.last_loss, 6),
             "skipped_steps": trainer.skipped_steps,
             "labels_without_pelvis": self.skipped["no_pelvis"],

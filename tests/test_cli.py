@@ -220,13 +220,15 @@ def test_pipeline_command_on_the_tiny_bag(tmp_path):
     )  # fmt: skip
     assert run.returncode == 0, run.stderr[-2000:]
     assert "detector: ground_truth" in run.stdout
-    assert re.search(r"extrinsics vs the bag's reference: median [0-9.]+ deg", run.stdout)
+    assert re.search(r"extrinsics vs reference: rotation error .* median [0-9.]+ deg", run.stdout)
+    assert re.search(r"  labels +17 +180 \| +[0-9.]+ ", run.stdout)  # epipose eval's table
     assert re.search(r"training: 2 steps of 8 on \d+ samples from cam1, cam2", run.stdout)
     assert re.search(r"monocular model on cam0 \(held out of training\): 60 skeletons", run.stdout)
     assert (tmp_path / "out_training" / "run" / "last.pt").exists()
     # detect and calibrate only
     again = _run("pipeline", str(tiny), "--out", str(out), "--no-learn", timeout=300)
     assert again.returncode == 0 and "training:" not in again.stdout
+    assert "monocular: none recorded" in again.stdout and "  labels " in again.stdout
 
 
 def test_pipeline_refuses_a_training_dir_it_did_not_make(tmp_path):

@@ -378,13 +378,18 @@ def test_a_summary_with_a_nan_loss_writes_null_and_counts_it():
                 "seconds": 1.0, "loss": float("nan"), "checkpoint": "last.pt"}  # fmt: skip
     summary = PipelineSummary(
         "in.mcap", "out.mcap", "mediapipe", ["cam0"], 10, 2.0, training=training,
-        monocular={"camera": "cam0", "held_out": True, "skeletons": 10,
-                   "mpjpe_mm": float("inf"), "pmpjpe_mm": 80.0},
+        monocular={"camera": "cam0", "held_out": True, "skeletons": 10, "skipped": 0},
+        evaluation={"text": "", "sets": {"monocular": {"protocols": {"h36m17": {
+            "mpjpe_mm": float("inf"), "pmpjpe_mm": 80.0}}}}},
     )  # fmt: skip
     document = strict_json.loads(summary.to_json())
-    assert document["training"]["loss"] is None and document["monocular"]["mpjpe_mm"] is None
+    scored = document["evaluation"]["sets"]["monocular"]["protocols"]["h36m17"]
+    assert document["training"]["loss"] is None and scored["mpjpe_mm"] is None
     assert document["nonfinite_count"] == 2
-    assert document["nonfinite_paths"] == ["training.loss", "monocular.mpjpe_mm"]
+    assert document["nonfinite_paths"] == [
+        "training.loss",
+        "evaluation.sets.monocular.protocols.h36m17.mpjpe_mm",
+    ]
     assert "last loss nan" in summary.text()
 
 

@@ -20,6 +20,7 @@ from epipose_core.models import load_checkpoint
 from epipose_core.synthetic import render_person_view, ring_of_cameras, walking_person
 from epipose_ros import conversions
 from epipose_ros.bag import BagError, BagReader
+from epipose_ros.evaluation import evaluate_recording
 from epipose_ros.offline import calibrate_bag, read_rig
 from epipose_ros.pipeline import PipelineOptions, run_pipeline
 from epipose_ros.recordings import SynthOptions, bag_from_videos, synthesize_bag
@@ -57,7 +58,7 @@ def test_pipeline_publishes_a_pose_per_image_and_a_label_per_frame(pipeline_run)
         assert counts[f"/{camera}/pose2d"] == rig.frames
         assert counts[f"/{camera}/pose3d_label"] >= 0.95 * rig.frames
     assert counts["/epipose/extrinsics"] >= 1
-    assert summary.detector_stats["dropped"] == 0
+    assert summary.detector_stats["dropped_oldest"] == 0
 
 
 def test_pipeline_trains_and_the_held_out_camera_gets_monocular_skeletons(pipeline_run):
@@ -74,9 +75,10 @@ def test_pipeline_trains_and_the_held_out_camera_gets_monocular_skeletons(pipeli
     assert "/cam0/pose3d" not in counts
     monocular = summary.monocular
     assert monocular["camera"] == "cam2" and monocular["held_out"]
-    assert monocular["skeletons"] == monocular["frames"] == rig.frames
+    assert monocular["skeletons"] == rig.frames and monocular["skipped"] == 0
     # three steps teach little, but the errors are measured and finite
-    assert 0 < monocular["pmpjpe_mm"] < 1000 and np.isfinite(monocular["mpjpe_mm"])
+    scored = summary.scored("monocular")
+    assert 0 < scored["pmpjpe_mm"] < 1000 and np.isfinite(scored["mpjpe_mm"])
     skeleton = next(BagReader(out).messages(topics=["/cam2/pose3d"])).message
     assert skeleton.header.frame_id == "cam2_optical_frame"
     assert "monocular model on cam2 (held out of training): 60 skeletons" in summary.text()
@@ -97,13 +99,27 @@ def test_pipeline_extrinsics_match_the_bag_reference(pipeline_run):
 
 def test_pipeline_labels_are_in_each_camera_frame_and_near_the_truth(pipeline_run):
     summary, out = pipeline_run
-    assert summary.against_ground_truth["aligned_mm"] < 40
+    assert summary.scored("labels")["pmpjpe_mm"] < 40
     label = next(BagReader(out).messages(topics=["/cam1/pose3d_label"])).message
     assert label.header.frame_id == "cam1_optical_frame"
     points, _ = conversions.cloud_to_pose3d(label)
     assert np.nanmedian(points[..., 2]) > 1.0  # in front of camera 1
     written = json.loads(out.with_suffix(".summary.json").read_text())
-    assert written["against_reference"]["max_deg"] < 1.0
+    assert written["evaluation"]["extrinsics"]["max_deg"] < 1.0
+
+
+def test_pipeline_and_eval_print_the_same_figures(pipeline_run, tmp_path):
+    summary, out = pipeline_run
+    report = evaluate_recording(out, tmp_path / "eval")
+    table = report.text.splitlines()
+    printed = summary.text().splitlines()
+    # The table and the extrinsics lines, which carry every figure, are the same lines.
+    figures = [line for line in table if "mm" in line or "deg" in line]
+    assert figures and all(line in printed for line in figures)
+    assert (
+        report.numbers["sets"]["labels"]["protocols"]
+        == summary.evaluation["sets"]["labels"]["protocols"]
+    )
 
 
 def test_pipeline_output_decodes_with_mcap_and_rosbags(pipeline_run):
@@ -201,3 +217,19 @@ def test_label_cache_of_the_tiny_bag(tmp_path):
     error = np.abs(arrays["targets"] - arrays["truth_targets"])
     assert np.nanmean(error) < 0.03 and np.abs(arrays["targets"][..., :2]).max() < 0.6
     assert meta["against_reference"]["max_deg"] < 1.0
+
+
+def test_a_wait_that_times_out_is_an_error_naming_what_did_not_come():
+    from ros_fixtures import RosHarness
+
+    from epipose_ros.pipeline import PipelineError, _Monitor
+
+    ros = RosHarness()
+    try:
+        monitor = ros.add(_Monitor(["cam0"], None, context=ros.context))
+        with pytest.raises(PipelineError, match="/epipose/flush is not available after 1 s"):
+            monitor.call("/epipose/flush", timeout_s=1)
+        with pytest.raises(PipelineError, match="parameter services of trainer"):
+            monitor.set_parameter("trainer", "training_enabled", True)
+    finally:
+        ros.close()

@@ -22,6 +22,7 @@ from epipose_ros.offline import read_rig
 from epipose_ros.pipeline import PipelineOptions, run_pipeline
 
 REAL = Path(__file__).resolve().parents[1] / "bags" / "real.mcap"
+QUALISYS = REAL.with_name("real_Calib.qca.txt")
 CAMERAS = ["cam01", "cam02", "cam03", "cam04"]
 FRAMES = 100
 # Measured on this bag with mediapipe 0.10.14: median 0.86 deg, max 1.25 deg over the 6 camera
@@ -45,6 +46,8 @@ def real_run(tmp_path_factory, request):
         params_file=str(params),
         model_kind=request.param,
         train_steps=TRAIN_STEPS,
+        reference_calibration=str(QUALISYS),
+        protocols=("limbs12",),
     )
     return run_pipeline(REAL, out, options), out
 
@@ -76,7 +79,7 @@ def test_real_bag_holds_four_cameras_of_real_footage_and_the_qualisys_reference(
 
 def test_mediapipe_finds_the_person_in_every_camera(real_run):
     summary, out = real_run
-    assert summary.detector == "mediapipe" and summary.detector_stats["dropped"] == 0
+    assert summary.detector == "mediapipe" and summary.detector_stats["dropped_oldest"] == 0
     for camera in CAMERAS:
         found = [cloud.height for cloud in _messages(out, f"/{camera}/pose2d")]
         assert len(found) == FRAMES
@@ -93,6 +96,9 @@ def test_self_calibration_matches_the_qualisys_extrinsics(real_run):
 def test_labels_cover_the_recording(real_run):
     summary, out = real_run
     assert summary.labels["label_messages"] >= 0.9 * FRAMES * len(CAMERAS)
+    # The pipeline's figure is epipose eval's: the labels against the detections triangulated
+    # through the Qualisys calibration (21.7 mm measured by make demo).
+    assert summary.scored("labels", "limbs12")["pmpjpe_mm"] < 40
     label = _messages(out, "/cam01/pose3d_label")[0]
     points, _ = conversions.cloud_to_pose3d(label)
     assert np.nanmedian(points[..., 2]) > 1.0  # metres in front of cam01
