@@ -4,10 +4,13 @@
    stops only shrinks the sets.
 2. Until it is calibrated, keeps varied single-person frames; with ``min_frames`` of them it
    self-calibrates in a worker thread (``epipose_core.labeling``), publishes
-   ``epipose/extrinsics`` (PoseArray, transient local, ``poses[i]`` = camera i in camera 0's
-   optical frame) and writes ``calibration_file``. ``epipose/recalibrate`` (std_srvs/Trigger)
-   calibrates again from what it has; ``epipose/flush`` (Trigger) says the input has ended
-   and emits the sets the synchroniser still holds; ``extrinsics_file`` skips self-calibration.
+   ``epipose/extrinsics`` (PoseArray, transient local, ``poses[i]`` = camera i of ``cameras``
+   in camera 0's optical frame, whose name is ``header.frame_id``), the same poses by name on
+   ``/tf_static`` (tf2_msgs/TFMessage, latched: ``rig_frame`` -> each camera's optical frame,
+   camera_info's ``frame_id`` or ``<cam>_optical_frame``) and writes ``calibration_file``.
+   ``epipose/recalibrate`` (std_srvs/Trigger) calibrates again from what it has;
+   ``epipose/flush`` (Trigger) says the input has ended and emits the sets the synchroniser
+   still holds; ``extrinsics_file`` skips self-calibration.
 3. Triangulates every synchronised set, gates it by reprojection error and publishes
    ``<cam>/pose3d_label`` in each camera's optical frame; sets that arrived before the
    calibration are labelled from a bounded backlog once it is done.
@@ -57,6 +60,15 @@ class CalibrationNode(Node):
         self.cameras = declare(self, "cameras", [], "camera names, camera 0 defines the frame")
         if len(self.cameras) < 2:
             raise ValueError(f"parameter 'cameras' needs at least 2 cameras, got {self.cameras}")
+        self.rig_frame = declare(
+            self,
+            "rig_frame",
+            "epipose_rig",
+            "the TF frame of the rig on /tf_static: camera 0's optical frame under this name, the "
+            "parent of every camera's optical frame",
+        )
+        if not self.rig_frame:
+            raise ValueError("parameter 'rig_frame' is empty: name the rig's TF frame")
         defaults = LabelingOptions()
         self.options = LabelingOptions(
             min_frames=declare(
@@ -188,6 +200,7 @@ class CalibrationNode(Node):
             for camera in self.cameras
         }
         self._extrinsics = self.create_publisher(PoseArray, "epipose/extrinsics", LATCHED_QOS)
+        self._tf_static = self._tf_static_publisher()
         self._markers = self.create_publisher(MarkerArray, "epipose/skeleton", 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(Trigger, "epipose/recalibrate", self._on_recalibrate)
@@ -332,14 +345,26 @@ class CalibrationNode(Node):
         self.quality = {"source": path, "scale": "known_extrinsics", "units": units}
         self._install([by_name[camera] for camera in self.cameras])
 
+    def _tf_static_publisher(self):
+        """/tf_static, latched as tf2_ros' static broadcaster offers it; None without tf2_msgs."""
+        try:
+            message_class = conversions.tf_message_class()
+        except ImportError as error:
+            self.get_logger().warning(f"no camera frames on /tf_static: {error}")
+            return None
+        return self.create_publisher(message_class, "/tf_static", LATCHED_QOS)
+
     def _install(self, cameras: list[Camera]) -> None:
         """Publish and save the calibration, then label the backlog with it."""
+        now_ns = self.get_clock().now().nanoseconds
+        frames = [self._frame_id(index, None) for index in range(len(self.cameras))]
         self._extrinsics.publish(
-            conversions.extrinsics_to_pose_array(
-                cameras,
-                conversions.header(self.get_clock().now().nanoseconds, self._frame_id(0, None)),
-            )
+            conversions.extrinsics_to_pose_array(cameras, conversions.header(now_ns, frames[0]))
         )
+        if self._tf_static is not None:
+            self._tf_static.publish(
+                conversions.extrinsics_to_tf(cameras, frames, self.rig_frame, now_ns)
+            )
         if self.calibration_file:
             try:
                 units, scale = self.quality.get("units"), self.quality.get("scale")

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point, Pose, PoseArray
+from geometry_msgs.msg import Point, Pose, PoseArray, TransformStamped
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
@@ -50,6 +50,7 @@ __all__ = [
     "diagnostic_array",
     "diagnostic_values",
     "extrinsics_to_pose_array",
+    "extrinsics_to_tf",
     "header",
     "image_message_to_array",
     "image_to_array",
@@ -60,6 +61,8 @@ __all__ = [
     "pose2d_to_cloud",
     "pose3d_to_cloud",
     "pose_array_to_extrinsics",
+    "tf_message_class",
+    "tf_to_extrinsics",
     "read_pose2d",
     "read_pose3d",
     "skeleton_markers",
@@ -112,8 +115,8 @@ class MessageError(ValueError):
 
     ``cause`` is a short key for counting (``rejected_<cause>`` in a node's diagnostics):
     'stamp', 'cloud_fields', 'cloud_layout', 'image_encoding', 'image_layout', 'image_size',
-    'image_too_large', 'compressed_format', 'compressed_decode', 'camera_info', 'extrinsics' or
-    'pose_shape'.
+    'image_too_large', 'compressed_format', 'compressed_decode', 'camera_info', 'extrinsics',
+    'tf' or 'pose_shape'.
     """
 
     def __init__(self, text: str, cause: str = "malformed"):
@@ -710,3 +713,64 @@ def diagnostic_array(
 def diagnostic_values(message: DiagnosticArray) -> dict[str, dict[str, str]]:
     """{status name: {key: value}} of a DiagnosticArray (values as the strings sent)."""
     return {status.name: {kv.key: kv.value for kv in status.values} for status in message.status}
+
+
+# ---------------------------------------------------------------- TF
+
+
+def tf_message_class() -> type:
+    """tf2_msgs/msg/TFMessage; ImportError saying how to build it where it is missing (the
+    PyPI ROS wheels have no tf2_msgs: ``make venv`` builds it from interfaces/)."""
+    try:
+        from tf2_msgs.msg import TFMessage
+    except ImportError as error:
+        raise ImportError(
+            "tf2_msgs is not installed: run `.venv/bin/python tools/build_interfaces.py` (make "
+            "venv does), or install ros-jazzy-tf2-msgs with an apt ROS"
+        ) from error
+    return TFMessage
+
+
+def extrinsics_to_tf(
+    cameras: Sequence[Camera], frames: Sequence[str], rig_frame: str, stamp_ns: int
+):
+    """A TFMessage with one transform per camera: ``rig_frame`` -> ``frames[i]`` (its optical
+    frame), the rig frame being camera 0's optical frame under another name (tf2's convention:
+    the transform maps child coordinates into the parent frame)."""
+    if len(frames) != len(cameras):
+        raise ValueError(f"{len(cameras)} cameras but {len(frames)} frame names")
+    transforms = []
+    for camera, frame in zip(cameras, frames, strict=True):
+        # camera-to-rig: x_rig = R_0 R_i^T (x_i - t_i) + t_0
+        rotation = cameras[0].R @ camera.R.T
+        translation = cameras[0].t - rotation @ camera.t
+        transform = TransformStamped(header=header(stamp_ns, rig_frame), child_frame_id=frame)
+        value = transform.transform
+        value.translation.x, value.translation.y, value.translation.z = map(float, translation)
+        x, y, z, w = Rotation.from_matrix(rotation).as_quat()
+        value.rotation.x, value.rotation.y = float(x), float(y)
+        value.rotation.z, value.rotation.w = float(z), float(w)
+        transforms.append(transform)
+    return tf_message_class()(transforms=transforms)
+
+
+def tf_to_extrinsics(message) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{child frame: rig-to-camera (R (3, 3), t (3,))} of a TFMessage; MessageError when a
+    transform is not a finite rigid motion."""
+    extrinsics = {}
+    for transform in message.transforms:
+        rotation, translation = transform.transform.rotation, transform.transform.translation
+        quaternion = [rotation.x, rotation.y, rotation.z, rotation.w]
+        position = np.array([translation.x, translation.y, translation.z])
+        if not np.isfinite(quaternion).all() or np.linalg.norm(quaternion) < 1e-9:
+            raise MessageError(
+                f"transform to {transform.child_frame_id!r} has an invalid rotation {quaternion}",
+                "tf",
+            )
+        if not np.isfinite(position).all():
+            raise MessageError(
+                f"transform to {transform.child_frame_id!r} has a non-finite translation", "tf"
+            )
+        camera_to_rig = Rotation.from_quat(quaternion).as_matrix()
+        extrinsics[transform.child_frame_id] = (camera_to_rig.T, -camera_to_rig.T @ position)
+    return extrinsics

@@ -138,6 +138,30 @@ def test_pipeline_output_decodes_with_mcap_and_rosbags(pipeline_run):
     assert [f.name for f in by_mcap["/cam0/pose2d"][0].fields] == ["u", "v", "confidence"]
 
 
+def test_pipeline_output_has_every_camera_frame_on_tf_static(pipeline_run):
+    _, out = pipeline_run
+    rig = read_rig(TINY)
+    frames = [f"{name}_optical_frame" for name in rig.names]
+    with AnyReader([out]) as reader:
+        (connection,) = [c for c in reader.connections if c.topic == "/tf_static"]
+        assert connection.msgtype == "tf2_msgs/msg/TFMessage"
+        assert "transient_local" in str(connection.ext.offered_qos_profiles).lower()
+        (by_rosbags,) = [reader.deserialize(raw, connection.msgtype)
+                         for _, _, raw in reader.messages([connection])]  # fmt: skip
+    (by_mcap,) = _decoded_with_mcap(out)["/tf_static"]
+    for message in (by_rosbags, by_mcap):
+        assert [t.child_frame_id for t in message.transforms] == frames
+        assert {t.header.frame_id for t in message.transforms} == {"epipose_rig"}
+    # The same poses as /epipose/extrinsics, now by name: each camera against the reference.
+    named = conversions.tf_to_extrinsics(by_mcap)
+    errors = relative_rotation_errors_deg(
+        np.stack([named[frame][0] for frame in frames]),
+        np.stack([camera.R for camera in rig.reference]),
+    )
+    assert max(errors.values()) < 1.0
+    assert np.allclose(named[frames[0]][0], np.eye(3)) and np.allclose(named[frames[0]][1], 0)
+
+
 @pytest.mark.parametrize("bag", sorted(BAGS.glob("*.mcap")), ids=lambda p: p.name)
 def test_committed_bags_decode_with_both_readers(bag):
     by_mcap = _decoded_with_mcap(bag)
