@@ -1,11 +1,16 @@
 """Detector node: each camera's images in, its 2D human pose out as ``<cam>/pose2d``.
 
 Subscribes to ``<cam>/image_raw`` (or ``<cam>/image_raw/compressed``) and ``<cam>/camera_info``
-for every camera in the ``cameras`` parameter. Images go into a bounded drop-oldest queue that
-one worker thread empties through the chosen backend (``epipose_core.detectors``), so a slow
-model drops stale frames instead of backing up DDS. Every processed image gives one pose2d
-message with the image's header, also when nobody is seen (then with height 0), so that
-downstream nodes can tell "no person" from "no data".
+for every camera in the ``cameras`` parameter, images with sensor-data QoS and a small depth
+(``image_queue_depth``). Each camera's images go into a bounded drop-oldest queue of its own
+(``queue_size``) that one worker thread serves round robin through the chosen backend
+(``epipose_core.detectors``), so a slow model drops stale frames instead of backing up DDS and
+a fast camera cannot evict the others' frames; drops are counted per camera on /diagnostics.
+Every processed image gives one pose2d message with the image's header, also when nobody is
+seen (then with height 0), so that downstream nodes can tell "no person" from "no data".
+Malformed input is refused where it arrives (a compressed image by its header, before it is
+decoded) and counted as ``rejected_<cause>``, with one warning per cause (then at most every
+10 s).
 """
 
 from __future__ import annotations
@@ -22,12 +27,14 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from epipose_core.camera import Camera
 from epipose_core.detectors import BACKENDS, DetectorSettings, backend_named, make_detector
+from epipose_core.skeleton import H36M_JOINTS
 
 from . import conversions
-from .parameters import declare
+from .parameters import declare, declare_device, declare_diagnostics_period, declare_image_input
 from .qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
+from .rejections import RejectionLog
 from .spin import spin_node
-from .work_queue import DropOldestQueue
+from .work_queue import FairQueues
 
 __all__ = ["DetectorNode", "main"]
 
@@ -43,21 +50,24 @@ class DetectorNode(Node):
             raise ValueError("parameter 'cameras' is empty: name the cameras, e.g. [cam0, cam1]")
         self.backend = declare(self, "backend", "mediapipe", f"2D pose backend: {list(BACKENDS)}")
         self._backend = backend_named(self.backend)
-        transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
-        reliable = declare(
-            self, "reliable_images", False, "subscribe to images reliably (bag replay)"
-        )
+        images = declare_image_input(self)
+        self._max_pixels = images.max_pixels
         capacity = declare(self, "queue_size", 2, "images waiting per camera", minimum=1)
         self.noise_px = declare(self, "noise_px", 0.0, "ground_truth: pixel noise", minimum=0.0)
         self.seed = declare(self, "seed", 0, "ground_truth: noise seed")
         self.checkpoint = declare(self, "checkpoint", "", "torch: the 2D model's checkpoint")
-        self.device = declare(self, "device", "cpu", "torch: 'cpu' or 'cuda[:N]'")
+        self.device = declare_device(
+            self, "torch: 'cpu' or 'cuda[:N]'", check_now=self._backend.needs_checkpoint
+        )
+        diagnostics_period = declare_diagnostics_period(self)
         if self._backend.needs_checkpoint and not self.checkpoint:
             raise ValueError(
                 f"backend '{self.backend}' needs parameter 'checkpoint' (a 2D model file)"
             )
 
-        self._queue: DropOldestQueue = DropOldestQueue(capacity * len(self.cameras))
+        self._queue: FairQueues = FairQueues(self.cameras, capacity)
+        self._rejections = RejectionLog(self.get_logger())
+        self._rejected_images = dict.fromkeys(self.cameras, 0)
         self._camera_info: dict[str, CameraInfo] = {}
         self._detectors: dict[str, object] = {}
         self._truth: OrderedDict[int, np.ndarray] = OrderedDict()
@@ -66,15 +76,13 @@ class DetectorNode(Node):
         self._published = dict.fromkeys(self.cameras, 0)
         self._errors = 0
         self._processing_s = 0.0
-        image_qos = RESULT_QOS if reliable else SENSOR_QOS
-        image_type, suffix = conversions.image_topic(transport)
         self._pose_publishers = {}
         for camera in self.cameras:
             self.create_subscription(
-                image_type,
-                f"{camera}/{suffix}",
-                lambda message, camera=camera: self._queue.put((camera, message)),
-                image_qos,
+                images.message_type,
+                f"{camera}/{images.topic_suffix}",
+                lambda message, camera=camera: self._on_image(camera, message),
+                images.qos,
             )
             self.create_subscription(
                 CameraInfo,
@@ -93,28 +101,60 @@ class DetectorNode(Node):
                 PoseArray, "epipose/reference_extrinsics", self._on_reference, LATCHED_QOS
             )
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(diagnostics_period, self._publish_diagnostics)
         self._worker = threading.Thread(target=self._work, name="detector", daemon=True)
         self._worker.start()
         self.get_logger().info(
-            f"detecting with '{self.backend}' on {len(self.cameras)} cameras ({suffix})"
+            f"detecting with '{self.backend}' on {len(self.cameras)} cameras "
+            f"({images.topic_suffix})"
         )
 
     # ------------------------------------------------------------ callbacks
 
+    def _on_image(self, camera: str, message) -> None:
+        """Checks what it can without decoding, then queues the image for the worker."""
+        try:
+            conversions.message_stamp_ns(message.header)
+            conversions.check_image_message(
+                message, self._camera_info.get(camera), self._max_pixels
+            )
+        except conversions.MessageError as error:
+            self._reject_image(camera, error)
+            return
+        self._queue.put(camera, message)
+
+    def _reject_image(self, camera: str, error: conversions.MessageError) -> None:
+        self._rejected_images[camera] += 1
+        self._rejections.reject(error.cause, f"{camera} image ignored: {error}")
+
     def _on_truth(self, message: PointCloud2) -> None:
         try:
+            stamp_ns = conversions.message_stamp_ns(message.header)
             points, _ = conversions.cloud_to_pose3d(message)
+            if points.shape[0] and points.shape[1] != len(H36M_JOINTS):
+                raise conversions.MessageError(
+                    f"{points.shape[1]} joints per person, expected the {len(H36M_JOINTS)} "
+                    "H36M joints",
+                    "keypoint_count",
+                )
         except conversions.MessageError as error:
-            self.get_logger().warning(f"ignoring ground truth: {error}", throttle_duration_sec=5)
+            self._rejections.reject(error.cause, f"epipose/ground_truth ignored: {error}")
             return
         with self._arrivals:
-            self._truth[conversions.stamp_to_ns(message.header.stamp)] = points
+            self._truth[stamp_ns] = points
             while len(self._truth) > _TRUTH_KEPT:
                 self._truth.popitem(last=False)
             self._arrivals.notify_all()
 
     def _on_camera_info(self, camera: str, message: CameraInfo) -> None:
+        try:
+            conversions.message_stamp_ns(message.header)
+            conversions.camera_info_to_camera(message, camera)
+        except conversions.MessageError as error:
+            self._rejections.reject(
+                error.cause, f"{camera}/camera_info ignored (the last good one is kept): {error}"
+            )
+            return
         with self._arrivals:
             self._camera_info[camera] = message
             self._arrivals.notify_all()
@@ -123,7 +163,10 @@ class DetectorNode(Node):
         try:
             poses = conversions.pose_array_to_extrinsics(message)
         except conversions.MessageError as error:
-            self.get_logger().error(f"ignoring reference extrinsics: {error}")
+            self._rejections.reject(
+                error.cause,
+                f"epipose/reference_extrinsics ignored (the last good ones are kept): {error}",
+            )
             return
         with self._arrivals:
             self._reference_poses = poses
@@ -140,10 +183,13 @@ class DetectorNode(Node):
             started = time.perf_counter()
             try:
                 self._detect(camera, message)
+            except conversions.MessageError as error:  # found only once decoded
+                self._reject_image(camera, error)
             except Exception as error:  # a bad frame must not stop the node
                 self._errors += 1
                 self.get_logger().warning(
-                    f"{camera}: frame skipped: {error}", throttle_duration_sec=2
+                    f"{camera}: frame skipped: {type(error).__name__}: {error}",
+                    throttle_duration_sec=2,
                 )
             self._processing_s += time.perf_counter() - started
 
@@ -154,7 +200,7 @@ class DetectorNode(Node):
                 f"{camera}: no camera_info received yet; image size is not checked",
                 throttle_duration_sec=10,
             )
-        pixels = conversions.image_message_to_array(message, info)
+        pixels = conversions.image_message_to_array(message, info, self._max_pixels)
         stamp_ns = conversions.stamp_to_ns(message.header.stamp)
         detector = self._detector(camera, info)
         truth = self._truth_at(stamp_ns) if self._backend.needs_truth else None
@@ -210,35 +256,51 @@ class DetectorNode(Node):
 
     def _publish_diagnostics(self) -> None:
         published = sum(self._published.values())
-        level = DiagnosticStatus.OK if self._queue.dropped == 0 else DiagnosticStatus.WARN
+        dropped = self._queue.total_dropped
+        level = DiagnosticStatus.OK if dropped == 0 else DiagnosticStatus.WARN
+        per_camera = {
+            f"{what}/{camera}": counts[camera]
+            for camera in self.cameras
+            for what, counts in (
+                ("received", self._queue.accepted),
+                ("published", self._published),
+                ("dropped_oldest", self._queue.dropped),
+                ("rejected", self._rejected_images),
+            )
+        }
         values = {
             "backend": self.backend,
             "handled": self.stats()["handled"],
             "published": published,
-            "dropped_oldest": self._queue.dropped,
+            "dropped_oldest": dropped,
             "errors": self._errors,
+            "rejected_images": sum(self._rejected_images.values()),
             "mean_ms_per_frame": round(1000 * self._processing_s / max(published, 1), 2),
-            **{f"published/{camera}": count for camera, count in self._published.items()},
+            **self._rejections.diagnostic_values(),
+            **per_camera,
         }
         self._diagnostics.publish(
             conversions.diagnostic_array(
                 self.get_clock().now().nanoseconds,
                 "epipose/detector",
                 level,
-                f"{published} poses, {self._queue.dropped} frames dropped",
+                f"{published} poses, {dropped} frames dropped",
                 values,
             )
         )
 
     def stats(self) -> dict[str, int]:
-        """Images published, dropped, failed, and all images received ("handled" once the
-        worker is idle)."""
+        """Images published, dropped, failed, refused, and all images received ("handled"
+        once the worker is idle)."""
         published = sum(self._published.values())
+        dropped = self._queue.total_dropped
+        rejected = sum(self._rejected_images.values())
         return {
             "published": published,
-            "dropped": self._queue.dropped,
+            "dropped": dropped,
             "errors": self._errors,
-            "handled": published + self._queue.dropped + self._errors - len(self._queue),
+            "rejected": rejected,
+            "handled": published + dropped + self._errors + rejected - len(self._queue),
         }
 
     def destroy_node(self) -> None:

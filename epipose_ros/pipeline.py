@@ -393,9 +393,20 @@ def _detector_overrides(rig: BagRig, backend: str, options: PipelineOptions) -> 
         Parameter("cameras", value=rig.names),
         Parameter("backend", value=backend),
         Parameter("image_transport", value="compressed" if rig.compressed else "raw"),
-        Parameter("reliable_images", value=True),
+        *_lockstep_image_parameters(rig),
+        # The lockstep lets 2 frames per camera be in flight, unevenly when a camera skips.
+        Parameter("queue_size", value=2 * len(rig.names)),
         Parameter("noise_px", value=float(options.noise_px)),
         Parameter("checkpoint", value=str(options.checkpoint or "")),
+    ]
+
+
+def _lockstep_image_parameters(rig: BagRig) -> list[Parameter]:
+    """Images reliable, with a reader as deep as the frames the lockstep lets be in flight:
+    the player waits for the detector, so a reader never holds more."""
+    return [
+        Parameter("reliable_images", value=True),
+        Parameter("image_queue_depth", value=2 * len(rig.names)),
     ]
 
 
@@ -421,7 +432,7 @@ def _trainer_overrides(
         Parameter("dataset_dir", value=str(folder / "dataset")),
         Parameter("run_dir", value=str(folder / "run")),
         Parameter("image_transport", value="compressed" if rig.compressed else "raw"),
-        Parameter("reliable_images", value=True),
+        *_lockstep_image_parameters(rig),
         Parameter("model_kind", value=_model_kind(options)),
         Parameter("max_steps", value=_train_steps(options)),
         *(
@@ -482,8 +493,13 @@ def _first_pass(
     progress = tqdm(total=rig.frames * len(cameras), desc="pipeline", unit="image")
 
     def detector_answered() -> int:
-        # A pose2d per image; an image that fails is counted in the detector's diagnostics.
-        return monitor.count("/pose2d") + int(monitor.number("epipose/detector", "errors"))
+        # A pose2d per image; an image that fails or is refused is counted in the detector's
+        # diagnostics.
+        return (
+            monitor.count("/pose2d")
+            + int(monitor.number("epipose/detector", "errors"))
+            + int(monitor.number("epipose/detector", "rejected_images"))
+        )
 
     pace = _Lockstep(
         rig.image_topics,

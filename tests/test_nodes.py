@@ -191,7 +191,8 @@ def test_detector_node_reports_bad_images_and_keeps_running(ros):
     images.publish(conversions.array_to_image(pixels, message_header))  # disagrees with info
     odd = Image(header=message_header, height=2, width=2, encoding="32FC1", step=8, data=bytes(16))
     images.publish(odd)
-    assert wait_for(lambda: node.stats()["errors"] == 2)
+    assert wait_for(lambda: node.stats()["rejected"] == 2)  # refused before decoding
+    assert node._rejections.counts == {"image_size": 1, "image_encoding": 1}
     info.width, info.height = 160, 120
     infos.publish(info)
     assert wait_for(lambda: node._camera_info["cam0"].width == 160)
