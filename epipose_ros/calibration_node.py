@@ -32,7 +32,9 @@ from visualization_msgs.msg import MarkerArray
 from epipose_core.calibration_io import calibration_units, load_calibration, save_calibration
 from epipose_core.camera import Camera
 from epipose_core.labeling import (
+    CALIBRATION_COLUMNS,
     N_H36M,
+    TRIANGULATION_METHODS,
     CorrespondenceBuffer,
     LabelingOptions,
     calibrate_from_buffer,
@@ -42,14 +44,35 @@ from epipose_core.labeling import (
 from epipose_core.sync import ApproximateTimeSync
 
 from . import conversions
-from .parameters import declare
+from .parameters import declare, declare_choice, declare_diagnostics_period
 from .qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
+from .rejections import RejectionLog
 from .spin import spin_node
 
 __all__ = ["CalibrationNode", "main"]
 
 # Spreads a backlog's labels out a little, so that subscribers' queues are not overrun.
 _BACKLOG_PAUSE_S = 0.002
+
+
+_STAMP_REJECTIONS = {
+    "implausible": "is far ahead of the other cameras' newest stamps (max_stamp_lead_ms): "
+    "refused, not taken as the rig's time",
+    "out_of_order": "is not newer than this camera's previous pose2d",
+}
+
+
+def _same_intrinsics(first: CameraInfo, second: CameraInfo) -> bool:
+    """Whether ``second`` says what the accepted ``first`` said (a camera repeats its
+    camera_info with every frame: checked again only when it changes)."""
+    return (
+        first.width == second.width
+        and first.height == second.height
+        and first.distortion_model == second.distortion_model
+        and list(first.k) == list(second.k)
+        and list(first.d) == list(second.d)
+        and second.header.stamp.nanosec < 1_000_000_000
+    )
 
 
 class CalibrationNode(Node):
@@ -105,11 +128,13 @@ class CalibrationNode(Node):
                 "stature (m) that sets the metric scale; 0: none",
                 minimum=0.0,
             ),
-            columns=declare(
+            columns=declare_choice(
                 self,
                 "calibration_keypoints",
                 defaults.columns,
-                "'auto', 'h36m' or 'all': keypoints that calibrate",
+                CALIBRATION_COLUMNS,
+                "keypoints that calibrate: 'auto' (the detector's own after the H36M joints, when "
+                "it has them), 'h36m' or 'all'",
             ),
             min_confidence=declare(
                 self,
@@ -119,10 +144,11 @@ class CalibrationNode(Node):
                 minimum=0.0,
                 maximum=1.0,
             ),
-            triangulation=declare(
+            triangulation=declare_choice(
                 self,
                 "triangulation",
                 defaults.triangulation,
+                TRIANGULATION_METHODS,
                 "labels: 'robust' (drops disagreeing views), 'dlt', 'median' or 'polynomial'",
             ),
         )
@@ -147,6 +173,15 @@ class CalibrationNode(Node):
             "sets kept for labelling after calibration",
             minimum=0,
         )
+        lead_ms = declare(
+            self,
+            "max_stamp_lead_ms",
+            5000.0,
+            "a pose2d stamped this far ahead of the other cameras is refused as implausible; "
+            "0: any stamp",
+            minimum=0.0,
+        )
+        diagnostics_period = declare_diagnostics_period(self)
 
         n = len(self.cameras)
         self._sync = ApproximateTimeSync(
@@ -156,11 +191,14 @@ class CalibrationNode(Node):
             max_buffer=32,
             timeout_ns=int(max(timeout_ms, slop_ms) * 1e6),
             stopped_after_ns=int(stopped_ms * 1e6),
+            max_lead_ns=int(max(lead_ms, timeout_ms, slop_ms) * 1e6) if lead_ms > 0 else None,
         )
         self._buffer = CorrespondenceBuffer(n, self.options)
         self._backlog: deque = deque(maxlen=max(backlog, 1))
         self._lock = threading.RLock()
         self._camera_info: dict[str, CameraInfo] = {}
+        self._rejections = RejectionLog(self.get_logger())
+        self._keypoints: tuple[int, str] | None = None  # (per person, first camera) of the rig
         self._calibrated: list[Camera] | None = None
         self._calibrating = False
         self._auto_calibrate = True
@@ -177,6 +215,8 @@ class CalibrationNode(Node):
                 "label_messages",
                 "calibrations",
                 "failed_calibrations",
+                "backlog_dropped",
+                "errors",
             ),
             0,
         )
@@ -192,7 +232,7 @@ class CalibrationNode(Node):
             self.create_subscription(
                 CameraInfo,
                 f"{camera}/camera_info",
-                lambda message, camera=camera: self._camera_info.__setitem__(camera, message),
+                lambda message, camera=camera: self._on_camera_info(camera, message),
                 SENSOR_QOS,
             )
         self._label_publishers = {
@@ -205,7 +245,7 @@ class CalibrationNode(Node):
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(Trigger, "epipose/recalibrate", self._on_recalibrate)
         self.create_service(Trigger, "epipose/flush", self._on_flush)
-        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(diagnostics_period, self._publish_diagnostics)
         if extrinsics_file:
             self._use_known(extrinsics_file)
 
@@ -213,16 +253,74 @@ class CalibrationNode(Node):
 
     def _on_pose2d(self, camera: str, message: PointCloud2) -> None:
         try:
-            points2d, confidence = conversions.cloud_to_pose2d(message)
+            stamp_ns = conversions.message_stamp_ns(message.header)
+            reading = conversions.read_pose2d(message)
+            self._check_keypoints(camera, reading.points)
         except conversions.MessageError as error:
             self.counts["bad_messages"] += 1
-            self.get_logger().warning(f"{camera}/pose2d ignored: {error}", throttle_duration_sec=5)
+            self._rejections.reject(error.cause, f"{camera}/pose2d ignored: {error}")
             return
+        if reading.non_finite:
+            self._rejections.reject(
+                "non_finite_keypoints",
+                f"{camera}/pose2d: {reading.non_finite} keypoint(s) with a non-finite value and "
+                "a confidence above 0; taken as missing",
+            )
         self.counts["poses"] += 1
-        stamp_ns = conversions.stamp_to_ns(message.header.stamp)
-        item = (points2d, confidence, message.header.frame_id)
-        for synced in self._sync.add(camera, stamp_ns, item):
-            self._on_set(synced)
+        item = (reading.points, reading.confidence, message.header.frame_id)
+        try:
+            sets = self._sync.add(camera, stamp_ns, item)
+            rejection = self._sync.last_rejection
+            if rejection in _STAMP_REJECTIONS:
+                self._rejections.reject(
+                    f"{rejection}_stamp",
+                    f"{camera}/pose2d stamped {stamp_ns} ns {_STAMP_REJECTIONS[rejection]}",
+                )
+            for synced in sets:
+                self._on_set(synced)
+        except Exception as error:  # a bug must not stop the node: counted and named
+            self.counts["errors"] += 1
+            self.get_logger().error(
+                f"{camera}/pose2d at {stamp_ns} ns: {type(error).__name__}: {error}",
+                throttle_duration_sec=5,
+            )
+
+    def _check_keypoints(self, camera: str, points2d) -> None:
+        """Every camera's detections must have the rig's keypoint count (that of the first
+        detection), so that a frame's views stack; an empty detection has none to check."""
+        people, keypoints = points2d.shape[:2]
+        if people == 0:
+            return
+        if keypoints < N_H36M:
+            raise conversions.MessageError(
+                f"{keypoints} keypoints per person, but pose2d starts with the {N_H36M} H36M "
+                "joints",
+                "keypoint_count",
+            )
+        if self._keypoints is None:
+            self._keypoints = (keypoints, camera)
+        elif keypoints != self._keypoints[0]:
+            raise conversions.MessageError(
+                f"{keypoints} keypoints per person, but this rig's detections have "
+                f"{self._keypoints[0]} (first from {self._keypoints[1]}): run one detector "
+                "backend for every camera, and restart this node to change it",
+                "keypoint_count",
+            )
+
+    def _on_camera_info(self, camera: str, message: CameraInfo) -> None:
+        previous = self._camera_info.get(camera)
+        if previous is not None and _same_intrinsics(previous, message):
+            self._camera_info[camera] = message
+            return
+        try:
+            conversions.message_stamp_ns(message.header)
+            conversions.camera_info_to_camera(message, camera)
+        except conversions.MessageError as error:
+            self._rejections.reject(
+                error.cause, f"{camera}/camera_info ignored (the last good one is kept): {error}"
+            )
+            return
+        self._camera_info[camera] = message
 
     def _on_set(self, synced) -> None:
         self.counts["sets"] += 1
@@ -236,6 +334,14 @@ class CalibrationNode(Node):
                 if self._calibrated is None and self._auto_calibrate and self._buffer.ready:
                     self._start_calibration()
             if self._calibrated is None or (self._calibrating and self._backlog):
+                if len(self._backlog) == self._backlog.maxlen:
+                    self.counts["backlog_dropped"] += 1
+                    self.get_logger().warning(
+                        f"the backlog is full ({self._backlog.maxlen} sets): its oldest set is "
+                        f"dropped unlabelled ({self.counts['backlog_dropped']} so far); raise "
+                        "'backlog' to keep more until the calibration is done",
+                        throttle_duration_sec=10,
+                    )
                 self._backlog.append(frame)
                 return
             cameras = self._calibrated
@@ -432,6 +538,7 @@ class CalibrationNode(Node):
             "state": self._state(),
             "busy": self.busy,
             **self.counts,
+            **self._rejections.diagnostic_values(),
             **self.quality,
             **{f"sync/{k}": v for k, v in vars(statistics).items()},
         }
