@@ -218,7 +218,9 @@ class InferenceNode(Node):
                 f"{self.camera}/camera_info ignored (the last good one is kept): {error}",
             )
             return
-        self._intrinsics = (message, camera)
+        with self._poses_ready:
+            self._intrinsics = (message, camera)
+            self._poses_ready.notify_all()
 
     @property
     def _info(self) -> CameraInfo | None:
@@ -274,6 +276,8 @@ class InferenceNode(Node):
     def _infer(self, message) -> None:
         """One image (image network) or a pose2d's (header, points, confidences) (lifter) to
         one published skeleton."""
+        with self._poses_ready:  # topics arrive in any order: give camera_info a moment
+            self._poses_ready.wait_for(lambda: self._intrinsics is not None, _POSE_WAIT_S)
         if self._intrinsics is None:
             raise ValueError(f"no camera_info on {self.camera}/camera_info yet")
         info, camera = self._intrinsics

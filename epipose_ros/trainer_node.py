@@ -12,6 +12,9 @@ progress on /diagnostics (step, loss, images/s, checkpoint), writes ``run_dir/la
 set) are done. Killed and started again it resumes from the last checkpoint with the store
 intact. ``pairing_window`` bounds how many stamps wait for their partners: labels come only
 after the rig is calibrated, so replaying a bag wants it as long as the calibration backlog.
+Malformed input (a cloud or image that does not convert, an invalid stamp, a camera_info without
+valid intrinsics) is refused where it arrives, before it waits for a partner, and counted as
+``rejected_<cause>`` in /diagnostics with one warning per cause (then at most every 10 s).
 """
 
 from __future__ import annotations
@@ -37,8 +40,15 @@ from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, buil
 from epipose_core.training.targets import crop_around, crop_image
 
 from . import conversions
-from .parameters import declare
+from .parameters import (
+    declare,
+    declare_choice,
+    declare_device,
+    declare_diagnostics_period,
+    declare_image_input,
+)
 from .qos import RESULT_QOS, SENSOR_QOS
+from .rejections import RejectionLog
 from .spin import spin_node
 
 __all__ = ["TrainerNode", "main"]
@@ -63,7 +73,7 @@ class TrainerNode(Node):
         run = declare(self, "run_dir", "epipose_run", "checkpoints go here (last.pt)")
         size = declare(self, "input_size", 128, "crop side in pixels", minimum=32)
         config = ModelConfig(
-            backbone=declare(self, "backbone", 18, "ResNet depth: 18, 34 or 50"),
+            backbone=declare_choice(self, "backbone", 18, (18, 34, 50), "ResNet depth"),
             n_joints=N_H36M,
             depth_bins=declare(self, "depth_bins", 64, "depth resolution", minimum=2),
             input_size=size,
@@ -80,13 +90,13 @@ class TrainerNode(Node):
             self, "checkpoint_period_s", 60.0, "seconds between checkpoints", minimum=0.1
         )
         batch = declare(self, "batch_size", 32, "images per step (image model)", minimum=1)
-        self.model_kind = declare(
-            self, "model_kind", "lifter", "'lifter' (2D keypoints to 3D) or 'image' (crops)"
+        self.model_kind = declare_choice(
+            self,
+            "model_kind",
+            "lifter",
+            tuple(KINDS),
+            "'lifter' (2D keypoints to 3D) or 'image' (crops)",
         )
-        if self.model_kind not in KINDS:
-            raise ValueError(
-                f"parameter 'model_kind' must be one of {list(KINDS)}, got '{self.model_kind}'"
-            )
         self.max_steps = declare(
             self,
             "max_steps",
@@ -99,9 +109,10 @@ class TrainerNode(Node):
         self.pairing_window = declare(
             self, "pairing_window", 90, "stamps kept per camera while waiting", minimum=1
         )
-        transport = declare(self, "image_transport", "raw", "'raw' (Image) or 'compressed'")
-        reliable = declare(self, "reliable_images", False, "subscribe to images reliably")
-        device = declare(self, "device", "cpu", "'cpu' or 'cuda[:N]'")
+        images = declare_image_input(self)
+        self._max_pixels = images.max_pixels
+        device = declare_device(self, "where the model trains: 'cpu' or 'cuda[:N]'")
+        diagnostics_period = declare_diagnostics_period(self)
         self._init_checkpoint = declare(
             self,
             "init_checkpoint",
@@ -135,13 +146,13 @@ class TrainerNode(Node):
         self.skipped = dict.fromkeys(SKIP_REASONS, 0)  # labels that gave no sample, by cause
         self.checkpoints = 0
         self.received = {"image": 0, "pose": 0, "label": 0}
-        image_type, suffix = conversions.image_topic(transport)
+        self._rejections = RejectionLog(self.get_logger())
         for camera in self.cameras:
             self.create_subscription(
-                image_type,
-                f"{camera}/{suffix}",
+                images.message_type,
+                f"{camera}/{images.topic_suffix}",
                 lambda m, c=camera: self._arrive(c, "image", m),
-                RESULT_QOS if reliable else SENSOR_QOS,
+                images.qos,
             )
             self.create_subscription(
                 PointCloud2,
@@ -158,12 +169,12 @@ class TrainerNode(Node):
             self.create_subscription(
                 CameraInfo,
                 f"{camera}/camera_info",
-                lambda m, c=camera: self._info.__setitem__(c, m),
+                lambda m, c=camera: self._on_camera_info(c, m),
                 SENSOR_QOS,
             )
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(Trigger, "epipose/save_checkpoint", self._on_save)
-        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(diagnostics_period, self._publish_diagnostics)
         self._worker = threading.Thread(
             target=self._train, args=(run, max(1, batch), device), name="trainer", daemon=True
         )
@@ -180,10 +191,47 @@ class TrainerNode(Node):
 
     def _arrive(self, camera: str, kind: str, message) -> None:
         try:
+            self._check(camera, kind, message)
             self._pair(camera, kind, message)
+        except conversions.MessageError as error:
+            topic = {"image": "image", "pose": "pose2d", "label": "pose3d_label"}[kind]
+            self._rejections.reject(error.cause, f"{camera}/{topic} ignored: {error}")
         finally:
             with self._lock:
                 self.received[kind] += 1  # counted once handled: a waiter sees it stored
+
+    def _check(self, camera: str, kind: str, message) -> None:
+        """What can be checked of a message on its own (MessageError otherwise), so that a
+        broken one never waits for a partner; an image is not decoded here."""
+        conversions.message_stamp_ns(message.header)
+        if kind == "image":
+            conversions.check_image_message(message, self._info.get(camera), self._max_pixels)
+            return
+        reading = (conversions.read_pose2d if kind == "pose" else conversions.read_pose3d)(message)
+        people, keypoints = reading.points.shape[:2]
+        if people and (keypoints < N_H36M or (kind == "label" and keypoints != N_H36M)):
+            expected = f"the {N_H36M} H36M joints" + (" first" if kind == "pose" else "")
+            raise conversions.MessageError(
+                f"{keypoints} keypoints per person, expected {expected}", "keypoint_count"
+            )
+        if reading.non_finite:
+            self._rejections.reject(
+                "non_finite_keypoints",
+                f"{camera}/{'pose2d' if kind == 'pose' else 'pose3d_label'}: "
+                f"{reading.non_finite} keypoint(s) with a non-finite value and a confidence "
+                "above 0; taken as missing",
+            )
+
+    def _on_camera_info(self, camera: str, message: CameraInfo) -> None:
+        try:
+            conversions.message_stamp_ns(message.header)
+            conversions.camera_info_to_camera(message, camera)
+        except conversions.MessageError as error:
+            self._rejections.reject(
+                error.cause, f"{camera}/camera_info ignored (the last good one is kept): {error}"
+            )
+            return
+        self._info[camera] = message
 
     def _pair(self, camera: str, kind: str, message) -> None:
         """Image + pose2d of a stamp become a crop at once (so only small crops wait for the
@@ -221,10 +269,15 @@ class TrainerNode(Node):
                         self._pending[camera]["crop"][stamp] = cropped
                         return
             self._store(camera, stamp, cropped, label)
+        except conversions.MessageError as error:  # e.g. an image that fails to decode
+            self._rejections.reject(
+                error.cause, f"{camera}: sample of stamp {stamp} ns skipped: {error}"
+            )
         except Exception as error:  # a bad sample must not stop the node
             self.errors += 1
             self.get_logger().warning(
-                f"{camera}: sample skipped: {error}", throttle_duration_sec=5
+                f"{camera}: sample skipped: {type(error).__name__}: {error}",
+                throttle_duration_sec=5,
             )
 
     def _crop(self, camera: str, image, pose):
@@ -240,7 +293,7 @@ class TrainerNode(Node):
         crop = crop_around(points2d[0, :N_H36M], confidence2d[0, :N_H36M], size)
         if crop is None:
             return None
-        pixels = conversions.image_message_to_array(image, info)
+        pixels = conversions.image_message_to_array(image, info, self._max_pixels)
         keypoints = (points2d[0, :N_H36M], confidence2d[0, :N_H36M])
         return crop_image(pixels, crop), keypoints, conversions.camera_info_to_camera(info, camera)
 
@@ -391,6 +444,7 @@ class TrainerNode(Node):
             "checkpoint": str(trainer.checkpoint),
             "checkpoints": self.checkpoints,
             "errors": self.errors,
+            **self._rejections.diagnostic_values(),
         }
         self._diagnostics.publish(
             conversions.diagnostic_array(
