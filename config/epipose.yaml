@@ -8,11 +8,15 @@ detector:
     backend: mediapipe          # mediapipe | ground_truth | torch
     image_transport: raw        # raw (sensor_msgs/Image) | compressed
     reliable_images: false      # true to replay a bag without losing frames
-    queue_size: 2               # images waiting per camera; older ones are dropped
+    image_queue_depth: 5        # images kept per camera in the subscription (keep last)
+    max_image_pixels: 40000000  # larger images are refused (compressed: before decoding)
+    queue_size: 2               # images waiting per camera for the model (round robin); the
+                                # oldest are dropped and counted per camera
     noise_px: 0.0               # ground_truth backend only
     seed: 0
     checkpoint: ""              # torch backend: a 2D checkpoint (ours or the authors' MPII one)
-    device: cpu                 # torch backend: cpu | cuda | cuda:1
+    device: cpu                 # torch backend: cpu | cuda | cuda:N | mps
+    diagnostics_period_s: 1.0
 calibration:
   ros__parameters:
     cameras: [cam0, cam1, cam2, cam3]
@@ -31,7 +35,9 @@ calibration:
     calibration_file: ""        # e.g. rig.json, written after each calibration
     extrinsics_file: ""         # a known calibration: skips self-calibration
     publish_markers: true
-    backlog: 3000
+    backlog: 3000               # sets kept until calibrated; beyond, the oldest are dropped (counted)
+    max_stamp_lead_ms: 5000.0   # a pose2d stamped further ahead of the other cameras is refused
+    diagnostics_period_s: 1.0
 trainer:
   ros__parameters:
     cameras: [cam0, cam1, cam2, cam3]
@@ -47,10 +53,13 @@ trainer:
     training_enabled: true        # false: collect samples only (settable while running)
     checkpoint_period_s: 60.0
     pairing_window: 90            # stamps an image waits for its label
-    image_transport: raw
-    reliable_images: false
-    device: cpu
+    image_transport: raw          # raw | compressed
+    reliable_images: false        # true: reliable (lockstep replay); false: sensor-data QoS
+    image_queue_depth: 5          # images kept per camera in the subscription (keep last)
+    max_image_pixels: 40000000    # larger images are refused (compressed: before decoding)
+    device: cpu                   # cpu | cuda | cuda:N | mps
     init_checkpoint: ""           # image model: start from these weights (e.g. synthetic)
+    diagnostics_period_s: 1.0
 inference:
   ros__parameters:
     camera: cam0
