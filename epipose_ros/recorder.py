@@ -15,6 +15,13 @@ time as log time and the publisher's send time as publish time (with ``use_sim_t
 clock gives the log time, as in rosbag2). The writer finishes a chunk every ``flush_period_s`` at
 the latest, so a recorder killed without warning loses at most that much; SIGINT and SIGTERM
 close the file properly and lose nothing.
+
+A write that fails (a full disk, a file size limit) is logged as an error naming the topic and
+the cause, and from then on nothing more is written to the file (a half-written chunk would
+make what follows it unreadable, and the writer would keep the unwritten chunk in memory): the
+chunks finished before stay on disk and readable, every message not recorded is counted per
+topic (:attr:`write_errors`, logged at most every 5 s), and the process ends with status 1 so
+that a script notices the recording is incomplete.
 """
 
 from __future__ import annotations
@@ -96,12 +103,15 @@ class BagRecorder(Node):
             super().destroy_node()
             raise
         self._topic_subscriptions: dict[str, Subscription] = {}
+        self._write_errors: dict[str, int] = {}
+        self._last_write_error = ""
+        self._writing_failed = False
         self._skipped: set[str] = set()
         self._stopped: frozenset[str] = frozenset()
         self._lock = threading.Lock()
         self._closed = False
         self._discovery_timer = self.create_timer(discovery_period_s, self.discover)
-        self._flush_timer = self.create_timer(flush_period_s, self._writer.flush)
+        self._flush_timer = self.create_timer(flush_period_s, self._flush)
         what = "all topics" if self._requested is None else ", ".join(sorted(self._requested))
         self.get_logger().info(f"recording {what} into {output}")
         self.discover()
@@ -119,6 +129,41 @@ class BagRecorder(Node):
     @property
     def message_counts(self) -> dict[str, int]:
         return self._writer.topic_counts
+
+    @property
+    def write_errors(self) -> dict[str, int]:
+        """Topic (or '(flush)', '(close)') -> writes that failed; empty when all went well."""
+        with self._lock:
+            return dict(self._write_errors)
+
+    def _write_failed(self, what: str, error: Exception | None) -> None:
+        """Count a write that failed (``error``) or was not tried since one failed (None)."""
+        with self._lock:
+            first = not self._writing_failed
+            self._writing_failed = True
+            self._write_errors[what] = self._write_errors.get(what, 0) + 1
+            total = sum(self._write_errors.values())
+            if error is not None and first:
+                self._last_write_error = f"{type(error).__name__}: {error}"
+        if first:
+            self.get_logger().error(
+                f"could not write {what} to {self.path}: {self._last_write_error}; recording "
+                "stops here, what was written before stays in the file"
+            )
+        else:
+            self.get_logger().error(
+                f"{total} message(s) not recorded since the write error "
+                f"({self._last_write_error})",
+                throttle_duration_sec=5,
+            )
+
+    def _flush(self) -> None:
+        if self._writing_failed:
+            return
+        try:
+            self._writer.flush()
+        except OSError as error:
+            self._write_failed("(flush)", error)
 
     def stop_recording(self, topics: Iterable[str]) -> None:
         """Record nothing more on ``topics``; what they brought so far stays in the file."""
@@ -175,6 +220,9 @@ class BagRecorder(Node):
     ) -> None:
         if self._closed or topic in self._stopped:
             return
+        if self._writing_failed:
+            self._write_failed(topic, None)
+            return
         # The middleware's receive time, as rosbag2 Jazzy records: a busy executor delivers
         # callbacks in bursts, the stamps still say when each message came in. With sim time
         # the node's clock is the bag's time base instead.
@@ -184,9 +232,10 @@ class BagRecorder(Node):
         sent = info.get("source_timestamp") or received
         try:
             self._writer.write(topic, data, received, type_name, publish_time_ns=sent)
-        except ValueError:
-            # Closed between the check and the write: the file is already finished.
-            pass
+        except (OSError, ValueError) as error:
+            if self._writer.closed:
+                return  # closed between the check and the write: the file is finished
+            self._write_failed(topic, error)
 
     def close(self) -> None:
         """Stop recording and finish the file (summary, index); logs what was recorded."""
@@ -198,11 +247,24 @@ class BagRecorder(Node):
             self.destroy_timer(self._flush_timer)
             for subscription in self._topic_subscriptions.values():
                 self.destroy_subscription(subscription)
-        self._writer.close()
+        try:
+            self._writer.close()
+        except OSError as error:
+            self._write_failed("(close)", error)
         counts = self._writer.topic_counts
         detail = ", ".join(f"{topic} {count}" for topic, count in counts.items()) or "no topics"
-        self.get_logger().info(
-            f"wrote {self._writer.message_count} messages to {self.path} ({detail})"
+        errors = self.write_errors
+        if not errors:
+            self.get_logger().info(
+                f"wrote {self._writer.message_count} messages to {self.path} ({detail})"
+            )
+            return
+        listed = ", ".join(f"{what} {count}" for what, count in errors.items())
+        self.get_logger().error(
+            f"{sum(errors.values())} write(s) failed or not tried ({listed}), the first: "
+            f"{self._last_write_error}; of the {self._writer.message_count} messages that "
+            f"reached the writer ({detail}), {self.path} holds those of the chunks finished "
+            "before it (epipose bag info counts them)"
         )
 
     def destroy_node(self) -> None:
@@ -242,6 +304,7 @@ def main(args: Sequence[str] | None = None) -> None:
         number: signal.signal(number, request_stop) for number in (signal.SIGINT, signal.SIGTERM)
     }
     recorder = None
+    failed = False
     executor = SingleThreadedExecutor()
     try:
         recorder = BagRecorder(
@@ -263,12 +326,15 @@ def main(args: Sequence[str] | None = None) -> None:
     finally:
         if recorder is not None:
             recorder.close()
+            failed = bool(recorder.write_errors)
             executor.remove_node(recorder)
             recorder.destroy_node()
         executor.shutdown()
         rclpy.try_shutdown()
         for number, handler in previous.items():
             signal.signal(number, handler)
+    if failed:
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

@@ -300,3 +300,64 @@ def test_a_killed_recorder_leaves_what_it_flushed(tmp_path: Path):
     assert chatter == [f"message {index}" for index in range(20)]
     assert reader.damage is not None and reader.damage.kind == "truncated"
     assert "after 21 complete messages" in str(reader.damage)
+
+
+def _limit_file_size() -> None:
+    """In the recorder process: files may not grow past 3 MB (writes then fail with EFBIG, as
+    on a full disk) and SIGXFSZ, which would kill it instead, is ignored."""
+    import resource
+
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (3_000_000, 3_000_000))
+
+
+def test_a_recorder_whose_writes_fail_reports_them_and_keeps_what_it_wrote(tmp_path: Path):
+    out = tmp_path / "full.mcap"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "epipose_ros.recorder", "-o", str(out), "/frames"]
+        + ["--flush-period", "0.2", "--compression", "none"],
+        cwd=ROOT,
+        env=os.environ.copy(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=_limit_file_size,
+    )
+    context = Context()
+    rclpy.init(args=None, context=context)
+    node = Node("frame_source", context=context)
+    payload = os.urandom(200_000)
+
+    def publish(count: int, first: int) -> None:
+        for index in range(first, first + count):
+            frame = Image(height=1, width=len(payload), encoding="mono8", step=len(payload))
+            frame.data = payload
+            frame.header.frame_id = f"frame {index}"
+            frames.publish(frame)
+            time.sleep(0.02)
+
+    try:
+        frames = node.create_publisher(Image, "/frames", QoSProfile(depth=50))
+        wait_for(lambda: frames.get_subscription_count() > 0, 15.0, "the recorder to subscribe")
+        publish(3, 0)
+        time.sleep(0.6)  # flushed: 600 kB on disk
+        publish(20, 3)  # 4 MB more: past the limit
+        time.sleep(0.6)
+        publish(3, 23)  # after the failure: counted, not written
+        time.sleep(0.4)
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert process.returncode == 1, output
+    assert "could not write" in output and "File too large" in output, output
+    assert "write(s) failed or not tried" in output, output
+    reader = BagReader(out)
+    recorded = [m.message.header.frame_id for m in reader.messages(strict=False)]
+    assert recorded[:3] == ["frame 0", "frame 1", "frame 2"], recorded
+    assert recorded == [f"frame {index}" for index in range(len(recorded))]  # a prefix, intact
+    assert len(recorded) < 23
