@@ -3,18 +3,21 @@
 from __future__ import annotations
 
 import json
+import time
 
+import cv2
 import numpy as np
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rclpy.parameter import Parameter
 from ros_fixtures import RosHarness, wait_for
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
 
 from epipose_core.calibration_io import save_calibration
 from epipose_core.geometry import relative_rotation_errors_deg
-from epipose_core.synthetic import make_scene
+from epipose_core.synthetic import make_scene, ring_of_cameras, walking_person
 from epipose_ros import conversions
 from epipose_ros.calibration_node import CalibrationNode
 from epipose_ros.detector_node import DetectorNode
@@ -200,6 +203,128 @@ def test_detector_node_reports_bad_images_and_keeps_running(ros):
     assert wait_for(lambda: len(poses) == 2, 30)
     assert poses[1].height == 0  # nobody in a grey image, and the message says so
     assert poses[1].header.stamp == message_header.stamp
+
+
+def _costly_png(width: int, height: int) -> bytes:
+    """A gradient PNG: 17 kB on the wire at 2400 x 1800, about 20 ms for the detector to decode
+    (a slow model, without the CPU threads of a real one that would starve DDS here)."""
+    ramp_x = np.linspace(0, 255, width)[None, :].repeat(height, 0)
+    ramp_y = np.linspace(0, 255, height)[:, None].repeat(width, 1)
+    pixels = np.stack([ramp_x, ramp_y, np.full_like(ramp_x, 90)], -1).astype(np.uint8)
+    ok, encoded = cv2.imencode(".png", pixels, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    assert ok
+    return encoded.tobytes()
+
+
+class _DetectorStatus:
+    """The detector's latest /diagnostics values, as a user's tool sees them."""
+
+    def __init__(self, node):
+        self.values: dict[str, str] = {}
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._on_status, 50)
+
+    def _on_status(self, message) -> None:
+        for status in message.status:
+            if status.name == "epipose/detector":
+                self.values = {item.key: item.value for item in status.values}
+
+    def number(self, key: str) -> int:
+        return int(float(self.values.get(key, 0)))
+
+
+def test_a_camera_four_times_as_fast_does_not_starve_the_others(ros):
+    """Per-camera queues served round robin: f0 sends 4 frames for each frame of f1..f3, and
+    together they send about twice what the detector can decode. Each camera gets all its
+    frames or the same share as the others (the shared queue gave f0 four times the others'),
+    and every frame that is not published is counted as dropped, per camera."""
+    names, rounds, size = ["f0", "f1", "f2", "f3"], 60, (2400, 1800)
+    cameras = ring_of_cameras(4, image_size=size, focal_px=1700.0)
+    ros.add(
+        DetectorNode(
+            context=ros.context,
+            parameter_overrides=[
+                Parameter("cameras", value=names),
+                Parameter("backend", value="ground_truth"),
+                Parameter("image_transport", value="compressed"),
+                Parameter("reliable_images", value=True),
+                Parameter("image_queue_depth", value=100),  # the detector's queues drop, not DDS
+                Parameter("diagnostics_period_s", value=0.1),
+            ],
+        )
+    )
+    source = ros.node("fair_source")
+    status = _DetectorStatus(source)
+    images = {
+        n: source.create_publisher(CompressedImage, f"{n}/image_raw/compressed", RESULT_QOS)
+        for n in names
+    }
+    infos = {n: source.create_publisher(CameraInfo, f"{n}/camera_info", 10) for n in names}
+    truth = source.create_publisher(PointCloud2, "epipose/ground_truth", RESULT_QOS)
+    reference = source.create_publisher(PoseArray, "epipose/reference_extrinsics", LATCHED_QOS)
+    poses = {n: [] for n in names}
+    for n in names:
+        source.create_subscription(PointCloud2, f"{n}/pose2d", poses[n].append, RESULT_QOS)
+    assert wait_for(lambda: all(p.get_subscription_count() > 0 for p in images.values()))
+    reference.publish(
+        conversions.extrinsics_to_pose_array(
+            cameras, conversions.header(STAMP0, "world"), relative_to_first=False
+        )
+    )
+    png = _costly_png(*size)
+    decode_s = []
+    for _ in range(5):
+        begun = time.perf_counter()
+        cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+        decode_s.append(time.perf_counter() - begun)
+    period_s = max(0.02, 7 * float(np.median(decode_s)) / 2)  # 7 frames a round: twice too many
+    joints = walking_person(1)[0][None]
+    sent = dict.fromkeys(names, 0)
+
+    def send(name: str, stamp: int) -> None:
+        truth.publish(conversions.pose3d_to_cloud(joints, None, conversions.header(stamp, "w")))
+        header = conversions.header(stamp, f"{name}_optical_frame")
+        images[name].publish(CompressedImage(header=header, format="png", data=png))
+        sent[name] += 1
+
+    for index, (name, camera) in enumerate(zip(names, cameras, strict=True)):
+        infos[name].publish(conversions.camera_to_camera_info(camera, conversions.header(0, "")))
+        send(name, STAMP0 - (index + 1) * 10_000_000)  # both ends matched: a pose comes back
+    assert wait_for(lambda: all(len(poses[n]) == 1 for n in names), 30)
+    started = time.monotonic()
+    for index in range(rounds):
+        stamps = [STAMP0 + (4 * index + k) * 10_000_000 for k in range(4)]
+        for stamp in stamps:
+            send("f0", stamp)
+        for name in names[1:]:
+            send(name, stamps[0])
+        time.sleep(max(0.0, started + (index + 1) * period_s - time.monotonic()))
+
+    def received() -> dict[str, int]:
+        return {n: status.number(f"received/{n}") for n in names}
+
+    # idle: every image that came in is published or dropped
+    assert wait_for(
+        lambda: (
+            status.number("handled") == sum(received().values()) >= 0.9 * sum(sent.values())
+            and sum(len(p) for p in poses.values()) == status.number("published")
+        ),
+        30,
+    ), status.values
+    published = {n: len(poses[n]) - 1 for n in names}  # without the first, matching one
+    dropped = {n: status.number(f"dropped_oldest/{n}") for n in names}
+    print(
+        f"fairness: sent {sent}, received {received()}, published {published}, dropped {dropped}"
+    )
+    for n in names:
+        assert published[n] + 1 + dropped[n] == received()[n], (n, published, dropped)
+        assert received()[n] >= 0.9 * sent[n]
+    assert status.number("errors") == 0
+    assert dropped["f0"] > rounds  # the detector was saturated
+    # Round robin: a camera gets all its frames or about the largest share any camera gets
+    # (within 30 %; one queue for all gave each slow camera about a quarter of f0's share).
+    share = max(published.values())
+    for n in names:
+        assert published[n] >= 0.7 * min(sent[n] - 1, share), (n, published, dropped)
 
 
 @pytest.mark.parametrize("signal_name", ["SIGINT", "SIGTERM"])
