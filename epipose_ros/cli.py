@@ -9,6 +9,7 @@ import sys
 from epipose_core.detectors import BACKENDS
 
 from .evaluation_cli import add_evaluation_commands
+from .live import add_live_command
 
 
 def _demo(arguments: argparse.Namespace) -> int:
@@ -318,6 +319,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_bag_commands(commands)
     add_evaluation_commands(commands)
+    add_live_command(commands)
     pipeline = commands.add_parser(
         "pipeline", help="run the nodes on a bag over DDS and record what they publish"
     )

@@ -13,7 +13,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
+import yaml
 from rcl_interfaces.msg import (
     FloatingPointRange,
     IntegerRange,
@@ -37,6 +39,7 @@ __all__ = [
     "declare_device",
     "declare_diagnostics_period",
     "declare_image_input",
+    "params_file_value",
 ]
 
 # 8K UHD is 33 MP; a compressed image that declares more is refused before it is decoded.
@@ -186,3 +189,16 @@ def declare_diagnostics_period(node: Node) -> float:
         "seconds between the node's /diagnostics statuses",
         minimum=0.01,
     )
+
+
+def params_file_value(params_file: str | None, node: str, name: str):
+    """The value a ROS params YAML sets for ``node``'s ``name`` (or for every node, '/**'), or
+    None: what a node started with that file will read, for those that act before it exists."""
+    if not params_file:
+        return None
+    content = yaml.safe_load(Path(params_file).read_text()) or {}
+    for key in (node, "/**"):
+        value = ((content.get(key) or {}).get("ros__parameters") or {}).get(name)
+        if value is not None:
+            return value
+    return None

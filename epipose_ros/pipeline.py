@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import rclpy
-import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rclpy.context import Context
@@ -51,6 +50,7 @@ from .detector_node import DetectorNode
 from .evaluation import evaluate_recording
 from .inference_node import InferenceNode
 from .offline import BagRig, read_rig
+from .parameters import params_file_value
 from .pipeline_report import PipelineSummary
 from .player import BagPlayer
 from .qos import LATCHED_QOS, RESULT_QOS
@@ -230,18 +230,6 @@ def _await(condition: Callable[[], bool], what: str, timeout_s: float = _WAIT_S)
         raise PipelineError(f"timed out after {timeout_s:.0f} s waiting for {what}")
 
 
-def _configured(params_file: str | None, node: str, name: str):
-    """The value a params YAML sets for ``node``'s ``name`` (or for every node, '/**'), or None."""
-    if not params_file:
-        return None
-    content = yaml.safe_load(Path(params_file).read_text()) or {}
-    for key in (node, "/**"):
-        value = ((content.get(key) or {}).get("ros__parameters") or {}).get(name)
-        if value is not None:
-            return value
-    return None
-
-
 def _recorded_topics(rig: BagRig, record_images: bool) -> list[str]:
     topics = [
         "/epipose/extrinsics",
@@ -412,7 +400,7 @@ def _lockstep_image_parameters(rig: BagRig) -> list[Parameter]:
 
 def _calibration_overrides(rig: BagRig, options: PipelineOptions) -> list[Parameter]:
     overrides = [Parameter("cameras", value=rig.names)]
-    if _configured(options.params_file, "calibration", "min_frames") is None:
+    if params_file_value(options.params_file, "calibration", "min_frames") is None:
         # Calibrate once most of a short bag is in, not after a fixed count it never reaches.
         overrides.append(Parameter("min_frames", value=max(2, min(300, int(0.9 * rig.frames)))))
     for name, value in (
@@ -450,7 +438,9 @@ def _trainer_overrides(
 
 def _model_kind(options: PipelineOptions) -> str:
     return (
-        options.model_kind or _configured(options.params_file, "trainer", "model_kind") or "lifter"
+        options.model_kind
+        or params_file_value(options.params_file, "trainer", "model_kind")
+        or "lifter"
     )
 
 
@@ -462,7 +452,7 @@ def _train_steps(options: PipelineOptions) -> int:
 
 def _backlog(options: PipelineOptions) -> int:
     """The calibration node's backlog: the frames it labels once it has calibrated."""
-    value = _configured(options.params_file, "calibration", "backlog")
+    value = params_file_value(options.params_file, "calibration", "backlog")
     return CalibrationNode.DEFAULT_BACKLOG if value is None else int(value)
 
 
