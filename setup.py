@@ -17,6 +17,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", ["config/epipose.yaml"]),
+        (f"share/{PACKAGE}/launch", ["launch/epipose.launch.py"]),
     ],
     install_requires=[
         "numpy>=1.24",
