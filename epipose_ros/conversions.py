@@ -732,18 +732,26 @@ def tf_message_class() -> type:
 
 
 def extrinsics_to_tf(
-    cameras: Sequence[Camera], frames: Sequence[str], rig_frame: str, stamp_ns: int
+    cameras: Sequence[Camera],
+    frames: Sequence[str],
+    rig_frame: str,
+    stamp_ns: int,
+    relative_to_first: bool = True,
 ):
     """A TFMessage with one transform per camera: ``rig_frame`` -> ``frames[i]`` (its optical
-    frame), the rig frame being camera 0's optical frame under another name (tf2's convention:
-    the transform maps child coordinates into the parent frame)."""
+    frame), the rig frame being camera 0's optical frame under another name, or the cameras'
+    world frame when not ``relative_to_first`` (tf2's convention: the transform maps child
+    coordinates into the parent frame)."""
     if len(frames) != len(cameras):
         raise ValueError(f"{len(cameras)} cameras but {len(frames)} frame names")
+    reference_R, reference_t = (
+        (cameras[0].R, cameras[0].t) if relative_to_first else (np.eye(3), np.zeros(3))
+    )
     transforms = []
     for camera, frame in zip(cameras, frames, strict=True):
         # camera-to-rig: x_rig = R_0 R_i^T (x_i - t_i) + t_0
-        rotation = cameras[0].R @ camera.R.T
-        translation = cameras[0].t - rotation @ camera.t
+        rotation = reference_R @ camera.R.T
+        translation = reference_t - rotation @ camera.t
         transform = TransformStamped(header=header(stamp_ns, rig_frame), child_frame_id=frame)
         value = transform.transform
         value.translation.x, value.translation.y, value.translation.z = map(float, translation)

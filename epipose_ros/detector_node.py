@@ -73,6 +73,7 @@ class DetectorNode(Node):
         self._truth: OrderedDict[int, np.ndarray] = OrderedDict()
         self._arrivals = threading.Condition()
         self._reference_poses: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._reference_by_frame: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self._published = dict.fromkeys(self.cameras, 0)
         self._errors = 0
         self._processing_s = 0.0
@@ -99,6 +100,12 @@ class DetectorNode(Node):
             )
             self.create_subscription(
                 PoseArray, "epipose/reference_extrinsics", self._on_reference, LATCHED_QOS
+            )
+            self.create_subscription(
+                conversions.tf_message_class(),
+                "epipose/reference_tf",
+                self._on_reference_tf,
+                LATCHED_QOS,
             )
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_timer(diagnostics_period, self._publish_diagnostics)
@@ -172,6 +179,18 @@ class DetectorNode(Node):
             self._reference_poses = poses
             self._arrivals.notify_all()
 
+    def _on_reference_tf(self, message) -> None:
+        try:
+            poses = conversions.tf_to_extrinsics(message)
+        except conversions.MessageError as error:
+            self._rejections.reject(
+                error.cause, f"epipose/reference_tf ignored (the last good one is kept): {error}"
+            )
+            return
+        with self._arrivals:
+            self._reference_by_frame = poses
+            self._arrivals.notify_all()
+
     # ------------------------------------------------------------ worker
 
     def _work(self) -> None:
@@ -223,25 +242,44 @@ class DetectorNode(Node):
         return self._detectors[camera]
 
     def _true_camera(self, camera: str) -> Camera:
-        """The camera with its true pose, from camera_info and epipose/reference_extrinsics."""
+        """The camera with its true pose: camera_info and the reference rig, by the camera's
+        frame in epipose/reference_tf, else by its index in epipose/reference_extrinsics."""
         with self._arrivals:  # topics arrive in any order: give the others a moment
             self._arrivals.wait_for(
-                lambda: camera in self._camera_info and self._reference_poses is not None,
+                lambda: (
+                    camera in self._camera_info
+                    and (self._reference_by_frame is not None or self._reference_poses is not None)
+                ),
                 _TRUTH_WAIT_S,
             )
         info = self._camera_info.get(camera)
-        if info is None or self._reference_poses is None:
+        if info is None or (self._reference_by_frame is None and self._reference_poses is None):
             raise ValueError(
-                f"the {self.backend} backend needs camera_info and epipose/reference_extrinsics"
+                f"the {self.backend} backend needs camera_info and the reference rig "
+                "(epipose/reference_tf or epipose/reference_extrinsics)"
             )
-        index = self.cameras.index(camera)
-        if index >= len(self._reference_poses):
-            raise ValueError(
-                f"epipose/reference_extrinsics has {len(self._reference_poses)} poses, "
-                f"none for camera {index} ({camera})"
+        frame = info.header.frame_id or conversions.optical_frame(camera)
+        if self._reference_by_frame is not None:
+            if frame not in self._reference_by_frame:
+                raise ValueError(
+                    f"epipose/reference_tf has no frame {frame!r} for {camera}; it has "
+                    f"{sorted(self._reference_by_frame)}"
+                )
+            R, t = self._reference_by_frame[frame]
+        else:
+            index = self.cameras.index(camera)
+            if index >= len(self._reference_poses):
+                raise ValueError(
+                    f"epipose/reference_extrinsics has {len(self._reference_poses)} poses, "
+                    f"none for camera {index} ({camera})"
+                )
+            self.get_logger().warning(
+                "the reference rig came without names (no epipose/reference_tf): its poses are "
+                "taken in the order of parameter 'cameras'",
+                once=True,
             )
+            R, t = self._reference_poses[index]
         intrinsics = conversions.camera_info_to_camera(info, camera)
-        R, t = self._reference_poses[index]
         return Camera(intrinsics.K, intrinsics.dist, R, t, info.width, info.height)
 
     def _truth_at(self, stamp_ns: int) -> np.ndarray:

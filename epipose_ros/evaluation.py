@@ -62,7 +62,7 @@ from epipose_core.triangulated_reference import (
 from . import conversions
 from .bag import BagReader
 from .offline import read_rig, rotation_report
-from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TOPIC
+from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TF_TOPIC, REFERENCE_TOPIC
 
 __all__ = [
     "EvaluationReport",
@@ -75,6 +75,7 @@ __all__ = [
 ]
 
 EXTRINSICS_TOPIC = "/epipose/extrinsics"
+TF_STATIC = "/tf_static"
 MILLIMETRES_PER_METRE = 1000.0
 # Labels are the same triangulated points in every camera's frame, stored as float32: a
 # recovered camera pose that maps camera 0's labels further than this off is another camera.
@@ -187,17 +188,19 @@ def read_recorded_run(path: str | Path, with_detections: bool = False) -> Record
             f"{path} has no <cam>/camera_info topics: it is not an epipose pipeline output"
         )
     cameras = _camera_order(path, names)
-    wanted = {GROUND_TRUTH_TOPIC, REFERENCE_TOPIC, EXTRINSICS_TOPIC}
+    wanted = {GROUND_TRUTH_TOPIC, REFERENCE_TOPIC, REFERENCE_TF_TOPIC, EXTRINSICS_TOPIC, TF_STATIC}
     for name in cameras:
         wanted |= {f"/{name}/camera_info", f"/{name}/pose3d", f"/{name}/pose3d_label"}
         wanted |= {f"/{name}/pose2d"} if with_detections else set()
     run = RecordedRun(path, cameras, {}, {name: {} for name in cameras},
                       {name: {} for name in cameras})  # fmt: skip
     run.detections = {name: {} for name in cameras} if with_detections else {}
-    infos = {}
+    infos, named = {}, {}
     for item in reader.messages(topics=[topic for topic in wanted if topic in topics]):
         message = item.message
-        if item.topic == GROUND_TRUTH_TOPIC:
+        if item.topic in (TF_STATIC, REFERENCE_TF_TOPIC):
+            named[item.topic] = conversions.tf_to_extrinsics(message)  # the last one wins
+        elif item.topic == GROUND_TRUTH_TOPIC:
             stamp = conversions.stamp_to_ns(message.header.stamp)
             run.ground_truth[stamp] = conversions.cloud_to_pose3d(message)[0]
         elif item.topic == REFERENCE_TOPIC:
@@ -220,6 +223,15 @@ def read_recorded_run(path: str | Path, with_detections: bool = False) -> Record
     run.intrinsics = {
         name: conversions.camera_info_to_camera(info, name) for name, info in infos.items()
     }
+    # Poses by name where OUT has them: each camera by its optical frame, whatever the order.
+    frames = [
+        (infos[name].header.frame_id if name in infos else "") or conversions.optical_frame(name)
+        for name in cameras
+    ]
+    for topic, attribute in ((TF_STATIC, "extrinsics"), (REFERENCE_TF_TOPIC, "reference")):
+        poses = named.get(topic)
+        if poses is not None and all(frame in poses for frame in frames):
+            setattr(run, attribute, [poses[frame] for frame in frames])
     for poses in (run.extrinsics, run.reference):
         if poses is not None and len(poses) != len(cameras):
             raise ValueError(

@@ -26,7 +26,7 @@ from epipose_core.sync import ApproximateTimeSync
 
 from . import conversions
 from .bag import BagReader
-from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TOPIC
+from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TF_TOPIC, REFERENCE_TOPIC
 
 __all__ = [
     "BagRig",
@@ -86,11 +86,17 @@ def read_rig(path: str | Path) -> BagRig:
     if len(set(compressed)) > 1:
         raise ValueError(f"{path}: mixes raw and compressed images; use one transport")
     wanted = [f"/{name}/camera_info" for name in names]
-    extras = [topic for topic in (REFERENCE_TOPIC, GROUND_TRUTH_TOPIC) if topic in topics]
-    infos, reference, truth = {}, None, {}
+    extras = [
+        topic
+        for topic in (REFERENCE_TOPIC, REFERENCE_TF_TOPIC, GROUND_TRUTH_TOPIC)
+        if topic in topics
+    ]
+    infos, reference, named, truth = {}, None, None, {}
     for message in reader.messages(topics=wanted + extras, strict=False):
         if message.topic == REFERENCE_TOPIC:
             reference = conversions.pose_array_to_extrinsics(message.message)
+        elif message.topic == REFERENCE_TF_TOPIC:
+            named = conversions.tf_to_extrinsics(message.message)
         elif message.topic == GROUND_TRUTH_TOPIC:
             stamp = conversions.stamp_to_ns(message.message.header.stamp)
             truth[stamp] = conversions.cloud_to_pose3d(message.message)[0]
@@ -101,6 +107,12 @@ def read_rig(path: str | Path) -> BagRig:
         raise ValueError(f"{path}: no camera_info message for {missing}")
     cameras = [conversions.camera_info_to_camera(infos[name], name) for name in names]
     reference_cameras = None
+    if named is not None:  # by name: each camera by its optical frame
+        frames = [infos[name].header.frame_id or conversions.optical_frame(name) for name in names]
+        lacking = [frame for frame in frames if frame not in named]
+        if lacking:
+            raise ValueError(f"{path}: {REFERENCE_TF_TOPIC} has no frame {lacking}")
+        reference = [named[frame] for frame in frames]
     if reference is not None and len(reference) == len(cameras):
         reference_cameras = [
             camera.with_pose(R, t) for camera, (R, t) in zip(cameras, reference, strict=True)

@@ -55,7 +55,7 @@ from .pipeline_report import PipelineSummary
 from .player import BagPlayer
 from .qos import LATCHED_QOS, RESULT_QOS
 from .recorder import BagRecorder
-from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TOPIC
+from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TF_TOPIC, REFERENCE_TOPIC
 from .trainer_node import TrainerNode
 
 __all__ = ["PipelineError", "PipelineOptions", "PipelineSummary", "run_pipeline"]
@@ -238,6 +238,7 @@ def _recorded_topics(rig: BagRig, record_images: bool) -> list[str]:
         "/tf_static",
         GROUND_TRUTH_TOPIC,
         REFERENCE_TOPIC,
+        REFERENCE_TF_TOPIC,
     ]
     for camera in rig.names:
         topics += [f"/{camera}/{name}" for name in ("pose2d", "pose3d_label", "camera_info")]

@@ -29,6 +29,7 @@ from .qos import LATCHED_QOS
 
 __all__ = [
     "GROUND_TRUTH_TOPIC",
+    "REFERENCE_TF_TOPIC",
     "REFERENCE_TOPIC",
     "SynthOptions",
     "bag_from_videos",
@@ -37,6 +38,8 @@ __all__ = [
 
 GROUND_TRUTH_TOPIC = "/epipose/ground_truth"
 REFERENCE_TOPIC = "/epipose/reference_extrinsics"
+# The same reference rig by name: world -> each camera's optical frame (tf2_msgs/TFMessage).
+REFERENCE_TF_TOPIC = "/epipose/reference_tf"
 WORLD_FRAME = "world"
 # A fixed start stamp keeps generated bags byte-for-byte reproducible.
 START_NS = 1_700_000_000_000_000_000
@@ -81,6 +84,11 @@ def _write_rig(writer: BagWriter, cameras: Sequence[Camera], stamp_ns: int) -> N
         cameras, conversions.header(stamp_ns, WORLD_FRAME), relative_to_first=False
     )
     writer.write(REFERENCE_TOPIC, message, stamp_ns, qos=LATCHED_QOS)
+    frames = [conversions.optical_frame(camera.name) for camera in cameras]
+    named = conversions.extrinsics_to_tf(
+        cameras, frames, WORLD_FRAME, stamp_ns, relative_to_first=False
+    )
+    writer.write(REFERENCE_TF_TOPIC, named, stamp_ns, qos=LATCHED_QOS)
 
 
 def _write_frame(

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from rclpy.parameter import Parameter
-from ros_fixtures import RosHarness
+from ros_fixtures import RosHarness, wait_for
 
 from epipose_core.detectors import BACKENDS, DetectorSettings, backend_named, make_detector
 from epipose_ros.cli import build_parser
@@ -49,3 +51,55 @@ def test_the_detector_node_reads_the_registry():
             )
     finally:
         ros.close()
+
+
+def test_the_ground_truth_detector_finds_each_camera_of_the_reference_rig_by_name(tmp_path):
+    """cameras listed in another order than the bag's: every camera is still projected through
+    its own true pose (epipose/reference_tf names them), not through the one at its index."""
+    import numpy as np
+    from sensor_msgs.msg import PointCloud2
+
+    from epipose_ros import conversions
+    from epipose_ros.offline import read_rig
+    from epipose_ros.player import BagPlayer
+    from epipose_ros.qos import RESULT_QOS
+
+    tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
+    rig = read_rig(tiny)
+    reordered = [rig.names[2], rig.names[0], rig.names[1]]
+    ros = RosHarness()
+    try:
+        ros.add(
+            DetectorNode(
+                context=ros.context,
+                parameter_overrides=[
+                    Parameter("cameras", value=reordered),
+                    Parameter("backend", value="ground_truth"),
+                    Parameter("image_transport", value="compressed"),
+                    Parameter("reliable_images", value=True),
+                    Parameter("image_queue_depth", value=200),
+                    Parameter("queue_size", value=200),
+                ],
+            )
+        )
+        heard: dict[str, dict[int, np.ndarray]] = {name: {} for name in rig.names}
+        listener = ros.node("pose_listener")
+        for name in rig.names:
+            listener.create_subscription(
+                PointCloud2,
+                f"/{name}/pose2d",
+                lambda message, name=name: heard[name].__setitem__(
+                    conversions.stamp_to_ns(message.header.stamp),
+                    conversions.cloud_to_pose2d(message)[0],
+                ),
+                RESULT_QOS,
+            )
+        player = ros.add(BagPlayer(tiny, start_delay_s=1.0, context=ros.context))
+        player.play()
+        assert wait_for(lambda: all(len(poses) == rig.frames for poses in heard.values()), 30)
+    finally:
+        ros.close()
+    for index, name in enumerate(rig.names):
+        stamp = sorted(heard[name])[10]
+        expected = rig.reference[index].project(rig.ground_truth[stamp][0])
+        assert np.allclose(heard[name][stamp][0], expected, atol=1e-3, equal_nan=True), name

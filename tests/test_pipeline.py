@@ -179,7 +179,7 @@ def test_synthesized_bag_is_reproducible(tmp_path):
     options = SynthOptions(cameras=2, frames=3, width=64, height=48, seed=3)
     first = list(BagReader(synthesize_bag(tmp_path / "a.mcap", options)).messages())
     second = list(BagReader(synthesize_bag(tmp_path / "b.mcap", options)).messages())
-    assert len(first) == len(second) == 1 + 3 * (1 + 2 * 2)
+    assert len(first) == len(second) == 2 + 3 * (1 + 2 * 2)  # the rig as PoseArray and TF
     assert first == second
 
 
