@@ -520,9 +520,18 @@ def _first_pass(
     )
     player.play()  # returns at the bag's end
     sent = rig.frames * len(cameras)
+
+    def detector_done(status: dict[str, str]) -> bool:
+        handled = float(status.get("handled", 0))
+        if not options.rate:
+            return handled >= sent  # lockstep: every image reaches the detector
+        # At the recorded timing the detector may drop frames: done once it is idle.
+        arrived = sum(float(v) for key, v in status.items() if key.startswith("received/"))
+        return handled >= arrived + float(status.get("rejected_images", 0))
+
     _await(
-        _fresh(monitor, "epipose/detector", lambda s: float(s.get("handled", 0)) >= sent),
-        f"the detector to handle {sent} images (epipose/detector diagnostics)",
+        _fresh(monitor, "epipose/detector", detector_done),
+        f"the detector to handle the {sent} images played (epipose/detector diagnostics)",
         120,
     )
     detector = monitor.status("epipose/detector")

@@ -257,3 +257,11 @@ def test_a_wait_that_times_out_is_an_error_naming_what_did_not_come():
             monitor.set_parameter("trainer", "training_enabled", True)
     finally:
         ros.close()
+
+
+def test_pipeline_at_the_recorded_timing_waits_for_what_the_detector_received(tmp_path):
+    """--rate replays as a live rig delivers: the detector may drop frames, and the pipeline
+    ends once it is idle instead of waiting for every image."""
+    summary = run_pipeline(TINY, tmp_path / "out.mcap", PipelineOptions(rate=2.0, learn=False))
+    assert summary.calibration and summary.labels["labels"] >= 0.5 * read_rig(TINY).frames
+    assert summary.scored("labels")["pmpjpe_mm"] < 40
