@@ -134,7 +134,10 @@ class TrainerNode(Node):
         self._ready = threading.Event()
         self._start_error: Exception | None = None
         self._pending = {
-            camera: {kind: OrderedDict() for kind in ("image", "pose", "label", "crop")}
+            # "uncropped": image, pose2d and label in, camera_info not yet
+            camera: {
+                kind: OrderedDict() for kind in ("image", "pose", "label", "crop", "uncropped")
+            }
             for camera in self.cameras
         }
         self._info: dict[str, CameraInfo] = {}
@@ -232,6 +235,14 @@ class TrainerNode(Node):
             )
             return
         self._info[camera] = message
+        with self._lock:
+            waiting = list(self._pending[camera]["uncropped"].items())
+            self._pending[camera]["uncropped"].clear()
+        for stamp, (cropped, label) in waiting:
+            try:
+                self._store(camera, stamp, cropped, label)
+            except Exception as error:
+                self._sample_failed(camera, stamp, error)
 
     def _pair(self, camera: str, kind: str, message) -> None:
         """Image + pose2d of a stamp become a crop at once (so only small crops wait for the
@@ -269,16 +280,20 @@ class TrainerNode(Node):
                         self._pending[camera]["crop"][stamp] = cropped
                         return
             self._store(camera, stamp, cropped, label)
-        except conversions.MessageError as error:  # e.g. an image that fails to decode
+        except Exception as error:  # a bad sample must not stop the node
+            self._sample_failed(camera, stamp, error)
+
+    def _sample_failed(self, camera: str, stamp: int, error: Exception) -> None:
+        if isinstance(error, conversions.MessageError):  # e.g. an image that fails to decode
             self._rejections.reject(
                 error.cause, f"{camera}: sample of stamp {stamp} ns skipped: {error}"
             )
-        except Exception as error:  # a bad sample must not stop the node
-            self.errors += 1
-            self.get_logger().warning(
-                f"{camera}: sample skipped: {type(error).__name__}: {error}",
-                throttle_duration_sec=5,
-            )
+            return
+        self.errors += 1
+        self.get_logger().warning(
+            f"{camera}: sample skipped: {type(error).__name__}: {error}",
+            throttle_duration_sec=5,
+        )
 
     def _crop(self, camera: str, image, pose):
         """(crop pixels, (keypoints (J, 2), confidences (J,)), Camera) of the one person in
@@ -299,6 +314,13 @@ class TrainerNode(Node):
 
     def _store(self, camera: str, stamp: int, cropped, label) -> None:
         if isinstance(cropped, _Uncropped):
+            if camera not in self._info:  # all in but camera_info: the sample waits for it
+                with self._lock:
+                    waiting = self._pending[camera]["uncropped"]
+                    waiting[stamp] = (cropped, label)
+                    while len(waiting) > self.pairing_window:
+                        waiting.popitem(last=False)
+                return
             cropped = self._crop(camera, cropped.image, cropped.pose)
             if cropped is None:
                 return

@@ -193,7 +193,7 @@ def _cam0_publishers(ros) -> dict:
     return publishers
 
 
-@pytest.mark.parametrize("order", ["label_first", "camera_info_last"])
+@pytest.mark.parametrize("order", ["label_first", "camera_info_last", "camera_info_after_all"])
 def test_trainer_pairs_messages_in_any_order(tmp_path, order):
 
     from epipose_core.synthetic import render_person_view, ring_of_cameras, walking_person
@@ -229,6 +229,7 @@ def test_trainer_pairs_messages_in_any_order(tmp_path, order):
         sequence = {
             "label_first": ["info", "label", "image", "pose"],
             "camera_info_last": ["image", "pose", "info", "label"],
+            "camera_info_after_all": ["image", "pose", "label", "info"],
         }[order]
         for name in sequence:
             publishers[name].publish(messages[name])
