@@ -467,3 +467,36 @@ def test_config_file_sets_only_parameters_the_nodes_declare_with_their_defaults(
                 node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_a_bad_choice_in_a_params_file_stops_the_node_listing_the_choices(tmp_path):
+    import subprocess
+    import sys
+
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        "calibration:\n  ros__parameters:\n    cameras: [a, b]\n    triangulation: robuts\n"
+    )
+    run = subprocess.run(
+        [sys.executable, "-m", "epipose_ros.calibration_node", "--ros-args", "--params-file"]
+        + [str(params)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert run.returncode != 0
+    assert "parameter 'triangulation' is 'robuts'; choose one of: dlt, polynomial" in run.stderr
+
+
+def test_choices_are_refused_at_run_time_with_a_reason(ros):
+    from epipose_ros.parameters import declare_choice
+
+    node = _calibration_node(ros)
+    (result,) = node.set_parameters([Parameter("triangulation", value="dlt")])
+    assert not result.successful and "read-only" in result.reason  # fixed once started
+    # a writable choice is checked on every change
+    other = ros.node("choosing")
+    assert declare_choice(other, "mode", "fast", ("fast", "exact"), "how", read_only=False)
+    (result,) = other.set_parameters([Parameter("mode", value="fastest")])
+    assert not result.successful and "choose one of: fast, exact" in result.reason
+    assert other.set_parameters([Parameter("mode", value="exact")])[0].successful
