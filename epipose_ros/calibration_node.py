@@ -252,20 +252,13 @@ class CalibrationNode(Node):
     # ------------------------------------------------------------ input
 
     def _on_pose2d(self, camera: str, message: PointCloud2) -> None:
-        try:
-            stamp_ns = conversions.message_stamp_ns(message.header)
-            reading = conversions.read_pose2d(message)
-            self._check_keypoints(camera, reading.points)
-        except conversions.MessageError as error:
+        read = self._rejections.read_pose(
+            f"{camera}/pose2d", message, check=lambda pose: self._check_keypoints(camera, pose)
+        )
+        if read is None:
             self.counts["bad_messages"] += 1
-            self._rejections.reject(error.cause, f"{camera}/pose2d ignored: {error}")
             return
-        if reading.non_finite:
-            self._rejections.reject(
-                "non_finite_keypoints",
-                f"{camera}/pose2d: {reading.non_finite} keypoint(s) with a non-finite value and "
-                "a confidence above 0; taken as missing",
-            )
+        stamp_ns, reading = read
         self.counts["poses"] += 1
         item = (reading.points, reading.confidence, message.header.frame_id)
         try:
@@ -285,18 +278,13 @@ class CalibrationNode(Node):
                 throttle_duration_sec=5,
             )
 
-    def _check_keypoints(self, camera: str, points2d) -> None:
+    def _check_keypoints(self, camera: str, pose: conversions.PoseReading) -> None:
         """Every camera's detections must have the rig's keypoint count (that of the first
         detection), so that a frame's views stack; an empty detection has none to check."""
-        people, keypoints = points2d.shape[:2]
+        conversions.check_keypoint_count(pose.points)
+        people, keypoints = pose.points.shape[:2]
         if people == 0:
             return
-        if keypoints < N_H36M:
-            raise conversions.MessageError(
-                f"{keypoints} keypoints per person, but pose2d starts with the {N_H36M} H36M "
-                "joints",
-                "keypoint_count",
-            )
         if self._keypoints is None:
             self._keypoints = (keypoints, camera)
         elif keypoints != self._keypoints[0]:
@@ -312,15 +300,8 @@ class CalibrationNode(Node):
         if previous is not None and _same_intrinsics(previous, message):
             self._camera_info[camera] = message
             return
-        try:
-            conversions.message_stamp_ns(message.header)
-            conversions.camera_info_to_camera(message, camera)
-        except conversions.MessageError as error:
-            self._rejections.reject(
-                error.cause, f"{camera}/camera_info ignored (the last good one is kept): {error}"
-            )
-            return
-        self._camera_info[camera] = message
+        if self._rejections.camera_info(camera, message) is not None:
+            self._camera_info[camera] = message
 
     def _on_set(self, synced) -> None:
         self.counts["sets"] += 1

@@ -32,6 +32,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 from epipose_core.camera import Camera, check_distortion
 from epipose_core.skeleton import H36M_BONES, H36M_JOINTS
 
+N_H36M = len(H36M_JOINTS)
+
 __all__ = [
     "IMAGE_TRANSPORTS",
     "POSE2D_FIELDS",
@@ -43,6 +45,7 @@ __all__ = [
     "camera_info_to_camera",
     "camera_to_camera_info",
     "check_image_message",
+    "check_keypoint_count",
     "cloud_to_pose2d",
     "cloud_to_pose3d",
     "compressed_image_size",
@@ -290,6 +293,18 @@ def cloud_to_pose2d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
     """(P, J, 2) pixels and (P, J) confidences of a pose2d cloud (see :func:`read_pose2d`)."""
     reading = read_pose2d(message)
     return reading.points, reading.confidence
+
+
+def check_keypoint_count(points: np.ndarray, joints: int = N_H36M, exactly: bool = False) -> None:
+    """MessageError ('keypoint_count') when a pose cloud's people have fewer keypoints than
+    the ``joints`` H36M joints it starts with (or, ``exactly``, another count); a cloud of
+    nobody has none to check."""
+    people, keypoints = points.shape[:2]
+    if people and (keypoints < joints or (exactly and keypoints != joints)):
+        expected = f"the {joints} H36M joints" + ("" if exactly else " first")
+        raise MessageError(
+            f"{keypoints} keypoints per person, expected {expected}", "keypoint_count"
+        )
 
 
 def pose3d_to_cloud(

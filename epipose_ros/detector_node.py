@@ -27,7 +27,6 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from epipose_core.camera import Camera
 from epipose_core.detectors import BACKENDS, DetectorSettings, backend_named, make_detector
-from epipose_core.skeleton import H36M_JOINTS
 
 from . import conversions
 from .parameters import declare, declare_device, declare_diagnostics_period, declare_image_input
@@ -135,32 +134,23 @@ class DetectorNode(Node):
         self._rejections.reject(error.cause, f"{camera} image ignored: {error}")
 
     def _on_truth(self, message: PointCloud2) -> None:
-        try:
-            stamp_ns = conversions.message_stamp_ns(message.header)
-            points, _ = conversions.cloud_to_pose3d(message)
-            if points.shape[0] and points.shape[1] != len(H36M_JOINTS):
-                raise conversions.MessageError(
-                    f"{points.shape[1]} joints per person, expected the {len(H36M_JOINTS)} "
-                    "H36M joints",
-                    "keypoint_count",
-                )
-        except conversions.MessageError as error:
-            self._rejections.reject(error.cause, f"epipose/ground_truth ignored: {error}")
+        read = self._rejections.read_pose(
+            "epipose/ground_truth",
+            message,
+            conversions.read_pose3d,
+            lambda truth: conversions.check_keypoint_count(truth.points, exactly=True),
+        )
+        if read is None:
             return
+        stamp_ns, truth = read
         with self._arrivals:
-            self._truth[stamp_ns] = points
+            self._truth[stamp_ns] = truth.points
             while len(self._truth) > _TRUTH_KEPT:
                 self._truth.popitem(last=False)
             self._arrivals.notify_all()
 
     def _on_camera_info(self, camera: str, message: CameraInfo) -> None:
-        try:
-            conversions.message_stamp_ns(message.header)
-            conversions.camera_info_to_camera(message, camera)
-        except conversions.MessageError as error:
-            self._rejections.reject(
-                error.cause, f"{camera}/camera_info ignored (the last good one is kept): {error}"
-            )
+        if self._rejections.camera_info(camera, message) is None:
             return
         with self._arrivals:
             self._camera_info[camera] = message

@@ -170,24 +170,14 @@ class InferenceNode(Node):
     # ------------------------------------------------------------ input
 
     def _on_pose2d(self, message: PointCloud2) -> None:
-        try:
-            stamp_ns = conversions.message_stamp_ns(message.header)
-            reading = conversions.read_pose2d(message)
-            if reading.points.shape[0] and reading.points.shape[1] < N_H36M:
-                raise conversions.MessageError(
-                    f"{reading.points.shape[1]} keypoints per person, but pose2d starts with "
-                    f"the {N_H36M} H36M joints",
-                    "keypoint_count",
-                )
-        except conversions.MessageError as error:
-            self._rejections.reject(error.cause, f"{self.camera}/pose2d ignored: {error}")
+        read = self._rejections.read_pose(
+            f"{self.camera}/pose2d",
+            message,
+            check=lambda pose: conversions.check_keypoint_count(pose.points),
+        )
+        if read is None:
             return
-        if reading.non_finite:
-            self._rejections.reject(
-                "non_finite_keypoints",
-                f"{self.camera}/pose2d: {reading.non_finite} keypoint(s) with a non-finite "
-                "value and a confidence above 0; taken as missing",
-            )
+        stamp_ns, reading = read
         if self.kind == "lifter":  # the lifter needs nothing else: straight to the model
             self._queue.put((message.header, reading.points, reading.confidence))
             return
@@ -209,14 +199,8 @@ class InferenceNode(Node):
         self._queue.put(message)
 
     def _on_camera_info(self, message: CameraInfo) -> None:
-        try:
-            conversions.message_stamp_ns(message.header)
-            camera = conversions.camera_info_to_camera(message, self.camera)
-        except conversions.MessageError as error:
-            self._rejections.reject(
-                error.cause,
-                f"{self.camera}/camera_info ignored (the last good one is kept): {error}",
-            )
+        camera = self._rejections.camera_info(self.camera, message)
+        if camera is None:
             return
         with self._poses_ready:
             self._intrinsics = (message, camera)

@@ -10,6 +10,13 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
+
+from sensor_msgs.msg import CameraInfo, PointCloud2
+
+from epipose_core.camera import Camera
+
+from . import conversions
 
 __all__ = ["RejectionLog"]
 
@@ -39,6 +46,44 @@ class RejectionLog:
             self._last_warning[cause] = (now, count)
         since = "" if last is None else f" ({count - last[1]} since the last warning)"
         self._logger.warning(f"rejected ({cause}, {count} so far{since}): {text}")
+
+    def camera_info(self, camera: str, message: CameraInfo) -> Camera | None:
+        """The Camera of a camera_info, or None when it is refused (counted and warned; the
+        caller keeps its last good one)."""
+        try:
+            conversions.message_stamp_ns(message.header)
+            return conversions.camera_info_to_camera(message, camera)
+        except conversions.MessageError as error:
+            self.reject(
+                error.cause, f"{camera}/camera_info ignored (the last good one is kept): {error}"
+            )
+            return None
+
+    def read_pose(
+        self,
+        topic: str,
+        message: PointCloud2,
+        read: Callable[[PointCloud2], conversions.PoseReading] = conversions.read_pose2d,
+        check: Callable[[conversions.PoseReading], None] | None = None,
+    ) -> tuple[int, conversions.PoseReading] | None:
+        """(stamp in ns, the cloud read by ``read``) of a pose cloud that passes ``check``
+        (which raises MessageError), or None when it is refused; non-finite keypoints are
+        counted and warned about, and the message is kept with them missing."""
+        try:
+            stamp_ns = conversions.message_stamp_ns(message.header)
+            reading = read(message)
+            if check is not None:
+                check(reading)
+        except conversions.MessageError as error:
+            self.reject(error.cause, f"{topic} ignored: {error}")
+            return None
+        if reading.non_finite:
+            self.reject(
+                "non_finite_keypoints",
+                f"{topic}: {reading.non_finite} keypoint(s) with a non-finite value and a "
+                "confidence above 0; taken as missing",
+            )
+        return stamp_ns, reading
 
     @property
     def counts(self) -> dict[str, int]:

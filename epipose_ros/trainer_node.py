@@ -54,6 +54,7 @@ from .spin import spin_node
 __all__ = ["TrainerNode", "main"]
 
 _RUNTIME = ("training_enabled", "max_steps", "min_samples")
+_TOPICS = {"image": "image", "pose": "pose2d", "label": "pose3d_label"}
 
 
 class _Uncropped(NamedTuple):
@@ -194,45 +195,36 @@ class TrainerNode(Node):
 
     def _arrive(self, camera: str, kind: str, message) -> None:
         try:
-            self._check(camera, kind, message)
-            self._pair(camera, kind, message)
-        except conversions.MessageError as error:
-            topic = {"image": "image", "pose": "pose2d", "label": "pose3d_label"}[kind]
-            self._rejections.reject(error.cause, f"{camera}/{topic} ignored: {error}")
+            if self._accepted(camera, kind, message):
+                self._pair(camera, kind, message)
         finally:
             with self._lock:
                 self.received[kind] += 1  # counted once handled: a waiter sees it stored
 
-    def _check(self, camera: str, kind: str, message) -> None:
-        """What can be checked of a message on its own (MessageError otherwise), so that a
-        broken one never waits for a partner; an image is not decoded here."""
-        conversions.message_stamp_ns(message.header)
-        if kind == "image":
-            conversions.check_image_message(message, self._info.get(camera), self._max_pixels)
-            return
-        reading = (conversions.read_pose2d if kind == "pose" else conversions.read_pose3d)(message)
-        people, keypoints = reading.points.shape[:2]
-        if people and (keypoints < N_H36M or (kind == "label" and keypoints != N_H36M)):
-            expected = f"the {N_H36M} H36M joints" + (" first" if kind == "pose" else "")
-            raise conversions.MessageError(
-                f"{keypoints} keypoints per person, expected {expected}", "keypoint_count"
+    def _accepted(self, camera: str, kind: str, message) -> bool:
+        """Whether a message passes what can be checked of it on its own (else it is counted
+        and warned about), so that a broken one never waits for a partner; an image is not
+        decoded here."""
+        topic = f"{camera}/{_TOPICS[kind]}"
+        if kind != "image":
+            exactly = kind == "label"  # labels are the 17 joints; a pose2d may have more
+            read = self._rejections.read_pose(
+                topic,
+                message,
+                conversions.read_pose2d if kind == "pose" else conversions.read_pose3d,
+                lambda pose: conversions.check_keypoint_count(pose.points, exactly=exactly),
             )
-        if reading.non_finite:
-            self._rejections.reject(
-                "non_finite_keypoints",
-                f"{camera}/{'pose2d' if kind == 'pose' else 'pose3d_label'}: "
-                f"{reading.non_finite} keypoint(s) with a non-finite value and a confidence "
-                "above 0; taken as missing",
-            )
-
-    def _on_camera_info(self, camera: str, message: CameraInfo) -> None:
+            return read is not None
         try:
             conversions.message_stamp_ns(message.header)
-            conversions.camera_info_to_camera(message, camera)
+            conversions.check_image_message(message, self._info.get(camera), self._max_pixels)
         except conversions.MessageError as error:
-            self._rejections.reject(
-                error.cause, f"{camera}/camera_info ignored (the last good one is kept): {error}"
-            )
+            self._rejections.reject(error.cause, f"{topic} ignored: {error}")
+            return False
+        return True
+
+    def _on_camera_info(self, camera: str, message: CameraInfo) -> None:
+        if self._rejections.camera_info(camera, message) is None:
             return
         self._info[camera] = message
         with self._lock:

@@ -19,50 +19,6 @@ Item = TypeVar("Item")
 Key = TypeVar("Key", bound=Hashable)
 
 
-class DropOldestQueue(Generic[Item]):
-    def __init__(self, capacity: int):
-        if capacity < 1:
-            raise ValueError(f"queue capacity must be at least 1, got {capacity}")
-        self._items: deque[Item] = deque()
-        self._capacity = capacity
-        self._condition = threading.Condition()
-        self._closed = False
-        self.dropped = 0
-        self.accepted = 0
-
-    def __len__(self) -> int:
-        with self._condition:
-            return len(self._items)
-
-    def put(self, item: Item) -> bool:
-        """Append an item; returns False when an older one had to be dropped for it."""
-        with self._condition:
-            dropped = len(self._items) >= self._capacity
-            if dropped:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
-            self.accepted += 1
-            self._condition.notify()
-            return not dropped
-
-    def get(self, timeout: float | None = None) -> Item | None:
-        """The oldest item, or None after ``timeout`` seconds or once closed and empty."""
-        with self._condition:
-            if not self._condition.wait_for(lambda: self._items or self._closed, timeout):
-                return None
-            return self._items.popleft() if self._items else None
-
-    def close(self) -> None:
-        with self._condition:
-            self._closed = True
-            self._condition.notify_all()
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-
 class FairQueues(Generic[Key, Item]):
     """One bounded drop-oldest queue per key, served round robin by :meth:`get`.
 
@@ -143,3 +99,37 @@ class FairQueues(Generic[Key, Item]):
     def total_dropped(self) -> int:
         with self._condition:
             return sum(self.dropped.values())
+
+
+class DropOldestQueue(Generic[Item]):
+    """One bounded drop-oldest queue (a :class:`FairQueues` of one source)."""
+
+    def __init__(self, capacity: int):
+        self._queues: FairQueues[None, Item] = FairQueues([None], capacity)
+
+    def __len__(self) -> int:
+        return len(self._queues)
+
+    def put(self, item: Item) -> bool:
+        """Append an item; returns False when an older one had to be dropped for it."""
+        return self._queues.put(None, item)
+
+    def get(self, timeout: float | None = None) -> Item | None:
+        """The oldest item, or None after ``timeout`` seconds or once closed and empty."""
+        taken = self._queues.get(timeout)
+        return None if taken is None else taken[1]
+
+    def close(self) -> None:
+        self._queues.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._queues.closed
+
+    @property
+    def dropped(self) -> int:
+        return self._queues.dropped[None]
+
+    @property
+    def accepted(self) -> int:
+        return self._queues.accepted[None]

@@ -193,9 +193,13 @@ def _compressed_cases(jpeg: bytes, width: int, height: int) -> list[tuple[str, s
     ]
 
 
-def _camera_info_cases(good: CameraInfo) -> list[tuple[str, str, Callable[[CameraInfo], None]]]:
-    k = list(good.k)
-    return [
+def _camera_info_cases(
+    node: str, camera, publisher: Callable, frame: str, picked: tuple[int, ...] = ()
+) -> list[Case]:
+    """Broken camera_info for ``node``: ``camera``'s with one thing wrong, sent through the
+    rig's ``publisher(rig)``; ``picked`` chooses some of the kinds."""
+    k = [float(value) for value in camera.K.reshape(-1)]
+    kinds = [
         ("zero K", "camera_info", lambda m: setattr(m, "k", [0.0] * 9)),
         ("NaN K", "camera_info", lambda m: setattr(m, "k", [float("nan")] * 9)),
         ("K with a wrong last row", "camera_info", lambda m: setattr(m, "k", k[:6] + [1.0] * 3)),
@@ -207,6 +211,16 @@ def _camera_info_cases(good: CameraInfo) -> list[tuple[str, str, Callable[[Camer
         ("NaN in D", "camera_info", lambda m: setattr(m, "d", [float("nan")] + [0.0] * 4)),
         ("nanosec >= 1e9", "stamp", _nanosec),
     ]
+    cases = []
+    for what, cause, change in [kinds[i] for i in picked] if picked else kinds:
+
+        def send(rig: Rig, slot: int, change=change) -> None:
+            message = rig.camera_info(camera, rig.malformed_stamp(slot), frame)
+            change(message)
+            publisher(rig).publish(message)
+
+        cases.append(Case(node, f"camera_info: {what}", cause, send))
+    return cases
 
 
 # ---------------------------------------------------------------- the rig under test
@@ -470,17 +484,9 @@ def _calibration_cases(rig: Rig) -> list[Case]:
     cases.append(pose2d_case("an empty frame_id", None, lambda m: _set_frame(m, "")))
     cases.append(pose2d_case("nobody (height 0)", None, _set(height=0, data=b"")))
 
-    good = rig.camera_info(rig.calibration_cameras[1], 0, "cal1_optical_frame")
-    for what, cause, change in _camera_info_cases(good):
-
-        def send(rig: Rig, slot: int, change=change) -> None:
-            camera = rig.calibration_cameras[1]
-            message = rig.camera_info(camera, rig.malformed_stamp(slot), "cal1_optical_frame")
-            change(message)
-            rig.cal_info["cal1"].publish(message)
-
-        cases.append(Case("calibration", f"camera_info: {what}", cause, send))
-    return cases
+    camera = rig.calibration_cameras[1]
+    publisher = lambda rig: rig.cal_info["cal1"]  # noqa: E731
+    return cases + _camera_info_cases("calibration", camera, publisher, "cal1_optical_frame")
 
 
 def _set_frame(message, frame: str):
@@ -513,15 +519,9 @@ def _detector_cases(rig: Rig) -> list[Case]:
         Case("detector", "image: a format string that lies", None, image(_set(format="tiff"))),
         Case("detector", "image: an empty frame_id", None, image(lambda m: _set_frame(m, ""))),
     ]
-    good = rig.camera_info(rig.camera, 0, "det0_optical_frame")
-    for what, cause, change in _camera_info_cases(good):
-
-        def send(rig: Rig, slot: int, change=change) -> None:
-            message = rig.camera_info(rig.camera, rig.malformed_stamp(slot), "det0_optical_frame")
-            change(message)
-            rig.det_info.publish(message)
-
-        cases.append(Case("detector", f"camera_info: {what}", cause, send))
+    cases += _camera_info_cases(
+        "detector", rig.camera, lambda rig: rig.det_info, "det0_optical_frame"
+    )
     truth_layouts = [CLOUD_LAYOUTS[i] for i in (3, 4, 5, 12)] + [
         ("10 joints", "keypoint_count", _truth_joints(10))
     ]
@@ -643,16 +643,9 @@ def _trainer_cases(rig: Rig) -> list[Case]:
             rig.trn_label.publish(change(rig.label(rig.malformed_stamp(slot))))
 
         cases.append(Case("trainer", f"pose3d_label: {what}", cause, send))
-    good = rig.camera_info(rig.camera, 0, "trn0_optical_frame")
-    for what, cause, change in [_camera_info_cases(good)[i] for i in (0, 1, 4, 7, 9)]:
-
-        def send(rig: Rig, slot: int, change=change) -> None:
-            message = rig.camera_info(rig.camera, rig.malformed_stamp(slot), "trn0_optical_frame")
-            change(message)
-            rig.trn_info.publish(message)
-
-        cases.append(Case("trainer", f"camera_info: {what}", cause, send))
-    return cases
+    return cases + _camera_info_cases(
+        "trainer", rig.camera, lambda rig: rig.trn_info, "trn0_optical_frame", (0, 1, 4, 7, 9)
+    )
 
 
 def _label_nan(message):
@@ -676,16 +669,9 @@ def _inference_cases(rig: Rig) -> list[Case]:
             rig.inf_pose.publish(change(rig.small_pose2d(stamp, "inf0_optical_frame")))
 
         cases.append(Case("inference", f"pose2d: {what}", cause, send))
-    good = rig.camera_info(rig.camera, 0, "inf0_optical_frame")
-    for what, cause, change in [_camera_info_cases(good)[i] for i in (0, 1, 2, 5, 7, 9)]:
-
-        def send(rig: Rig, slot: int, change=change) -> None:
-            message = rig.camera_info(rig.camera, rig.malformed_stamp(slot), "inf0_optical_frame")
-            change(message)
-            rig.inf_info.publish(message)
-
-        cases.append(Case("inference", f"camera_info: {what}", cause, send))
-    return cases
+    return cases + _camera_info_cases(
+        "inference", rig.camera, lambda rig: rig.inf_info, "inf0_optical_frame", (0, 1, 2, 5, 7, 9)
+    )
 
 
 def _pose_nan(joint: int, column: int):
@@ -721,7 +707,7 @@ def ros():
 
 
 def _start_nodes(ros: RosHarness, tmp_path) -> dict:
-    fast = [Parameter("diagnostics_period_s", value=0.2)]
+    fast = [Parameter("diagnostics_period_s", value=0.25)]
     reliable = Parameter("reliable_images", value=True)
     return {
         "detector": ros.add(
@@ -840,7 +826,7 @@ def test_every_node_survives_malformed_input_and_keeps_working(ros, tmp_path):
     texts = {(node, cause): text for node, cause, text in reversed(rig.warnings)}
     for key, words in {
         ("calibration", "cloud_layout"): "(4 bytes at offset 64) does not fit in point_step 12",
-        ("calibration", "keypoint_count"): "0 keypoints per person, but pose2d starts with",
+        ("calibration", "keypoint_count"): "0 keypoints per person, expected the 17 H36M",
         ("calibration", "implausible_stamp"): "far ahead of the other cameras",
         ("calibration", "stamp"): "nanosec is 1500000000, but it must be below 1e9",
         ("calibration", "camera_info"): "cal1' has no valid K",

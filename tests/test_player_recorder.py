@@ -233,17 +233,22 @@ def test_play_into_recorder_round_trip(tmp_path: Path, ros: tuple[Context, Multi
 # ---------------------------------------------------------------- the recorder process
 
 
-def _record_in_a_process(out: Path, signal_number: int) -> tuple[int, str]:
-    """Run the recorder process, publish 1 latched + 20 messages, send it ``signal_number``."""
-    process = subprocess.Popen(
-        [sys.executable, "-m", "epipose_ros.recorder", "-o", str(out), "/chatter", "/latched"]
+def _recorder_process(out: Path, *arguments: str, **options) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "epipose_ros.recorder", "-o", str(out), *arguments]
         + ["--flush-period", "0.2"],
         cwd=ROOT,
         env=os.environ.copy(),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        **options,
     )
+
+
+def _record_in_a_process(out: Path, signal_number: int) -> tuple[int, str]:
+    """Run the recorder process, publish 1 latched + 20 messages, send it ``signal_number``."""
+    process = _recorder_process(out, "/chatter", "/latched")
     context = Context()
     rclpy.init(args=None, context=context)
     node = Node("chatter_source", context=context)
@@ -313,15 +318,8 @@ def _limit_file_size() -> None:
 
 def test_a_recorder_whose_writes_fail_reports_them_and_keeps_what_it_wrote(tmp_path: Path):
     out = tmp_path / "full.mcap"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "epipose_ros.recorder", "-o", str(out), "/frames"]
-        + ["--flush-period", "0.2", "--compression", "none"],
-        cwd=ROOT,
-        env=os.environ.copy(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        preexec_fn=_limit_file_size,
+    process = _recorder_process(
+        out, "/frames", "--compression", "none", preexec_fn=_limit_file_size
     )
     context = Context()
     rclpy.init(args=None, context=context)
