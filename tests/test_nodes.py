@@ -500,3 +500,13 @@ def test_choices_are_refused_at_run_time_with_a_reason(ros):
     (result,) = other.set_parameters([Parameter("mode", value="fastest")])
     assert not result.successful and "choose one of: fast, exact" in result.reason
     assert other.set_parameters([Parameter("mode", value="exact")])[0].successful
+
+
+def test_a_full_backlog_counts_the_sets_it_drops(ros, scene):
+    node = _calibration_node(ros, min_frames=500, backlog=3)  # never calibrated here
+    source = _Source(ros)
+    assert wait_for(lambda: _matched(source, node))
+    for frame in range(8):
+        source.publish(scene, frame)
+    assert wait_for(lambda: node.counts["sets"] == 8)
+    assert node.counts["backlog_dropped"] == 5 and len(node._backlog) == 3
