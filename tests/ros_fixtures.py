@@ -8,17 +8,23 @@ from collections.abc import Callable
 
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
 
 class RosHarness:
     """Nodes added here are spun until :meth:`close`; every DDS wait has a timeout."""
 
-    def __init__(self):
+    def __init__(self, single_threaded: bool = False):
         self.context = Context()
         rclpy.init(context=self.context)
-        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+        # One thread keeps up with many topics where rclpy's multi-threaded executor does not
+        # (epipose live measured it); it needs callbacks that never wait on one another.
+        self.executor = (
+            SingleThreadedExecutor(context=self.context)
+            if single_threaded
+            else MultiThreadedExecutor(num_threads=4, context=self.context)
+        )
         self.nodes: list[Node] = []
         self._thread = threading.Thread(target=self.executor.spin, daemon=True)
         self._thread.start()

@@ -701,7 +701,7 @@ def _inference_checkpoint(path):
 
 @pytest.fixture
 def ros():
-    harness = RosHarness()
+    harness = RosHarness(single_threaded=True)
     yield harness
     harness.close()
 

@@ -232,16 +232,25 @@ class _DetectorStatus:
         return int(float(self.values.get(key, 0)))
 
 
-def test_a_camera_four_times_as_fast_does_not_starve_the_others(ros):
+@pytest.fixture
+def one_thread():
+    """A harness on one executor thread, which keeps up with many images where rclpy's
+    multi-threaded one falls behind and loses some in DDS."""
+    harness = RosHarness(single_threaded=True)
+    yield harness
+    harness.close()
+
+
+def test_a_camera_four_times_as_fast_does_not_starve_the_others(one_thread):
     """Per-camera queues served round robin: f0 sends 4 frames for each frame of f1..f3, and
     together they send about twice what the detector can decode. Each camera gets all its
     frames or the same share as the others (the shared queue gave f0 four times the others'),
     and every frame that is not published is counted as dropped, per camera."""
     names, rounds, size = ["f0", "f1", "f2", "f3"], 60, (2400, 1800)
     cameras = ring_of_cameras(4, image_size=size, focal_px=1700.0)
-    ros.add(
+    one_thread.add(
         DetectorNode(
-            context=ros.context,
+            context=one_thread.context,
             parameter_overrides=[
                 Parameter("cameras", value=names),
                 Parameter("backend", value="ground_truth"),
@@ -252,7 +261,7 @@ def test_a_camera_four_times_as_fast_does_not_starve_the_others(ros):
             ],
         )
     )
-    source = ros.node("fair_source")
+    source = one_thread.node("fair_source")
     status = _DetectorStatus(source)
     images = {
         n: source.create_publisher(CompressedImage, f"{n}/image_raw/compressed", RESULT_QOS)
@@ -321,7 +330,7 @@ def test_a_camera_four_times_as_fast_does_not_starve_the_others(ros):
     assert status.number("errors") == 0
     assert dropped["f0"] > rounds  # the detector was saturated
     # Round robin: a camera gets all its frames or about the largest share any camera gets
-    # (within 30 %; one queue for all gave each slow camera about a quarter of f0's share).
+    # (within 30 %; one queue for all gave 123, 60, 47 and 2: the last camera starved).
     share = max(published.values())
     for n in names:
         assert published[n] >= 0.7 * min(sent[n] - 1, share), (n, published, dropped)
