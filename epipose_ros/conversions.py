@@ -580,7 +580,7 @@ def compressed_to_array(
 def _check_compressed(
     message: CompressedImage, camera_info: CameraInfo | None, max_pixels: int | None
 ) -> tuple[int, int]:
-    width, height = compressed_image_size(bytes(message.data[:65536]))
+    width, height = compressed_image_size(bytes(message.data))
     _check_pixels(width, height, max_pixels)
     _check_size(width, height, camera_info)
     return width, height

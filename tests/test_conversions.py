@@ -258,6 +258,12 @@ def test_compressed_size_comes_from_the_header_before_decoding():
         conversions.check_image_message(message, info)  # no decoding to learn that either
     with pytest.raises(MessageError, match="frame header"):
         conversions.compressed_image_size(b"\xff\xd8\xff\xe0\x00\x10" + bytes(20))
+    # metadata before the frame header (two 60 kB comments, as EXIF or ICC data can be)
+    ok, encoded = cv2.imencode(".jpg", np.zeros((37, 53, 3), np.uint8))
+    comment = b"\xff\xfe" + (60_002).to_bytes(2, "big") + bytes(60_000)
+    padded = encoded.tobytes()[:2] + 2 * comment + encoded.tobytes()[2:]
+    assert conversions.compressed_image_size(padded) == (53, 37)
+    assert conversions.compressed_to_array(CompressedImage(data=padded)).shape == (37, 53, 3)
 
 
 def test_a_huge_raw_image_is_refused_by_its_size():
