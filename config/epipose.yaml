@@ -20,6 +20,7 @@ detector:
 calibration:
   ros__parameters:
     cameras: [cam0, cam1, cam2, cam3]
+    rig_frame: epipose_rig      # /tf_static: camera 0's optical frame under this name, parent of all
     min_frames: 100             # varied frames before self-calibration
     max_frames: 2000
     min_motion_px: 1.0

@@ -6,8 +6,6 @@ import argparse
 import logging
 import sys
 
-from epipose_core.detectors import BACKENDS
-
 from .evaluation_cli import add_evaluation_commands
 from .live import add_live_command
 
@@ -292,6 +290,8 @@ def _add_bag_commands(commands) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from epipose_core.detectors import BACKENDS  # numpy: imported when a command runs
+
     parser = argparse.ArgumentParser(
         prog="epipose", description="3D human pose from uncalibrated cameras (EpipolarPose)"
     )

@@ -17,8 +17,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from .parameters import params_file_value
-
 __all__ = ["NODES", "add_live_command", "run_live"]
 
 # Each node's module is imported only when it runs: the trainer and inference nodes need torch.
@@ -49,6 +47,8 @@ def _awaited_checkpoint(nodes: Sequence[str], ros_arguments: Sequence[str]) -> P
     yet (the inference node needs a model to start), else None."""
     if "inference" not in nodes or "trainer" not in nodes:
         return None
+    from .parameters import params_file_value  # rclpy: only once the nodes run
+
     arguments = list(ros_arguments)
     params_file = (
         arguments[arguments.index("--params-file") + 1] if "--params-file" in arguments else None
