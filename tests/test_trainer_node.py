@@ -54,6 +54,8 @@ def _parameters(folder: Path, **extra) -> dict:
         "run_dir": str(folder / "run"),
         "image_transport": "compressed",
         "reliable_images": True,
+        # a replay at 4x the recorded rate: the subscription keeps every image (live: 5)
+        "image_queue_depth": 200,
         "checkpoint_period_s": 0.5,
         **SMALL,
         **extra,
