@@ -1,4 +1,4 @@
-"""A ROS context of its own per test, spun on a multi-threaded executor in a thread."""
+"""A ROS context of its own per test, spun by one executor in a thread of its own."""
 
 from __future__ import annotations
 
@@ -15,11 +15,13 @@ from rclpy.node import Node
 class RosHarness:
     """Nodes added here are spun until :meth:`close`; every DDS wait has a timeout."""
 
-    def __init__(self, single_threaded: bool = False):
+    def __init__(self, single_threaded: bool = True):
         self.context = Context()
         rclpy.init(context=self.context)
-        # One thread keeps up with many topics where rclpy's multi-threaded executor does not
-        # (epipose live measured it); it needs callbacks that never wait on one another.
+        # One thread by default: it keeps up with many topics where rclpy's multi-threaded
+        # executor does not (epipose live measured it, and it left 7 of 70 pose2d of
+        # test_nodes unread for 15 s in one run of five). It needs callbacks that never wait
+        # on one another; single_threaded=False gives four threads for those.
         self.executor = (
             SingleThreadedExecutor(context=self.context)
             if single_threaded

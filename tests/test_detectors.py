@@ -97,10 +97,11 @@ def test_the_ground_truth_detector_finds_each_camera_of_the_reference_rig_by_nam
         player = ros.add(BagPlayer(tiny, start_delay_s=1.0, context=ros.context))
         player.play()
         # (a frame whose ground truth is late is skipped and counted: not what is tested here)
-        assert wait_for(lambda: all(len(poses) >= rig.frames - 5 for poses in heard.values()), 30)
+        enough = lambda: all(len(poses) >= rig.frames - 5 for poses in heard.values())  # noqa: E731
+        assert wait_for(enough, 30), {name: len(poses) for name, poses in heard.items()}
     finally:
         ros.close()
     for index, name in enumerate(rig.names):
-        stamp = sorted(heard[name])[len(heard[name]) // 2]
-        expected = rig.reference[index].project(rig.ground_truth[stamp][0])
-        assert np.allclose(heard[name][stamp][0], expected, atol=1e-3, equal_nan=True), name
+        for stamp, points in heard[name].items():
+            expected = rig.reference[index].project(rig.ground_truth[stamp][0])
+            assert np.allclose(points[0], expected, atol=1e-3, equal_nan=True), (name, stamp)
