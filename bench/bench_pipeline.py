@@ -9,8 +9,8 @@ Sections:
             100 frames, 1080/1088x1920) with its Qualisys calibration (intrinsics into
             camera_info, extrinsics as the reference), then `epipose pipeline --detector
             mediapipe`: the published extrinsics against the Qualisys ones.
-  demo      `epipose pipeline bags/demo.mcap` (the README's main job): wall time and errors.
-The Pose2Sim data comes from the pose2sim wheel on PyPI (bench_geometry.py fetches and caches
+  demo      `epipose pipeline bags/demo.mcap` (make demo-synthetic): wall time and errors.
+The Pose2Sim data comes from the pose2sim wheel on PyPI (pose2sim_demo.py fetches and caches
 it); without it that section prints a skip line.
 """
 
@@ -44,13 +44,13 @@ def _pairs_text(report: dict) -> str:
 
 
 def bench_pose2sim(work: Path) -> list[str]:
-    from bench_geometry import _pose2sim_demo
+    from pose2sim_demo import pose2sim_demo
 
     try:
         import mediapipe  # noqa: F401
     except ImportError:
         return ["pose2sim: skipped (mediapipe is not installed: pip install -e '.[mediapipe]')"]
-    demo = _pose2sim_demo()
+    demo = pose2sim_demo()
     if demo is None:
         return ["pose2sim: skipped (the pose2sim wheel could not be fetched from PyPI)"]
     videos = [str(demo / "videos" / f"cam0{index}.mp4") for index in range(1, 5)]
@@ -98,8 +98,9 @@ def bench_demo(work: Path) -> list[str]:
     monocular = evaluation["sets"]["monocular"]["protocols"]["h36m17"]
     print(json.dumps({"demo": {"seconds": seconds, **extrinsics, "labels": labels}}))
     return [
-        "The main job, `epipose pipeline bags/demo.mcap` (4 synthetic cameras x 150 frames, "
-        "ground_truth detector with 1 px noise; all four nodes, 40 training steps):",
+        "The synthetic run, `epipose pipeline bags/demo.mcap` (4 synthetic cameras x 150 frames, "
+        "ground_truth detector with 1 px noise; all four nodes, the lifter's 4000 training "
+        "steps):",
         "",
         "| wall time | extrinsics median / max | labels PMPJPE | training | "
         "monocular on the held-out camera, PMPJPE |",
