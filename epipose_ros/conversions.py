@@ -407,11 +407,11 @@ def camera_to_camera_info(camera: Camera, message_header: Header) -> CameraInfo:
     )
 
 
-def extrinsics_to_pose_array(
-    cameras: Sequence[Camera], message_header: Header, relative_to_first: bool = True
-) -> PoseArray:
-    """``poses[i]`` = camera i's pose (position, orientation) in camera 0's optical frame, or in
-    the cameras' world frame when not ``relative_to_first``."""
+def _poses_in_reference(
+    cameras: Sequence[Camera], relative_to_first: bool
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each camera's pose as (position (3,), orientation x, y, z, w (4,)) in camera 0's frame,
+    or in the cameras' world frame when not ``relative_to_first``."""
     reference_R, reference_t = (
         (cameras[0].R, cameras[0].t) if relative_to_first else (np.eye(3), np.zeros(3))
     )
@@ -419,8 +419,17 @@ def extrinsics_to_pose_array(
     for camera in cameras:
         # camera-to-reference: x_ref = R_ref R_i^T (x_i - t_i) + t_ref
         rotation = reference_R @ camera.R.T
-        position = reference_t - rotation @ camera.t
-        x, y, z, w = Rotation.from_matrix(rotation).as_quat()
+        poses.append((reference_t - rotation @ camera.t, Rotation.from_matrix(rotation).as_quat()))
+    return poses
+
+
+def extrinsics_to_pose_array(
+    cameras: Sequence[Camera], message_header: Header, relative_to_first: bool = True
+) -> PoseArray:
+    """``poses[i]`` = camera i's pose (position, orientation) in camera 0's optical frame, or in
+    the cameras' world frame when not ``relative_to_first``."""
+    poses = []
+    for position, (x, y, z, w) in _poses_in_reference(cameras, relative_to_first):
         pose = Pose()
         pose.position.x, pose.position.y, pose.position.z = (float(v) for v in position)
         pose.orientation.x, pose.orientation.y = float(x), float(y)
@@ -429,29 +438,29 @@ def extrinsics_to_pose_array(
     return PoseArray(header=message_header, poses=poses)
 
 
+def _world_to_camera(quaternion, position, what: str, cause: str):
+    """(R, t) world-to-camera of a camera's pose (orientation x, y, z, w and position in the
+    world); MessageError naming ``what`` when it is not a finite rigid motion."""
+    if not np.isfinite(quaternion).all() or np.linalg.norm(quaternion) < 1e-9:
+        raise MessageError(f"{what} has an invalid orientation {list(quaternion)}", cause)
+    position = np.asarray(position, dtype=float)
+    if not np.isfinite(position).all():
+        raise MessageError(f"{what} has a non-finite position {position.tolist()}", cause)
+    camera_to_world = Rotation.from_quat(quaternion).as_matrix()
+    return camera_to_world.T, -camera_to_world.T @ position
+
+
 def pose_array_to_extrinsics(message: PoseArray) -> list[tuple[np.ndarray, np.ndarray]]:
     """World-to-camera (R (3, 3), t (3,)) per camera, the world being camera 0's frame."""
-    extrinsics = []
-    for index, pose in enumerate(message.poses):
-        quaternion = [
-            pose.orientation.x,
-            pose.orientation.y,
-            pose.orientation.z,
-            pose.orientation.w,
-        ]
-        if not np.isfinite(quaternion).all() or np.linalg.norm(quaternion) < 1e-9:
-            raise MessageError(
-                f"extrinsics pose {index} has an invalid orientation {quaternion}", "extrinsics"
-            )
-        position = np.array([pose.position.x, pose.position.y, pose.position.z])
-        if not np.isfinite(position).all():
-            raise MessageError(
-                f"extrinsics pose {index} has a non-finite position {position.tolist()}",
-                "extrinsics",
-            )
-        camera_to_world = Rotation.from_quat(quaternion).as_matrix()
-        extrinsics.append((camera_to_world.T, -camera_to_world.T @ position))
-    return extrinsics
+    return [
+        _world_to_camera(
+            [pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w],
+            [pose.position.x, pose.position.y, pose.position.z],
+            f"extrinsics pose {index}",
+            "extrinsics",
+        )
+        for index, pose in enumerate(message.poses)
+    ]
 
 
 # ---------------------------------------------------------------- images
@@ -759,18 +768,12 @@ def extrinsics_to_tf(
     coordinates into the parent frame)."""
     if len(frames) != len(cameras):
         raise ValueError(f"{len(cameras)} cameras but {len(frames)} frame names")
-    reference_R, reference_t = (
-        (cameras[0].R, cameras[0].t) if relative_to_first else (np.eye(3), np.zeros(3))
-    )
     transforms = []
-    for camera, frame in zip(cameras, frames, strict=True):
-        # camera-to-rig: x_rig = R_0 R_i^T (x_i - t_i) + t_0
-        rotation = reference_R @ camera.R.T
-        translation = reference_t - rotation @ camera.t
+    poses = _poses_in_reference(cameras, relative_to_first)
+    for (translation, (x, y, z, w)), frame in zip(poses, frames, strict=True):
         transform = TransformStamped(header=header(stamp_ns, rig_frame), child_frame_id=frame)
         value = transform.transform
         value.translation.x, value.translation.y, value.translation.z = map(float, translation)
-        x, y, z, w = Rotation.from_matrix(rotation).as_quat()
         value.rotation.x, value.rotation.y = float(x), float(y)
         value.rotation.z, value.rotation.w = float(z), float(w)
         transforms.append(transform)
@@ -783,17 +786,10 @@ def tf_to_extrinsics(message) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     extrinsics = {}
     for transform in message.transforms:
         rotation, translation = transform.transform.rotation, transform.transform.translation
-        quaternion = [rotation.x, rotation.y, rotation.z, rotation.w]
-        position = np.array([translation.x, translation.y, translation.z])
-        if not np.isfinite(quaternion).all() or np.linalg.norm(quaternion) < 1e-9:
-            raise MessageError(
-                f"transform to {transform.child_frame_id!r} has an invalid rotation {quaternion}",
-                "tf",
-            )
-        if not np.isfinite(position).all():
-            raise MessageError(
-                f"transform to {transform.child_frame_id!r} has a non-finite translation", "tf"
-            )
-        camera_to_rig = Rotation.from_quat(quaternion).as_matrix()
-        extrinsics[transform.child_frame_id] = (camera_to_rig.T, -camera_to_rig.T @ position)
+        extrinsics[transform.child_frame_id] = _world_to_camera(
+            [rotation.x, rotation.y, rotation.z, rotation.w],
+            [translation.x, translation.y, translation.z],
+            f"the transform to {transform.child_frame_id!r}",
+            "tf",
+        )
     return extrinsics
