@@ -42,17 +42,13 @@ def _overrides(name: str, cameras: Sequence[str], inference_camera: str) -> list
     return [Parameter("cameras", value=list(cameras))]
 
 
-def _awaited_checkpoint(nodes: Sequence[str], ros_arguments: Sequence[str]) -> Path | None:
+def _awaited_checkpoint(nodes: Sequence[str], params_file: str | None) -> Path | None:
     """The inference node's checkpoint when the trainer runs beside it and has not written it
     yet (the inference node needs a model to start), else None."""
     if "inference" not in nodes or "trainer" not in nodes:
         return None
     from .parameters import params_file_value  # rclpy: only once the nodes run
 
-    arguments = list(ros_arguments)
-    params_file = (
-        arguments[arguments.index("--params-file") + 1] if "--params-file" in arguments else None
-    )
     checkpoint = params_file_value(params_file, "inference", "checkpoint")
     if not checkpoint or Path(checkpoint).exists():
         return None
@@ -63,6 +59,7 @@ def run_live(
     nodes: Sequence[str],
     cameras: Sequence[str],
     inference_camera: str | None = None,
+    params_file: str | None = None,
     ros_arguments: Sequence[str] = (),
 ) -> int:
     """Spin ``nodes`` until Ctrl-C or SIGTERM; the exit status (0 after a clean shutdown).
@@ -71,7 +68,8 @@ def run_live(
         nodes: names of :data:`NODES`, each started once.
         cameras: the rig's camera names (topic namespaces), camera 0 first.
         inference_camera: the camera the inference node serves (default: the last).
-        ros_arguments: ``--ros-args ...`` as ``ros2 run`` takes them (a params file, remaps).
+        params_file: a ROS params YAML, given to rclpy as ``--ros-args --params-file``.
+        ros_arguments: more ROS arguments, as after ``--ros-args`` (remaps, ``-p n:=v``).
     """
     unknown = [name for name in nodes if name not in NODES]
     if unknown or not nodes:
@@ -84,7 +82,8 @@ def run_live(
     import rclpy  # the CLI imports this module; rclpy only when the nodes run
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    rclpy.init(args=["epipose_live", *ros_arguments])
+    arguments = [*(["--params-file", params_file] if params_file else []), *ros_arguments]
+    rclpy.init(args=["epipose_live", *(["--ros-args", *arguments] if arguments else [])])
     started: list = []
     # One thread: the nodes' callbacks only check and queue, their models run in worker
     # threads of their own. rclpy's MultiThreadedExecutor could not keep up with a 3-camera
@@ -99,7 +98,7 @@ def run_live(
 
     try:
         names = list(dict.fromkeys(nodes))
-        checkpoint = _awaited_checkpoint(names, ros_arguments)
+        checkpoint = _awaited_checkpoint(names, params_file)
         for name in names:
             if name != "inference" or checkpoint is None:
                 start(name)
@@ -130,12 +129,13 @@ def run_live(
 
 
 def _live(arguments: argparse.Namespace) -> int:
-    ros_arguments = list(arguments.ros_args or [])
-    if arguments.params_file:
-        ros_arguments = ["--ros-args", "--params-file", arguments.params_file, *ros_arguments]
-    elif ros_arguments:
-        ros_arguments = ["--ros-args", *ros_arguments]
-    return run_live(arguments.nodes, arguments.cameras, arguments.inference_camera, ros_arguments)
+    return run_live(
+        arguments.nodes,
+        arguments.cameras,
+        arguments.inference_camera,
+        arguments.params_file,
+        arguments.ros_args or [],
+    )
 
 
 def add_live_command(commands) -> None:
