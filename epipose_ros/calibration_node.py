@@ -472,12 +472,8 @@ class CalibrationNode(Node):
     # ------------------------------------------------------------ labels
 
     def _frame_id(self, index: int, frame_id: str | None) -> str:
-        if frame_id:
-            return frame_id
-        info = self._camera_info.get(self.cameras[index])
-        if info is not None and info.header.frame_id:
-            return info.header.frame_id
-        return conversions.optical_frame(self.cameras[index])
+        camera = self.cameras[index]
+        return frame_id or conversions.camera_frame(camera, self._camera_info.get(camera))
 
     def _publish_label(self, cameras, points, confidence, stamps, frames) -> None:
         label = label_frame(cameras, points[:, :N_H36M], confidence[:, :N_H36M], self.options)

@@ -61,6 +61,7 @@ __all__ = [
     "message_stamp_ns",
     "ns_to_stamp",
     "optical_frame",
+    "camera_frame",
     "pose2d_to_cloud",
     "pose3d_to_cloud",
     "pose_array_to_extrinsics",
@@ -156,6 +157,11 @@ def header(stamp_ns: int, frame_id: str) -> Header:
 
 def optical_frame(camera_name: str) -> str:
     return f"{camera_name}_optical_frame"
+
+
+def camera_frame(camera_name: str, info: CameraInfo | None) -> str:
+    """A camera's optical frame: its camera_info's ``frame_id``, else ``<cam>_optical_frame``."""
+    return (info.header.frame_id if info is not None else "") or optical_frame(camera_name)
 
 
 def image_topic(transport: str) -> tuple[type, str]:

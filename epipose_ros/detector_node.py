@@ -235,11 +235,10 @@ class DetectorNode(Node):
         """The camera with its true pose: camera_info and the reference rig, by the camera's
         frame in epipose/reference_tf, else by its index in epipose/reference_extrinsics."""
         with self._arrivals:  # topics arrive in any order: give the others a moment
+            # The named rig is waited for even when the PoseArray came first: a bag has both,
+            # and the PoseArray taken by index would project through another camera's pose.
             self._arrivals.wait_for(
-                lambda: (
-                    camera in self._camera_info
-                    and (self._reference_by_frame is not None or self._reference_poses is not None)
-                ),
+                lambda: camera in self._camera_info and self._reference_by_frame is not None,
                 _TRUTH_WAIT_S,
             )
         info = self._camera_info.get(camera)
@@ -248,7 +247,7 @@ class DetectorNode(Node):
                 f"the {self.backend} backend needs camera_info and the reference rig "
                 "(epipose/reference_tf or epipose/reference_extrinsics)"
             )
-        frame = info.header.frame_id or conversions.optical_frame(camera)
+        frame = conversions.camera_frame(camera, info)
         if self._reference_by_frame is not None:
             if frame not in self._reference_by_frame:
                 raise ValueError(

@@ -224,10 +224,7 @@ def read_recorded_run(path: str | Path, with_detections: bool = False) -> Record
         name: conversions.camera_info_to_camera(info, name) for name, info in infos.items()
     }
     # Poses by name where OUT has them: each camera by its optical frame, whatever the order.
-    frames = [
-        (infos[name].header.frame_id if name in infos else "") or conversions.optical_frame(name)
-        for name in cameras
-    ]
+    frames = [conversions.camera_frame(name, infos.get(name)) for name in cameras]
     for topic, attribute in ((TF_STATIC, "extrinsics"), (REFERENCE_TF_TOPIC, "reference")):
         poses = named.get(topic)
         if poses is not None and all(frame in poses for frame in frames):

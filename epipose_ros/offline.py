@@ -108,7 +108,7 @@ def read_rig(path: str | Path) -> BagRig:
     cameras = [conversions.camera_info_to_camera(infos[name], name) for name in names]
     reference_cameras = None
     if named is not None:  # by name: each camera by its optical frame
-        frames = [infos[name].header.frame_id or conversions.optical_frame(name) for name in names]
+        frames = [conversions.camera_frame(name, infos[name]) for name in names]
         lacking = [frame for frame in frames if frame not in named]
         if lacking:
             raise ValueError(f"{path}: {REFERENCE_TF_TOPIC} has no frame {lacking}")

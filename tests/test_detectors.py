@@ -94,7 +94,9 @@ def test_the_ground_truth_detector_finds_each_camera_of_the_reference_rig_by_nam
                 ),
                 RESULT_QOS,
             )
-        player = ros.add(BagPlayer(tiny, start_delay_s=1.0, context=ros.context))
+        player = ros.add(BagPlayer(tiny, context=ros.context))
+        # DDS drops what is sent before a subscription is matched: start once all are
+        assert wait_for(lambda: all(player.count_subscribers(t) > 0 for t in player.topics))
         player.play()
         # (a frame whose ground truth is late is skipped and counted: not what is tested here)
         enough = lambda: all(len(poses) >= rig.frames - 5 for poses in heard.values())  # noqa: E731
