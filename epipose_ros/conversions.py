@@ -38,6 +38,7 @@ __all__ = [
     "IMAGE_TRANSPORTS",
     "POSE2D_FIELDS",
     "POSE3D_FIELDS",
+    "PERSON_ID_FIELD",
     "MessageError",
     "PoseReading",
     "array_to_compressed",
@@ -75,6 +76,10 @@ __all__ = [
 
 POSE2D_FIELDS = ("u", "v", "confidence")
 POSE3D_FIELDS = ("x", "y", "z", "confidence")
+# Every point of a pose cloud's row p also carries the row's person id as a float32 field
+# ``id``: a track id in one camera's pose2d, the rig-wide person id in pose3d. Float32 holds
+# integers exactly up to 2**24; a cloud without the field reads as ids 0..P-1.
+PERSON_ID_FIELD = "id"
 _NUMPY_OF_DATATYPE = {
     PointField.INT8: "i1",
     PointField.UINT8: "u1",
@@ -256,9 +261,13 @@ def _cloud_values(message: PointCloud2, names: Sequence[str]) -> np.ndarray:
 
 
 def pose2d_to_cloud(
-    points2d: np.ndarray, confidence: np.ndarray, message_header: Header
+    points2d: np.ndarray,
+    confidence: np.ndarray,
+    message_header: Header,
+    ids: np.ndarray | None = None,
 ) -> PointCloud2:
-    """``<cam>/pose2d`` from (P, J, 2) pixels and (P, J) confidences (NaN pixels: confidence 0)."""
+    """``<cam>/pose2d`` from (P, J, 2) pixels, (P, J) confidences (NaN pixels: confidence 0)
+    and the (P,) track ids of the people in this camera (default 0..P-1)."""
     points2d = np.asarray(points2d, dtype=float)
     confidence = np.asarray(confidence, dtype=float)
     if points2d.ndim != 3 or points2d.shape[-1] != 2 or confidence.shape != points2d.shape[:2]:
@@ -267,19 +276,56 @@ def pose2d_to_cloud(
             f"{confidence.shape}"
         )
     confidence = np.where(np.isfinite(points2d).all(-1), np.nan_to_num(confidence), 0.0)
-    return _cloud(
-        np.concatenate([points2d, confidence[..., None]], -1), POSE2D_FIELDS, message_header
-    )
+    values = np.concatenate([points2d, confidence[..., None], _id_column(ids, points2d)], -1)
+    return _cloud(values, (*POSE2D_FIELDS, PERSON_ID_FIELD), message_header)
+
+
+def _id_column(ids: np.ndarray | None, points: np.ndarray) -> np.ndarray:
+    """(P, J, 1) person ids for (P, J, D) points; MessageError unless ids are (P,) integers
+    that float32 holds exactly."""
+    people, joints = points.shape[:2]
+    ids = np.arange(people) if ids is None else np.asarray(ids)
+    if ids.shape != (people,) or not np.isfinite(ids).all() or (ids != np.round(ids)).any():
+        raise MessageError(f"person ids must be {people} integers, got {ids.tolist()}")
+    if people and np.abs(ids).max() > 2**24:
+        raise MessageError(f"person ids must lie within +-2**24 (float32), got {ids.tolist()}")
+    if len(set(ids.tolist())) != people:
+        raise MessageError(f"person ids repeat within one cloud: {ids.tolist()}")
+    return np.broadcast_to(ids.astype(float)[:, None, None], (people, joints, 1))
+
+
+def _read_ids(message: PointCloud2, people: int) -> np.ndarray:
+    """(P,) int64 person ids of a pose cloud (0..P-1 without the field); MessageError when a
+    row's points disagree or an id is not an integer."""
+    if PERSON_ID_FIELD not in [field.name for field in message.fields]:
+        return np.arange(people)
+    values = _cloud_values(message, (PERSON_ID_FIELD,))[..., 0]
+    if values.shape[0] != people:
+        raise MessageError(f"{values.shape[0]} rows of ids for {people} people", "person_ids")
+    if values.size and (
+        not np.isfinite(values).all()
+        or (values != np.round(values)).any()
+        or (values != values[:, :1]).any()
+    ):
+        raise MessageError(
+            "person ids must be one integer per row (every point of a row the same)",
+            "person_ids",
+        )
+    ids = values[:, 0].astype(np.int64) if values.shape[1] else np.arange(people)
+    if len(set(ids.tolist())) != people:
+        raise MessageError(f"person ids repeat within one cloud: {ids.tolist()}", "person_ids")
+    return ids
 
 
 class PoseReading(NamedTuple):
-    """A pose cloud read: (P, J, D) points, (P, J) confidences, and how many keypoints had a
+    """A pose cloud read: (P, J, D) points, (P, J) confidences, how many keypoints had a
     non-finite value where a finite one was due (a coordinate of a confident keypoint, or the
-    confidence itself); those come out missing (NaN, confidence 0)."""
+    confidence itself; those come out missing: NaN, confidence 0) and the (P,) person ids."""
 
     points: np.ndarray
     confidence: np.ndarray
     non_finite: int
+    ids: np.ndarray
 
 
 def read_pose2d(message: PointCloud2) -> PoseReading:
@@ -292,7 +338,8 @@ def read_pose2d(message: PointCloud2) -> PoseReading:
     valid = finite & (confidence > 0)
     non_finite = int((~finite & ~(confidence == 0)).sum())
     points2d = np.where(valid[..., None], points2d, np.nan)
-    return PoseReading(points2d, np.where(valid, np.clip(confidence, 0.0, 1.0), 0.0), non_finite)
+    confidence = np.where(valid, np.clip(confidence, 0.0, 1.0), 0.0)
+    return PoseReading(points2d, confidence, non_finite, _read_ids(message, len(points2d)))
 
 
 def cloud_to_pose2d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
@@ -314,9 +361,13 @@ def check_keypoint_count(points: np.ndarray, joints: int = N_H36M, exactly: bool
 
 
 def pose3d_to_cloud(
-    points3d: np.ndarray, confidence: np.ndarray | None, message_header: Header
+    points3d: np.ndarray,
+    confidence: np.ndarray | None,
+    message_header: Header,
+    ids: np.ndarray | None = None,
 ) -> PointCloud2:
-    """A pose3d cloud (labels, ground truth) from (P, J, 3) metres and (P, J) confidences."""
+    """A pose3d cloud (labels, ground truth, predictions) from (P, J, 3) metres, (P, J)
+    confidences and the (P,) rig-wide person ids (default 0..P-1)."""
     points3d = np.asarray(points3d, dtype=float)
     if points3d.ndim != 3 or points3d.shape[-1] != 3:
         raise MessageError(f"3D poses must be (P, J, 3), got {points3d.shape}")
@@ -325,9 +376,8 @@ def pose3d_to_cloud(
     confidence = np.asarray(confidence, dtype=float)
     if confidence.shape != points3d.shape[:2]:
         raise MessageError(f"confidence must be {points3d.shape[:2]}, got {confidence.shape}")
-    return _cloud(
-        np.concatenate([points3d, confidence[..., None]], -1), POSE3D_FIELDS, message_header
-    )
+    values = np.concatenate([points3d, confidence[..., None], _id_column(ids, points3d)], -1)
+    return _cloud(values, (*POSE3D_FIELDS, PERSON_ID_FIELD), message_header)
 
 
 def read_pose3d(message: PointCloud2) -> PoseReading:
@@ -344,7 +394,8 @@ def read_pose3d(message: PointCloud2) -> PoseReading:
     finite = np.isfinite(points3d).all(-1) & np.isfinite(confidence)
     non_finite = int((~finite & ~(confidence == 0)).sum())
     points3d = np.where(finite[..., None], points3d, np.nan)
-    return PoseReading(points3d, np.where(finite, confidence, 0.0), non_finite)
+    confidence = np.where(finite, confidence, 0.0)
+    return PoseReading(points3d, confidence, non_finite, _read_ids(message, len(points3d)))
 
 
 def cloud_to_pose3d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:

@@ -30,11 +30,49 @@ def test_pose2d_round_trip_marks_nan_with_zero_confidence(rng):
         conversions.pose2d_to_cloud(points, confidence, conversions.header(42, "cam0_optical"))
     )
     assert (message.height, message.width) == (2, 39)
-    assert [field.name for field in message.fields] == ["u", "v", "confidence"]
+    assert [field.name for field in message.fields] == ["u", "v", "confidence", "id"]
     back, back_confidence = conversions.cloud_to_pose2d(message)
     assert np.allclose(back[0], points[0], atol=1e-3)
     assert np.isnan(back[1, 5]).all() and back_confidence[1, 5] == 0
     assert np.allclose(back_confidence[0], confidence[0], atol=1e-6)
+
+
+def test_person_ids_travel_with_every_point_of_a_row(rng):
+    points = rng.uniform(0, 640, (3, 17, 2))
+    message = _through_cdr(
+        conversions.pose2d_to_cloud(
+            points, np.ones((3, 17)), conversions.header(1, "f"), ids=np.array([7, 2, 40])
+        )
+    )
+    assert conversions.read_pose2d(message).ids.tolist() == [7, 2, 40]
+    label = conversions.pose3d_to_cloud(
+        rng.normal(size=(2, 17, 3)), None, conversions.header(1, "f"), ids=np.array([5, 1])
+    )
+    assert conversions.read_pose3d(_through_cdr(label)).ids.tolist() == [5, 1]
+    without = conversions.pose3d_to_cloud(rng.normal(size=(2, 17, 3)), None,
+                                          conversions.header(1, "f"))  # fmt: skip
+    assert conversions.read_pose3d(without).ids.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize(
+    "ids, cause",
+    [(np.array([1, 1]), "repeat"), (np.array([0.5, 1]), "integers"), (np.array([1]), "integers")],
+)
+def test_bad_person_ids_are_refused_with_the_cause(ids, cause):
+    with pytest.raises(conversions.MessageError, match=cause):
+        conversions.pose2d_to_cloud(np.zeros((2, 17, 2)), np.ones((2, 17)),
+                                    conversions.header(1, "f"), ids=ids)  # fmt: skip
+
+
+def test_a_row_whose_points_disagree_on_the_id_is_refused():
+    message = conversions.pose2d_to_cloud(
+        np.zeros((1, 17, 2)), np.ones((1, 17)), conversions.header(1, "f")
+    )
+    values = np.frombuffer(bytes(message.data), "<f4").reshape(1, 17, 4).copy()
+    values[0, 3, 3] = 9.0
+    message.data = values.tobytes()
+    with pytest.raises(conversions.MessageError, match="one integer per row"):
+        conversions.read_pose2d(message)
 
 
 def test_pose2d_with_nan_confidence_or_inf_point_is_missing():
@@ -90,12 +128,12 @@ def test_cloud_reader_honours_offsets_float64_and_padding():
         (lambda m: setattr(m, "data", bytes(m.data)[:-4]), "holds"),
         (lambda m: setattr(m, "point_step", 0), "point_step"),
         (lambda m: setattr(m.fields[0], "datatype", 42), "unknown datatype"),
-        (lambda m: setattr(m.fields[2], "offset", 12), "does not fit in point_step 12"),
+        (lambda m: setattr(m.fields[2], "offset", 16), "does not fit in point_step 16"),
         (lambda m: setattr(m.fields[1], "count", 0), "count 0"),
-        # float64 fields in a 12-byte point: confidence at 8 would reach byte 16
+        # float64 fields in a 16-byte point: the id at 12 would reach byte 20
         (
             lambda m: [setattr(f, "datatype", PointField.FLOAT64) for f in m.fields],
-            "8 bytes at offset 8",
+            "8 bytes at offset 12",
         ),
     ],
 )
@@ -112,15 +150,15 @@ def test_non_finite_keypoints_are_counted_unless_marked_missing():
     points = np.ones((1, 4, 2))
     confidence = np.ones((1, 4))
     message = conversions.pose2d_to_cloud(points, confidence, conversions.header(0, "f"))
-    values = np.frombuffer(bytes(message.data), "<f4").copy().reshape(4, 3)
-    values[0] = [np.nan, 1, 0]  # missing, as a detector marks it: not counted
-    values[1] = [np.inf, 1, 0.9]  # a confident keypoint at infinity
-    values[2] = [1, 1, np.nan]  # a NaN confidence
+    values = np.frombuffer(bytes(message.data), "<f4").copy().reshape(4, 4)
+    values[0, :3] = [np.nan, 1, 0]  # missing, as a detector marks it: not counted
+    values[1, :3] = [np.inf, 1, 0.9]  # a confident keypoint at infinity
+    values[2, :3] = [1, 1, np.nan]  # a NaN confidence
     message.data = values.tobytes()
     reading = conversions.read_pose2d(message)
     assert reading.non_finite == 2 and reading.confidence.tolist() == [[0, 0, 0, 1]]
     label = conversions.pose3d_to_cloud(np.ones((1, 2, 3)), np.ones((1, 2)), message.header)
-    values = np.frombuffer(bytes(label.data), "<f4").copy().reshape(2, 4)
+    values = np.frombuffer(bytes(label.data), "<f4").copy().reshape(2, 5)
     values[1, 2] = np.nan
     label.data = values.tobytes()
     reading = conversions.read_pose3d(label)

@@ -139,7 +139,7 @@ def _nanosec(message):
 
 # Broken layouts of any pose cloud (pose2d, label, ground truth): (what, cause, change).
 CLOUD_LAYOUTS = [
-    ("a field missing", "cloud_fields", _fields(lambda fields: fields.pop())),
+    ("a field missing", "cloud_fields", _fields(lambda fields: fields.pop(0))),
     ("an unknown datatype", "cloud_fields", _fields(_field(0, datatype=42))),
     ("a field with count 0", "cloud_fields", _fields(_field(1, count=0))),
     ("a field offset past point_step", "cloud_layout", _fields(_field(2, offset=64))),
@@ -422,7 +422,7 @@ def _calibration_cases(rig: Rig) -> list[Case]:
 
     def points(transform):
         def change(message):
-            values = np.frombuffer(bytes(message.data), "<f4").copy().reshape(-1, 3)
+            values = np.frombuffer(bytes(message.data), "<f4").copy().reshape(-1, 4)
             transform(values)
             return _values(message, values)
 
@@ -432,12 +432,12 @@ def _calibration_cases(rig: Rig) -> list[Case]:
         pose2d_case(
             "NaN keypoints",
             "non_finite_keypoints",
-            points(lambda v: v.__setitem__(3, [np.nan, 1, 1])),
+            points(lambda v: v.__setitem__((3, slice(0, 3)), [np.nan, 1, 1])),
         ),
         pose2d_case(
             "an infinite keypoint",
             "non_finite_keypoints",
-            points(lambda v: v.__setitem__(5, [np.inf, 1, 1])),
+            points(lambda v: v.__setitem__((5, slice(0, 3)), [np.inf, 1, 1])),
         ),
         pose2d_case(
             "a NaN confidence",
@@ -454,8 +454,8 @@ def _calibration_cases(rig: Rig) -> list[Case]:
     def keypoints(count: int):
         def change(message):
             width = count
-            values = np.ones((1, width, 3), "<f4") * 100
-            message.width, message.row_step = width, 12 * width
+            values = np.ones((1, width, 4), "<f4") * 100
+            message.width, message.row_step = width, 16 * width
             return _values(message, values)
 
         return change
@@ -574,8 +574,8 @@ def _detector_cases(rig: Rig) -> list[Case]:
 
 def _truth_joints(count: int):
     def change(message):
-        values = np.ones((1, count, 4), "<f4")
-        message.width, message.row_step = count, 16 * count
+        values = np.ones((1, count, 5), "<f4")
+        message.width, message.row_step = count, 20 * count
         return _values(message, values)
 
     return change
@@ -649,7 +649,7 @@ def _trainer_cases(rig: Rig) -> list[Case]:
 
 
 def _label_nan(message):
-    values = np.frombuffer(bytes(message.data), "<f4").copy().reshape(-1, 4)
+    values = np.frombuffer(bytes(message.data), "<f4").copy().reshape(-1, 5)
     values[4, :3] = np.nan  # confidence stays 1
     return _values(message, values)
 
@@ -676,7 +676,7 @@ def _inference_cases(rig: Rig) -> list[Case]:
 
 def _pose_nan(joint: int, column: int):
     def change(message):
-        values = np.frombuffer(bytes(message.data), "<f4").copy().reshape(-1, 3)
+        values = np.frombuffer(bytes(message.data), "<f4").copy().reshape(-1, 4)
         values[joint, column] = np.nan
         return _values(message, values)
 
@@ -685,8 +685,8 @@ def _pose_nan(joint: int, column: int):
 
 def _pose_width(count: int):
     def change(message):
-        message.width, message.row_step = count, 12 * count
-        return _values(message, np.full((1, count, 3), 50.0))
+        message.width, message.row_step = count, 16 * count
+        return _values(message, np.full((1, count, 4), 50.0))
 
     return change
 
@@ -825,7 +825,7 @@ def test_every_node_survives_malformed_input_and_keeps_working(ros, tmp_path):
     # and they name the real cause: the field, the value, what was expected
     texts = {(node, cause): text for node, cause, text in reversed(rig.warnings)}
     for key, words in {
-        ("calibration", "cloud_layout"): "(4 bytes at offset 64) does not fit in point_step 12",
+        ("calibration", "cloud_layout"): "(4 bytes at offset 64) does not fit in point_step 16",
         ("calibration", "keypoint_count"): "0 keypoints per person, expected the 17 H36M",
         ("calibration", "implausible_stamp"): "far ahead of the other cameras",
         ("calibration", "stamp"): "nanosec is 1500000000, but it must be below 1e9",
@@ -833,7 +833,7 @@ def test_every_node_survives_malformed_input_and_keeps_working(ros, tmp_path):
         ("detector", "image_too_large"): "12000x12000 = 144000000 pixels",
         ("detector", "compressed_format"): "neither PNG nor JPEG",
         ("trainer", "image_encoding"): "encoding '32FC1' is not supported",
-        ("inference", "cloud_fields"): "lacks field(s) ['confidence']",
+        ("inference", "cloud_fields"): "lacks field(s) ['u']",
     }.items():
         assert words in texts[key], (key, texts[key])
     print(

@@ -135,7 +135,7 @@ def test_pipeline_output_decodes_with_mcap_and_rosbags(pipeline_run):
     ours = [m.message for m in BagReader(out).messages(topics=["/cam0/pose2d"])]
     theirs = by_rosbags["/cam0/pose2d"]
     assert bytes(ours[3].data) == bytes(theirs[3].data)
-    assert [f.name for f in by_mcap["/cam0/pose2d"][0].fields] == ["u", "v", "confidence"]
+    assert [f.name for f in by_mcap["/cam0/pose2d"][0].fields] == ["u", "v", "confidence", "id"]
 
 
 def test_pipeline_output_has_every_camera_frame_on_tf_static(pipeline_run):
