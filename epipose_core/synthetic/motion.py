@@ -45,17 +45,24 @@ def walking_person(
     area_radius: float = 1.5,
     fps: float = 30.0,
     seed: int = 0,
+    path: np.ndarray | None = None,
 ) -> np.ndarray:
     """3D joints of a person walking a smooth random path and gesturing.
 
     Args:
         n_frames: number of frames.
         stature: body height in metres.
-        area_radius: the person stays within this distance of the origin.
+        area_radius: the person stays within this distance of the origin (of its own path).
+        path: (F, 2) the pelvis's world xy in metres, to walk a given path (several people's
+            paths designed together); None walks a wandering loop of its own.
 
     Returns:
         (F, 17, 3) H36M joints in metres, z up.
     """
+    if path is not None:
+        path = np.asarray(path, dtype=float)
+        if path.shape != (n_frames, 2) or not np.isfinite(path).all():
+            raise ValueError(f"path must be finite ({n_frames}, 2) metres, got {path.shape}")
     rng = np.random.default_rng(seed)
     frames = np.arange(n_frames)
     seconds = frames / fps
@@ -65,6 +72,8 @@ def walking_person(
     path_angle = 2 * np.pi * seconds / rng.uniform(12, 20) + rng.uniform(0, 2 * np.pi)
     path_radius = _slow_noise(rng, n_frames, n_knots, 0.2, area_radius)
     root_xy = np.column_stack([path_radius * np.cos(path_angle), path_radius * np.sin(path_angle)])
+    if path is not None:  # the loop's draws above still happen, so the gait is the same
+        root_xy = path
     if n_frames >= 2:
         velocity = np.gradient(root_xy, axis=0)
     else:  # too few frames to differentiate: face along the loop (increasing path_angle)

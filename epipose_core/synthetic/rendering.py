@@ -4,7 +4,7 @@ It makes the images of synthetic multi-camera recordings that a pose network lea
 figure is built from the 17 H36M joints: every limb is a capsule (a chain of overlapping spheres),
 the torso a slab of spheres between hips and shoulders, the head one sphere. The spheres are
 z-buffered per pixel and Lambert-shaded with their normals, so limbs look round and occlusion is
-right. Colours make joints and sides identifiable (see :data:`BODY_PART_COLOURS`): the person's
+right, between people too (:func:`render_people_view` z-buffers everyone's spheres together). Colours make joints and sides identifiable (see :data:`BODY_PART_COLOURS`): the person's
 left side is blue, the right side red/orange, the lower segment of each limb darker than the
 upper one, hands lighter; the torso is green, light in front and dark behind, and the head
 shows a face in front and hair behind, so that the facing direction is visible too.
@@ -26,6 +26,7 @@ Conventions: world z up with the floor at z = 0, metres; images are (H, W, 3) ui
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import fields
 
 import cv2
 import numpy as np
@@ -44,7 +45,7 @@ from .canvas import (
 )
 from .room import Room, default_room
 
-__all__ = ["render_person_view", "render_room", "render_views"]
+__all__ = ["render_people_view", "render_person_view", "render_room", "render_views"]
 
 _MAX_PAIRS = 2_000_000  # sphere-pixel pairs per batch, which bounds the memory for close-ups
 
@@ -196,6 +197,25 @@ def _validate_joints(joints3d) -> np.ndarray:
     return joints
 
 
+def _validate_people(people3d) -> np.ndarray:
+    people = np.asarray(people3d, dtype=float)
+    if people.ndim != 3 or people.shape[1:] != (len(H36M_JOINTS), 3):
+        raise ValueError(
+            f"people3d must be (P, 17, 3) H36M joints of one frame in world metres, got shape "
+            f"{people.shape}"
+        )
+    return people
+
+
+def _people_spheres(people: np.ndarray) -> Spheres:
+    """Every person's spheres in one set, so that one z-buffer orders them all."""
+    pieces = [body_spheres(joints) for joints in people]
+    if not pieces:
+        return Spheres().stacked()
+    names = [field.name for field in fields(Spheres)]
+    return Spheres(*(np.concatenate([getattr(piece, name) for piece in pieces]) for name in names))
+
+
 def render_room(camera: Camera, room: Room | None = None) -> np.ndarray:
     """The empty room as ``camera`` sees it.
 
@@ -212,6 +232,47 @@ def render_room(camera: Camera, room: Room | None = None) -> np.ndarray:
     return to_image(background_for(camera, room, setup).copy(), setup)
 
 
+def render_people_view(
+    camera: Camera,
+    people3d: np.ndarray,
+    room: Room | None = None,
+    *,
+    shadow: bool = True,
+    light_direction=_DEFAULT_LIGHT,
+) -> np.ndarray:
+    """Figures on the 17 joints of each of P people in one frame, in the room, seen by
+    ``camera``; the spheres of all of them share one z-buffer, so people hide each other where
+    one is in front of another.
+
+    Args:
+        camera: a calibrated camera with its image size set; its distortion is applied to the
+            whole image, so each joint lands on ``camera.project(joint)``.
+        people3d: (P, 17, 3) H36M joints in world metres (z up), NaN for missing ones (as in
+            :func:`render_person_view`); P = 0 gives the empty room.
+        room: the room; the default :class:`Room` when None.
+        shadow: draw the figures' soft shadows on the floor.
+        light_direction: (3,) world direction towards the light, for shading and the shadows.
+
+    Returns:
+        (H, W, 3) uint8 BGR image, H and W the camera's height and width.
+    """
+    validate_camera(camera)
+    people = _validate_people(people3d)
+    light = np.asarray(light_direction, dtype=float)
+    if light.shape != (3,) or unit(light) is None:
+        raise ValueError(f"light_direction must be a non-zero (3,) vector, got {light.tolist()}")
+    light = unit(light)
+    room = default_room() if room is None else room
+    setup = canvas_for(camera)
+    canvas = background_for(camera, room, setup).copy()
+    spheres = _people_spheres(people)
+    if len(spheres.radii):
+        if shadow:
+            _draw_shadow(canvas, setup, camera, spheres.centres, spheres.radii, room, light)
+        _draw_spheres(canvas, setup, camera, spheres, light)
+    return to_image(canvas, setup)
+
+
 def render_person_view(
     camera: Camera,
     joints3d: np.ndarray,
@@ -220,7 +281,8 @@ def render_person_view(
     shadow: bool = True,
     light_direction=_DEFAULT_LIGHT,
 ) -> np.ndarray:
-    """A person-like figure on the 17 joints of one frame, in the room, seen by ``camera``.
+    """A person-like figure on the 17 joints of one frame, in the room, seen by ``camera``:
+    :func:`render_people_view` of one person.
 
     Args:
         camera: a calibrated camera with its image size set; its distortion is applied to the
@@ -236,19 +298,9 @@ def render_person_view(
     """
     validate_camera(camera)
     joints = _validate_joints(joints3d)
-    light = np.asarray(light_direction, dtype=float)
-    if light.shape != (3,) or unit(light) is None:
-        raise ValueError(f"light_direction must be a non-zero (3,) vector, got {light.tolist()}")
-    light = unit(light)
-    room = default_room() if room is None else room
-    setup = canvas_for(camera)
-    canvas = background_for(camera, room, setup).copy()
-    spheres = body_spheres(joints)
-    if len(spheres.radii):
-        if shadow:
-            _draw_shadow(canvas, setup, camera, spheres.centres, spheres.radii, room, light)
-        _draw_spheres(canvas, setup, camera, spheres, light)
-    return to_image(canvas, setup)
+    return render_people_view(
+        camera, joints[None], room, shadow=shadow, light_direction=light_direction
+    )
 
 
 def render_views(
