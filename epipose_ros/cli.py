@@ -45,6 +45,16 @@ def _bag_info(arguments: argparse.Namespace) -> int:
     return 0
 
 
+def _milliseconds(text: str) -> tuple[float, ...]:
+    """'0,17,-33' -> (0.0, 17.0, -33.0), for --time-offsets."""
+    try:
+        return tuple(float(value) for value in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated milliseconds such as 0,17,-33,50, got {text!r}"
+        ) from None
+
+
 def _bag_synth(arguments: argparse.Namespace) -> int:
     from epipose_ros.recordings import SynthOptions, synthesize_bag
 
@@ -57,6 +67,8 @@ def _bag_synth(arguments: argparse.Namespace) -> int:
         compressed=not arguments.raw,
         jpeg_quality=arguments.quality,
         seed=arguments.seed,
+        people=arguments.people,
+        time_offsets_ms=arguments.time_offsets,
     )
     path = synthesize_bag(arguments.out, options)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
@@ -263,6 +275,16 @@ def _add_bag_commands(commands) -> None:
     synth.add_argument("--raw", action="store_true", help="raw bgr8 images instead of JPEG")
     synth.add_argument("--quality", type=int, default=85, help="JPEG quality")
     synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument(
+        "--people", type=int, default=1, help="people walking paths that cross (default 1)"
+    )
+    synth.add_argument(
+        "--time-offsets",
+        type=_milliseconds,
+        metavar="MS,MS,...",
+        help="each camera's clock offset in ms, one per camera: camera c stamps true time + "
+        "offset c (default all 0; a negative first value needs --time-offsets=-33,0,...)",
+    )
     synth.set_defaults(handler=_bag_synth)
     videos = verbs.add_parser(
         "from-videos", help="synchronised videos of a rig (+ calibration) into a bag"
