@@ -4,9 +4,10 @@ It makes the images of synthetic multi-camera recordings that a pose network lea
 figure is built from the 17 H36M joints: every limb is a capsule (a chain of overlapping spheres),
 the torso a slab of spheres between hips and shoulders, the head one sphere. The spheres are
 z-buffered per pixel and Lambert-shaded with their normals, so limbs look round and occlusion is
-right, between people too (:func:`render_people_view` z-buffers everyone's spheres together). Colours make joints and sides identifiable (see :data:`BODY_PART_COLOURS`): the person's
-left side is blue, the right side red/orange, the lower segment of each limb darker than the
-upper one, hands lighter; the torso is green, light in front and dark behind, and the head
+right, between people too (:func:`render_people_view` z-buffers everyone's spheres together).
+Colours make joints and sides identifiable (see :data:`BODY_PART_COLOURS`): the person's left
+side is blue, the right side red/orange, the lower segment of each limb darker than the upper
+one, hands lighter; the torso is green, light in front and dark behind, and the head
 shows a face in front and hair behind, so that the facing direction is visible too.
 
 The room is a box (floor, four walls, ceiling) with procedural textures drawn from a seed; each
