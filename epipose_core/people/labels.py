@@ -1,0 +1,200 @@
+"""Self-calibration from everyone in view, and one pseudo-label per person per set.
+
+The calibration-triangulation node's two halves for a rig with several people and unknown
+clock offsets:
+
+- :func:`calibrate_people`: tracks -> people across cameras -> clock offsets -> every person's
+  frames at common instants -> ``labeling.calibrate_from_buffer``.
+- :class:`PeopleLabeler`: one synchronised set of the calibrated rig -> its people
+  (``multiview.associate_views``) -> one ``PseudoLabel`` each, with a rig-wide id.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera import Camera
+from ..geometry import CalibrationError, CalibrationResult
+from ..labeling import (
+    N_H36M,
+    CorrespondenceBuffer,
+    LabelingOptions,
+    PseudoLabel,
+    calibrate_from_buffer,
+    calibration_columns,
+    label_frame,
+)
+from .association import AssociationOptions, People, associate_tracks
+from .epipolar import normalized_track
+from .frames import person_frames
+from .identities import PersonIdentities
+from .multiview import associate_views
+from .time_offsets import OffsetOptions, TimeOffsets, estimate_time_offsets
+from .tracks import TrackHistory
+
+__all__ = ["PeopleCalibration", "PeopleLabeler", "PersonLabel", "calibrate_people"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class PeopleCalibration:
+    """What :func:`calibrate_people` found.
+
+    Attributes:
+        result: the self-calibration.
+        offsets: each camera's clock offset (estimated, or the known ones given).
+        people: the association of tracks into people.
+        frames: person-frames that calibrated (after the motion filter).
+    """
+
+    result: CalibrationResult
+    offsets: TimeOffsets
+    people: People
+    frames: int
+
+
+def calibrate_people(
+    history: TrackHistory,
+    cameras: list[Camera],
+    options: LabelingOptions,
+    known_offsets_s: np.ndarray | None = None,
+    max_offset_s: float = 0.2,
+) -> PeopleCalibration:
+    """Self-calibrate ``cameras`` (intrinsics as given) from every person in the history.
+
+    Args:
+        history: the cameras' frames with their track ids.
+        cameras: C cameras, intrinsics as given.
+        options: the node's labelling options (columns, confidence, frames, motion).
+        known_offsets_s: (C,) the clock offsets when they are known: no estimation.
+        max_offset_s: offsets are searched within +-this.
+
+    Raises:
+        CalibrationError: no person seen by two cameras, or what ``calibrate`` raises.
+    """
+    n_cameras = len(cameras)
+    raw = [history.tracks(camera) for camera in range(n_cameras)]
+    normalized = [[normalized_track(t, cameras[t.camera]) for t in tracks] for tracks in raw]
+    focal = [camera.focal_length for camera in cameras]
+    periods = [max(history.frame_period_ns(camera), 1) for camera in range(n_cameras)]
+    columns = calibration_columns(history.n_keypoints or N_H36M, options.columns)
+    association = AssociationOptions(min_confidence=options.min_confidence)
+    people = associate_tracks(normalized, focal, periods, columns, association)
+    if not people.tracks:
+        raise CalibrationError(
+            "no person was matched between two cameras: the cameras must see the same people "
+            "at the same time (check the detections and that camera_info is each camera's own)"
+        )
+    if known_offsets_s is None:
+        offsets = estimate_time_offsets(
+            people,
+            n_cameras,
+            periods,
+            focal,
+            OffsetOptions(max_offset_s=max_offset_s, min_confidence=options.min_confidence),
+        )
+    else:
+        known = np.asarray(known_offsets_s, dtype=float)
+        offsets = TimeOffsets(known, np.full(n_cameras, np.nan), np.full(n_cameras, -1))
+    points, confidence, _, persons = person_frames(history, raw, people, offsets.offsets_s)
+    buffer = CorrespondenceBuffer(n_cameras, options)
+    for frame in range(points.shape[1]):
+        buffer.add(points[:, frame], confidence[:, frame], int(persons[frame]))
+    if len(buffer) < 2:
+        raise CalibrationError(f"only {len(buffer)} varied frames of people seen by two cameras")
+    logger.info(
+        "%d people, offsets %s ms, %d frames",
+        len(people.tracks),
+        np.round(1e3 * offsets.offsets_s, 1).tolist(),
+        len(buffer),
+    )
+    result = calibrate_from_buffer(buffer, cameras, options)
+    return PeopleCalibration(result, offsets, people, len(buffer))
+
+
+@dataclass(frozen=True)
+class PersonLabel:
+    """One labelled person of a set.
+
+    Attributes:
+        person_id: the rig-wide id (stable over time).
+        label: the triangulated joints.
+        detections: camera index -> row of that camera's detections that made it.
+    """
+
+    person_id: int
+    label: PseudoLabel
+    detections: dict[int, int]
+
+
+class PeopleLabeler:
+    """Labels every person of each synchronised set of a calibrated rig.
+
+    Args:
+        cameras: the calibrated cameras.
+        options: the node's labelling options.
+        association_px: the largest mean Sampson distance (pixels) of one person's detections.
+    """
+
+    def __init__(self, cameras: list[Camera], options: LabelingOptions, association_px: float):
+        self.cameras = cameras
+        self.options = options
+        self.association_px = association_px
+        self.identities = PersonIdentities()
+
+    def label(
+        self,
+        stamp_ns: int,
+        views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    ) -> tuple[list[PersonLabel], int]:
+        """The accepted people of one set, by id, and how many candidates were rejected.
+
+        Args:
+            stamp_ns: the set's stamp in camera 0's clock.
+            views: camera index -> ((P, K, 2) pixels, (P, K) confidences, (P,) track ids).
+        """
+        n_cameras = len(self.cameras)
+        if all(len(points) <= 1 for points, _, _ in views.values()):
+            # One person at most in every view: all of them are that person, and the robust
+            # triangulation leaves out a view that disagrees.
+            seen = {camera: 0 for camera, (points, _, _) in views.items() if len(points)}
+            groups = [seen] if seen else []
+        else:
+            groups = associate_views(
+                self.cameras,
+                {
+                    camera: (points, confidence)
+                    for camera, (points, confidence, _) in views.items()
+                },
+                self.association_px,
+                self.options.min_confidence,
+            )
+        accepted, rejected = [], 0
+        for group in groups:
+            if len(group) < self.options.min_cameras:
+                continue
+            points = np.full((n_cameras, N_H36M, 2), np.nan)
+            confidence = np.zeros((n_cameras, N_H36M))
+            for camera, row in group.items():
+                points[camera] = views[camera][0][row, :N_H36M]
+                confidence[camera] = views[camera][1][row, :N_H36M]
+            label = label_frame(self.cameras, points, confidence, self.options)
+            if label.accepted:
+                accepted.append((label, group))
+            else:
+                rejected += 1
+        centres = np.array([np.nanmean(label.points3d, axis=0) for label, _ in accepted])
+        tracks = [
+            {(camera, int(views[camera][2][row])) for camera, row in group.items()}
+            for _, group in accepted
+        ]
+        ids = self.identities.assign(stamp_ns, centres.reshape(-1, 3), tracks)
+        people = [
+            PersonLabel(pid, label, group)
+            for pid, (label, group) in zip(ids, accepted, strict=True)
+        ]
+        return sorted(people, key=lambda person: person.person_id), rejected
