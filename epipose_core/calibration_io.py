@@ -51,6 +51,7 @@ from .camera import Camera
 __all__ = [
     "SCALE_UNITS",
     "CalibrationFileError",
+    "calibration_time_offsets",
     "calibration_units",
     "describe_scale",
     "load_calibration",
@@ -222,10 +223,17 @@ def calibration_units(path) -> str:
 
 
 def write_epipose_json(
-    path, cameras: list[Camera], units: str | None = None, scale: str | None = None
+    path,
+    cameras: list[Camera],
+    units: str | None = None,
+    scale: str | None = None,
+    time_offsets_s: list[float] | None = None,
 ) -> None:
     """The epipose JSON (see the module's docstring); ``units`` and ``scale`` as in
-    :func:`describe_scale`."""
+    :func:`describe_scale`; ``time_offsets_s``: each camera's clock offset against camera 0
+    (its stamp minus camera 0's for one instant), written as the cameras' ``time_offset_s``."""
+    if time_offsets_s is not None and len(time_offsets_s) != len(cameras):
+        raise ValueError(f"{len(time_offsets_s)} time offsets for {len(cameras)} cameras")
     units, description = describe_scale(scale, units)
     document = {
         "format": FORMAT_NAME,
@@ -243,8 +251,9 @@ def write_epipose_json(
                 "dist": camera.dist.tolist(),
                 "R": camera.R.tolist(),
                 "t": camera.t.tolist(),
+                **({} if time_offsets_s is None else {"time_offset_s": float(time_offsets_s[i])}),
             }  # fmt: skip
-            for camera in cameras
+            for i, camera in enumerate(cameras)
         ],
     }
     _atomic_write(path, strict_json.dumps(document, indent=2) + "\n")
@@ -535,6 +544,21 @@ def _reader_for(path: Path):
     )
 
 
+def calibration_time_offsets(path) -> list[float] | None:
+    """Each camera's clock offset (seconds) an epipose JSON records, or None when it
+    records none (other formats never do)."""
+    if _reader_for(Path(path)) is not read_epipose_json:
+        return None
+    read_epipose_json(path)  # refuses what is not an epipose calibration
+    entries = json.loads(Path(path).read_text())["cameras"]
+    offsets = [entry.get("time_offset_s") for entry in entries]
+    if all(offset is None for offset in offsets):
+        return None
+    if not all(isinstance(offset, int | float) and np.isfinite(offset) for offset in offsets):
+        _fail(path, f"'time_offset_s' must be a finite number for every camera, got {offsets}")
+    return [float(offset) for offset in offsets]
+
+
 def load_calibration(path) -> list[Camera]:
     """Read any supported calibration file, choosing the reader by name and content."""
     path = Path(path)
@@ -542,7 +566,11 @@ def load_calibration(path) -> list[Camera]:
 
 
 def save_calibration(
-    path, cameras: list[Camera], units: str | None = None, scale: str | None = None
+    path,
+    cameras: list[Camera],
+    units: str | None = None,
+    scale: str | None = None,
+    time_offsets_s: list[float] | None = None,
 ) -> None:
     """Write by extension: .json (epipose), .toml (Pose2Sim) or .yaml (one camera_info).
 
@@ -551,10 +579,11 @@ def save_calibration(
         scale: how the scale was set (:attr:`CalibrationResult.scale`, or words); only the
             epipose JSON records these, but a Pose2Sim TOML, which is metric by definition,
             refuses a calibration known to be in baselines.
+        time_offsets_s: each camera's clock offset; only the epipose JSON records it.
     """
     name = str(path).lower()
     if name.endswith(".json"):
-        write_epipose_json(path, cameras, units, scale)
+        write_epipose_json(path, cameras, units, scale, time_offsets_s)
     elif name.endswith(".toml"):
         stated, _ = describe_scale(scale, units)
         if stated not in ("m", UNKNOWN_UNITS):

@@ -127,6 +127,7 @@ class CorrespondenceBuffer:
         self.options = options
         self._points: list[np.ndarray] = []
         self._confidence: list[np.ndarray] = []
+        self._last_of_person: dict[int, np.ndarray] = {}
         self.frames_seen = 0
 
     def __len__(self) -> int:
@@ -136,8 +137,9 @@ class CorrespondenceBuffer:
     def ready(self) -> bool:
         return len(self) >= self.options.min_frames
 
-    def add(self, points2d: np.ndarray, confidence: np.ndarray) -> bool:
-        """Offer one frame, (C, K, 2) and (C, K); returns whether it was kept."""
+    def add(self, points2d: np.ndarray, confidence: np.ndarray, person: int = 0) -> bool:
+        """Offer one frame of one person, (C, K, 2) and (C, K); returns whether it was kept.
+        Motion is measured against that person's last frame kept."""
         if points2d.shape[0] != self.n_cameras or confidence.shape != points2d.shape[:2]:
             raise ValueError(
                 f"a frame must be ({self.n_cameras}, K, 2) with (C, K) confidences, got "
@@ -147,8 +149,9 @@ class CorrespondenceBuffer:
         seen = (confidence >= self.options.min_confidence) & np.isfinite(points2d).all(-1)
         if (seen.sum(axis=1) > 0).sum() < self.options.min_cameras:
             return False
-        if self._points and self.options.min_motion_px > 0:
-            motion = np.linalg.norm(points2d - self._points[-1], axis=-1)
+        last = self._last_of_person.get(person)
+        if last is not None and self.options.min_motion_px > 0 and last.shape == points2d.shape:
+            motion = np.linalg.norm(points2d - last, axis=-1)
             if not np.isfinite(motion).any() or np.nanmedian(motion) < self.options.min_motion_px:
                 return False
         if self._points and self._points[-1].shape != points2d.shape:
@@ -157,6 +160,7 @@ class CorrespondenceBuffer:
             )
         self._points.append(points2d.copy())
         self._confidence.append(confidence.copy())
+        self._last_of_person[person] = self._points[-1]
         if len(self._points) > self.options.max_frames:
             self._points = self._points[::2]
             self._confidence = self._confidence[::2]

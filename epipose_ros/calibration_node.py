@@ -2,18 +2,25 @@
 
 1. Synchronises the cameras' ``<cam>/pose2d`` by stamp (``epipose_core.sync``); a camera that
    stops only shrinks the sets.
-2. Until it is calibrated, keeps varied single-person frames; with ``min_frames`` of them it
-   self-calibrates in a worker thread (``epipose_core.labeling``), publishes
+2. Until it is calibrated, keeps every camera's tracks (the pose2d rows' ``id``); once two
+   cameras have seen people in ``min_frames`` frames it self-calibrates in a worker thread
+   (``epipose_core.people``: which track is which person across the cameras, each camera's
+   clock offset against camera 0 unless ``time_offsets_ms`` gives them, then every person's
+   frames at common instants), publishes
    ``epipose/extrinsics`` (PoseArray, transient local, ``poses[i]`` = camera i of ``cameras``
    in camera 0's optical frame, whose name is ``header.frame_id``), the same poses by name on
    ``/tf_static`` (tf2_msgs/TFMessage, latched: ``rig_frame`` -> each camera's optical frame,
    camera_info's ``frame_id`` or ``<cam>_optical_frame``) and writes ``calibration_file``.
    ``epipose/recalibrate`` (std_srvs/Trigger) calibrates again from what it has;
    ``epipose/flush`` (Trigger) says the input has ended and emits the sets the synchroniser
-   still holds; ``extrinsics_file`` skips self-calibration.
-3. Triangulates every synchronised set, gates it by reprojection error and publishes
-   ``<cam>/pose3d_label`` in each camera's optical frame; sets that arrived before the
-   calibration are labelled from a bounded backlog once it is done.
+   still holds; ``extrinsics_file`` skips self-calibration (and its ``time_offset_s``, when
+   it has them, the offset estimate).
+3. Synchronises by stamps corrected for the clock offsets, finds the people of every set
+   (epipolar association), triangulates each, gates it by reprojection error and publishes
+   ``<cam>/pose3d_label`` in each camera's optical frame: one row per person, the row's ``id``
+   the person's rig-wide id, stable over time, rows in id order. Sets that arrived before the
+   calibration are labelled from a bounded backlog once it is done (synchronised again when
+   the offsets found differ from those they were synchronised with).
 """
 
 from __future__ import annotations
@@ -22,25 +29,25 @@ import threading
 import time
 from collections import deque
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from epipose_core.calibration_io import calibration_units, load_calibration, save_calibration
-from epipose_core.camera import Camera
-from epipose_core.labeling import (
-    CALIBRATION_COLUMNS,
-    N_H36M,
-    TRIANGULATION_METHODS,
-    CorrespondenceBuffer,
-    LabelingOptions,
-    calibrate_from_buffer,
-    label_frame,
-    single_person_frame,
+from epipose_core.calibration_io import (
+    calibration_time_offsets,
+    calibration_units,
+    load_calibration,
+    save_calibration,
 )
+from epipose_core.camera import Camera
+from epipose_core.labeling import CALIBRATION_COLUMNS, TRIANGULATION_METHODS, LabelingOptions
+from epipose_core.people import TrackHistory
+from epipose_core.people.labels import PeopleLabeler, calibrate_people
 from epipose_core.sync import ApproximateTimeSync
 
 from . import conversions
@@ -181,19 +188,55 @@ class CalibrationNode(Node):
             "0: any stamp",
             minimum=0.0,
         )
+        offsets_ms = declare(
+            self,
+            "time_offsets_ms",
+            [],
+            "each camera's clock offset against camera 0 in ms (its stamp minus camera 0's for "
+            "one instant), one float per camera: known, not estimated; []: estimate them from "
+            "the people's motion",
+            empty_type=Parameter.Type.DOUBLE_ARRAY,
+        )
+        self.max_offset_s = 1e-3 * declare(
+            self,
+            "max_time_offset_ms",
+            200.0,
+            "clock offsets are searched within +-this",
+            minimum=0.0,
+        )
+        self.association_px = declare(
+            self,
+            "association_px",
+            20.0,
+            "detections of one person in two cameras lie within this (median Sampson distance, "
+            "pixels) of each other's epipolar lines",
+            minimum=0.1,
+        )
         diagnostics_period = declare_diagnostics_period(self)
 
         n = len(self.cameras)
-        self._sync = ApproximateTimeSync(
-            self.cameras,
-            int(slop_ms * 1e6),
+        if len(offsets_ms) not in (0, n):
+            raise ValueError(
+                f"parameter 'time_offsets_ms' needs one value per camera ({n}), or none to "
+                f"estimate them; got {list(offsets_ms)}"
+            )
+        self._known_offsets = np.asarray(offsets_ms, dtype=float) * 1e-3 if offsets_ms else None
+        self._sync_settings = dict(
+            slop_ns=int(slop_ms * 1e6),
             min_sources=self.options.min_cameras,
             max_buffer=32,
             timeout_ns=int(max(timeout_ms, slop_ms) * 1e6),
             stopped_after_ns=int(stopped_ms * 1e6),
             max_lead_ns=int(max(lead_ms, timeout_ms, slop_ms) * 1e6) if lead_ms > 0 else None,
         )
-        self._buffer = CorrespondenceBuffer(n, self.options)
+        self._sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
+        # What the synchroniser subtracts from each camera's stamps (camera 0's clock).
+        self._offsets_ns = np.zeros(n, dtype=np.int64)
+        if self._known_offsets is not None:
+            self._offsets_ns = np.round(self._known_offsets * 1e9).astype(np.int64)
+        self._history = TrackHistory(n, self.options.max_frames)
+        self._min_frames = self.options.min_frames
+        self._labeler: PeopleLabeler | None = None
         self._backlog: deque = deque(maxlen=max(backlog, 1))
         self._lock = threading.RLock()
         self._camera_info: dict[str, CameraInfo] = {}
@@ -260,17 +303,24 @@ class CalibrationNode(Node):
             return
         stamp_ns, reading = read
         self.counts["poses"] += 1
-        item = (reading.points, reading.confidence, message.header.frame_id)
+        index = self.cameras.index(camera)
+        item = (stamp_ns, reading.points, reading.confidence, reading.ids, message.header.frame_id)
         try:
-            sets = self._sync.add(camera, stamp_ns, item)
-            rejection = self._sync.last_rejection
-            if rejection in _STAMP_REJECTIONS:
-                self._rejections.reject(
-                    f"{rejection}_stamp",
-                    f"{camera}/pose2d stamped {stamp_ns} ns {_STAMP_REJECTIONS[rejection]}",
-                )
-            for synced in sets:
-                self._on_set(synced)
+            with self._lock:  # the calibration worker swaps the synchroniser when it is done
+                corrected = stamp_ns - int(self._offsets_ns[index])
+                sets = self._sync.add(camera, corrected, item)
+                rejection = self._sync.last_rejection
+                last = self._history.last_stamp(index)
+                if rejection not in _STAMP_REJECTIONS and (last is None or stamp_ns > last):
+                    self._history.add(index, stamp_ns, reading.points, reading.confidence,
+                                      reading.ids)  # fmt: skip
+                if rejection in _STAMP_REJECTIONS:
+                    self._rejections.reject(
+                        f"{rejection}_stamp",
+                        f"{camera}/pose2d stamped {stamp_ns} ns {_STAMP_REJECTIONS[rejection]}",
+                    )
+                for synced in sets:
+                    self._on_set(synced)
         except Exception as error:  # a bug must not stop the node: counted and named
             self.counts["errors"] += 1
             self.get_logger().error(
@@ -306,13 +356,11 @@ class CalibrationNode(Node):
     def _on_set(self, synced) -> None:
         self.counts["sets"] += 1
         self.counts["partial_sets"] += 0 if synced.complete else 1
-        frame = self._frame(synced)
-        if frame is None:
-            return
+        if any(len(item[1]) > 1 for _, item in synced.members.values()):
+            self.counts["multi_person"] += 1
         with self._lock:
-            if not self._calibrating:  # the worker reads the buffer while it calibrates
-                self._buffer.add(frame[0], frame[1])
-                if self._calibrated is None and self._auto_calibrate and self._buffer.ready:
+            if self._calibrated is None and self._auto_calibrate and not self._calibrating:
+                if self._ready():
                     self._start_calibration()
             if self._calibrated is None or (self._calibrating and self._backlog):
                 if len(self._backlog) == self._backlog.maxlen:
@@ -323,21 +371,20 @@ class CalibrationNode(Node):
                         "'backlog' to keep more until the calibration is done",
                         throttle_duration_sec=10,
                     )
-                self._backlog.append(frame)
+                self._backlog.append(synced)
                 return
-            cameras = self._calibrated
-        self._publish_label(cameras, *frame)
+            labeler = self._labeler
+        self._publish_labels(labeler, synced)
 
-    def _frame(self, synced):
-        """(C, K, 2), (C, K), stamps and frame ids of a single-person set, or None."""
-        views, stamps, frames = {}, {}, {}
-        for camera, (stamp_ns, (points2d, confidence, frame_id)) in synced.members.items():
-            index = self.cameras.index(camera)
-            views[index], stamps[index], frames[index] = (points2d, confidence), stamp_ns, frame_id
-        if any(points.shape[0] > 1 for points, _ in views.values()):
-            self.counts["multi_person"] += 1
-        frame = single_person_frame(len(self.cameras), views)
-        return None if frame is None else (*frame, stamps, frames)
+    def _ready(self) -> bool:
+        """Whether ``min_cameras`` cameras have each seen people in ``min_frames`` frames."""
+        seen = sorted(self._history.frames_with_people(c) for c in range(len(self.cameras)))
+        return seen[-self.options.min_cameras] >= self._min_frames
+
+    def _frames_collected(self) -> int:
+        return sorted(self._history.frames_with_people(c) for c in range(len(self.cameras)))[
+            -self.options.min_cameras
+        ]
 
     # ------------------------------------------------------------ calibration
 
@@ -354,13 +401,13 @@ class CalibrationNode(Node):
         with self._lock:
             if self._calibrating:
                 response.success, response.message = False, "a calibration is already running"
-            elif len(self._buffer) < 2:
+            elif self._frames_collected() < 2:
                 response.success = False
-                response.message = f"only {len(self._buffer)} frames collected so far"
+                response.message = f"only {self._frames_collected()} frames collected so far"
             else:
                 self._start_calibration()
                 response.success = True
-                response.message = f"calibrating from {len(self._buffer)} frames"
+                response.message = f"calibrating from {self._frames_collected()} frames"
         return response
 
     def _intrinsics(self) -> list[Camera] | None:
@@ -383,29 +430,30 @@ class CalibrationNode(Node):
         if intrinsics is None:
             return
         self._calibrating = True
+        history = self._history.snapshot()
         self._worker = threading.Thread(
-            target=self._calibrate, args=(intrinsics,), name="calibration", daemon=True
+            target=self._calibrate, args=(intrinsics, history), name="calibration", daemon=True
         )
         self._worker.start()
 
-    def _calibrate(self, intrinsics: list[Camera]) -> None:
+    def _calibrate(self, intrinsics: list[Camera], history: TrackHistory) -> None:
         started = time.perf_counter()
-        frames = len(self._buffer)
+        frames = self._frames_collected()
         self.get_logger().info(f"self-calibrating {len(intrinsics)} cameras from {frames} frames")
         try:
-            result = calibrate_from_buffer(self._buffer, intrinsics, self.options)
+            found = calibrate_people(
+                history, intrinsics, self.options, self._known_offsets, self.max_offset_s
+            )
         except Exception as error:  # the node keeps collecting and may try again
             self.counts["failed_calibrations"] += 1
             self.get_logger().error(f"self-calibration failed: {error}")
             with self._lock:
                 self._calibrating = False
-                # Try again with twice the data. The buffer holds at most max_frames, so past
-                # that only epipose/recalibrate retries (LabelingOptions refuses min > max).
+                # Try again with twice the data. The history holds at most max_frames, so
+                # past that only epipose/recalibrate retries.
                 retry_at = 2 * max(frames, 1)
                 if retry_at <= self.options.max_frames:
-                    self._buffer.options = LabelingOptions(
-                        **{**self.options.__dict__, "min_frames": retry_at}
-                    )
+                    self._min_frames = retry_at
                 else:
                     self._auto_calibrate = False
                     self.get_logger().error(
@@ -413,15 +461,19 @@ class CalibrationNode(Node):
                     )
             return
         self.counts["calibrations"] += 1
+        result, offsets = found.result, found.offsets.offsets_s
         self.quality = {
-            "frames": frames,
+            "frames": found.frames,
+            "people": len(found.people.tracks),
             "seconds": round(time.perf_counter() - started, 2),
             "reprojection_px": [round(float(v), 2) for v in result.reprojection_error_px],
             "inlier_fraction": [round(float(v), 3) for v in result.inlier_fraction],
             "scale": result.scale,
+            "time_offsets_ms": [round(1e3 * float(v), 2) for v in offsets],
+            "time_offsets": "known" if self._known_offsets is not None else "estimated",
         }
         self.get_logger().info(f"calibrated: {self.quality}")
-        self._install(result.cameras)
+        self._install(result.cameras, offsets)
 
     def _use_known(self, path: str) -> None:
         by_name = {camera.name: camera for camera in load_calibration(path)}
@@ -429,8 +481,17 @@ class CalibrationNode(Node):
         if missing:
             raise ValueError(f"{path} has no camera(s) {missing}; it has {sorted(by_name)}")
         units = calibration_units(path)
+        offsets = self._known_offsets
+        if offsets is None and calibration_time_offsets(path) is not None:
+            # the file's offsets are in its camera order; ours follow 'cameras'
+            names = [camera.name for camera in load_calibration(path)]
+            by_camera = dict(zip(names, calibration_time_offsets(path), strict=True))
+            offsets = np.array([by_camera[camera] for camera in self.cameras])
+            offsets -= offsets[0]
         self.quality = {"source": path, "scale": "known_extrinsics", "units": units}
-        self._install([by_name[camera] for camera in self.cameras])
+        if offsets is not None:
+            self.quality["time_offsets_ms"] = [round(1e3 * float(v), 2) for v in offsets]
+        self._install([by_name[camera] for camera in self.cameras], offsets)
 
     def _tf_static_publisher(self):
         """/tf_static, latched as tf2_ros' static broadcaster offers it; None without tf2_msgs."""
@@ -441,7 +502,7 @@ class CalibrationNode(Node):
             return None
         return self.create_publisher(message_class, "/tf_static", LATCHED_QOS)
 
-    def _install(self, cameras: list[Camera]) -> None:
+    def _install(self, cameras: list[Camera], offsets_s: np.ndarray | None) -> None:
         """Publish and save the calibration, then label the backlog with it."""
         now_ns = self.get_clock().now().nanoseconds
         frames = [self._frame_id(index, None) for index in range(len(self.cameras))]
@@ -455,19 +516,47 @@ class CalibrationNode(Node):
         if self.calibration_file:
             try:
                 units, scale = self.quality.get("units"), self.quality.get("scale")
-                save_calibration(self.calibration_file, cameras, units=units, scale=scale)
+                save_calibration(
+                    self.calibration_file,
+                    cameras,
+                    units=units,
+                    scale=scale,
+                    time_offsets_s=None if offsets_s is None else list(offsets_s),
+                )
                 self.get_logger().info(f"wrote {self.calibration_file}")
             except (OSError, ValueError) as error:
                 self.get_logger().error(f"could not write {self.calibration_file}: {error}")
+        labeler = PeopleLabeler(cameras, self.options, self.association_px)
+        with self._lock:
+            self._labeler = labeler
+            if offsets_s is not None:
+                self._resynchronise(np.round(np.asarray(offsets_s) * 1e9).astype(np.int64))
         while True:
             with self._lock:
                 if not self._backlog:
                     self._calibrated, self._calibrating = cameras, False
                     return
-                frame = self._backlog.popleft()
+                synced = self._backlog.popleft()
                 self._calibrated = cameras
-            self._publish_label(cameras, *frame)
+            self._publish_labels(labeler, synced)
             time.sleep(_BACKLOG_PAUSE_S)
+
+    def _resynchronise(self, offsets_ns: np.ndarray) -> None:
+        """Use new clock offsets from now on: the backlog's sets, and what the synchroniser
+        still holds, are synchronised again with them (called with the lock held)."""
+        if np.abs(offsets_ns - self._offsets_ns).max() < 1_000_000:
+            return  # within 1 ms of what the sets were made with
+        held = list(self._backlog) + self._sync.flush()
+        messages = sorted(
+            (item[0] - int(offsets_ns[self.cameras.index(camera)]), camera, item)
+            for synced in held
+            for camera, (_, item) in synced.members.items()
+        )
+        self._offsets_ns = offsets_ns
+        self._sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
+        self._backlog.clear()
+        for corrected, camera, item in messages:
+            self._backlog.extend(self._sync.add(camera, corrected, item))
 
     # ------------------------------------------------------------ labels
 
@@ -475,17 +564,26 @@ class CalibrationNode(Node):
         camera = self.cameras[index]
         return frame_id or conversions.camera_frame(camera, self._camera_info.get(camera))
 
-    def _publish_label(self, cameras, points, confidence, stamps, frames) -> None:
-        label = label_frame(cameras, points[:, :N_H36M], confidence[:, :N_H36M], self.options)
-        if not label.accepted:
-            self.counts["rejected"] += 1
+    def _publish_labels(self, labeler: PeopleLabeler, synced) -> None:
+        """Label every person of a set and publish them to each of its cameras."""
+        views, stamps, frames = {}, {}, {}
+        for camera, (_, (stamp_ns, points, confidence, ids, frame_id)) in synced.members.items():
+            index = self.cameras.index(camera)
+            views[index], stamps[index] = (points, confidence, ids), stamp_ns
+            frames[index] = frame_id
+        people, rejected = labeler.label(synced.stamp_ns, views)
+        self.counts["rejected"] += rejected
+        if not people:
             return
-        self.counts["labels"] += 1
+        self.counts["labels"] += len(people)
+        ids = np.array([person.person_id for person in people])
+        confidence = np.stack([person.label.confidence for person in people])
+        cameras = labeler.cameras
         for index, stamp_ns in stamps.items():
             message_header = conversions.header(stamp_ns, self._frame_id(index, frames[index]))
-            in_camera = label.in_camera(cameras[index])[None]
+            in_camera = np.stack([person.label.in_camera(cameras[index]) for person in people])
             self._label_publishers[self.cameras[index]].publish(
-                conversions.pose3d_to_cloud(in_camera, label.confidence[None], message_header)
+                conversions.pose3d_to_cloud(in_camera, confidence, message_header, ids=ids)
             )
             self.counts["label_messages"] += 1
         # Building markers costs ~3 % of the node's time; skip it while nobody looks.
@@ -493,7 +591,7 @@ class CalibrationNode(Node):
             first_camera = min(stamps)  # the markers take its stamp
             self._markers.publish(
                 conversions.skeleton_markers(
-                    label.in_camera(cameras[0])[None],
+                    np.stack([person.label.in_camera(cameras[0]) for person in people]),
                     conversions.header(stamps[first_camera], self._frame_id(0, None)),
                     "epipose/pseudo_label",
                 )
@@ -506,7 +604,7 @@ class CalibrationNode(Node):
             return "calibrating"
         if self._calibrated is not None:
             return "calibrated"
-        return f"collecting {len(self._buffer)}/{self._buffer.options.min_frames} frames"
+        return f"collecting {self._frames_collected()}/{self._min_frames} frames"
 
     def _publish_diagnostics(self) -> None:
         statistics = self._sync.statistics

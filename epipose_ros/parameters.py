@@ -54,8 +54,10 @@ def declare(
     minimum: float | None = None,
     maximum: float | None = None,
     read_only: bool = True,
+    empty_type: Parameter.Type = Parameter.Type.STRING_ARRAY,
 ):
-    """Declare one parameter (ranges enforced by rclpy) and return its value."""
+    """Declare one parameter (ranges enforced by rclpy) and return its value; an empty list
+    default declares an ``empty_type`` array (string arrays unless told)."""
     descriptor = ParameterDescriptor(description=description, read_only=read_only)
     if minimum is not None or maximum is not None:
         low = minimum if minimum is not None else -1e300
@@ -69,8 +71,8 @@ def declare(
         else:
             descriptor.floating_point_range = [FloatingPointRange(from_value=low, to_value=high)]
     if isinstance(default, list) and not default:
-        # An empty list says nothing about its element type; camera lists are string arrays.
-        value = node.declare_parameter(name, Parameter.Type.STRING_ARRAY, descriptor).value
+        # An empty list says nothing about its element type.
+        value = node.declare_parameter(name, empty_type, descriptor).value
         return list(value or [])
     return node.declare_parameter(name, default, descriptor).value
 
