@@ -616,7 +616,7 @@ def _bare_detect(streams: dict[str, list[np.ndarray]]) -> dict[str, dict[str, fl
         times, found = [], 0
         for index, frame in enumerate(frames):
             started = time.perf_counter()
-            points, _ = detector.detect(frame, index)
+            points = detector.detect(frame, index).points
             times.append(time.perf_counter() - started)
             found += points.shape[0]
         detector.close()

@@ -6,6 +6,7 @@ detector:
   ros__parameters:
     cameras: [cam0, cam1, cam2, cam3]
     backend: mediapipe          # mediapipe | ground_truth | torch
+    max_people: 4               # mediapipe: the most people looked for per image (1: one person)
     image_transport: raw        # raw (sensor_msgs/Image) | compressed
     reliable_images: false      # true to replay a bag without losing frames
     image_queue_depth: 5        # images kept per camera in the subscription (keep last)

@@ -1,33 +1,39 @@
 """Frozen 2D pose backends behind one interface, without ROS.
 
-Every backend turns one camera's image into (P, K, 2) pixels and (P, K) confidences, P people
-and K keypoints: the 17 H36M joints first, then the backend's own extra keypoints. A backend
-instance serves one camera, because video backends track the person from frame to frame.
+Every backend turns one camera's image into :class:`Detections`: (P, K, 2) pixels, (P, K)
+confidences and (P,) track ids, P people and K keypoints: the 17 H36M joints first, then the
+backend's own extra keypoints. A backend instance serves one camera, because video backends
+follow the people from frame to frame; a person keeps their id in that camera while seen.
 
-- ``mediapipe``: BlazePose (pose_landmark_full, bundled in mediapipe==0.10.14), one person;
+- ``mediapipe``: BlazePose (pose_detection and pose_landmark_full, bundled in mediapipe==0.10.14)
+  through the Tasks PoseLandmarker, up to ``max_people`` people (``epipose_core.blazepose_task``
+  adds the metadata that API needs); ids from :class:`~epipose_core.tracking.PoseTracker`.
   K = 17 + 22 (BlazePose landmarks 11-32, shoulders to toes, hands included; the face landmarks
   are left out because BlazePose places them even on a person seen from behind).
-- ``ground_truth``: projects known 3D joints through the true camera, with optional noise
-  (synthetic bags carry both); K = 17.
+- ``ground_truth``: projects known 3D joints of every person through the true camera, with
+  optional noise (synthetic bags carry both); K = 17; ids are the ground truth's person ids.
 - ``torch``: a 2D pose checkpoint, ours or the authors' MPII model (``epipose_core.models.
-  teacher``; needs the ``learn`` extra); K = 17, + 16 MPII joints for an MPII model.
+  teacher``; needs the ``learn`` extra); one person, id 0; K = 17, + 16 MPII joints for an MPII
+  model.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
 from .camera import Camera
 from .skeleton import FROM_BLAZEPOSE, H36M_JOINTS
+from .tracking import PoseTracker, distinct_people
 
 __all__ = [
     "BACKENDS",
     "BLAZEPOSE_BODY",
     "Backend",
+    "Detections",
     "DetectorSettings",
     "GroundTruthDetector",
     "MediapipeDetector",
@@ -39,49 +45,96 @@ __all__ = [
 BLAZEPOSE_BODY = tuple(range(11, 33))
 
 
+class Detections(NamedTuple):
+    """One image's people: (P, K, 2) pixels (NaN where missing), (P, K) confidences and (P,)
+    int64 track ids, distinct within the image."""
+
+    points: np.ndarray
+    confidence: np.ndarray
+    ids: np.ndarray
+
+    @classmethod
+    def nobody(cls, n_keypoints: int) -> Detections:
+        """No person seen, with ``n_keypoints`` columns."""
+        return cls(
+            np.zeros((0, n_keypoints, 2)), np.zeros((0, n_keypoints)), np.zeros(0, np.int64)
+        )
+
+
 class PoseDetector(Protocol):
     n_keypoints: int
 
     def detect(
-        self, image_bgr: np.ndarray, stamp_ns: int, truth3d: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(P, K, 2) pixels and (P, K) confidences for one (H, W, 3) uint8 BGR image."""
+        self,
+        image_bgr: np.ndarray,
+        stamp_ns: int,
+        truth3d: np.ndarray | None = None,
+        truth_ids: np.ndarray | None = None,
+    ) -> Detections:
+        """The people in one (H, W, 3) uint8 BGR image taken at ``stamp_ns``; ``truth3d``
+        (P, 17, 3) world joints and their (P,) person ids for ``ground_truth``."""
+
+    def close(self) -> None:
+        """Frees the model."""
 
 
 class MediapipeDetector:
-    """BlazePose through mediapipe's legacy ``solutions.pose`` API, in video mode."""
+    """BlazePose through mediapipe's Tasks PoseLandmarker in video mode, up to ``max_people``
+    people, each given a track id by a :class:`PoseTracker`."""
 
     n_keypoints = len(H36M_JOINTS) + len(BLAZEPOSE_BODY)
 
-    def __init__(self, min_detection_confidence: float = 0.5):
-        try:
-            import mediapipe
-        except ImportError as error:
-            raise RuntimeError(
-                "the mediapipe backend needs mediapipe==0.10.14: pip install -e '.[mediapipe]'"
-            ) from error
-        # model_complexity=1 is pose_landmark_full, the model the wheel ships (2 would download).
-        self._estimator = mediapipe.solutions.pose.Pose(
-            static_image_mode=False,
-            model_complexity=1,
-            min_detection_confidence=min_detection_confidence,
-        )
+    def __init__(self, max_people: int = 4, min_detection_confidence: float = 0.5):
+        if max_people < 1:
+            raise ValueError(f"max_people must be 1 or more, got {max_people}")
+        from .blazepose_task import pose_landmarker_bundle  # RuntimeError without mediapipe
 
-    def detect(self, image_bgr, stamp_ns, truth3d=None):
+        bundle = pose_landmarker_bundle()
+        import mediapipe
+        from mediapipe.tasks.python import BaseOptions, vision
+
+        self._mediapipe = mediapipe
+        options = vision.PoseLandmarkerOptions(
+            base_options=BaseOptions(model_asset_buffer=bundle),
+            running_mode=vision.RunningMode.VIDEO,
+            num_poses=max_people,
+            min_pose_detection_confidence=min_detection_confidence,
+        )
+        self._landmarker = vision.PoseLandmarker.create_from_options(options)
+        self._tracker = PoseTracker()
+        self._last_ms: int | None = None
+
+    def detect(self, image_bgr, stamp_ns, truth3d=None, truth_ids=None) -> Detections:
         height, width = image_bgr.shape[:2]
-        found = self._estimator.process(np.ascontiguousarray(image_bgr[..., ::-1])).pose_landmarks
-        if found is None:
-            return np.zeros((0, self.n_keypoints, 2)), np.zeros((0, self.n_keypoints))
-        landmarks = np.array([[mark.x * width, mark.y * height] for mark in found.landmark])
-        visibility = np.array([mark.visibility for mark in found.landmark])
-        h36m, h36m_confidence = FROM_BLAZEPOSE.apply(landmarks, visibility)
+        # Video mode refuses a timestamp that does not increase: a repeated or earlier stamp
+        # (a bag played again) is taken as one millisecond after the last.
+        stamp_ms = int(stamp_ns) // 1_000_000
+        if self._last_ms is not None:
+            stamp_ms = max(stamp_ms, self._last_ms + 1)
+        self._last_ms = stamp_ms
+        image = self._mediapipe.Image(
+            image_format=self._mediapipe.ImageFormat.SRGB,
+            data=np.ascontiguousarray(image_bgr[..., ::-1]),
+        )
+        found = self._landmarker.detect_for_video(image, stamp_ms).pose_landmarks
+        if not found:
+            nobody = Detections.nobody(self.n_keypoints)
+            self._tracker.update(nobody.points, nobody.confidence)  # every track misses a frame
+            return nobody
         body = list(BLAZEPOSE_BODY)
-        points = np.concatenate([h36m, landmarks[body]])[None]
-        confidence = np.concatenate([h36m_confidence, visibility[body]])[None]
-        return points, confidence
+        points, confidence = [], []
+        for person in found:
+            landmarks = np.array([[mark.x * width, mark.y * height] for mark in person])
+            visibility = np.array([mark.visibility for mark in person])
+            h36m, h36m_confidence = FROM_BLAZEPOSE.apply(landmarks, visibility)
+            points.append(np.concatenate([h36m, landmarks[body]]))
+            confidence.append(np.concatenate([h36m_confidence, visibility[body]]))
+        keep = distinct_people(np.stack(points), np.stack(confidence))
+        points, confidence = np.stack(points)[keep], np.stack(confidence)[keep]
+        return Detections(points, confidence, self._tracker.update(points, confidence))
 
     def close(self) -> None:
-        self._estimator.close()
+        self._landmarker.close()
 
 
 @dataclass
@@ -97,17 +150,23 @@ class GroundTruthDetector:
     def __post_init__(self):
         self._rng = np.random.default_rng(self.seed)
 
-    def detect(self, image_bgr, stamp_ns, truth3d=None):
+    def detect(self, image_bgr, stamp_ns, truth3d=None, truth_ids=None) -> Detections:
         if truth3d is None:
             raise ValueError("the ground_truth backend needs the bag's ground-truth 3D joints")
         truth3d = np.asarray(truth3d, dtype=float).reshape(-1, len(H36M_JOINTS), 3)
+        people = len(truth3d)
+        ids = np.arange(people) if truth_ids is None else np.asarray(truth_ids)
+        if ids.shape != (people,):
+            raise ValueError(f"{people} people in the ground truth but ids {ids.tolist()}")
         points = self.camera.project(truth3d)
         points = points + self._rng.normal(scale=self.noise_px, size=points.shape)
         height, width = image_bgr.shape[:2]
         inside = np.isfinite(points).all(-1)
         inside &= (points >= 0).all(-1) & (points[..., 0] < width) & (points[..., 1] < height)
         inside &= (self.camera.to_camera_frame(truth3d)[..., 2] > 0) & np.isfinite(truth3d).all(-1)
-        return np.where(inside[..., None], points, np.nan), inside.astype(float)
+        return Detections(
+            np.where(inside[..., None], points, np.nan), inside.astype(float), ids.astype(np.int64)
+        )
 
     def close(self) -> None:
         pass
@@ -123,6 +182,7 @@ class DetectorSettings:
         seed: its noise seed.
         checkpoint: the 2D model file of ``torch``.
         device: where ``torch`` runs, 'cpu' or 'cuda[:N]'.
+        max_people: the most people ``mediapipe`` looks for in an image (1: one person).
     """
 
     camera: Camera | None = None
@@ -130,6 +190,7 @@ class DetectorSettings:
     seed: int = 0
     checkpoint: str = ""
     device: str = "cpu"
+    max_people: int = 4
 
 
 @dataclass(frozen=True)
@@ -151,7 +212,7 @@ class Backend:
 
 
 def _mediapipe(settings: DetectorSettings) -> PoseDetector:
-    return MediapipeDetector()
+    return MediapipeDetector(settings.max_people)
 
 
 def _ground_truth(settings: DetectorSettings) -> PoseDetector:
@@ -169,7 +230,8 @@ def _torch(settings: DetectorSettings) -> PoseDetector:
 BACKENDS: dict[str, Backend] = {
     backend.name: backend
     for backend in (
-        Backend("mediapipe", "BlazePose from the mediapipe wheel, one person", _mediapipe),
+        Backend("mediapipe", "BlazePose from the mediapipe wheel, up to max_people people",
+                _mediapipe),
         Backend(
             "ground_truth",
             "the bag's true joints projected through the true camera (synthetic bags)",

@@ -7,7 +7,9 @@ for every camera in the ``cameras`` parameter, images with sensor-data QoS and a
 (``epipose_core.detectors``), so a slow model drops stale frames instead of backing up DDS and
 a fast camera cannot evict the others' frames; drops are counted per camera on /diagnostics.
 Every processed image gives one pose2d message with the image's header, also when nobody is
-seen (then with height 0), so that downstream nodes can tell "no person" from "no data".
+seen (then with height 0), so that downstream nodes can tell "no person" from "no data"; each
+row's ``id`` field is that person's track id in this camera (``ground_truth``: the truth's
+person id).
 Malformed input is refused where it arrives (a compressed image by its header, before it is
 decoded) and counted as ``rejected_<cause>``, with one warning per cause (then at most every
 10 s).
@@ -55,6 +57,9 @@ class DetectorNode(Node):
         self.noise_px = declare(self, "noise_px", 0.0, "ground_truth: pixel noise", minimum=0.0)
         self.seed = declare(self, "seed", 0, "ground_truth: noise seed")
         self.checkpoint = declare(self, "checkpoint", "", "torch: the 2D model's checkpoint")
+        self.max_people = declare(
+            self, "max_people", 4, "mediapipe: the most people looked for in an image", minimum=1
+        )
         self.device = declare_device(
             self, "torch: 'cpu' or 'cuda[:N]'", check_now=self._backend.needs_checkpoint
         )
@@ -69,7 +74,7 @@ class DetectorNode(Node):
         self._rejected_images = dict.fromkeys(self.cameras, 0)
         self._camera_info: dict[str, CameraInfo] = {}
         self._detectors: dict[str, object] = {}
-        self._truth: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._truth: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._arrivals = threading.Condition()
         self._reference_poses: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._reference_by_frame: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
@@ -144,7 +149,7 @@ class DetectorNode(Node):
             return
         stamp_ns, truth = read
         with self._arrivals:
-            self._truth[stamp_ns] = truth.points
+            self._truth[stamp_ns] = truth.points, truth.ids  # every person, with their id
             while len(self._truth) > _TRUTH_KEPT:
                 self._truth.popitem(last=False)
             self._arrivals.notify_all()
@@ -212,10 +217,12 @@ class DetectorNode(Node):
         pixels = conversions.image_message_to_array(message, info, self._max_pixels)
         stamp_ns = conversions.stamp_to_ns(message.header.stamp)
         detector = self._detector(camera, info)
-        truth = self._truth_at(stamp_ns) if self._backend.needs_truth else None
-        points2d, confidence = detector.detect(pixels, stamp_ns, truth)
+        truth, truth_ids = self._truth_at(stamp_ns) if self._backend.needs_truth else (None, None)
+        found = detector.detect(pixels, stamp_ns, truth, truth_ids)
         self._pose_publishers[camera].publish(
-            conversions.pose2d_to_cloud(points2d, confidence, message.header)
+            conversions.pose2d_to_cloud(
+                found.points, found.confidence, message.header, ids=found.ids
+            )
         )
         self._published[camera] += 1
 
@@ -227,6 +234,7 @@ class DetectorNode(Node):
                 seed=self.seed + self.cameras.index(camera),
                 checkpoint=self.checkpoint,
                 device=self.device,
+                max_people=self.max_people,
             )
             self._detectors[camera] = make_detector(self.backend, settings)
         return self._detectors[camera]
@@ -271,8 +279,9 @@ class DetectorNode(Node):
         intrinsics = conversions.camera_info_to_camera(info, camera)
         return Camera(intrinsics.K, intrinsics.dist, R, t, info.width, info.height)
 
-    def _truth_at(self, stamp_ns: int) -> np.ndarray:
-        """The ground truth with this stamp, waiting briefly: topics arrive in any order."""
+    def _truth_at(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ground truth with this stamp, (P, 17, 3) joints and (P,) person ids, waiting
+        briefly: topics arrive in any order."""
         with self._arrivals:
             self._arrivals.wait_for(lambda: stamp_ns in self._truth, _TRUTH_WAIT_S)
             if stamp_ns not in self._truth:

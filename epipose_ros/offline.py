@@ -163,8 +163,9 @@ def _detections(path, rig: BagRig, backend: str, noise_px: float, **detector_opt
         index = index_of[message.topic]
         stamp = conversions.stamp_to_ns(message.message.header.stamp)
         pixels = conversions.image_message_to_array(message.message)
-        detected = detectors[index].detect(pixels, stamp, rig.ground_truth.get(stamp))
-        detections.setdefault(stamp, {})[index] = detected
+        found = detectors[index].detect(pixels, stamp, rig.ground_truth.get(stamp))
+        # ids are not needed here: frames of one person are kept (single_person_frame)
+        detections.setdefault(stamp, {})[index] = (found.points, found.confidence)
     for detector in detectors:
         detector.close()
     if reader.damage is not None:

@@ -82,7 +82,7 @@ def test_the_ground_truth_detector_finds_each_camera_of_the_reference_rig_by_nam
                 ],
             )
         )
-        heard: dict[str, dict[int, np.ndarray]] = {name: {} for name in rig.names}
+        heard: dict[str, dict[int, conversions.PoseReading]] = {name: {} for name in rig.names}
         listener = ros.node("pose_listener")
         for name in rig.names:
             listener.create_subscription(
@@ -90,7 +90,7 @@ def test_the_ground_truth_detector_finds_each_camera_of_the_reference_rig_by_nam
                 f"/{name}/pose2d",
                 lambda message, name=name: heard[name].__setitem__(
                     conversions.stamp_to_ns(message.header.stamp),
-                    conversions.cloud_to_pose2d(message)[0],
+                    conversions.read_pose2d(message),
                 ),
                 RESULT_QOS,
             )
@@ -104,6 +104,61 @@ def test_the_ground_truth_detector_finds_each_camera_of_the_reference_rig_by_nam
     finally:
         ros.close()
     for index, name in enumerate(rig.names):
-        for stamp, points in heard[name].items():
+        for stamp, pose in heard[name].items():
             expected = rig.reference[index].project(rig.ground_truth[stamp][0])
-            assert np.allclose(points[0], expected, atol=1e-3, equal_nan=True), (name, stamp)
+            assert np.allclose(pose.points[0], expected, atol=1e-3, equal_nan=True), (name, stamp)
+            assert pose.ids.tolist() == [0], (name, stamp)  # the bag's one person, id 0
+
+
+def test_the_ground_truth_detector_publishes_every_person_with_the_truth_ids():
+    """Two people in the ground truth with ids 3 and 8: pose2d has both rows, in the truth's
+    order, and its id field carries 3 and 8."""
+    import numpy as np
+    from geometry_msgs.msg import PoseArray
+    from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+    from epipose_core.synthetic import ring_of_cameras, walking_person
+    from epipose_ros import conversions
+    from epipose_ros.qos import LATCHED_QOS, RESULT_QOS
+
+    camera = ring_of_cameras(2, image_size=(320, 240), focal_px=300.0)[0]
+    ros = RosHarness(single_threaded=True)
+    try:
+        ros.add(
+            DetectorNode(
+                context=ros.context,
+                parameter_overrides=[
+                    Parameter("cameras", value=["cam0"]),
+                    Parameter("backend", value="ground_truth"),
+                    Parameter("reliable_images", value=True),
+                ],
+            )
+        )
+        source = ros.node("truth_source")
+        images = source.create_publisher(Image, "cam0/image_raw", RESULT_QOS)
+        infos = source.create_publisher(CameraInfo, "cam0/camera_info", 10)
+        truth = source.create_publisher(PointCloud2, "epipose/ground_truth", RESULT_QOS)
+        reference = source.create_publisher(PoseArray, "epipose/reference_extrinsics", LATCHED_QOS)
+        poses: list[PointCloud2] = []
+        source.create_subscription(PointCloud2, "cam0/pose2d", poses.append, RESULT_QOS)
+        assert wait_for(lambda: images.get_subscription_count() > 0)
+        assert wait_for(lambda: truth.get_subscription_count() > 0)
+        header = conversions.header(1_000_000_000, "cam0_optical_frame")
+        reference.publish(
+            conversions.extrinsics_to_pose_array(
+                [camera], conversions.header(0, "world"), relative_to_first=False
+            )
+        )
+        infos.publish(conversions.camera_to_camera_info(camera, header))
+        walker = walking_person(1)[0]
+        people = np.stack([walker, walker + [0.3, 0.0, 0.0]])  # side by side
+        truth.publish(conversions.pose3d_to_cloud(people, None, header, ids=np.array([3, 8])))
+        pixels = np.zeros((camera.height, camera.width, 3), np.uint8)
+        images.publish(conversions.array_to_image(pixels, header))
+        assert wait_for(lambda: len(poses) == 1, 30)
+    finally:
+        ros.close()
+    reading = conversions.read_pose2d(poses[0])
+    assert reading.ids.tolist() == [3, 8]
+    expected = camera.project(people)
+    assert np.allclose(reading.points, expected, atol=1e-3, equal_nan=True)

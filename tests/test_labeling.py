@@ -98,8 +98,9 @@ def test_ground_truth_detector_projects_and_drops_outside():
     camera = scene.cameras[0]
     image = np.zeros((camera.height, camera.width, 3), np.uint8)
     detector = make_detector("ground_truth", DetectorSettings(camera))
-    points, confidence = detector.detect(image, 0, scene.points3d[0])
+    points, confidence, ids = detector.detect(image, 0, scene.points3d[0], np.array([7]))
     assert points.shape == (1, 17, 2) and (confidence == 1).all()
+    assert ids.tolist() == [7]  # the truth's person id
     assert np.allclose(points[0], camera.project(scene.points3d[0]))
     far_away = scene.points3d[0] + np.array([100.0, 0, 0])
     assert (GroundTruthDetector(camera).detect(image, 0, far_away)[1] == 0).all()

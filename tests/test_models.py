@@ -219,8 +219,9 @@ def test_torch_backend_runs_an_mpii_2d_checkpoint(tmp_path):
     torch.save({"state_dict": mpii.state_dict()}, tmp_path / "mpii.pth")  # the authors' layout
     detector = make_detector("torch", DetectorSettings(checkpoint=str(tmp_path / "mpii.pth")))
     image = np.random.default_rng(0).integers(0, 255, (90, 160, 3), dtype=np.uint8)
-    points, confidence = detector.detect(image, 0)
+    points, confidence, ids = detector.detect(image, 0)
     assert points.shape == (1, 17 + 16, 2) and confidence.shape == (1, 33)
+    assert ids.tolist() == [0]  # one person, always the same
     assert (points[..., 0] >= 0).all() and (points[..., 0] < 160).all()
     assert (confidence >= 0).all() and (confidence <= 1).all()
     with pytest.raises(ValueError, match="needs a checkpoint"):

@@ -4,7 +4,8 @@ The model sees the whole image, letterboxed into its square input (padding keeps
 ratio, so the pixel mapping back is exact) and normalised with the ImageNet mean and standard
 deviation, as torchvision backbones are trained. A joint's confidence is the share of its 2D
 probability mass within one heatmap cell of its expected position: a sharp peak gives ~1, a
-model unsure where the joint is gives a small value.
+model unsure where the joint is gives a small value. The model reports one person in every
+image and cannot tell two apart, so its one row always has track id 0.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..detectors import Detections
 from ..skeleton import FROM_MPII, H36M_JOINTS
 from .checkpoints import load_checkpoint
 from .integral import expected_coordinates, joint_probability, normalise_image
@@ -59,7 +61,7 @@ class TorchDetector:
         self.n_keypoints = len(H36M_JOINTS) + (config.n_joints if self.mpii else 0)
 
     @torch.no_grad()
-    def detect(self, image_bgr, stamp_ns, truth3d=None):
+    def detect(self, image_bgr, stamp_ns, truth3d=None, truth_ids=None) -> Detections:
         size = self.model.config.input_size
         pixels, scale, offset = letterbox(image_bgr, size)
         volume = self.model.volume(normalise_image(pixels)[None].to(self.device))
@@ -77,12 +79,14 @@ class TorchDetector:
         # heatmap cell centres -> input pixels -> original pixels
         cells = np.stack([(x + 0.5) * size / width, (y + 0.5) * size / height], -1)
         points = unletterbox(cells, scale, offset)
+        only_person = np.zeros(1, np.int64)
         if not self.mpii:
-            return points[None], confidence[None]
+            return Detections(points[None], confidence[None], only_person)
         h36m, h36m_confidence = FROM_MPII.apply(points, confidence)
-        return (
+        return Detections(
             np.concatenate([h36m, points])[None],
             np.concatenate([h36m_confidence, confidence])[None],
+            only_person,
         )
 
     def close(self) -> None:
