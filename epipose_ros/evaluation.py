@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from epipose_core import metrics, plots, strict_json
 from epipose_core.calibration_io import calibration_units, load_calibration
@@ -136,12 +137,13 @@ class Truth:
     complete: bool = True
     details: dict = field(default_factory=dict)
 
-    def joints_at(self, camera: str, stamp: int) -> np.ndarray | None:
-        """(17, 3) world joints for ``camera``'s pose stamped ``stamp``, or None."""
+    def people_at(self, camera: str, stamp: int) -> np.ndarray | None:
+        """(T, 17, 3) world joints of every person for ``camera``'s pose stamped ``stamp``,
+        or None."""
         if self.by_camera is not None:
-            return self.by_camera.get(camera, {}).get(stamp)
-        people = self.ground_truth.get(stamp)
-        return None if people is None else people[0]
+            joints = self.by_camera.get(camera, {}).get(stamp)
+            return None if joints is None else joints[None]
+        return self.ground_truth.get(stamp)
 
 
 @dataclass
@@ -154,12 +156,33 @@ class EvaluationReport:
     json_path: Path
 
 
-def _first_person(message) -> tuple[np.ndarray, np.ndarray]:
-    points, confidence = conversions.cloud_to_pose3d(message)
+def _people(message) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(P, 17, 3) joints (NaN where invalid), (P, 17) validity and (P,) person ids."""
+    reading = conversions.read_pose3d(message)
+    points, confidence = reading.points, reading.confidence
     if points.shape[0] == 0 or points.shape[1] != len(H36M_JOINTS):
         raise ValueError(f"a pose3d cloud holds {points.shape[:2]} joints, not (P, 17)")
-    valid = (confidence[0] > 0) & np.isfinite(points[0]).all(axis=-1)
-    return np.where(valid[:, None], points[0], np.nan), valid
+    valid = (confidence > 0) & np.isfinite(points).all(axis=-1)
+    return np.where(valid[..., None], points, np.nan), valid, reading.ids
+
+
+# Two people's joints lie further apart than this (camera frame): not one person.
+_MAX_MATCH_M = 0.5
+
+
+def _matched(people: tuple, truth_world: np.ndarray, camera: Camera):
+    """Pairs of a message's people and the true people at its stamp: [(row, truth index)],
+    by least mean joint distance in the camera's frame (linear_sum_assignment), at most
+    ``_MAX_MATCH_M`` apart."""
+    points, _, _ = people
+    truth = camera.to_camera_frame(truth_world)
+    if len(points) == 1 and len(truth) == 1:
+        return [(0, 0)]
+    with np.errstate(all="ignore"):
+        cost = np.nanmean(np.linalg.norm(points[:, None] - truth[None], axis=-1), axis=-1)
+    cost = np.where(np.isfinite(cost), cost, 1e9)
+    rows, columns = linear_sum_assignment(cost)
+    return [(r, c) for r, c in zip(rows, columns, strict=True) if cost[r, c] <= _MAX_MATCH_M]
 
 
 def _camera_order(path: Path, names: list[str]) -> list[str]:
@@ -219,7 +242,7 @@ def read_recorded_run(path: str | Path, with_detections: bool = False) -> Record
                 run.detections[camera][stamp] = (points[:, :joints], confidence[:, :joints])
                 continue
             target = run.skeletons if kind == "pose3d" else run.labels
-            target[camera][stamp] = _first_person(message)
+            target[camera][stamp] = _people(message)
     run.intrinsics = {
         name: conversions.camera_info_to_camera(info, name) for name, info in infos.items()
     }
@@ -391,8 +414,8 @@ def _check_extrinsics_order(run: RecordedRun) -> None:
         if not common:
             continue
         R, t = run.extrinsics[index]
-        mapped = np.stack([first[stamp][0] for stamp in common]) @ R.T + t
-        labelled = np.stack([run.labels[name][stamp][0] for stamp in common])
+        mapped = np.stack([first[stamp][0][0] for stamp in common]) @ R.T + t
+        labelled = np.stack([run.labels[name][stamp][0][0] for stamp in common])
         offset = float(np.nanmedian(np.linalg.norm(mapped - labelled, axis=-1)))
         if offset > _LABEL_CONSISTENCY_M:
             raise ValueError(
@@ -409,22 +432,34 @@ def _pose_set(
     start_ns: int,
 ) -> tuple[PoseSet | None, int]:
     """The poses of ``poses`` that have ground truth at their stamp, with that truth in their
-    camera's frame, in mm; and how many had none."""
+    camera's frame, in mm; how many had none (a person no true person matched counts too); and
+    the identity switches (most in one camera): a true person matched by another id than the
+    last time."""
     pred, gt, valid, sequence, times, without_truth = [], [], [], [], [], 0
+    switches = 0
     for camera, by_stamp in poses.items():
+        in_camera = 0
+        matched_id: dict[int, int] = {}  # true person -> the id it last matched
         for stamp in sorted(by_stamp):
-            joints = truth.joints_at(camera, stamp)
-            if joints is None:
-                without_truth += 1
+            people = truth.people_at(camera, stamp)
+            if people is None:
+                without_truth += len(by_stamp[stamp][0])
                 continue
-            points, joints_valid = by_stamp[stamp]
-            pred.append(points)
-            valid.append(joints_valid)
-            gt.append(truth.cameras[camera].to_camera_frame(joints))
-            sequence.append(camera)
-            times.append((stamp - start_ns) / 1e9)
+            pairs = _matched(by_stamp[stamp], people, truth.cameras[camera])
+            without_truth += len(by_stamp[stamp][0]) - len(pairs)
+            points, joints_valid, ids = by_stamp[stamp]
+            for row, person in pairs:
+                pred.append(points[row])
+                valid.append(joints_valid[row])
+                gt.append(truth.cameras[camera].to_camera_frame(people[person]))
+                sequence.append(camera)
+                times.append((stamp - start_ns) / 1e9)
+                # CLEAR-MOT identity switch: a true person matched by another id than before
+                in_camera += matched_id.get(person, ids[row]) != ids[row]
+                matched_id[person] = int(ids[row])
+        switches = max(switches, in_camera)
     if not pred:
-        return None, without_truth
+        return None, without_truth, switches
     gt = MILLIMETRES_PER_METRE * np.stack(gt)
     pose_set = PoseSet(
         name,
@@ -435,7 +470,7 @@ def _pose_set(
         np.array(times),
         None if truth.complete else np.isfinite(gt).all(axis=-1),
     )
-    return pose_set, without_truth
+    return pose_set, without_truth, switches
 
 
 def _extrinsics_numbers(run: RecordedRun, truth: Truth) -> tuple[dict, list[Camera], np.ndarray]:
@@ -455,11 +490,14 @@ def _extrinsics_numbers(run: RecordedRun, truth: Truth) -> tuple[dict, list[Came
     numbers: dict = rotation_report(estimated, reference)
     source, target, stamps = [], [], []
     for camera in estimated:
-        for stamp, (points, _) in run.labels[camera.name].items():
-            joints = truth.joints_at(camera.name, stamp)
-            if joints is not None:
-                source.append((points - camera.t) @ camera.R)  # camera frame -> recovered world
-                target.append(joints)
+        for stamp, people in run.labels[camera.name].items():
+            truth_people = truth.people_at(camera.name, stamp)
+            if truth_people is None:
+                continue
+            for row, person in _matched(people, truth_people, truth.cameras[camera.name]):
+                # camera frame -> recovered world
+                source.append((people[0][row] - camera.t) @ camera.R)
+                target.append(truth_people[person])
                 stamps.append(stamp)
     if not source:
         return numbers, [], None
@@ -608,6 +646,7 @@ def _finish(
     extrinsics: tuple[dict, tuple | None] | None,
     started: float,
     protocols: Sequence[str],
+    identity_switches: dict[str, int] | None = None,
 ) -> EvaluationReport:
     """Score the sets, draw, write eval.json and compose the printed text."""
     kind = "reference" if settings.get("reference") else "ground-truth"
@@ -619,6 +658,11 @@ def _finish(
         numbers["sets"][pose_set.name] = {
             "note": notes.get(pose_set.name, ""),
             **evaluation.numbers,
+            **(
+                {}
+                if identity_switches is None or pose_set.name not in identity_switches
+                else {"identity_switches": identity_switches[pose_set.name]}
+            ),  # fmt: skip
             "per_pose": {
                 "sequence": pose_set.sequence[evaluation.kept].tolist(),
                 "time_s": pose_set.time_s[evaluation.kept].tolist(),
@@ -730,14 +774,14 @@ def evaluate_recording(
     _check_extrinsics_order(run)
     start_ns = min(truth.ground_truth)
     lacking = "truth" if truth.complete else "a reference"
-    sets, header_parts, notes = [], [], {}
+    sets, header_parts, notes, switches = [], [], {}, {}
     for name, source in (("monocular", run.skeletons), ("labels", run.labels)):
         selected = {c: source[c] for c in chosen if source[c]}
         if not selected and name == "monocular" and not require_skeletons:
             header_parts.append("monocular: none recorded")
             continue
-        pose_set, without_truth = _pose_set(name, selected, truth, start_ns)
-        total = sum(len(poses) for poses in selected.values())
+        pose_set, without_truth, switches[name] = _pose_set(name, selected, truth, start_ns)
+        total = sum(len(people[0]) for poses in selected.values() for people in poses.values())
         if pose_set is None:
             if name == "monocular":
                 raise ValueError(
@@ -747,7 +791,8 @@ def evaluate_recording(
             header_parts.append(f"{name}: none with {lacking}")
             continue
         notes[name] = (
-            f"{total} poses from {', '.join(selected)}, {without_truth} without {lacking}"
+            f"{total} poses from {', '.join(selected)}, {without_truth} without {lacking}, "
+            f"{switches[name]} identity switches"
         )
         header_parts.append(f"{name}: {notes[name]}")
         sets.append(pose_set)
@@ -768,10 +813,11 @@ def evaluate_recording(
         header.append("  extrinsics: none recorded in OUT (no calibration?)")
     settings = _settings(
         protocols, out=str(out), truth=truth.source, cameras=run.cameras, camera=camera,
-        person="the first person of each message", reference=truth.details or None,
+        person="every person of each message, matched to the true people at its stamp",
+        reference=truth.details or None,
     )  # fmt: skip
     return _finish(sets, notes, pss_files, Path(out_dir or out.with_name(f"{out.stem}_eval")),
-                   header, settings, extrinsics, started, protocols)  # fmt: skip
+                   header, settings, extrinsics, started, protocols, switches)  # fmt: skip
 
 
 def evaluate_prediction_file(
