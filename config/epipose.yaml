@@ -39,7 +39,7 @@ calibration:
     publish_markers: true
     backlog: 3000               # sets kept until calibrated; beyond, the oldest are dropped (counted)
     max_stamp_lead_ms: 5000.0   # a pose2d stamped further ahead of the other cameras is refused
-    time_offsets_ms: []         # each camera's clock offset vs camera 0 (floats); []: estimate them
+    time_offsets_ms: []         # known clock offsets vs camera 0, one float per camera; []: estimated
     max_time_offset_ms: 200.0   # offsets are searched within +-this
     association_px: 20.0        # one person's detections lie this close to each other's epipolar lines
     diagnostics_period_s: 1.0

@@ -22,6 +22,8 @@ from epipose_core.labeling import (
     calibrate_from_buffer,
     single_person_frame,
 )
+from epipose_core.people import TrackHistory
+from epipose_core.people.labels import calibrate_people
 from epipose_core.sync import ApproximateTimeSync
 
 from . import conversions
@@ -144,7 +146,8 @@ def rotation_report(estimated: list[Camera], reference: list[Camera]) -> dict[st
 
 
 def _detections(path, rig: BagRig, backend: str, noise_px: float, **detector_options):
-    """{stamp_ns: {camera index: (points (P, K, 2), confidence (P, K))}} of every image."""
+    """{stamp_ns: {camera index: (points (P, K, 2), confidence (P, K), track ids (P,))}} of
+    every image."""
     detectors = []
     for index in range(len(rig.cameras)):
         true_camera = rig.reference[index] if rig.reference else None
@@ -164,8 +167,7 @@ def _detections(path, rig: BagRig, backend: str, noise_px: float, **detector_opt
         stamp = conversions.stamp_to_ns(message.message.header.stamp)
         pixels = conversions.image_message_to_array(message.message)
         found = detectors[index].detect(pixels, stamp, rig.ground_truth.get(stamp))
-        # ids are not needed here: frames of one person are kept (single_person_frame)
-        detections.setdefault(stamp, {})[index] = (found.points, found.confidence)
+        detections.setdefault(stamp, {})[index] = (found.points, found.confidence, found.ids)
     for detector in detectors:
         detector.close()
     if reader.damage is not None:
@@ -199,8 +201,8 @@ def synchronised_frames(
     sync = ApproximateTimeSync(rig.names, int(slop_ms * 1e6), min_sources=min_cameras)
     sets = []
     for stamp in sorted(detections):
-        for index, detected in sorted(detections[stamp].items()):
-            sets += sync.add(rig.names[index], stamp, detected)
+        for index, (points, confidence, _) in sorted(detections[stamp].items()):
+            sets += sync.add(rig.names[index], stamp, (points, confidence))
     sets += sync.flush()
     frames = []
     for synced in sets:
@@ -230,13 +232,18 @@ def calibrate_bag(
     slop_ms: float = 15.0,
     **detector_options,
 ):
-    """Detect, synchronise and self-calibrate a bag's cameras; returns (result, rig)."""
+    """Detect and self-calibrate a bag's cameras from every person in view, their clock
+    offsets estimated as the calibration node does; returns (result, rig)."""
     rig = read_rig(path)
     options = options or LabelingOptions()
-    frames = synchronised_frames(
-        path, rig, backend, noise_px, slop_ms, options.min_cameras, **detector_options
-    )
+    if backend_named(backend).needs_truth and (rig.reference is None or not rig.ground_truth):
+        raise ValueError(f"{path} has no ground truth for the {backend} detector: use mediapipe")
+    detections = _detections(path, rig, backend, noise_px, **detector_options)
+    history = TrackHistory(len(rig.cameras), max(len(detections), 2))
+    for stamp in sorted(detections):
+        for index, (points, confidence, ids) in detections[stamp].items():
+            history.add(index, stamp, points, confidence, ids)
     try:
-        return calibrate_frames(frames, rig, options), rig
+        return calibrate_people(history, rig.cameras, options).result, rig
     except ValueError as error:
         raise ValueError(f"{path}: {error}") from error

@@ -471,7 +471,9 @@ def test_config_file_sets_only_parameters_the_nodes_declare_with_their_defaults(
                 assert set(written) == set(declared), name
                 for key, value in written.items():
                     if key not in local.get(name, {}):
-                        assert declared[key].value == value, f"{name}.{key}"
+                        # an empty array parameter left unset reads back as None
+                        unset = value == [] and declared[key].value is None
+                        assert unset or declared[key].value == value, f"{name}.{key}"
             finally:
                 node.destroy_node()
     finally:
