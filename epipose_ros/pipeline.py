@@ -55,7 +55,12 @@ from .pipeline_report import PipelineSummary
 from .player import BagPlayer
 from .qos import LATCHED_QOS, RESULT_QOS
 from .recorder import BagRecorder
-from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TF_TOPIC, REFERENCE_TOPIC
+from .recordings import (
+    GROUND_TRUTH_TOPIC,
+    REFERENCE_TF_TOPIC,
+    REFERENCE_TOPIC,
+    TIME_OFFSETS_TOPIC,
+)
 from .trainer_node import TrainerNode
 
 __all__ = ["PipelineError", "PipelineOptions", "PipelineSummary", "run_pipeline"]
@@ -239,6 +244,7 @@ def _recorded_topics(rig: BagRig, record_images: bool) -> list[str]:
         GROUND_TRUTH_TOPIC,
         REFERENCE_TOPIC,
         REFERENCE_TF_TOPIC,
+        TIME_OFFSETS_TOPIC,  # a synthetic bag's true clock offsets, to score the estimate
     ]
     for camera in rig.names:
         topics += [f"/{camera}/{name}" for name in ("pose2d", "pose3d_label", "camera_info")]

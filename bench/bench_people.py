@@ -1,0 +1,249 @@
+"""Several people in view and cameras whose clocks disagree (issue 12), end to end.
+
+    .venv/bin/python bench/bench_people.py                     # every scene below
+    .venv/bin/python bench/bench_people.py --scenes synthetic  # the synthetic ones only
+
+Every scene runs ``epipose pipeline --no-learn`` (detector, calibration node, recorder over
+DDS) and is scored with ``epipose eval``'s code or against Qualisys:
+
+- ``crowd``: synthetic, 3 people on crossing paths, 5 cameras, 300 frames (ground_truth
+  detector, 1 px noise), beside the same rig with 1 person: extrinsics, label PMPJPE, identity
+  switches.
+- ``offsets``: synthetic, 4 cameras at 30 fps whose clocks are off by 0, +17, -33, +50 ms,
+  beside the same bag synchronised: each offset recovered, extrinsics and labels.
+- ``multi``: Pose2Sim's real Demo_MultiPerson (4 cameras, 2 people, mediapipe): extrinsics vs
+  the Qualisys calibration, and both people labelled in the frames where two cameras see both.
+- ``shifted``: Pose2Sim's real Demo_SinglePerson with cam02's stamps moved by +33 ms: the
+  offset recovered, extrinsics vs Qualisys.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import zipfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from pose2sim_demo import CACHE, DEMO_NAMES, POSE2SIM_VERSION, pose2sim_demo  # noqa: E402
+
+EPIPOSE = Path(sys.executable).parent / "epipose"
+OFFSETS_MS = (0.0, 17.0, -33.0, 50.0)
+SHIFTED_CAMERA, SHIFT_MS = "cam02", 33.0
+
+
+def _epipose(*arguments: str) -> float:
+    started = time.perf_counter()
+    run = subprocess.run([str(EPIPOSE), *arguments], capture_output=True, text=True)
+    if run.returncode != 0:
+        raise SystemExit(f"epipose {' '.join(arguments)} failed:\n{run.stdout}\n{run.stderr}")
+    return time.perf_counter() - started
+
+
+def _pipeline(bag: Path, out: Path, detector: str, **extra: str) -> dict:
+    """Run the pipeline (no learning); its calibration file and wall time."""
+    calibration = out.with_suffix(".json")
+    options = [f"--{key.replace('_', '-')}={value}" for key, value in extra.items()]
+    seconds = _epipose("pipeline", str(bag), "--out", str(out), "--detector", detector,
+                       "--no-learn", "--calibration-out", str(calibration), *options)  # fmt: skip
+    document = json.loads(calibration.read_text())
+    offsets = {c["name"]: 1e3 * c.get("time_offset_s", 0.0) for c in document["cameras"]}
+    return {"seconds": seconds, "offsets_ms": offsets, "calibration": calibration}
+
+
+def _scored(out: Path) -> dict:
+    from epipose_ros.evaluation import evaluate_recording
+
+    report = evaluate_recording(out, out_dir=out.with_name(out.stem + "_eval"),
+                                require_skeletons=False)  # fmt: skip
+    labels = report.numbers["sets"]["labels"]
+    return {
+        "extrinsics_median_deg": report.numbers["extrinsics"]["median_deg"],
+        "extrinsics_max_deg": report.numbers["extrinsics"]["max_deg"],
+        "labels_pmpjpe_mm": labels["protocols"]["h36m17"]["pmpjpe_mm"],
+        "labels_scored": labels["scored_poses"],
+        "identity_switches": labels.get("identity_switches"),
+        "note": labels["note"],
+    }
+
+
+def crowd(folder: Path) -> dict:
+    results = {}
+    for people in (3, 1):
+        bag = folder / f"crowd{people}.mcap"
+        _epipose("bag", "synth", "--out", str(bag), "--cameras", "5", "--frames", "300",
+                 "--people", str(people), "--seed", "0")  # fmt: skip
+        run = _pipeline(bag, folder / f"crowd{people}_out.mcap", "ground_truth", noise="1.0")
+        results[f"{people}_people"] = {**_scored(folder / f"crowd{people}_out.mcap"),
+                                       "seconds": round(run["seconds"], 1)}  # fmt: skip
+    ratio = results["3_people"]["labels_pmpjpe_mm"] / results["1_people"]["labels_pmpjpe_mm"]
+    results["labels_ratio_3_to_1"] = ratio
+    return results
+
+
+def offsets(folder: Path) -> dict:
+    from epipose_ros.recordings import reference_time_offsets
+
+    results = {}
+    for name, given in (("synchronised", None), ("offset", OFFSETS_MS)):
+        bag = folder / f"{name}.mcap"
+        extra = [] if given is None else ["--time-offsets=" + ",".join(f"{v:g}" for v in given)]
+        _epipose("bag", "synth", "--out", str(bag), "--cameras", "4", "--frames", "150",
+                 "--seed", "0", *extra)  # fmt: skip
+        run = _pipeline(bag, folder / f"{name}_out.mcap", "ground_truth", noise="1.0")
+        results[name] = {**_scored(folder / f"{name}_out.mcap"),
+                         "offsets_ms": run["offsets_ms"]}  # fmt: skip
+        if given is not None:
+            true = {camera: 1e3 * value for camera, value in reference_time_offsets(bag).items()}
+            true = {camera: value - true["cam0"] for camera, value in true.items()}
+            results[name]["true_offsets_ms"] = true
+            results[name]["offset_errors_ms"] = {
+                camera: run["offsets_ms"][camera] - value for camera, value in true.items()
+            }
+    for key in ("extrinsics_median_deg", "labels_pmpjpe_mm"):
+        results[f"{key}_ratio"] = results["offset"][key] / results["synchronised"][key]
+    return results
+
+
+def _demo_folder(name: str) -> Path | None:
+    """Pose2Sim's Demo_<name> folder, unzipped from the cached wheel beside Demo_SinglePerson."""
+    if pose2sim_demo() is None:
+        return None
+    folder = CACHE / "Pose2Sim" / f"Demo_{name}"
+    if not folder.is_dir():
+        wheel = CACHE / f"pose2sim-{POSE2SIM_VERSION}-py3-none-any.whl"
+        with zipfile.ZipFile(wheel) as archive:
+            prefix = f"Pose2Sim/Demo_{name}/"
+            archive.extractall(CACHE, [m for m in archive.namelist() if m.startswith(prefix)])
+    return folder
+
+
+def _bag_from_videos(demo: Path, bag: Path) -> Path:
+    calibration = demo / "calibration" / "Calib.qca.txt"
+    videos = [str(demo / "videos" / f"{name}.mp4") for name in DEMO_NAMES]
+    _epipose("bag", "from-videos", *videos, "--calibration", str(calibration), "--out", str(bag))
+    return calibration
+
+
+def _against_qualisys(calibration: Path, qualisys: Path) -> dict:
+    from epipose_core.calibration_io import load_calibration
+    from epipose_ros.offline import rotation_report
+
+    estimated = {camera.name: camera for camera in load_calibration(calibration)}
+    reference = {camera.name: camera for camera in load_calibration(qualisys)}
+    names = [name for name in DEMO_NAMES if name in estimated]
+    report = rotation_report([estimated[n] for n in names], [reference[n] for n in names])
+    return {"median_deg": report["median_deg"], "max_deg": report["max_deg"]}
+
+
+def _coverage(out: Path) -> dict:
+    """Both people labelled in the frames where at least two cameras see two people."""
+    from epipose_ros import conversions
+    from epipose_ros.bag import BagReader
+
+    seen: dict[int, int] = {}  # camera-0 stamp -> cameras with two people (the rig is synced)
+    labelled: dict[int, int] = {}
+    for item in BagReader(out).messages(strict=False):
+        topic = item.topic
+        if topic.endswith("/pose2d"):
+            rows = len(conversions.read_pose2d(item.message).points)
+            stamp = conversions.stamp_to_ns(item.message.header.stamp)
+            seen[stamp] = seen.get(stamp, 0) + (rows >= 2)
+        elif topic == f"/{DEMO_NAMES[0]}/pose3d_label":
+            rows = len(conversions.read_pose3d(item.message).points)
+            labelled[conversions.stamp_to_ns(item.message.header.stamp)] = rows
+    frames = [stamp for stamp, cameras in seen.items() if cameras >= 2]
+    both = [stamp for stamp in frames if labelled.get(stamp, 0) >= 2]
+    return {"frames_two_cameras_see_both": len(frames), "frames_both_labelled": len(both),
+            "share": len(both) / max(len(frames), 1)}  # fmt: skip
+
+
+def multi(folder: Path) -> dict | None:
+    demo = _demo_folder("MultiPerson")
+    if demo is None:
+        return None
+    bag = folder / "multi.mcap"
+    qualisys = _bag_from_videos(demo, bag)
+    run = _pipeline(bag, folder / "multi_out.mcap", "mediapipe")
+    return {**_against_qualisys(run["calibration"], qualisys),
+            **_coverage(folder / "multi_out.mcap"), "offsets_ms": run["offsets_ms"],
+            "seconds": round(run["seconds"], 1)}  # fmt: skip
+
+
+def _shift_camera(source: Path, target: Path, camera: str, shift_ns: int) -> None:
+    """A copy of the bag in which every message of ``camera`` is stamped ``shift_ns`` later."""
+    from epipose_ros import conversions
+    from epipose_ros.bag import BagReader, BagWriter
+
+    reader = BagReader(source)
+    qos = {topic.name: topic.qos_profiles for topic in reader.topics()}
+    items = []
+    for item in reader.messages():
+        log_time = item.log_time_ns
+        if item.topic.startswith(f"/{camera}/") and hasattr(item.message, "header"):
+            stamp = conversions.stamp_to_ns(item.message.header.stamp) + shift_ns
+            item.message.header.stamp = conversions.ns_to_stamp(stamp)
+            log_time += shift_ns
+        items.append((log_time, item))
+    with BagWriter(target) as writer:
+        for log_time, item in sorted(items, key=lambda entry: entry[0]):
+            writer.write(item.topic, item.message, log_time, qos=qos[item.topic] or None)
+
+
+def shifted(folder: Path) -> dict | None:
+    demo = pose2sim_demo()
+    if demo is None:
+        return None
+    bag, moved = folder / "single.mcap", folder / "single_shifted.mcap"
+    qualisys = _bag_from_videos(demo, bag)
+    _shift_camera(bag, moved, SHIFTED_CAMERA, round(SHIFT_MS * 1e6))
+    results = {}
+    for name, source in (("synchronised", bag), ("shifted", moved)):
+        run = _pipeline(source, folder / f"{name}_real_out.mcap", "mediapipe")
+        results[name] = {**_against_qualisys(run["calibration"], qualisys),
+                         "offsets_ms": run["offsets_ms"]}  # fmt: skip
+    estimate = results["shifted"]["offsets_ms"][SHIFTED_CAMERA]
+    results["offset_error_ms"] = estimate - SHIFT_MS
+    return results
+
+
+SCENES = {"crowd": crowd, "offsets": offsets, "multi": multi, "shifted": shifted}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES),
+                        choices=[*SCENES, "synthetic", "real"])  # fmt: skip
+    parser.add_argument("--out", default=None, help="folder for the bags (default: a temp one)")
+    arguments = parser.parse_args()
+    groups = {"synthetic": ["crowd", "offsets"], "real": ["multi", "shifted"]}
+    scenes = [s for name in arguments.scenes for s in groups.get(name, [name])]
+    os.environ.setdefault("ROS_DOMAIN_ID", str(60 + os.getpid() % 40))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    folder = Path(arguments.out or tempfile.mkdtemp(prefix="bench_people_"))
+    folder.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for name in scenes:
+        started = time.perf_counter()
+        found = SCENES[name](folder)
+        if found is None:
+            print(f"{name}: skipped, no Pose2Sim footage (pip download --no-deps "
+                  f"pose2sim=={POSE2SIM_VERSION} needs PyPI)")  # fmt: skip
+            continue
+        results[name] = found
+        print(f"{name} ({time.perf_counter() - started:.0f} s):")
+        print(json.dumps(found, indent=2, default=str))
+    (folder / "bench_people.json").write_text(json.dumps(results, indent=2, default=str))
+    print(f"wrote {folder / 'bench_people.json'}")
+
+
+if __name__ == "__main__":
+    main()
