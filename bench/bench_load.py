@@ -64,7 +64,8 @@ from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage, PointCloud2  # noqa: E402
 
 from epipose_core.calibration_io import save_calibration  # noqa: E402
-from epipose_core.synthetic import make_scene  # noqa: E402
+from epipose_core.synthetic import make_scene, observe  # noqa: E402
+from epipose_core.synthetic.crowd import walking_people  # noqa: E402
 from epipose_ros import conversions  # noqa: E402
 from epipose_ros.qos import RESULT_QOS  # noqa: E402
 
@@ -240,18 +241,23 @@ def _subscriber(namespace: str, n_cameras: int, out: Path, stop: Path, ready: Pa
 # ---------------------------------------------------------------- load: publisher and analysis
 
 
-def _pose_messages(scene, n_frames: int) -> list[list[bytearray]]:
-    """One serialised pose2d cloud per frame and camera; the stamp is written into it when it is
-    published (``_CDR_STAMP`` at offset 4), so that the publisher stays light."""
+def _pose_messages(cameras, points2d, confidence, n_frames: int) -> list[list[bytearray]]:
+    """One serialised pose2d cloud per frame and camera, from (C, N, F, 17, 2) detections of N
+    people and (C, N, F, 17) confidences (rows shuffled, track ids per camera); the stamp is
+    written into it when it is published (``_CDR_STAMP`` at offset 4), so that the publisher
+    stays light."""
     from rclpy.serialization import serialize_message
 
+    rng = np.random.default_rng(0)
     messages = []
     for frame in range(n_frames):
         row = []
-        for index, camera in enumerate(scene.cameras):
+        for index, camera in enumerate(cameras):
+            order = rng.permutation(points2d.shape[1])
             cloud = conversions.pose2d_to_cloud(
-                scene.points2d[index, frame][None], scene.confidence[index, frame][None],
+                points2d[index, order, frame], confidence[index, order, frame],
                 conversions.header(0, conversions.optical_frame(camera.name)),
+                ids=order + 10 * index,
             )  # fmt: skip
             row.append(bytearray(serialize_message(cloud)))
         messages.append(row)
@@ -300,14 +306,20 @@ def run_load(
     profile: bool = False,
     executor: str = "default",
     arrival: str = "spread",
+    people: int = 1,
 ) -> dict[str, object]:
     """One load run; returns its figures."""
     cameras = [f"cam{i:02d}" for i in range(n_cameras)]
     warmup_frames = int(WARMUP_S * RATE_HZ)
     n_frames = warmup_frames + int(seconds * RATE_HZ)
     scene = make_scene(n_cameras=n_cameras, n_frames=n_frames, noise_px=1.0, names=cameras)
-    messages = _pose_messages(scene, n_frames)
-    namespace = f"/epipose_bench_{os.getpid()}_{n_cameras}_{arrival}_{executor}"
+    if people == 1:
+        points2d, confidence = scene.points2d[:, None], scene.confidence[:, None]
+    else:  # people on crossing paths, seen by the same ring
+        walkers = walking_people(people, n_frames, fps=RATE_HZ)
+        points2d, confidence, _ = observe(scene.cameras, walkers, noise_px=1.0)
+    messages = _pose_messages(scene.cameras, points2d, confidence, n_frames)
+    namespace = f"/epipose_bench_{os.getpid()}_{n_cameras}_{arrival}_{executor}_{people}"
     with tempfile.TemporaryDirectory(prefix="epipose_bench_load_") as directory:
         directory = Path(directory)
         calibration = directory / "calibration.json"
@@ -349,7 +361,7 @@ def run_load(
             raise SystemExit(f"the recorder failed (exit {recorder.returncode})")
         recorded = json.loads(out.read_text())
         result = _analyse(recorded, stamps, bursts, n_cameras, warmup_frames)
-        result.update(cpu, executor=executor, arrival=arrival)
+        result.update(cpu, executor=executor, arrival=arrival, people=people)
         if profile:
             result["profile"] = _py_spy_summary(spy, directory / "node.spy")
     return result
@@ -544,7 +556,8 @@ def _load_row(result: dict) -> str:
     ok = (result["dropped_percent"] <= TARGET_DROPPED_PERCENT
           and latency["p99"] <= TARGET_P99_MS)  # fmt: skip
     return (
-        f"| {result['cameras']} | {result['arrival']} | {result['executor']} | {result['frames']} "
+        f"| {result['cameras']} | {result.get('people', 1)} | {result['arrival']} "
+        f"| {result['executor']} | {result['frames']} "
         f"| {result['frames_labelled']} "
         f"| {result['frames_dropped']} ({result['dropped_percent']:.2f} %) "
         f"| {latency['p50']:.1f} / {latency['p95']:.1f} / {latency['p99']:.1f} / "
@@ -557,15 +570,21 @@ def _load_row(result: dict) -> str:
 
 
 def bench_load(
-    seconds: float, profile: bool = False, executors: tuple[str, ...] = ("default",)
+    seconds: float,
+    profile: bool = False,
+    executors: tuple[str, ...] = ("default",),
+    people: int = 1,
 ) -> tuple[list[str], list[dict]]:
-    runs = [(executor, n_cameras, arrival) for executor in executors
-            for n_cameras, arrival in ((16, "spread"), (16, "burst"), (4, "spread"))]  # fmt: skip
+    shapes = ((16, "spread", 1), (16, "burst", 1), (4, "spread", 1))
+    if people > 1:  # the single-person figure beside it, in the same run
+        shapes = ((16, "spread", 1), (16, "spread", people), (16, "burst", people),
+                  (4, "spread", people))  # fmt: skip
+    runs = [(executor, *shape) for executor in executors for shape in shapes]
     results = []
-    for executor, n_cameras, arrival in runs:
-        print(f"-- load: {n_cameras} cameras, {arrival} arrival, {executor} executor, "
-              f"{WARMUP_S:.0f} s warm-up + {seconds:.0f} s", flush=True)  # fmt: skip
-        result = run_load(n_cameras, seconds, profile, executor, arrival)
+    for executor, n_cameras, arrival, count in runs:
+        print(f"-- load: {n_cameras} cameras, {count} people, {arrival} arrival, {executor} "
+              f"executor, {WARMUP_S:.0f} s warm-up + {seconds:.0f} s", flush=True)  # fmt: skip
+        result = run_load(n_cameras, seconds, profile, executor, arrival, count)
         profile_text = result.pop("profile", None)
         if profile_text:
             print(profile_text, flush=True)
@@ -583,10 +602,10 @@ def bench_load(
         f"without any label. Targets: <= {TARGET_DROPPED_PERCENT} % dropped, p99 <= "
         f"{TARGET_P99_MS:.0f} ms.",
         "",
-        "| cameras | arrival | executor | frames | labelled | dropped "
+        "| cameras | people | arrival | executor | frames | labelled | dropped "
         "| latency p50 / p95 / p99 / max ms | receive p99 ms | pipeline p50 / p99 ms "
         "| node CPU (1 core) | machine busy | load avg 1 min | targets met |",
-        "|---:|---|---|---:|---:|---:|---|---:|---|---:|---:|---|---|",
+        "|---:|---:|---|---|---:|---:|---:|---|---:|---|---:|---:|---|---|",
     ]
     lines += [_load_row(result) for result in results]
     return lines, results
@@ -826,6 +845,8 @@ def main() -> None:
     parser.add_argument("--section", choices=("load", "detector"), action="append")
     parser.add_argument("--seconds", type=float, default=40.0, help="load: measured seconds")
     parser.add_argument("--profile", action="store_true", help="load: py-spy the node")
+    parser.add_argument("--people", type=int, default=1,
+                        help="load: people in view (> 1: beside a one-person run)")  # fmt: skip
     parser.add_argument(
         "--executor",
         choices=("default", "events", "both"),
@@ -851,7 +872,9 @@ def main() -> None:
         if name == "load":
             executors = ("default", "events") if arguments.executor == "both" else (
                 arguments.executor,)  # fmt: skip
-            lines, figures["load"] = bench_load(arguments.seconds, arguments.profile, executors)
+            lines, figures["load"] = bench_load(
+                arguments.seconds, arguments.profile, executors, arguments.people
+            )
         else:
             lines, figures["detector"] = bench_detector()
         blocks.append("\n".join(lines))
