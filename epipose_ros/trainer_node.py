@@ -1,20 +1,25 @@
 """Trainer node: pairs each camera's images with its pseudo-labels, stores them, trains.
 
 For every camera in ``cameras`` it keeps recent images, pose2d and ``<cam>/pose3d_label`` by
-stamp; when all three of one stamp are in, it crops the person around the pose2d, turns the
-label (camera frame) into the scale-free targets of ``epipose_core.training.targets`` and appends
-the sample to the on-disk store in ``dataset_dir`` (memory stays bounded). Once the store holds
-``min_samples`` a background thread trains the ``model_kind``: 'lifter' (the keypoint lifter on
-the stored 2D poses and labels with virtual cameras, ``epipose_core.training.lifting``) or
-'image' (the paper's image network on the crops, ``epipose_core.training.online``), publishes
-progress on /diagnostics (step, loss, images/s, checkpoint), writes ``run_dir/last.pt`` every
-``checkpoint_period_s``, on the ``epipose/save_checkpoint`` Trigger and once ``max_steps`` (when
-set) are done. Killed and started again it resumes from the last checkpoint with the store
-intact. ``pairing_window`` bounds how many stamps wait for their partners: labels come only
-after the rig is calibrated, so replaying a bag wants it as long as the calibration backlog.
-Malformed input (a cloud or image that does not convert, an invalid stamp, a camera_info without
-valid intrinsics) is refused where it arrives, before it waits for a partner, and counted as
-``rejected_<cause>`` in /diagnostics with one warning per cause (then at most every 10 s).
+stamp; when all three of one stamp are in, it crops every person of the pose2d, finds which
+pose2d row is each labelled person (the label projected into the camera, nearest by mean pixel
+distance within ``label_match_gate`` of the person's size: ``epipose_core.training.matching``,
+for the ids of the two clouds are not the same), turns each matched label (camera frame) into
+the scale-free targets of ``epipose_core.training.targets`` and appends one sample per labelled
+person to the on-disk store in ``dataset_dir`` (memory stays bounded). A labelled person
+without a crop, a pelvis or a pose2d row of its own gives no sample and is counted
+(``labels_without_*``). Once the store holds ``min_samples`` a background thread trains the
+``model_kind``: 'lifter' (the keypoint lifter on the stored 2D poses and labels with virtual
+cameras, ``epipose_core.training.lifting``) or 'image' (the paper's image network on the crops,
+``epipose_core.training.online``), publishes progress on /diagnostics (step, loss, images/s,
+checkpoint), writes ``run_dir/last.pt`` every ``checkpoint_period_s``, on the
+``epipose/save_checkpoint`` Trigger and once ``max_steps`` (when set) are done. Killed and
+started again it resumes from the last checkpoint with the store intact. ``pairing_window``
+bounds how many stamps wait for their partners: labels come only after the rig is calibrated,
+so replaying a bag wants it as long as the calibration backlog. Malformed input (a cloud or
+image that does not convert, an invalid stamp, a camera_info without valid intrinsics) is
+refused where it arrives, before it waits for a partner, and counted as ``rejected_<cause>`` in
+/diagnostics with one warning per cause (then at most every 10 s).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import time
 from collections import OrderedDict
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import SetParametersResult
@@ -32,9 +38,11 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 
+from epipose_core.camera import Camera
 from epipose_core.labeling import N_H36M
 from epipose_core.models import KINDS, CheckpointError, ModelConfig
 from epipose_core.training.lifting import LifterTrainer, StoreSamples
+from epipose_core.training.matching import MATCH_GATE, match_labels_to_poses
 from epipose_core.training.online import OnlineTrainer, SampleStore
 from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
 from epipose_core.training.targets import crop_around, crop_image
@@ -55,6 +63,7 @@ __all__ = ["TrainerNode", "main"]
 
 _RUNTIME = ("training_enabled", "max_steps", "min_samples")
 _TOPICS = {"image": "image", "pose": "pose2d", "label": "pose3d_label"}
+_NO_MATCH = "no_pose2d_match"  # a labelled person that no pose2d row of its stamp is
 
 
 class _Uncropped(NamedTuple):
@@ -62,6 +71,23 @@ class _Uncropped(NamedTuple):
 
     image: object
     pose: PointCloud2
+
+
+class _Cropped(NamedTuple):
+    """Every person of one pose2d cropped out of its image, waiting for the label.
+
+    Attributes:
+        crops: per pose2d row its crop's pixels, None where too few keypoints for a crop.
+        keypoints: (P, 17, 2) the rows' keypoints in image pixels (the sample's crop is made
+            again from them).
+        confidence: (P, 17).
+        camera: the intrinsics of the image.
+    """
+
+    crops: list[np.ndarray | None]
+    keypoints: np.ndarray
+    confidence: np.ndarray
+    camera: Camera
 
 
 class TrainerNode(Node):
@@ -110,6 +136,15 @@ class TrainerNode(Node):
         self.pairing_window = declare(
             self, "pairing_window", 90, "stamps kept per camera while waiting", minimum=1
         )
+        self.label_match_gate = declare(
+            self,
+            "label_match_gate",
+            MATCH_GATE,
+            "a labelled person and a pose2d row are one person when their mean distance is "
+            "within this fraction of the person's size in the image",
+            minimum=0.01,
+            maximum=2.0,
+        )
         images = declare_image_input(self)
         self._max_pixels = images.max_pixels
         device = declare_device(self, "where the model trains: 'cpu' or 'cuda[:N]'")
@@ -147,7 +182,8 @@ class TrainerNode(Node):
         self._stop = threading.Event()
         self._done = threading.Event()
         self.errors = 0
-        self.skipped = dict.fromkeys(SKIP_REASONS, 0)  # labels that gave no sample, by cause
+        # labelled people that gave no sample, by cause
+        self.skipped = dict.fromkeys((*SKIP_REASONS, _NO_MATCH), 0)
         self.checkpoints = 0
         self.received = {"image": 0, "pose": 0, "label": 0}
         self._rejections = RejectionLog(self.get_logger())
@@ -264,8 +300,6 @@ class TrainerNode(Node):
                     if camera in self._info
                     else _Uncropped(image, pose)
                 )
-                if cropped is None:
-                    return  # nobody, or several people
                 with self._lock:
                     label = self._pending[camera]["label"].pop(stamp, None)
                     if label is None:
@@ -287,24 +321,27 @@ class TrainerNode(Node):
             throttle_duration_sec=5,
         )
 
-    def _crop(self, camera: str, image, pose):
-        """(crop pixels, (keypoints (J, 2), confidences (J,)), Camera) of the one person in
-        the image, or None. The sample's crop is made again from the same keypoints."""
+    def _crop(self, camera: str, image, pose: PointCloud2) -> _Cropped:
+        """Every person of the pose2d cropped out of the image (only crops wait for a label)."""
         info = self._info.get(camera)
         if info is None:
             raise ValueError(f"no camera_info on {camera}/camera_info yet")
         points2d, confidence2d = conversions.cloud_to_pose2d(pose)
-        if points2d.shape[0] != 1:
-            return None  # nobody, or several people
+        keypoints, confidence = points2d[:, :N_H36M], confidence2d[:, :N_H36M]
         size = self._config.input_size
-        crop = crop_around(points2d[0, :N_H36M], confidence2d[0, :N_H36M], size)
-        if crop is None:
-            return None
-        pixels = conversions.image_message_to_array(image, info, self._max_pixels)
-        keypoints = (points2d[0, :N_H36M], confidence2d[0, :N_H36M])
-        return crop_image(pixels, crop), keypoints, conversions.camera_info_to_camera(info, camera)
+        crops = [crop_around(*person, size) for person in zip(keypoints, confidence)]
+        pixels = None
+        if any(crop is not None for crop in crops):  # nobody to crop: the image is not decoded
+            pixels = conversions.image_message_to_array(image, info, self._max_pixels)
+        return _Cropped(
+            [None if crop is None else crop_image(pixels, crop) for crop in crops],
+            keypoints,
+            confidence,
+            conversions.camera_info_to_camera(info, camera),
+        )
 
-    def _store(self, camera: str, stamp: int, cropped, label) -> None:
+    def _store(self, camera: str, stamp: int, cropped: _Cropped | _Uncropped, label) -> None:
+        """One sample per labelled person of ``label`` (in id order) that a pose2d row is."""
         if isinstance(cropped, _Uncropped):
             if camera not in self._info:  # all in but camera_info: the sample waits for it
                 with self._lock:
@@ -314,20 +351,41 @@ class TrainerNode(Node):
                         waiting.popitem(last=False)
                 return
             cropped = self._crop(camera, cropped.image, cropped.pose)
-            if cropped is None:
-                return
-        pixels, keypoints, model_camera = cropped
-        joints, confidence = conversions.cloud_to_pose3d(label)
-        if joints.shape[0] != 1:
-            return
-        try:
-            sample = build_sample(
-                *keypoints, joints[0], confidence[0], model_camera, self._config.input_size
+        reading = conversions.read_pose3d(label)
+        order = np.argsort(reading.ids, kind="stable")
+        joints, confidence = reading.points[order], reading.confidence[order]
+        rows = match_labels_to_poses(
+            joints,
+            confidence,
+            cropped.camera,
+            cropped.keypoints,
+            cropped.confidence,
+            self.label_match_gate,
+        )
+        for person, row in enumerate(rows):
+            if row < 0:
+                self.skipped[_NO_MATCH] += 1
+                continue
+            try:
+                sample = build_sample(
+                    cropped.keypoints[row],
+                    cropped.confidence[row],
+                    joints[person],
+                    confidence[person],
+                    cropped.camera,
+                    self._config.input_size,
+                )
+            except SampleSkippedError as skip:
+                self.skipped[skip.reason] += 1
+                continue
+            # build_sample crops the same keypoints as _crop did: crops[row] is its crop
+            self.store.append(
+                cropped.crops[row],
+                sample,
+                self.cameras.index(camera),
+                stamp,
+                cropped.camera.K,
             )
-        except SampleSkippedError as skip:
-            self.skipped[skip.reason] += 1
-            return
-        self.store.append(pixels, sample, self.cameras.index(camera), stamp, model_camera.K)
 
     # ------------------------------------------------------------ training
 
@@ -453,6 +511,7 @@ class TrainerNode(Node):
             "skipped_steps": trainer.skipped_steps,
             "labels_without_pelvis": self.skipped["no_pelvis"],
             "labels_without_crop": self.skipped["no_crop"],
+            "labels_without_pose2d": self.skipped[_NO_MATCH],
             "images_per_s": round(trainer.images_per_s, 2),
             "samples": len(self.store),
             "checkpoint": str(trainer.checkpoint),

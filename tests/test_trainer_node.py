@@ -315,3 +315,71 @@ def test_a_label_with_a_gated_joint_does_not_make_the_loss_nan(tmp_path, kind):
         assert non_finite_tensors(model.state_dict()) == []
     finally:
         ros.close()
+
+
+def test_trainer_stores_one_sample_per_labelled_person_and_counts_one_without_a_pose2d(
+    tmp_path,
+):
+    """Four people: the detector saw 3, 0 and 1 (track ids 7, 3, 5), the label holds 1, 2 and 0
+    (rig-wide ids 1, 2, 0), so 2 has no pose2d row and 3 no label. The trainer pairs them by
+    geometry alone: one sample each for 0 and 1 (in label-id order), cropped around its own
+    pose2d row, and one labelled person counted without a pose2d on /diagnostics."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from people_scene import people_frame
+
+    from epipose_core.training.targets import Crop, crop_image
+    from epipose_ros import conversions
+
+    ros = RosHarness()
+    try:
+        overrides = _parameters(
+            tmp_path, cameras=["cam0"], image_transport="raw", diagnostics_period_s=0.1
+        )
+        node = ros.add(
+            TrainerNode(
+                context=ros.context,
+                parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
+            )
+        )
+        publishers = _cam0_publishers(ros)
+        statuses: list[dict] = []
+        ros.node("listener").create_subscription(
+            DiagnosticArray,
+            "/diagnostics",
+            lambda m: statuses.append(conversions.diagnostic_values(m).get("epipose/trainer")),
+            10,
+        )
+        camera, people, image = people_frame(4)
+        header = conversions.header(1_000, "cam0_optical_frame")
+        detected, labelled = [3, 0, 1], [1, 2, 0]
+        keypoints = camera.project(people[detected])
+        keypoints += np.random.default_rng(0).normal(0, 1.0, keypoints.shape)  # detector noise
+        publishers["info"].publish(conversions.camera_to_camera_info(camera, header))
+        publishers["image"].publish(conversions.array_to_image(image, header))
+        publishers["pose"].publish(
+            conversions.pose2d_to_cloud(keypoints, np.ones((3, 17)), header, ids=[7, 3, 5])
+        )
+        labels = camera.to_camera_frame(people[labelled]) * 0.8  # the rig's scale is its own
+        publishers["label"].publish(
+            conversions.pose3d_to_cloud(labels, np.ones((3, 17)), header, ids=labelled)
+        )
+        assert wait_for(lambda: node.skipped["no_pose2d_match"] == 1, 10), node.skipped
+        assert wait_for(lambda: len(node.store) == 2, 10) and node.errors == 0
+        assert node.skipped["no_crop"] == node.skipped["no_pelvis"] == 0
+        crops = []
+        for position, person in enumerate([0, 1]):
+            arrays = node.store.arrays(position)
+            crops.append(Crop(arrays["crop_corner"], float(arrays["crop_side"]), 64))
+            row = detected.index(person)
+            assert np.allclose(crops[-1].to_image(arrays["keypoints"]), keypoints[row], atol=1e-3)
+            expected = camera.to_camera_frame(people[person]) * 0.8
+            assert np.allclose(arrays["label_camera"], expected, atol=1e-5)
+        for position, (own, other) in enumerate([crops, crops[::-1]]):
+            stored = node.store.sample(position)[0].astype(float)  # JPEG: compare, not equal
+            own_error = np.abs(stored - crop_image(image, own)).mean()
+            assert own_error < 0.5 * np.abs(stored - crop_image(image, other)).mean()
+        assert wait_for(
+            lambda: any(s and s.get("labels_without_pose2d") == "1" for s in statuses), 5
+        )
+    finally:
+        ros.close()
