@@ -3,8 +3,8 @@
 For every camera in ``cameras`` it keeps recent images, pose2d and ``<cam>/pose3d_label`` by
 stamp; when all three of one stamp are in, it crops every person of the pose2d, finds which
 pose2d row is each labelled person (the label projected into the camera, nearest by mean pixel
-distance within ``label_match_gate`` of the person's size: ``epipose_core.training.matching``,
-for the ids of the two clouds are not the same), turns each matched label (camera frame) into
+distance within a quarter of the person's size: ``epipose_core.training.matching``, for the
+ids of the two clouds are not the same), turns each matched label (camera frame) into
 the scale-free targets of ``epipose_core.training.targets`` and appends one sample per labelled
 person to the on-disk store in ``dataset_dir`` (memory stays bounded). A labelled person
 without a crop, a pelvis or a pose2d row of its own gives no sample and is counted
@@ -42,7 +42,7 @@ from epipose_core.camera import Camera
 from epipose_core.labeling import N_H36M
 from epipose_core.models import KINDS, CheckpointError, ModelConfig
 from epipose_core.training.lifting import LifterTrainer, StoreSamples
-from epipose_core.training.matching import MATCH_GATE, match_labels_to_poses
+from epipose_core.training.matching import match_labels_to_poses
 from epipose_core.training.online import OnlineTrainer, SampleStore
 from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
 from epipose_core.training.targets import crop_around, crop_image
@@ -135,15 +135,6 @@ class TrainerNode(Node):
         # Labels come after calibration, so a bag's early images wait for theirs this long.
         self.pairing_window = declare(
             self, "pairing_window", 90, "stamps kept per camera while waiting", minimum=1
-        )
-        self.label_match_gate = declare(
-            self,
-            "label_match_gate",
-            MATCH_GATE,
-            "a labelled person and a pose2d row are one person when their mean distance is "
-            "within this fraction of the person's size in the image",
-            minimum=0.01,
-            maximum=2.0,
         )
         images = declare_image_input(self)
         self._max_pixels = images.max_pixels
@@ -355,12 +346,7 @@ class TrainerNode(Node):
         order = np.argsort(reading.ids, kind="stable")
         joints, confidence = reading.points[order], reading.confidence[order]
         rows = match_labels_to_poses(
-            joints,
-            confidence,
-            cropped.camera,
-            cropped.keypoints,
-            cropped.confidence,
-            self.label_match_gate,
+            joints, confidence, cropped.camera, cropped.keypoints, cropped.confidence
         )
         for person, row in enumerate(rows):
             if row < 0:
