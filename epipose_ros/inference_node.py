@@ -2,22 +2,26 @@
 
 Serves both monocular model kinds, by what ``checkpoint`` holds. The image network
 (``IntegralPoseNet``) subscribes to ``<camera>/image_raw`` (or ``/compressed``),
-``<camera>/camera_info`` and ``<camera>/pose2d``, and crops the person around the pose2d of the
-image's own stamp; the keypoint lifter (``KeypointLifter``) needs only the pose2d and
+``<camera>/camera_info`` and ``<camera>/pose2d``, and crops every person around the pose2d of
+the image's own stamp; the keypoint lifter (``KeypointLifter``) needs only the pose2d and
 camera_info. Either runs in a worker thread behind a drop-oldest queue and publishes
-``<camera>/pose3d`` (PointCloud2 ``x, y, z, confidence`` in metres in the camera's optical
-frame, the scale from ``person_height``) and ``<camera>/skeleton`` (MarkerArray). Its worker
-checks ``checkpoint`` every ``reload_period_s`` and loads a newer one (a trainer writes
-them atomically); a checkpoint that fails to load is reported and the current model kept. With
-``refinement`` set to a file from ``epipose refine``, the paper's refinement unit corrects each
-pose before it is published.
+``<camera>/pose3d`` (PointCloud2 ``x, y, z, confidence, id`` in metres in the camera's optical
+frame, the scale from ``person_height``) and ``<camera>/skeleton`` (MarkerArray) for every
+person of the frame's pose2d: one row per person in the order of its pose2d track id, which is
+the row's id, all of a frame's people lifted (or cropped and run) in one batched forward.
+Its worker checks ``checkpoint`` every ``reload_period_s`` and loads a newer one (a trainer
+writes them atomically); a checkpoint that fails to load is reported and the current model
+kept. With ``refinement`` set to a file from ``epipose refine``, the paper's refinement unit
+corrects each pose before it is published.
 
 A frame gives no skeleton, rather than an old or a broken one, when its pose2d does not come
-(image network), holds nobody, has too few keypoints for a crop, or the model's output is not
-finite: each is counted in /diagnostics (``skipped_*``) and warned about once. Malformed input
-(a cloud or image that does not convert, an invalid stamp, a camera_info without valid
-intrinsics) is refused where it arrives, counted as ``rejected_<cause>`` and warned about once
-per cause and then at most every 10 s; a refused camera_info leaves the last good one in use.
+(image network) or holds nobody; a person gives none when it has too few keypoints for a crop
+or the model's output for it is not finite, and the frame's other people are published without
+it (a frame left with nobody is not published). Each is counted in /diagnostics (``skipped_*``,
+per frame or per person) and warned about once. Malformed input (a cloud or image that does
+not convert, an invalid stamp, a camera_info without valid intrinsics) is refused where it
+arrives, counted as ``rejected_<cause>`` and warned about once per cause and then at most
+every 10 s; a refused camera_info leaves the last good one in use.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import threading
 import time
 from collections import OrderedDict
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -39,6 +44,7 @@ from epipose_core.labeling import N_H36M
 from epipose_core.models import CheckpointError, lifter_inputs, load_checkpoint, normalise_image
 from epipose_core.refinement import load_refinement, refine
 from epipose_core.training.targets import (
+    Crop,
     crop_around,
     crop_image,
     joints_from_targets,
@@ -59,9 +65,19 @@ _POSE_WAIT_S = 0.2
 _SKIP_CAUSES = {
     "no_pose2d": "no pose2d came with the image's stamp",
     "nobody": "its pose2d holds nobody",
-    "no_crop": "too few keypoints for a person crop",
-    "non_finite": "the model gave a non-finite pose",
+    "no_crop": "a person has too few keypoints for a crop",
+    "non_finite": "the model gave a non-finite pose for a person",
 }
+
+
+class _Person(NamedTuple):
+    """One person of a frame's pose2d, on the way to the model: keypoints (17, 2) in image
+    pixels, their (17,) confidences and the crop around them."""
+
+    track_id: int
+    keypoints: np.ndarray
+    confidence: np.ndarray
+    crop: Crop
 
 
 class _SkippedFrameError(Exception):
@@ -97,6 +113,7 @@ class InferenceNode(Node):
         self._model, self._loaded_mtime = None, None
         self._load_error = f"{self.checkpoint}: not loaded yet"
         self.reloads, self.published, self.errors = 0, 0, 0
+        self.people_published = 0  # pose3d rows, over the ``published`` frames
         self.skipped = dict.fromkeys(_SKIP_CAUSES, 0)
         self._forward_s = 0.0  # model time over the published frames, for diagnostics
         self._reload_period_s = period
@@ -112,7 +129,8 @@ class InferenceNode(Node):
             raise ValueError(f"cannot start: {self._load_error}")
         # The last good camera_info and its Camera, replaced as one (the worker reads both).
         self._intrinsics: tuple[CameraInfo, Camera] | None = None
-        self._poses: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        # stamp -> (points (P, K, 2), confidence (P, K), track ids (P,)) of the pose2d
+        self._poses: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._poses_ready = threading.Condition()
         self.kind = self._model.kind  # a reload of the other kind is refused
         if self.kind == "image":
@@ -179,10 +197,10 @@ class InferenceNode(Node):
             return
         stamp_ns, reading = read
         if self.kind == "lifter":  # the lifter needs nothing else: straight to the model
-            self._queue.put((message.header, reading.points, reading.confidence))
+            self._queue.put((message.header, reading.points, reading.confidence, reading.ids))
             return
         with self._poses_ready:
-            self._poses[stamp_ns] = (reading.points, reading.confidence)
+            self._poses[stamp_ns] = (reading.points, reading.confidence, reading.ids)
             while len(self._poses) > _POSES_KEPT:
                 self._poses.popitem(last=False)
             self._poses_ready.notify_all()
@@ -210,7 +228,7 @@ class InferenceNode(Node):
     def _info(self) -> CameraInfo | None:
         return None if self._intrinsics is None else self._intrinsics[0]
 
-    def _pose_for(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    def _pose_for(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The pose2d with exactly this stamp (waiting briefly for it), or _SkippedFrameError."""
         with self._poses_ready:
             self._poses_ready.wait_for(lambda: stamp_ns in self._poses, _POSE_WAIT_S)
@@ -246,9 +264,7 @@ class InferenceNode(Node):
             try:
                 self._infer(message)
             except _SkippedFrameError as skip:
-                self.skipped[skip.cause] += 1
-                if self.skipped[skip.cause] == 1:  # once per cause; the count is in diagnostics
-                    self.get_logger().warning(f"a frame gave no skeleton: {skip}")
+                self._skip(skip)
             except conversions.MessageError as error:  # found only once decoded
                 self._rejections.reject(error.cause, f"{self.camera} image ignored: {error}")
             except Exception as error:  # a bad frame must not stop the node
@@ -257,9 +273,14 @@ class InferenceNode(Node):
                     f"frame skipped: {type(error).__name__}: {error}", throttle_duration_sec=2
                 )
 
+    def _skip(self, skip: _SkippedFrameError) -> None:
+        self.skipped[skip.cause] += 1
+        if self.skipped[skip.cause] == 1:  # once per cause; the count is in diagnostics
+            self.get_logger().warning(f"a frame or a person gave no skeleton: {skip}")
+
     def _infer(self, message) -> None:
-        """One image (image network) or a pose2d's (header, points, confidences) (lifter) to
-        one published skeleton."""
+        """One image (image network) or a pose2d's (header, points, confidences, track ids)
+        (lifter) to one published pose3d of every person in it, rows in track-id order."""
         with self._poses_ready:  # topics arrive in any order: give camera_info a moment
             self._poses_ready.wait_for(lambda: self._intrinsics is not None, _POSE_WAIT_S)
         if self._intrinsics is None:
@@ -269,44 +290,77 @@ class InferenceNode(Node):
             model = self._model
         if model.kind == "image":
             message_header = message.header
-            points, confidence = self._pose_for(conversions.stamp_to_ns(message_header.stamp))
+            points, confidence, ids = self._pose_for(conversions.stamp_to_ns(message_header.stamp))
         else:
-            message_header, points, confidence = message
+            message_header, points, confidence, ids = message
         if points.shape[0] == 0:
             raise _SkippedFrameError("nobody")
-        keypoints, keypoint_confidence = points[0, :N_H36M], confidence[0, :N_H36M]
         size = model.config.input_size if model.kind == "image" else 1.0
-        crop = crop_around(keypoints, keypoint_confidence, size)
-        if crop is None:
-            raise _SkippedFrameError("no_crop")
+        people: list[_Person] = []  # in track-id order
+        for row in np.argsort(ids, kind="stable"):
+            keypoints, keypoint_confidence = points[row, :N_H36M], confidence[row, :N_H36M]
+            crop = crop_around(keypoints, keypoint_confidence, size)
+            if crop is None:
+                self._skip(_SkippedFrameError("no_crop"))
+                continue
+            people.append(_Person(int(ids[row]), keypoints, keypoint_confidence, crop))
+        if not people:
+            return
         started = time.perf_counter()
-        if model.kind == "image":
-            pixels = conversions.image_message_to_array(message, info, self._max_pixels)
-            batch = (normalise_image(crop_image(pixels, crop))[None].to(self.device),)
-        else:
-            inputs = lifter_inputs(crop.to_crop(keypoints), keypoint_confidence, crop.size)
-            batch = tuple(torch.from_numpy(array[None]).to(self.device) for array in inputs)
-        with torch.no_grad():
-            targets = model(*batch)[0].cpu().numpy().astype(float)
+        targets = self._forward(model, message, info, people)
         self._forward_s += time.perf_counter() - started
-        if not np.isfinite(targets).all():
-            raise _SkippedFrameError("non_finite")
-        depth = metric_root_depth(targets, camera, crop, self.person_height)
-        joints = joints_from_targets(targets, camera, crop, root_depth=depth)[None]
+        published, poses = [], []
+        for person, person_targets in zip(people, targets):
+            if not np.isfinite(person_targets).all():
+                self._skip(_SkippedFrameError("non_finite"))
+                continue
+            depth = metric_root_depth(person_targets, camera, person.crop, self.person_height)
+            poses.append(
+                joints_from_targets(person_targets, camera, person.crop, root_depth=depth)
+            )
+            published.append(person.track_id)
+        if not poses:
+            return
+        joints = np.stack(poses)
         if self._refinement is not None:
             joints = refine(self._refinement, joints)
-        if not np.isfinite(joints).all():
-            raise _SkippedFrameError("non_finite")
-        self._pose3d.publish(conversions.pose3d_to_cloud(joints, None, message_header))
+        finite = np.isfinite(joints).all(axis=(1, 2))
+        for _ in range(int((~finite).sum())):
+            self._skip(_SkippedFrameError("non_finite"))
+        if not finite.any():
+            return
+        joints, published = joints[finite], np.array(published)[finite]
+        self._pose3d.publish(conversions.pose3d_to_cloud(joints, None, message_header, published))
         self._skeleton.publish(
             conversions.skeleton_markers(joints, message_header, f"epipose/{self.camera}")
         )
         self.published += 1
+        self.people_published += len(joints)
+
+    def _forward(self, model, message, info: CameraInfo, people: list[_Person]) -> np.ndarray:
+        """(P, 17, 3) the model's targets for the frame's P people in one batched forward."""
+        if model.kind == "image":
+            pixels = conversions.image_message_to_array(message, info, self._max_pixels)
+            crops = [normalise_image(crop_image(pixels, person.crop)) for person in people]
+            batch = (torch.stack(crops).to(self.device),)
+        else:
+            inputs = [
+                lifter_inputs(
+                    person.crop.to_crop(person.keypoints), person.confidence, person.crop.size
+                )
+                for person in people
+            ]
+            batch = tuple(
+                torch.from_numpy(np.stack(arrays)).to(self.device) for arrays in zip(*inputs)
+            )
+        with torch.no_grad():
+            return model(*batch).cpu().numpy().astype(float)
 
     def _publish_diagnostics(self) -> None:
         level = DiagnosticStatus.OK if self.errors == 0 else DiagnosticStatus.WARN
         values = {
             "published": self.published,
+            "published_people": self.people_published,
             "dropped_oldest": self._queue.dropped,
             "errors": self.errors,
             **{f"skipped_{cause}": count for cause, count in self.skipped.items()},

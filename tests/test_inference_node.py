@@ -305,3 +305,59 @@ def test_a_bad_choice_stops_the_node_at_start_naming_it(ros, tmp_path, name, val
                 Parameter(name, value=value),
             ],
         )
+
+
+@pytest.mark.parametrize("kind", ["image", "lifter"])
+def test_every_person_of_a_frame_is_published_in_track_id_order(ros, tmp_path, kind):
+    """Three people in one pose2d, rows of track ids 7, 3 and 5: one pose3d of three rows with
+    ids 3, 5 and 7, from one batched forward, each row what the same frame gives with that
+    person alone in its pose2d, and each near its own person in the image."""
+    from people_scene import people_frame
+
+    from epipose_core.models import KeypointLifter, LifterConfig
+    from epipose_core.training.targets import crop_around
+
+    torch.manual_seed(0)
+    model = _model(0) if kind == "image" else KeypointLifter(LifterConfig(hidden=32))
+    node = _node(ros, save_checkpoint(tmp_path / "model.pt", model))
+    batches: list[int] = []  # the batch size of every forward the node runs
+    node._model.register_forward_hook(lambda module, inputs, output: batches.append(len(output)))
+    publishers, received = _publishers(ros)
+    assert wait_for(lambda: publishers["pose"].get_subscription_count() > 0)
+    camera, people, image = people_frame(3)
+    keypoints, track_ids = camera.project(people), np.array([7, 3, 5])
+
+    def send(stamp_ns: int, rows: list[int], confidence: np.ndarray | None = None) -> None:
+        header = conversions.header(stamp_ns, "cam0_optical_frame")
+        publishers["info"].publish(conversions.camera_to_camera_info(camera, header))
+        assert wait_for(lambda: node._info is not None)
+        count = len(received)
+        confidence = np.ones((len(rows), 17)) if confidence is None else confidence
+        publishers["pose"].publish(
+            conversions.pose2d_to_cloud(keypoints[rows], confidence, header, ids=track_ids[rows])
+        )
+        if kind == "image":
+            publishers["image"].publish(conversions.array_to_image(image, header))
+        assert wait_for(lambda: len(received) > count, 30)
+
+    send(1_000, [0, 1, 2])
+    assert batches == [3]
+    together = conversions.read_pose3d(received[0])
+    assert together.ids.tolist() == [3, 5, 7] and together.points.shape == (3, 17, 3)
+    for position, row in enumerate([1, 2, 0]):  # in id order
+        send(2_000 + position, [row])
+        alone = conversions.read_pose3d(received[-1])
+        assert alone.ids.tolist() == [track_ids[row]]
+        assert np.allclose(together.points[position], alone.points[0], atol=1e-5)
+        joints = together.points[position]
+        assert np.isfinite(joints).all() and (joints[:, 2] > 0).all()
+        crop = crop_around(keypoints[row], np.ones(17), 1)
+        pelvis = camera.with_pose(np.eye(3), np.zeros(3)).project(joints[0])  # camera frame
+        assert (pelvis >= crop.corner).all() and (pelvis <= crop.corner + crop.side).all()
+    assert batches == [3, 1, 1, 1]
+    # a person with too few keypoints for a crop is left out; the others are published
+    confidence = np.ones((3, 17))
+    confidence[1, 1:] = 0
+    send(3_000, [0, 1, 2], confidence)
+    assert conversions.read_pose3d(received[-1]).ids.tolist() == [5, 7]
+    assert node.skipped["no_crop"] == 1 and batches[-1] == 2
