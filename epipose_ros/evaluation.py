@@ -410,7 +410,9 @@ def _check_extrinsics_order(run: RecordedRun) -> None:
         return
     first = run.labels[run.cameras[0]]
     for index, name in enumerate(run.cameras[1:], start=1):
-        common = [stamp for stamp in run.labels[name] if stamp in first]
+        # one set's labels go to every camera with the same people: compare the same person
+        labels = run.labels[name]
+        common = [s for s in labels if s in first and labels[s][2][0] == first[s][2][0]]
         if not common:
             continue
         R, t = run.extrinsics[index]
