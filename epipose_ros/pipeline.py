@@ -549,7 +549,12 @@ def _first_pass(
     )
     progress.close()
     monitor.call("/epipose/flush")
-    if "calibrated" not in monitor.status("epipose/calibration").get("state", ""):
+    # Decide on a status from after the flush: one a second old may say "collecting" of a node
+    # that has calibrated since, and a second calibration would publish the rig twice.
+    _await(_fresh(monitor, "epipose/calibration", lambda status: True),
+           "the calibration node's diagnostics", 10)  # fmt: skip
+    state = monitor.status("epipose/calibration").get("state", "")
+    if state not in ("calibrated", "calibrating"):
         response = monitor.call("/epipose/recalibrate")
         log = monitor.get_logger().info if response.success else monitor.get_logger().error
         log(f"recalibrate: {response.message}")
