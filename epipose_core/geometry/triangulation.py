@@ -88,7 +88,17 @@ def triangulate_dlt(
         (N, 3), NaN where fewer than two views have positive weight.
     """
     extrinsics, normalized, weights = _check(extrinsics, normalized, weights)
+    features, basis = _normal_parts(extrinsics, normalized, weights)
     n_cameras = extrinsics.shape[0]
+    # sum over cameras inside one matrix product: (N, 4C) @ (4C, 16)
+    normal = np.moveaxis(features, 0, 1).reshape(-1, 4 * n_cameras) @ basis.reshape(-1, 16)
+    return _solve_normal(normal, (weights > 0).sum(axis=0))
+
+
+def _normal_parts(extrinsics: np.ndarray, normalized: np.ndarray, weights: np.ndarray):
+    """(C, N, 4) features and (C, 4, 16) basis of the DLT normal matrices: view c's term of
+    point n's normal matrix is features[c, n] @ basis[c], and a set of views' matrix the sum
+    of their terms."""
     x, y = np.nan_to_num(normalized[..., 0]), np.nan_to_num(normalized[..., 1])
     squared = weights**2
     # The normal matrix sum_c w^2 [(x^2 + y^2) Q + x S + y T + U] of the rows
@@ -108,9 +118,13 @@ def triangulate_dlt(
         ],
         axis=1,
     )  # fmt: skip  (C, 4, 4, 4)
-    normal = (
-        np.moveaxis(features, 0, 1).reshape(-1, 4 * n_cameras) @ basis.reshape(4 * n_cameras, 16)
-    ).reshape(-1, 4, 4)
+    return features, basis.reshape(-1, 4, 16)
+
+
+def _solve_normal(normal: np.ndarray, n_views: np.ndarray) -> np.ndarray:
+    """(*, 3) points of (*, 4, 4) DLT normal matrices, NaN where fewer than two of the
+    (*,) ``n_views`` saw the point or the system is degenerate."""
+    normal = normal.reshape(-1, 4, 4)
     m00, m01, m02 = normal[:, 0, 0], normal[:, 0, 1], normal[:, 0, 2]
     m11, m12, m22 = normal[:, 1, 1], normal[:, 1, 2], normal[:, 2, 2]
     b0, b1, b2 = -normal[:, 0, 3], -normal[:, 1, 3], -normal[:, 2, 3]
@@ -124,7 +138,7 @@ def triangulate_dlt(
              c01 * b0 + c11 * b1 + c12 * b2,
              c02 * b0 + c12 * b1 + c22 * b2], axis=-1,
         ) / determinant[:, None]  # fmt: skip
-    n_views = (weights > 0).sum(axis=0)
+    n_views = np.asarray(n_views).reshape(-1)
     scale = (m00 + m11 + m22) ** 3
     degenerate = ~(np.abs(determinant) > 1e-12 * scale)
     points[(n_views < 2) | degenerate | ~np.isfinite(points).all(axis=1)] = np.nan
@@ -325,6 +339,40 @@ def triangulate_median(
     return _vector_median(candidates)
 
 
+def _best_pair_inliers(extrinsics, normalized, weights, focal_lengths, threshold_px, pairs):
+    """(C, N) the views that agree with the best of every camera pair's proposal per point.
+
+    All pairs at once: each view's DLT term is computed once and a pair's normal matrix is
+    the sum of its two, so the P pair proposals of N points are one (P N, 4, 4) solve and one
+    reprojection, instead of P DLTs.
+    """
+    n_cameras, n_points = normalized.shape[:2]
+    first, second = np.array(pairs).T
+    features, basis = _normal_parts(extrinsics, normalized, weights)
+    terms = np.einsum("cnk,ckm->cnm", features, basis)  # (C, N, 16)
+    proposals = _solve_normal(
+        terms[first] + terms[second],
+        (weights[first] > 0).astype(int) + (weights[second] > 0),
+    )  # (P N, 3)
+    observed = np.broadcast_to(normalized[:, None], (n_cameras, len(pairs), n_points, 2))
+    errors = reprojection_errors(
+        extrinsics, observed.reshape(n_cameras, -1, 2), proposals
+    ).reshape(n_cameras, len(pairs), n_points)
+    errors = errors * focal_lengths[:, :, None]
+    agree = (weights[:, None] > 0) & (errors < threshold_px)  # (C, P, N)
+    # Ties in summed confidence go to the proposal with the smaller residuals.
+    score = (weights[:, None] * agree).sum(axis=0) - 1e-3 * np.where(
+        agree, errors / threshold_px, 0.0
+    ).sum(axis=0)
+    pair_index, point_index = np.arange(len(pairs))[:, None], np.arange(n_points)
+    own = agree[first[:, None], pair_index, point_index] & agree[second[:, None], pair_index,
+                                                                 point_index]  # fmt: skip
+    score = np.where(own, score, -np.inf)  # (P, N)
+    best = np.argmax(score, axis=0)  # the first of equal scores, as a loop over pairs keeps
+    found = np.isfinite(score[best, point_index])
+    return agree[:, best, point_index] & found
+
+
 def triangulate_robust(
     extrinsics: np.ndarray,
     normalized: np.ndarray,
@@ -364,22 +412,9 @@ def triangulate_robust(
     for start in range(0, n_points, chunk_size):
         span = slice(start, min(start + chunk_size, n_points))
         chunk_points, chunk_weights = normalized[:, span], weights[:, span]
-        best_score = np.full(chunk_points.shape[1], -np.inf)
-        best_inliers = np.zeros((n_cameras, chunk_points.shape[1]), dtype=bool)
-        for i, j in pairs:
-            proposal = triangulate_dlt(
-                extrinsics[[i, j]], chunk_points[[i, j]], chunk_weights[[i, j]]
-            )
-            errors = reprojection_errors(extrinsics, chunk_points, proposal) * focal_lengths
-            agree = (chunk_weights > 0) & (errors < threshold_px)
-            # Ties in summed confidence go to the proposal with the smaller residuals.
-            score = (chunk_weights * agree).sum(axis=0) - 1e-3 * np.where(
-                agree, errors / threshold_px, 0.0
-            ).sum(axis=0)
-            score = np.where(agree[i] & agree[j], score, -np.inf)
-            better = score > best_score
-            best_score[better] = score[better]
-            best_inliers[:, better] = agree[:, better]
+        best_inliers = _best_pair_inliers(
+            extrinsics, chunk_points, chunk_weights, focal_lengths, threshold_px, pairs
+        )
         chunk_result = triangulate_dlt(extrinsics, chunk_points, chunk_weights * best_inliers)
         # A second pass lets the refined point admit views the pair proposal just missed.
         errors = reprojection_errors(extrinsics, chunk_points, chunk_result) * focal_lengths
