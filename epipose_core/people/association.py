@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from .epipolar import fit_essential, paired_keypoints, sampson_px
-from .tracks import Track
+from .tracks import Track, varied_frames
 
 __all__ = ["AssociationOptions", "People", "associate_tracks"]
 
@@ -38,6 +38,8 @@ class AssociationOptions:
         min_pairs: keypoint pairs (over all frames) a pairing needs to be scored.
         ransac_px: the inlier threshold of the essential matrix fit, in pixels.
         min_confidence: keypoints below it are ignored.
+        min_motion: a camera-0-side frame scores a pairing only if the person moved this
+            much (a fraction of their size) since the last one that did (``varied_frames``).
     """
 
     max_sampson_px: float = 6.0
@@ -45,6 +47,7 @@ class AssociationOptions:
     min_pairs: int = 40
     ransac_px: float = 3.0
     min_confidence: float = 0.3
+    min_motion: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,7 @@ def _pair_candidates(first, second, focal_px, periods, columns, options):
     """(i, j, cost px, support) of every scored pairing of two cameras' tracks."""
     pairs, fits = {}, {}
     for i, track_a in enumerate(first):
+        track_a = varied_frames(track_a, options.min_motion)
         for j, track_b in enumerate(second):
             gap = int(1.5 * periods[track_b.camera])
             x1, x2, _ = paired_keypoints(track_a, track_b, 0, gap, options.min_confidence, columns)

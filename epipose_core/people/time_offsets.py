@@ -38,12 +38,15 @@ class OffsetOptions:
         min_pairs: keypoint pairs a camera pair needs at a trial offset.
         ransac_px: inlier threshold of the coarse essential-matrix fits, pixels.
         min_confidence: keypoints below it are ignored.
+        significance: an offset is kept only if it lowers the epipolar cost by this many
+            standard errors against no offset at all.
     """
 
     max_offset_s: float = 0.2
     min_pairs: int = 60
     ransac_px: float = 3.0
     min_confidence: float = 0.3
+    significance: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -103,7 +106,7 @@ def _refined_cost(params, first, second, noise, focal_px, truncation_px):
 
     fit = least_squares(residuals, params, loss="soft_l1", f_scale=truncation_px / 3, max_nfev=30)
     cost = np.minimum(residuals(fit.x), truncation_px) ** 2
-    return float(cost.mean()), fit.x
+    return cost, fit.x
 
 
 def _pair_offset(people, reference, other, periods_ns, focal_px, options):
@@ -126,13 +129,14 @@ def _pair_offset(people, reference, other, periods_ns, focal_px, options):
     first, second, _ = _pairs(people, reference, other, best_shift, gap, options)
     params = _params_of(essential, first, second)
     truncation = 4 * max(best_cost, options.ransac_px / 4)
-    fine = []
+    fine, spread = [], {}
     for shift in range(best_shift - period, best_shift + period + 1, 1_000_000):
         first, second, noise = _pairs(people, reference, other, shift, gap, options)
         if len(first) < options.min_pairs:
             continue
         cost, params = _refined_cost(params, first, second, noise, focal_px, truncation)
-        fine.append((shift, cost))
+        fine.append((shift, float(cost.mean())))
+        spread[shift] = float(cost.std() / np.sqrt(len(cost)))
     if len(fine) < 5:
         return None
     shifts, costs = np.array(fine).T
@@ -145,6 +149,14 @@ def _pair_offset(people, reference, other, periods_ns, focal_px, options):
         curvature, slope, _ = np.polyfit((shifts[near] - best) / 1e6, costs[near], 2)
         if curvature > 0 and abs(slope / (2 * curvature)) * 1e6 <= period / 2:
             offset = best - 1e6 * slope / (2 * curvature)
+    # Synchronised unless the offset explains the motion significantly better than none: on
+    # noisy detections of few people the cost is flat, and its minimum anywhere.
+    first, second, noise = _pairs(people, reference, other, 0, gap, options)
+    if len(first) >= options.min_pairs:
+        at_zero, _ = _refined_cost(params, first, second, noise, focal_px, truncation)
+        error = np.hypot(spread[int(best)], at_zero.std() / np.sqrt(len(at_zero)))
+        if at_zero.mean() - costs.min() <= options.significance * error:
+            offset = 0.0
     return offset, float(np.sqrt(costs.min()))
 
 

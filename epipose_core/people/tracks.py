@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Track", "TrackHistory"]
+__all__ = ["Track", "TrackHistory", "varied_frames"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,30 @@ class Track:
             return np.ones(len(times_ns))
         _, _, weight, _ = self._locate(np.asarray(times_ns, dtype=np.int64), max_gap_ns)
         return np.sqrt((1 - weight) ** 2 + weight**2)
+
+
+def varied_frames(track: Track, min_motion: float) -> Track:
+    """The frames of ``track`` in which the person moved at least ``min_motion`` (median
+    keypoint displacement, as a fraction of the person's bounding-box diagonal) since the last
+    frame kept: a person standing still repeats one set of correspondences, which an essential
+    matrix of the wrong pairing fits as well as the right one."""
+    points = track.points
+    with np.errstate(all="ignore"):
+        extent = np.nanmax(points, axis=1) - np.nanmin(points, axis=1)
+        size = float(np.nanmedian(np.linalg.norm(extent, axis=-1)))
+    if not np.isfinite(size) or size <= 0:
+        return track
+    kept, last = [], None
+    for frame in range(len(points)):
+        if last is not None:
+            with np.errstate(all="ignore"):
+                moved = np.nanmedian(np.linalg.norm(points[frame] - points[last], axis=-1))
+            if not moved >= min_motion * size:
+                continue
+        kept.append(frame)
+        last = frame
+    return Track(track.camera, track.track_id, track.stamps_ns[kept], points[kept],
+                 track.confidence[kept])  # fmt: skip
 
 
 class TrackHistory:
