@@ -31,6 +31,7 @@ __all__ = [
     "calibrate_from_buffer",
     "calibration_columns",
     "label_frame",
+    "label_frames",
     "single_person_frame",
 ]
 
@@ -271,23 +272,62 @@ def label_frame(
     options: LabelingOptions,
 ) -> PseudoLabel:
     """Triangulate one person from (C, J, 2) pixels and (C, J) confidences (H36M columns)."""
+    return label_frames(cameras, points2d[:, None], confidence[:, None], options)[0]
+
+
+def label_frames(
+    cameras: list[Camera],
+    points2d: np.ndarray,
+    confidence: np.ndarray,
+    options: LabelingOptions,
+) -> list[PseudoLabel]:
+    """Triangulate P people of one instant at once from (C, P, J, 2) pixels and (C, P, J)
+    confidences (H36M columns): one triangulation of all their joints, then each gated."""
     confidence = np.where(
         (confidence >= options.min_confidence) & np.isfinite(points2d).all(-1), confidence, 0.0
     )
-    views = tuple(int(i) for i in np.flatnonzero((confidence > 0).sum(axis=1) > 0))
-    n_joints = points2d.shape[1]
-    empty = np.full(n_joints, np.nan)
-    if len(views) < options.min_cameras:
-        return PseudoLabel(np.full((n_joints, 3), np.nan), np.zeros(n_joints), empty, False, views)
+    n_people, n_joints = points2d.shape[1:3]
     masked = np.where(confidence[..., None] > 0, points2d, np.nan)
-    points3d = triangulate(
+    seen = (confidence > 0).sum(axis=2) > 0  # (C, P)
+    triangulated = triangulate(
         masked,
         cameras,
         confidence,
         method=options.triangulation,
         threshold_px=options.max_reprojection_px,
-    )
-    reprojected = np.stack([camera.project(points3d) for camera in cameras])
+    )  # (P, J, 3)
+    reprojected = np.stack([camera.project(triangulated) for camera in cameras])
+    labels = []
+    for person in range(n_people):
+        views = tuple(int(i) for i in np.flatnonzero(seen[:, person]))
+        if len(views) < options.min_cameras:
+            labels.append(
+                PseudoLabel(
+                    np.full((n_joints, 3), np.nan),
+                    np.zeros(n_joints),
+                    np.full(n_joints, np.nan),
+                    False,
+                    views,
+                )  # fmt: skip
+            )
+            continue
+        labels.append(
+            _gated(
+                triangulated[person],
+                reprojected[:, person],
+                masked[:, person],
+                confidence[:, person],
+                views,
+                options,
+            )
+        )
+    return labels
+
+
+def _gated(points3d, reprojected, masked, confidence, views, options) -> PseudoLabel:
+    """One person's label from its (J, 3) joints, (C, J, 2) reprojections and observations
+    and (C, J) confidences: joints that reproject badly are dropped, the label is accepted or
+    not."""
     errors = np.linalg.norm(reprojected - masked, axis=-1)  # (C, J), NaN where unseen
     with np.errstate(all="ignore"):
         per_joint = np.nanmedian(np.where(confidence > 0, errors, np.nan), axis=0)

@@ -412,17 +412,36 @@ def triangulate_robust(
     for start in range(0, n_points, chunk_size):
         span = slice(start, min(start + chunk_size, n_points))
         chunk_points, chunk_weights = normalized[:, span], weights[:, span]
-        best_inliers = _best_pair_inliers(
-            extrinsics, chunk_points, chunk_weights, focal_lengths, threshold_px, pairs
-        )
-        chunk_result = triangulate_dlt(extrinsics, chunk_points, chunk_weights * best_inliers)
-        # A second pass lets the refined point admit views the pair proposal just missed.
+        # Where every view agrees with the all-view point, there is no view to leave out:
+        # only the others go through the search over camera pairs.
+        chunk_result = triangulate_dlt(extrinsics, chunk_points, chunk_weights)
         errors = reprojection_errors(extrinsics, chunk_points, chunk_result) * focal_lengths
-        refined_inliers = (chunk_weights > 0) & (errors < threshold_px)
-        enough = refined_inliers.sum(axis=0) >= 2
-        refined = triangulate_dlt(extrinsics, chunk_points, chunk_weights * refined_inliers)
-        chunk_result[enough] = refined[enough]
-        best_inliers[:, enough] = refined_inliers[:, enough]
+        seen = chunk_weights > 0
+        best_inliers = seen & (errors < threshold_px)
+        settled = (best_inliers == seen).all(axis=0) & np.isfinite(chunk_result).all(axis=1)
+        disputed = np.flatnonzero(~settled)
+        if len(disputed):
+            chunk_result[disputed], best_inliers[:, disputed] = _without_disagreeing_views(
+                extrinsics, chunk_points[:, disputed], chunk_weights[:, disputed],
+                focal_lengths, threshold_px, pairs,
+            )  # fmt: skip
         chunk_result[best_inliers.sum(axis=0) < 2] = np.nan
         points[span], inliers[:, span] = chunk_result, best_inliers
     return points, inliers
+
+
+def _without_disagreeing_views(extrinsics, normalized, weights, focal_lengths, threshold_px,
+                               pairs):  # fmt: skip
+    """(N, 3) points and (C, N) inliers: the best pair proposal's agreeing views, refined."""
+    best_inliers = _best_pair_inliers(
+        extrinsics, normalized, weights, focal_lengths, threshold_px, pairs
+    )
+    result = triangulate_dlt(extrinsics, normalized, weights * best_inliers)
+    # A second pass lets the refined point admit views the pair proposal just missed.
+    errors = reprojection_errors(extrinsics, normalized, result) * focal_lengths
+    refined_inliers = (weights > 0) & (errors < threshold_px)
+    enough = refined_inliers.sum(axis=0) >= 2
+    refined = triangulate_dlt(extrinsics, normalized, weights * refined_inliers)
+    result[enough] = refined[enough]
+    best_inliers[:, enough] = refined_inliers[:, enough]
+    return result, best_inliers

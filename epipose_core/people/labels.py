@@ -25,13 +25,13 @@ from ..labeling import (
     PseudoLabel,
     calibrate_from_buffer,
     calibration_columns,
-    label_frame,
+    label_frames,
 )
 from .association import AssociationOptions, People, associate_tracks
 from .epipolar import normalized_track
 from .frames import person_frames
 from .identities import PersonIdentities
-from .multiview import associate_views
+from .multiview import associate_views, essential_table
 from .time_offsets import OffsetOptions, TimeOffsets, estimate_time_offsets
 from .tracks import TrackHistory
 
@@ -145,6 +145,7 @@ class PeopleLabeler:
         self.options = options
         self.association_px = association_px
         self.identities = PersonIdentities()
+        self._essentials = essential_table(cameras)
 
     def label(
         self,
@@ -172,21 +173,19 @@ class PeopleLabeler:
                 },
                 self.association_px,
                 self.options.min_confidence,
+                essentials=self._essentials,
             )
-        accepted, rejected = [], 0
-        for group in groups:
-            if len(group) < self.options.min_cameras:
-                continue
-            points = np.full((n_cameras, N_H36M, 2), np.nan)
-            confidence = np.zeros((n_cameras, N_H36M))
+        groups = [group for group in groups if len(group) >= self.options.min_cameras]
+        points = np.full((n_cameras, len(groups), N_H36M, 2), np.nan)
+        confidence = np.zeros((n_cameras, len(groups), N_H36M))
+        for person, group in enumerate(groups):
             for camera, row in group.items():
-                points[camera] = views[camera][0][row, :N_H36M]
-                confidence[camera] = views[camera][1][row, :N_H36M]
-            label = label_frame(self.cameras, points, confidence, self.options)
-            if label.accepted:
-                accepted.append((label, group))
-            else:
-                rejected += 1
+                points[camera, person] = views[camera][0][row, :N_H36M]
+                confidence[camera, person] = views[camera][1][row, :N_H36M]
+        labels = label_frames(self.cameras, points, confidence, self.options) if groups else []
+        accepted = [(label, group) for label, group in zip(labels, groups, strict=True)
+                    if label.accepted]  # fmt: skip
+        rejected = len(groups) - len(accepted)
         centres = np.array([np.nanmean(label.points3d, axis=0) for label, _ in accepted])
         tracks = [
             {(camera, int(views[camera][2][row])) for camera, row in group.items()}

@@ -16,9 +16,8 @@ import numpy as np
 
 from ..camera import Camera
 from ..geometry.rotations import skew_matrix
-from .epipolar import sampson_px
 
-__all__ = ["associate_views", "pair_essentials"]
+__all__ = ["associate_views", "essential_table", "pair_essentials"]
 
 Detection = tuple[int, int]  # (camera index, row in that camera's detections)
 
@@ -33,23 +32,40 @@ def pair_essentials(cameras: list[Camera]) -> dict[tuple[int, int], np.ndarray]:
     return essentials
 
 
-def _pair_scores(cameras, essentials, normalized, seen, min_keypoints):
-    scores: dict[tuple[Detection, Detection], float] = {}
-    detections = list(normalized)
-    for first, second in combinations(detections, 2):
-        (a, _), (b, _) = first, second
-        if a == b:
-            continue
-        if a > b:
-            first, second, a, b = second, first, b, a
-        both = seen[first] & seen[second]
-        if both.sum() < min_keypoints:
-            continue
-        focal = float(np.sqrt(cameras[a].focal_length * cameras[b].focal_length))
-        distances = sampson_px(
-            essentials[a, b], normalized[first][both], normalized[second][both], focal
-        )
-        scores[first, second] = scores[second, first] = float(np.median(distances))
+def essential_table(cameras: list[Camera]) -> np.ndarray:
+    """(C, C, 3, 3): [a, b] is E with x_b^T E x_a = 0 (the transpose of [b, a])."""
+    table = np.zeros((len(cameras), len(cameras), 3, 3))
+    for (a, b), essential in pair_essentials(cameras).items():
+        table[a, b], table[b, a] = essential, essential.T
+    return table
+
+
+def _pair_scores(cameras, essentials, normalized, seen, min_keypoints) -> np.ndarray:
+    """(D, D) median Sampson distance (pixels) of every two detections of different cameras,
+    NaN for two of one camera or fewer than ``min_keypoints`` keypoints seen by both.
+
+    Args:
+        essentials: (C, C, 3, 3) ``essential_table``.
+        normalized: (camera, row) -> (K, 2) every detection's keypoints, normalized.
+        seen: (camera, row) -> (K,) which keypoints each detection saw.
+    """
+    camera_of = np.array([camera for camera, _ in normalized])
+    points = np.stack(list(normalized.values()))
+    mask = np.stack(list(seen.values()))
+    columns = np.concatenate([np.nan_to_num(points), np.ones(points.shape[:2] + (1,))], -1)
+    columns = columns.transpose(0, 2, 1)  # (D, 3, K)
+    table = essentials[camera_of[:, None], camera_of[None, :]]  # (D, D, 3, 3): x_e^T E x_d
+    lines = table @ columns[:, None]  # (D, D, 3, K): E x_d, in e's image
+    back = table.transpose(0, 1, 3, 2) @ columns[None, :]  # E^T x_e, in d's image
+    algebraic = (columns[None, :] * lines).sum(axis=2)  # (D, D, K)
+    norm = (lines[:, :, :2] ** 2).sum(axis=2) + (back[:, :, :2] ** 2).sum(axis=2)
+    focal = np.array([camera.focal_length for camera in cameras])[camera_of]
+    scale = np.sqrt(focal[:, None] * focal[None, :])[..., None]
+    distances = scale * np.abs(algebraic) / np.sqrt(np.maximum(norm, 1e-300))
+    both = mask[:, None] & mask[None, :]
+    with np.errstate(all="ignore"):
+        scores = np.nanmedian(np.where(both, distances, np.nan), axis=-1)
+    scores[(both.sum(-1) < min_keypoints) | (camera_of[:, None] == camera_of[None, :])] = np.nan
     return scores
 
 
@@ -59,6 +75,7 @@ def associate_views(
     max_px: float,
     min_confidence: float,
     min_keypoints: int = 3,
+    essentials: np.ndarray | None = None,
 ) -> list[dict[int, int]]:
     """Group one set's detections into people.
 
@@ -68,6 +85,7 @@ def associate_views(
         max_px: the largest mean Sampson distance a person's detections may have.
         min_confidence: keypoints below it are ignored.
         min_keypoints: keypoints two detections must share to be compared.
+        essentials: ``essential_table(cameras)``, when the caller keeps it.
 
     Returns:
         One {camera index: row} per person, those seen by two or more cameras first (most
@@ -81,21 +99,28 @@ def associate_views(
             seen[camera, row] = (confidence[row] >= min_confidence) & np.isfinite(
                 undistorted[row]
             ).all(-1)
-    scores = _pair_scores(cameras, pair_essentials(cameras), normalized, seen, min_keypoints)
-    group_of = {detection: index for index, detection in enumerate(normalized)}
-    groups = {index: [detection] for index, detection in enumerate(normalized)}
-    for _, first, second in sorted((score, *pair) for pair, score in scores.items()):
-        left, right = group_of[first], group_of[second]
+    detections = list(normalized)
+    if not detections:
+        return []
+    if essentials is None:
+        essentials = essential_table(cameras)
+    scores = _pair_scores(cameras, essentials, normalized, seen, min_keypoints)
+    group_of = list(range(len(detections)))
+    groups = {index: [index] for index in range(len(detections))}
+    first, second = np.nonzero(np.triu(scores <= max_px, 1))  # pairs that may ever merge
+    for index in np.argsort(scores[first, second], kind="stable"):
+        left, right = group_of[first[index]], group_of[second[index]]
         if left == right:
             continue
-        if {c for c, _ in groups[left]} & {c for c, _ in groups[right]}:
+        if {detections[d][0] for d in groups[left]} & {detections[d][0] for d in groups[right]}:
             continue
-        linked = [scores.get((x, y)) for x in groups[left] for y in groups[right]]
-        known = [score for score in linked if score is not None]
-        if not known or np.mean(known) > max_px:
+        with np.errstate(all="ignore"):
+            linkage = np.nanmean(scores[np.ix_(groups[left], groups[right])])
+        if not linkage <= max_px:
             continue
         for detection in groups[right]:
             group_of[detection] = left
         groups[left] += groups.pop(right)
-    people = sorted(groups.values(), key=lambda group: (-len(group), min(group)))
+    people = [sorted(detections[d] for d in group) for group in groups.values()]
+    people.sort(key=lambda group: (-len(group), group[0]))
     return [dict(group) for group in people]
