@@ -20,6 +20,7 @@ import numpy as np
 from .camera import Camera
 from .geometry import METHODS as TRIANGULATION_METHODS
 from .geometry import CalibrationError, CalibrationResult, calibrate, triangulate
+from .metrics import masked_median
 from .skeleton import H36M_JOINTS, height_scale
 
 __all__ = [
@@ -329,8 +330,7 @@ def _gated(points3d, reprojected, masked, confidence, views, options) -> PseudoL
     and (C, J) confidences: joints that reproject badly are dropped, the label is accepted or
     not."""
     errors = np.linalg.norm(reprojected - masked, axis=-1)  # (C, J), NaN where unseen
-    with np.errstate(all="ignore"):
-        per_joint = np.nanmedian(np.where(confidence > 0, errors, np.nan), axis=0)
+    per_joint = masked_median(errors.T, (confidence > 0).T)
     good = np.isfinite(points3d).all(-1) & (per_joint <= 2 * options.max_reprojection_px)
     weight = np.where(confidence > 0, confidence, np.nan)
     with np.errstate(all="ignore"):

@@ -32,6 +32,7 @@ from .pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore, cluster_stability, 
 from .skeleton import H36M_JOINTS
 
 __all__ = [
+    "masked_median",
     "AUC_THRESHOLDS_MM",
     "DEFAULT_CLUSTER_COUNTS",
     "H36M_14_JOINTS",
@@ -450,3 +451,14 @@ def per_sequence(
         key = label.item() if isinstance(label, np.generic) else label
         results[key] = metric(pred[members], gt[members], **options)
     return results
+
+
+def masked_median(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(*,) median over the last axis of ``values`` (*, K) where ``mask``, NaN where none
+    (numpy's nanmedian goes through masked arrays for short axes: ten times slower here)."""
+    ordered = np.sort(np.where(mask, values, np.inf), axis=-1)
+    count = mask.sum(axis=-1)
+    low = np.take_along_axis(ordered, np.maximum((count - 1) // 2, 0)[..., None], -1)[..., 0]
+    high = np.take_along_axis(ordered, np.maximum(count // 2, 0)[..., None], -1)[..., 0]
+    with np.errstate(invalid="ignore"):
+        return np.where(count > 0, (low + high) / 2, np.nan)

@@ -294,14 +294,20 @@ def _id_column(ids: np.ndarray | None, points: np.ndarray) -> np.ndarray:
     return np.broadcast_to(ids.astype(float)[:, None, None], (people, joints, 1))
 
 
-def _read_ids(message: PointCloud2, people: int) -> np.ndarray:
-    """(P,) int64 person ids of a pose cloud (0..P-1 without the field); MessageError when a
-    row's points disagree or an id is not an integer."""
+def _fields_and_ids(message: PointCloud2, names: Sequence[str]):
+    """(H, W, len(names)) values of the named fields and the (H,) person ids, read in one
+    pass (0..H-1 when the cloud has no id field)."""
     if PERSON_ID_FIELD not in [field.name for field in message.fields]:
-        return np.arange(people)
-    values = _cloud_values(message, (PERSON_ID_FIELD,))[..., 0]
-    if values.shape[0] != people:
-        raise MessageError(f"{values.shape[0]} rows of ids for {people} people", "person_ids")
+        values = _cloud_values(message, names)
+        return values, np.arange(values.shape[0])
+    values = _cloud_values(message, (*names, PERSON_ID_FIELD))
+    return values[..., :-1], _checked_ids(values[..., -1])
+
+
+def _checked_ids(values: np.ndarray) -> np.ndarray:
+    """(P,) int64 person ids from the (P, J) id field; MessageError when a row's points
+    disagree, an id is not an integer or ids repeat."""
+    people = values.shape[0]
     if values.size and (
         not np.isfinite(values).all()
         or (values != np.round(values)).any()
@@ -332,14 +338,14 @@ def read_pose2d(message: PointCloud2) -> PoseReading:
     """(P, J, 2) pixels and (P, J) confidences of a pose2d cloud. Non-finite keypoints come out
     as NaN with confidence 0, so that a detector's NaN never reaches the geometry; a NaN with
     confidence 0 is how a detector says 'missing', any other non-finite value is counted."""
-    values = _cloud_values(message, POSE2D_FIELDS)
+    values, ids = _fields_and_ids(message, POSE2D_FIELDS)
     points2d, confidence = values[..., :2], values[..., 2]
     finite = np.isfinite(points2d).all(-1) & np.isfinite(confidence)
     valid = finite & (confidence > 0)
     non_finite = int((~finite & ~(confidence == 0)).sum())
     points2d = np.where(valid[..., None], points2d, np.nan)
     confidence = np.where(valid, np.clip(confidence, 0.0, 1.0), 0.0)
-    return PoseReading(points2d, confidence, non_finite, _read_ids(message, len(points2d)))
+    return PoseReading(points2d, confidence, non_finite, ids)
 
 
 def cloud_to_pose2d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
@@ -386,16 +392,16 @@ def read_pose3d(message: PointCloud2) -> PoseReading:
     label's gated joint); one that claimed a confidence above 0 is counted."""
     names = [field.name for field in message.fields]
     if "confidence" in names:
-        values = _cloud_values(message, POSE3D_FIELDS)
+        values, ids = _fields_and_ids(message, POSE3D_FIELDS)
         points3d, confidence = values[..., :3], values[..., 3]
     else:
-        points3d = _cloud_values(message, POSE3D_FIELDS[:3])
+        points3d, ids = _fields_and_ids(message, POSE3D_FIELDS[:3])
         confidence = np.isfinite(points3d).all(-1).astype(float)
     finite = np.isfinite(points3d).all(-1) & np.isfinite(confidence)
     non_finite = int((~finite & ~(confidence == 0)).sum())
     points3d = np.where(finite[..., None], points3d, np.nan)
     confidence = np.where(finite, confidence, 0.0)
-    return PoseReading(points3d, confidence, non_finite, _read_ids(message, len(points3d)))
+    return PoseReading(points3d, confidence, non_finite, ids)
 
 
 def cloud_to_pose3d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..geometry.rotations import skew_matrix
+from ..metrics import masked_median
 
 __all__ = ["associate_views", "essential_table", "pair_essentials"]
 
@@ -63,8 +64,7 @@ def _pair_scores(cameras, essentials, normalized, seen, min_keypoints) -> np.nda
     scale = np.sqrt(focal[:, None] * focal[None, :])[..., None]
     distances = scale * np.abs(algebraic) / np.sqrt(np.maximum(norm, 1e-300))
     both = mask[:, None] & mask[None, :]
-    with np.errstate(all="ignore"):
-        scores = np.nanmedian(np.where(both, distances, np.nan), axis=-1)
+    scores = masked_median(distances, both)
     scores[(both.sum(-1) < min_keypoints) | (camera_of[:, None] == camera_of[None, :])] = np.nan
     return scores
 
@@ -107,20 +107,24 @@ def associate_views(
     scores = _pair_scores(cameras, essentials, normalized, seen, min_keypoints)
     group_of = list(range(len(detections)))
     groups = {index: [index] for index in range(len(detections))}
+    cameras_in = {index: {detections[index][0]} for index in range(len(detections))}
+    known = np.isfinite(scores)
+    totals = np.where(known, scores, 0.0)  # group-to-group sums and counts, kept up to date
+    counts = known.astype(float)
     first, second = np.nonzero(np.triu(scores <= max_px, 1))  # pairs that may ever merge
     for index in np.argsort(scores[first, second], kind="stable"):
         left, right = group_of[first[index]], group_of[second[index]]
-        if left == right:
+        if left == right or cameras_in[left] & cameras_in[right]:
             continue
-        if {detections[d][0] for d in groups[left]} & {detections[d][0] for d in groups[right]}:
-            continue
-        with np.errstate(all="ignore"):
-            linkage = np.nanmean(scores[np.ix_(groups[left], groups[right])])
-        if not linkage <= max_px:
-            continue
+        if not counts[left, right] or totals[left, right] / counts[left, right] > max_px:
+            continue  # average linkage
         for detection in groups[right]:
             group_of[detection] = left
         groups[left] += groups.pop(right)
+        cameras_in[left] |= cameras_in.pop(right)
+        for table in (totals, counts):
+            table[left] += table[right]
+            table[:, left] += table[:, right]
     people = [sorted(detections[d] for d in group) for group in groups.values()]
     people.sort(key=lambda group: (-len(group), group[0]))
     return [dict(group) for group in people]
