@@ -40,11 +40,17 @@ OFFSETS_MS = (0.0, 17.0, -33.0, 50.0)
 SHIFTED_CAMERA, SHIFT_MS = "cam02", 33.0
 
 
+class SceneError(RuntimeError):
+    """An epipose command of a scene failed; the message is its last error line."""
+
+
 def _epipose(*arguments: str) -> float:
     started = time.perf_counter()
     run = subprocess.run([str(EPIPOSE), *arguments], capture_output=True, text=True)
     if run.returncode != 0:
-        raise SystemExit(f"epipose {' '.join(arguments)} failed:\n{run.stdout}\n{run.stderr}")
+        errors = [line for line in run.stderr.splitlines() if "error" in line.lower()]
+        print(f"epipose {' '.join(arguments)} failed:\n{run.stdout}\n{run.stderr}")
+        raise SceneError(errors[-1] if errors else f"exit {run.returncode}")
     return time.perf_counter() - started
 
 
@@ -233,7 +239,10 @@ def main() -> None:
     results = {}
     for name in scenes:
         started = time.perf_counter()
-        found = SCENES[name](folder)
+        try:
+            found = SCENES[name](folder)
+        except SceneError as failure:  # measured too: the next scenes still run
+            found = {"failed": str(failure)}
         if found is None:
             print(f"{name}: skipped, no Pose2Sim footage (pip download --no-deps "
                   f"pose2sim=={POSE2SIM_VERSION} needs PyPI)")  # fmt: skip
