@@ -13,7 +13,13 @@ import numpy as np
 from ..camera import Camera
 from .tracks import Track
 
-__all__ = ["fit_essential", "normalized_track", "paired_keypoints", "sampson_px"]
+__all__ = [
+    "fit_essential",
+    "keypoint_grid",
+    "normalized_track",
+    "paired_keypoints",
+    "sampson_px",
+]
 
 
 def normalized_track(track: Track, camera: Camera) -> Track:
@@ -39,6 +45,23 @@ def paired_keypoints(
     at t + ``shift_ns``; (N, 2), (N, 2) and (N,) noise scales of the pairs (1 for two
     measured points, less where ``other``'s was interpolated; see ``Track.noise_scale``), the
     keypoints of ``columns`` that both saw with at least ``min_confidence``."""
+    first, second, noise, seen = keypoint_grid(
+        reference, other, shift_ns, max_gap_ns, min_confidence, columns
+    )
+    return first[seen], second[seen], noise[seen]
+
+
+def keypoint_grid(
+    reference: Track,
+    other: Track,
+    shift_ns: int,
+    max_gap_ns: int,
+    min_confidence: float,
+    columns: slice,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`paired_keypoints` before the selection: (T, K, 2), (T, K, 2), (T, K) noise
+    scales and the (T, K) mask of the pairs both saw, T the reference's frames, so that two
+    shifts can be compared on the same keypoints."""
     first = reference.points[:, columns]
     first_confidence = reference.confidence[:, columns]
     second, second_confidence = other.at(reference.stamps_ns + shift_ns, max_gap_ns)
@@ -48,7 +71,7 @@ def paired_keypoints(
     # Sampson distances add both views' noise: sqrt(1 + s^2) over sqrt(2) for two measured.
     scale = other.noise_scale(reference.stamps_ns + shift_ns, max_gap_ns)
     noise = np.sqrt((1 + scale**2) / 2)[:, None] * np.ones(seen.shape[1])
-    return first[seen], second[seen], noise[seen]
+    return first, second, noise, seen
 
 
 def sampson_px(

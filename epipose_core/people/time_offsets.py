@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from ..geometry.rotations import skew_matrix
 from .association import People
-from .epipolar import fit_essential, paired_keypoints, sampson_px
+from .epipolar import fit_essential, keypoint_grid, paired_keypoints, sampson_px
 
 __all__ = ["OffsetOptions", "TimeOffsets", "estimate_time_offsets"]
 
@@ -46,7 +46,7 @@ class OffsetOptions:
     min_pairs: int = 60
     ransac_px: float = 3.0
     min_confidence: float = 0.3
-    significance: float = 3.0
+    significance: float = 2.5
 
 
 @dataclass(frozen=True)
@@ -109,6 +109,32 @@ def _refined_cost(params, first, second, noise, focal_px, truncation_px):
     return cost, fit.x
 
 
+def _better_than_none(people, reference, other, shift_ns, gap_ns, params, focal_px,
+                      truncation_px, options) -> bool:  # fmt: skip
+    """Whether ``shift_ns`` lowers the epipolar cost significantly against no shift: a paired
+    test on the keypoints both shifts pair, each cost after its own re-fit of the pose."""
+    grids = [
+        (keypoint_grid(r, o, 0, gap_ns, options.min_confidence, slice(None)),
+         keypoint_grid(r, o, shift_ns, gap_ns, options.min_confidence, slice(None)))
+        for person in range(len(people.tracks))
+        for r in people.in_camera(person, reference)
+        for o in people.in_camera(person, other)
+    ]  # fmt: skip
+    costs = []
+    for which in (0, 1):
+        parts = [(grid[which][0][both], grid[which][1][both], grid[which][2][both])
+                 for grid in grids for both in [grid[0][3] & grid[1][3]]]  # fmt: skip
+        if not parts:
+            return False
+        first, second, noise = (np.concatenate(part) for part in zip(*parts, strict=True))
+        if len(first) < options.min_pairs:
+            return False
+        cost, _ = _refined_cost(params, first, second, noise, focal_px, truncation_px)
+        costs.append(cost)
+    gain = costs[0] - costs[1]
+    return bool(gain.mean() > options.significance * gain.std() / np.sqrt(len(gain)))
+
+
 def _pair_offset(people, reference, other, periods_ns, focal_px, options):
     """(offset of ``other`` against ``reference`` in ns, residual px), or None."""
     period = periods_ns[other]
@@ -151,12 +177,9 @@ def _pair_offset(people, reference, other, periods_ns, focal_px, options):
             offset = best - 1e6 * slope / (2 * curvature)
     # Synchronised unless the offset explains the motion significantly better than none: on
     # noisy detections of few people the cost is flat, and its minimum anywhere.
-    first, second, noise = _pairs(people, reference, other, 0, gap, options)
-    if len(first) >= options.min_pairs:
-        at_zero, _ = _refined_cost(params, first, second, noise, focal_px, truncation)
-        error = np.hypot(spread[int(best)], at_zero.std() / np.sqrt(len(at_zero)))
-        if at_zero.mean() - costs.min() <= options.significance * error:
-            offset = 0.0
+    if not _better_than_none(people, reference, other, int(offset), gap, params, focal_px,
+                             truncation, options):  # fmt: skip
+        offset = 0.0
     return offset, float(np.sqrt(costs.min()))
 
 
