@@ -100,19 +100,52 @@ def calibrate_people(
     else:
         known = np.asarray(known_offsets_s, dtype=float)
         offsets = TimeOffsets(known, np.full(n_cameras, np.nan), np.full(n_cameras, -1))
+    found = _calibrated_with(history, raw, people, offsets, cameras, options)
+    if known_offsets_s is None and np.any(offsets.offsets_s != 0):
+        # An offset the motion supports can still come from a wrong association: the rig
+        # calibrated as synchronised competes, and the smaller reprojection error wins.
+        synchronised = TimeOffsets(np.zeros(n_cameras), offsets.residual_px, offsets.timed_against)
+        try:
+            unshifted = _calibrated_with(history, raw, people, synchronised, cameras, options)
+        except CalibrationError:
+            unshifted = None
+        if isinstance(found, CalibrationError) or (
+            unshifted is not None and _error(unshifted) < _error(found)
+        ):
+            if unshifted is not None:
+                logger.warning(
+                    "offsets %s ms calibrate worse than none: the rig is taken as synchronised",
+                    np.round(1e3 * offsets.offsets_s, 1).tolist(),
+                )
+                found = unshifted
+    if isinstance(found, CalibrationError):
+        raise found
+    return found
+
+
+def _error(found: PeopleCalibration) -> float:
+    return float(np.median(found.result.reprojection_error_px))
+
+
+def _calibrated_with(history, raw, people, offsets, cameras, options):
+    """The calibration from the person frames at these offsets, or the CalibrationError."""
+    n_cameras = len(cameras)
     points, confidence, _, persons = person_frames(history, raw, people, offsets.offsets_s)
     buffer = CorrespondenceBuffer(n_cameras, options)
     for frame in range(points.shape[1]):
         buffer.add(points[:, frame], confidence[:, frame], int(persons[frame]))
     if len(buffer) < 2:
-        raise CalibrationError(f"only {len(buffer)} varied frames of people seen by two cameras")
+        return CalibrationError(f"only {len(buffer)} varied frames of people seen by two cameras")
     logger.info(
         "%d people, offsets %s ms, %d frames",
         len(people.tracks),
         np.round(1e3 * offsets.offsets_s, 1).tolist(),
         len(buffer),
     )
-    result = calibrate_from_buffer(buffer, cameras, options)
+    try:
+        result = calibrate_from_buffer(buffer, cameras, options)
+    except CalibrationError as error:
+        return error
     return PeopleCalibration(result, offsets, people, len(buffer))
 
 
