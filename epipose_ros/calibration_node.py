@@ -530,7 +530,13 @@ class CalibrationNode(Node):
         with self._lock:
             self._labeler = labeler
             if offsets_s is not None:
-                self._resynchronise(np.round(np.asarray(offsets_s) * 1e9).astype(np.int64))
+                offsets_ns = np.round(np.asarray(offsets_s) * 1e9).astype(np.int64)
+                # An offset within the slop leaves every frame in its set; applied, two small
+                # ones of opposite signs could spread a frame over more than the slop.
+                small = np.abs(offsets_ns) < self._sync_settings["slop_ns"]
+                offsets_ns[small & (self._known_offsets is None)] = 0
+                self.quality["sync_offsets_ms"] = [round(v / 1e6, 2) for v in offsets_ns]
+                self._resynchronise(offsets_ns)
         while True:
             with self._lock:
                 if not self._backlog:
