@@ -442,7 +442,12 @@ class CalibrationNode(Node):
         self.get_logger().info(f"self-calibrating {len(intrinsics)} cameras from {frames} frames")
         try:
             found = calibrate_people(
-                history, intrinsics, self.options, self._known_offsets, self.max_offset_s
+                history,
+                intrinsics,
+                self.options,
+                self._known_offsets,
+                self.max_offset_s,
+                min_offset_s=self._sync_settings["slop_ns"] / 1e9,
             )
         except Exception as error:  # the node keeps collecting and may try again
             self.counts["failed_calibrations"] += 1

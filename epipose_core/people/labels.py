@@ -63,6 +63,7 @@ def calibrate_people(
     options: LabelingOptions,
     known_offsets_s: np.ndarray | None = None,
     max_offset_s: float = 0.2,
+    min_offset_s: float = 0.015,
 ) -> PeopleCalibration:
     """Self-calibrate ``cameras`` (intrinsics as given) from every person in the history.
 
@@ -72,6 +73,9 @@ def calibrate_people(
         options: the node's labelling options (columns, confidence, frames, motion).
         known_offsets_s: (C,) the clock offsets when they are known: no estimation.
         max_offset_s: offsets are searched within +-this.
+        min_offset_s: smaller estimated offsets count as none (the synchroniser's slop: a
+            frame stays in its set anyway, and on low-resolution bags the estimate found
+            spurious offsets of -12.6 and +4.2 ms that made the calibration worse).
 
     Raises:
         CalibrationError: no person seen by two cameras, or what ``calibrate`` raises.
@@ -97,6 +101,9 @@ def calibrate_people(
             focal,
             OffsetOptions(max_offset_s=max_offset_s, min_confidence=options.min_confidence),
         )
+        small = np.abs(offsets.offsets_s) < min_offset_s
+        offsets = TimeOffsets(np.where(small, 0.0, offsets.offsets_s), offsets.residual_px,
+                              offsets.timed_against)  # fmt: skip
     else:
         known = np.asarray(known_offsets_s, dtype=float)
         offsets = TimeOffsets(known, np.full(n_cameras, np.nan), np.full(n_cameras, -1))
