@@ -108,30 +108,9 @@ def calibrate_people(
         known = np.asarray(known_offsets_s, dtype=float)
         offsets = TimeOffsets(known, np.full(n_cameras, np.nan), np.full(n_cameras, -1))
     found = _calibrated_with(history, raw, people, offsets, cameras, options)
-    if known_offsets_s is None and np.any(offsets.offsets_s != 0):
-        # An offset the motion supports can still come from a wrong association: the rig
-        # calibrated as synchronised competes, and the smaller reprojection error wins.
-        synchronised = TimeOffsets(np.zeros(n_cameras), offsets.residual_px, offsets.timed_against)
-        try:
-            unshifted = _calibrated_with(history, raw, people, synchronised, cameras, options)
-        except CalibrationError:
-            unshifted = None
-        if isinstance(found, CalibrationError) or (
-            unshifted is not None and _error(unshifted) < _error(found)
-        ):
-            if unshifted is not None:
-                logger.warning(
-                    "offsets %s ms calibrate worse than none: the rig is taken as synchronised",
-                    np.round(1e3 * offsets.offsets_s, 1).tolist(),
-                )
-                found = unshifted
     if isinstance(found, CalibrationError):
         raise found
     return found
-
-
-def _error(found: PeopleCalibration) -> float:
-    return float(np.median(found.result.reprojection_error_px))
 
 
 def _calibrated_with(history, raw, people, offsets, cameras, options):
