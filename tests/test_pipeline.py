@@ -265,3 +265,27 @@ def test_pipeline_at_the_recorded_timing_waits_for_what_the_detector_received(tm
     summary = run_pipeline(TINY, tmp_path / "out.mcap", PipelineOptions(rate=2.0, learn=False))
     assert summary.calibration and summary.labels["labels"] >= 0.5 * read_rig(TINY).frames
     assert summary.scored("labels")["pmpjpe_mm"] < 40
+
+
+def test_pipeline_labels_every_person_with_stable_ids_on_cameras_whose_clocks_disagree(tmp_path):
+    """Issue 12 end to end over DDS: 2 people on crossing paths, 4 cameras whose clocks are off
+    by 0, +33, -50, +67 ms. The calibration node finds the offsets, synchronises by them,
+    and publishes both people in every label, with ids that never switch (eval's count)."""
+    offsets_ms = (0.0, 33.0, -50.0, 67.0)
+    bag = synthesize_bag(tmp_path / "people.mcap",
+                         SynthOptions(cameras=4, frames=90, width=240, height=180, people=2,
+                                      time_offsets_ms=offsets_ms, seed=2))  # fmt: skip
+    calibration = tmp_path / "rig.json"
+    options = PipelineOptions(detector="ground_truth", noise_px=0.5, learn=False,
+                              calibration_file=str(calibration))  # fmt: skip
+    summary = run_pipeline(bag, tmp_path / "out.mcap", options)
+    found = json.loads(calibration.read_text())["cameras"]
+    estimated = [1e3 * camera["time_offset_s"] for camera in found]
+    assert np.abs(np.array(estimated) - offsets_ms).max() < 3.0, estimated
+    labels_of_cam1 = BagReader(tmp_path / "out.mcap").messages(topics=["/cam1/pose3d_label"])
+    rows = [len(conversions.read_pose3d(item.message).points) for item in labels_of_cam1]
+    assert len(rows) >= 0.9 * 90 and np.mean(np.array(rows) == 2) >= 0.9
+    labels = summary.evaluation["sets"]["labels"]
+    assert labels["identity_switches"] == 0
+    assert labels["protocols"]["h36m17"]["pmpjpe_mm"] < 40
+    assert summary.evaluation["extrinsics"]["max_deg"] < 1.0
