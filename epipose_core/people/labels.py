@@ -107,31 +107,19 @@ def calibrate_people(
     else:
         known = np.asarray(known_offsets_s, dtype=float)
         offsets = TimeOffsets(known, np.full(n_cameras, np.nan), np.full(n_cameras, -1))
-    found = _calibrated_with(history, raw, people, offsets, cameras, options)
-    if isinstance(found, CalibrationError):
-        raise found
-    return found
-
-
-def _calibrated_with(history, raw, people, offsets, cameras, options):
-    """The calibration from the person frames at these offsets, or the CalibrationError."""
-    n_cameras = len(cameras)
     points, confidence, _, persons = person_frames(history, raw, people, offsets.offsets_s)
     buffer = CorrespondenceBuffer(n_cameras, options)
     for frame in range(points.shape[1]):
         buffer.add(points[:, frame], confidence[:, frame], int(persons[frame]))
     if len(buffer) < 2:
-        return CalibrationError(f"only {len(buffer)} varied frames of people seen by two cameras")
+        raise CalibrationError(f"only {len(buffer)} varied frames of people seen by two cameras")
     logger.info(
         "%d people, offsets %s ms, %d frames",
         len(people.tracks),
         np.round(1e3 * offsets.offsets_s, 1).tolist(),
         len(buffer),
     )
-    try:
-        result = calibrate_from_buffer(buffer, cameras, options)
-    except CalibrationError as error:
-        return error
+    result = calibrate_from_buffer(buffer, cameras, options)
     return PeopleCalibration(result, offsets, people, len(buffer))
 
 
