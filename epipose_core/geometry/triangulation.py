@@ -14,6 +14,7 @@ import numpy as np
 from .rotations import skew_matrix
 
 __all__ = [
+    "essential_between",
     "project_normalized",
     "reprojection_errors",
     "triangulate_dlt",
@@ -145,7 +146,7 @@ def _solve_normal(normal: np.ndarray, n_views: np.ndarray) -> np.ndarray:
     return points
 
 
-def _essential_between(extrinsic1: np.ndarray, extrinsic2: np.ndarray) -> np.ndarray:
+def essential_between(extrinsic1: np.ndarray, extrinsic2: np.ndarray) -> np.ndarray:
     """(3, 3) E with x2^T E x1 = 0 for normalized points of two cameras."""
     rotation = extrinsic2[:, :3] @ extrinsic1[:, :3].T
     translation = extrinsic2[:, 3] - rotation @ extrinsic1[:, 3]
@@ -284,7 +285,7 @@ def triangulate_polynomial(
     if intrinsics is None:
         intrinsics = np.tile(np.eye(3), (2, 1, 1))
     intrinsics = np.asarray(intrinsics, dtype=float)
-    essential = _essential_between(extrinsics[0], extrinsics[1])
+    essential = essential_between(extrinsics[0], extrinsics[1])
     fundamental = np.linalg.inv(intrinsics[1]).T @ essential @ np.linalg.inv(intrinsics[0])
     pixels = [normalized[view, both] @ intrinsics[view, :2, :2].T + intrinsics[view, :2, 2]
               for view in range(2)]  # fmt: skip

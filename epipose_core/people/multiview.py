@@ -15,28 +15,19 @@ from itertools import combinations
 import numpy as np
 
 from ..camera import Camera
-from ..geometry.rotations import skew_matrix
+from ..geometry.triangulation import essential_between
 from ..metrics import masked_median
 
-__all__ = ["associate_views", "essential_table", "pair_essentials"]
+__all__ = ["associate_views", "essential_table"]
 
 Detection = tuple[int, int]  # (camera index, row in that camera's detections)
-
-
-def pair_essentials(cameras: list[Camera]) -> dict[tuple[int, int], np.ndarray]:
-    """(a, b) -> the (3, 3) essential matrix with x_b^T E x_a = 0, for a < b."""
-    essentials = {}
-    for a, b in combinations(range(len(cameras)), 2):
-        rotation = cameras[b].R @ cameras[a].R.T
-        translation = cameras[b].t - rotation @ cameras[a].t
-        essentials[a, b] = skew_matrix(translation) @ rotation
-    return essentials
 
 
 def essential_table(cameras: list[Camera]) -> np.ndarray:
     """(C, C, 3, 3): [a, b] is E with x_b^T E x_a = 0 (the transpose of [b, a])."""
     table = np.zeros((len(cameras), len(cameras), 3, 3))
-    for (a, b), essential in pair_essentials(cameras).items():
+    for a, b in combinations(range(len(cameras)), 2):
+        essential = essential_between(cameras[a].extrinsic_matrix, cameras[b].extrinsic_matrix)
         table[a, b], table[b, a] = essential, essential.T
     return table
 
