@@ -378,13 +378,12 @@ class CalibrationNode(Node):
 
     def _ready(self) -> bool:
         """Whether ``min_cameras`` cameras have each seen people in ``min_frames`` frames."""
-        seen = sorted(self._history.frames_with_people(c) for c in range(len(self.cameras)))
-        return seen[-self.options.min_cameras] >= self._min_frames
+        return self._frames_collected() >= self._min_frames
 
     def _frames_collected(self) -> int:
-        return sorted(self._history.frames_with_people(c) for c in range(len(self.cameras)))[
-            -self.options.min_cameras
-        ]
+        """Frames with people of the camera ranked ``min_cameras`` by that count."""
+        seen = sorted(self._history.frames_with_people(c) for c in range(len(self.cameras)))
+        return seen[-self.options.min_cameras]
 
     # ------------------------------------------------------------ calibration
 
