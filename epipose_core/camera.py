@@ -12,7 +12,9 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-__all__ = ["Camera", "as_cameras", "check_distortion"]
+from .distortion import NEWTON_COEFFICIENTS, undistort_newton
+
+__all__ = ["Camera", "as_cameras", "check_distortion", "undistort_views"]
 
 # OpenCV 4 has undistortPointsIter; OpenCV 5 folded its criteria into undistortPoints.
 _UNDISTORT_ITERATIVE = getattr(cv2, "undistortPointsIter", cv2.undistortPoints)
@@ -134,25 +136,28 @@ class Camera:
         if pixels.shape[-1] != 2:
             raise ValueError(f"undistort expects (*, 2) pixels, got {pixels.shape}")
         flat = pixels.reshape(-1, 2)
+        if self.dist.size in NEWTON_COEFFICIENTS:
+            return undistort_views([self], flat[None])[0].reshape(pixels.shape)
         normalized = np.full_like(flat, np.nan)
         valid = np.isfinite(flat).all(axis=1)
-        if valid.any():
-            if self.dist.size == 0 or not np.any(self.dist):
-                homogeneous = np.column_stack([flat[valid], np.ones(valid.sum())])
-                normalized[valid] = (homogeneous @ np.linalg.inv(self.K).T)[:, :2]
-            else:
-                # The iterative solver converges where plain undistortPoints stops early for
-                # strong distortion near the image border.
-                criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
-                normalized[valid] = _UNDISTORT_ITERATIVE(
-                    flat[valid].reshape(-1, 1, 2),
-                    self.K,
-                    self.dist,
-                    R=None,
-                    P=None,
-                    criteria=criteria,
-                ).reshape(-1, 2)
+        normalized[valid] = self._undistort_opencv(flat[valid])
         return normalized.reshape(pixels.shape)
+
+    def _undistort_opencv(self, pixels: np.ndarray) -> np.ndarray:
+        """(N, 2) finite distorted pixels -> (N, 2) normalized, by OpenCV's iteration."""
+        if len(pixels) == 0:
+            return np.empty((0, 2))
+        # The iterative solver converges where plain undistortPoints stops early for strong
+        # distortion near the image border.
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
+        return _UNDISTORT_ITERATIVE(
+            np.ascontiguousarray(pixels).reshape(-1, 1, 2),
+            self.K,
+            self.dist,
+            R=None,
+            P=None,
+            criteria=criteria,
+        ).reshape(-1, 2)
 
     def normalized_to_pixels(self, normalized: np.ndarray) -> np.ndarray:
         """(*, 2) normalized coordinates -> (*, 2) undistorted pixels."""
@@ -189,6 +194,36 @@ def as_cameras(cameras) -> list[Camera]:
                 f"got {len(parts)} items"
             )
     return result
+
+
+def undistort_views(cameras: list[Camera], pixels: np.ndarray) -> np.ndarray:
+    """Every camera's distorted pixels -> normalized coordinates, in one batch where it can.
+
+    Args:
+        cameras: C cameras.
+        pixels: (C, *, 2) distorted pixels, NaN for missing.
+
+    Returns:
+        (C, *, 2) normalized coordinates, NaN where the input was missing.
+    """
+    pixels = np.asarray(pixels, dtype=float)
+    flat = pixels.reshape(len(cameras), -1, 2)
+    newton = [c for c, camera in enumerate(cameras) if camera.dist.size in NEWTON_COEFFICIENTS]
+    if len(newton) < len(cameras):
+        # thin-prism or tilted-sensor lenses: each through OpenCV, the others together
+        normalized = np.empty_like(flat)
+        for c, camera in enumerate(cameras):
+            if c not in newton:
+                normalized[c] = camera.undistort(flat[c])
+        if newton:
+            normalized[newton] = undistort_views([cameras[c] for c in newton], flat[newton])
+        return normalized.reshape(pixels.shape)
+    normalized, unsolved = undistort_newton(
+        flat, [camera.K for camera in cameras], [camera.dist for camera in cameras]
+    )
+    for c in np.flatnonzero(unsolved.any(axis=1)):
+        normalized[c, unsolved[c]] = cameras[c]._undistort_opencv(flat[c, unsolved[c]])
+    return normalized.reshape(pixels.shape)
 
 
 def check_distortion(camera: Camera, max_factor: float = 10.0) -> None:

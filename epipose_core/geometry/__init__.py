@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import Camera, as_cameras
+from ..camera import Camera, as_cameras, undistort_views
 from .errors import (
     CalibrationError,
     DegenerateGeometryError,
@@ -86,7 +86,7 @@ def triangulate(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     batch_shape = points2d.shape[1:-1]
     flat = points2d.reshape(len(camera_list), -1, 2)
-    normalized = np.stack([camera.undistort(flat[c]) for c, camera in enumerate(camera_list)])
+    normalized = undistort_views(camera_list, flat)
     weights = None
     if confidence is not None:
         confidence = np.asarray(confidence, dtype=float)

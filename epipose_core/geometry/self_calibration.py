@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields, replace
 import cv2
 import numpy as np
 
-from ..camera import Camera, as_cameras
+from ..camera import Camera, as_cameras, undistort_views
 from ..skeleton import H36M_BONES, height_scale
 from ..skeleton import bone_lengths as measure_bone_lengths
 from .bundle_adjustment import bundle_adjust
@@ -417,7 +417,7 @@ def calibrate(
         Camera(c.K, c.dist, width=c.width, height=c.height, name=n) for c, n in zip(cameras, names)
     ]
     focal_lengths = np.array([camera.focal_length for camera in cameras])
-    normalized = np.stack([camera.undistort(points2d[c]) for c, camera in enumerate(cameras)])
+    normalized = undistort_views(cameras, points2d)
     normalized = normalized.reshape(n_cameras, n_frames * n_joints, 2)
     weights = weights.reshape(n_cameras, n_frames * n_joints)
 

@@ -1,0 +1,145 @@
+"""Undistortion of many points at once: Newton's method on OpenCV's lens model, in numpy.
+
+OpenCV's ``undistortPoints`` runs a fixed-point iteration per point (about 12 ns per point and
+iteration here, 10 iterations to 1e-10); Newton's method from a radially corrected start needs
+two steps for real lenses, and numpy runs each step over thousands of points of every camera at
+once. The model is OpenCV's radial (k1, k2, k3), rational (k4, k5, k6) and tangential (p1, p2)
+terms; thin-prism and tilted-sensor models (12 and 14 coefficients) stay with OpenCV.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["NEWTON_COEFFICIENTS", "undistort_newton"]
+
+# Distortion vector lengths this module solves; the others go to OpenCV.
+NEWTON_COEFFICIENTS = (0, 4, 5, 8)
+# Points per camera and block: a block's temporaries stay in the cores' L2 caches, where each
+# numpy operation is about twice as fast per point as on arrays of 100 000 points.
+_BLOCK = 8192
+
+
+def _coefficients(dist: list[np.ndarray]) -> np.ndarray:
+    """(8, C, 1) k1, k2, p1, p2, k3, k4, k5, k6 of C vectors of 0, 4, 5 or 8 coefficients."""
+    padded = np.zeros((len(dist), 8))
+    for camera, coefficients in enumerate(dist):
+        padded[camera, : coefficients.size] = coefficients
+    return padded.T[:, :, None]
+
+
+def _radial(r2: np.ndarray, k: np.ndarray, rational: bool) -> np.ndarray:
+    """The radial factor g(r^2) = (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + ...)."""
+    k1, k2, _, _, k3, k4, k5, k6 = k
+    factor = ((k3 * r2 + k2) * r2 + k1) * r2 + 1.0
+    if rational:
+        factor /= ((k6 * r2 + k5) * r2 + k4) * r2 + 1.0
+    return factor
+
+
+def _newton_step(x, y, u, v, k, rational: bool, tangential: bool):
+    """(dx, dy) that Newton's method subtracts from (x, y) to solve distort(x, y) = (u, v)."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = k
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    numerator = ((k3 * r2 + k2) * r2 + k1) * r2 + 1.0
+    d_numerator = (3.0 * k3 * r2 + 2.0 * k2) * r2 + k1
+    if rational:
+        denominator = ((k6 * r2 + k5) * r2 + k4) * r2 + 1.0
+        d_denominator = (3.0 * k6 * r2 + 2.0 * k5) * r2 + k4
+        g = numerator / denominator
+        twice_dg = 2.0 * (d_numerator - g * d_denominator) / denominator
+    else:
+        g, twice_dg = numerator, 2.0 * d_numerator
+    # the model's residual, x g + 2 p1 x y + p2 (r^2 + 2 x^2) - u and its y twin, and Jacobian
+    error_x = x * g - u
+    error_y = y * g - v
+    j_xx = g + twice_dg * xx
+    j_yy = g + twice_dg * yy
+    j_xy = twice_dg * xy
+    if tangential:
+        error_x += 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+        error_y += 2.0 * p2 * xy + p1 * (r2 + 2.0 * yy)
+        j_xx += 2.0 * p1 * y + 6.0 * p2 * x
+        j_yy += 6.0 * p1 * y + 2.0 * p2 * x
+        j_xy += 2.0 * (p1 * x + p2 * y)
+    inverse_determinant = 1.0 / (j_xx * j_yy - j_xy * j_xy)
+    return (
+        (j_yy * error_x - j_xy * error_y) * inverse_determinant,
+        (j_xx * error_y - j_xy * error_x) * inverse_determinant,
+    )
+
+
+def undistort_newton(
+    pixels: np.ndarray,
+    intrinsics: list[np.ndarray],
+    dist: list[np.ndarray],
+    tolerance: float = 1e-6,
+    max_steps: int = 8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Distorted pixels of C cameras -> normalized coordinates, by Newton's method.
+
+    Args:
+        pixels: (C, N, 2) distorted pixels, NaN for missing.
+        intrinsics: C (3, 3) K matrices.
+        dist: C vectors of 0, 4, 5 or 8 OpenCV coefficients.
+        tolerance: the last step's size, in normalized units, below which a point counts as
+            solved. Newton converges quadratically: after a step of size s the error left is
+            about M s^2, with M of the order of the distortion coefficients, so 1e-6 leaves
+            about 1e-12 (1e-9 pixels).
+        max_steps: steps before the points still moving are given up.
+
+    Returns:
+        (C, N, 2) normalized coordinates, NaN where the input was not finite, and the (C, N)
+        mask of finite points that did not converge (strong distortion far out in the image),
+        which the caller solves another way.
+    """
+    sizes = {coefficients.size for coefficients in dist}
+    if not sizes <= set(NEWTON_COEFFICIENTS):
+        raise ValueError(f"undistort_newton takes {NEWTON_COEFFICIENTS} coefficients, got {sizes}")
+    k = _coefficients(dist)
+    intrinsics = np.asarray(intrinsics, dtype=float)
+    # OpenCV's projectPoints and undistortPoints ignore K's skew entry; so does this, to stay
+    # the inverse of the projection the cameras use.
+    fx, cx = intrinsics[:, 0, 0, None], intrinsics[:, 0, 2, None]
+    fy, cy = intrinsics[:, 1, 1, None], intrinsics[:, 1, 2, None]
+    n_cameras, n_points = pixels.shape[:2]
+    normalized = np.empty((n_cameras, n_points, 2))
+    unsolved = np.zeros((n_cameras, n_points), dtype=bool)
+    for start in range(0, n_points, _BLOCK):
+        block = slice(start, start + _BLOCK)
+        v = (pixels[:, block, 1] - cy) / fy
+        u = (pixels[:, block, 0] - cx) / fx
+        missing = ~np.isfinite(u + v)
+        if missing.any():  # infinite input comes out NaN, as NaN does
+            u[missing] = v[missing] = np.nan
+        if k.any():
+            x, y, unsolved[:, block] = _solve_block(u, v, k, tolerance, max_steps)
+        else:
+            x, y = u, v
+        normalized[:, block, 0], normalized[:, block, 1] = x, y
+    return normalized, unsolved
+
+
+def _solve_block(u, v, k, tolerance, max_steps):
+    """x, y solving distort(x, y) = (u, v) and the mask of points still moving at the end."""
+    rational, tangential = bool(k[5:].any()), bool(k[2:4].any())
+    # The start and the first step in float32, at half the cost: the start, the radial
+    # correction at the distorted radius, is within about 1e-3 of the answer for real lenses,
+    # the first step within 1e-6 (float32 itself holds 1e-7), and the float64 steps after it
+    # converge quadratically to full precision.
+    u32, v32, k32 = u.astype(np.float32), v.astype(np.float32), k.astype(np.float32)
+    g = _radial(u32 * u32 + v32 * v32, k32, rational)
+    x, y = u32 / g, v32 / g
+    dx, dy = _newton_step(x, y, u32, v32, k32, rational, tangential)
+    x, y = (x - dx).astype(float), (y - dy).astype(float)
+    for _ in range(max_steps):
+        dx, dy = _newton_step(x, y, u, v, k, rational, tangential)
+        x -= dx
+        y -= dy
+        # NaN compares False: missing points are never "moving"
+        moving = (np.abs(dx) > tolerance) | (np.abs(dy) > tolerance)
+        if not moving.any():
+            break
+    moving |= ~np.isfinite(x + y) & np.isfinite(u)
+    return x, y, moving

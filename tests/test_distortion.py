@@ -1,0 +1,93 @@
+"""Newton undistortion against OpenCV's: every lens model it takes, missing points, fallbacks."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from epipose_core.camera import Camera, undistort_views
+from epipose_core.distortion import undistort_newton
+
+# A skew entry, which OpenCV's projection and undistortion both ignore: so must Newton.
+K = np.array([[1100.0, 0.8, 540.0], [0.0, 1095.0, 960.0], [0.0, 0.0, 1.0]])
+LENSES = {
+    "radial k1 k2": [-0.12, 0.03, 0.0, 0.0],
+    "Qualisys cam01 (Pose2Sim demo)": [-0.046183, 0.139983, 0.000608, 0.00069, 0.0],
+    "strong barrel with k3": [-0.3, 0.1, 0.001, -0.002, -0.02],
+    "rational": [0.2, -0.05, 0.0005, -0.0007, 0.001, 0.4, -0.02, 0.003],
+}
+
+
+def _opencv(pixels: np.ndarray, camera_matrix: np.ndarray, dist) -> np.ndarray:
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14)
+    return cv2.undistortPoints(
+        pixels.reshape(-1, 1, 2), camera_matrix, np.asarray(dist), None, None, criteria=criteria
+    ).reshape(-1, 2)
+
+
+def _lens_pixels(rng, n_points: int, camera_matrix=K, dist=None) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) distorted pixels of a 1080x1920 portrait image and their (N, 2) normalized truth:
+    points the lens maps into the image, where its model is invertible."""
+    truth = rng.uniform([-0.5, -0.85], [0.5, 0.85], size=(n_points, 2))
+    rays = np.column_stack([truth, np.ones(n_points)])
+    zero = np.zeros(3)
+    lens = np.asarray(LENSES["radial k1 k2"] if dist is None else dist, dtype=float)
+    pixels, _ = cv2.projectPoints(rays, zero, zero, camera_matrix, lens)
+    return pixels.reshape(-1, 2), truth
+
+
+@pytest.mark.parametrize("name", list(LENSES))
+def test_newton_matches_opencv_over_the_whole_image(name, rng):
+    # more points than a block, so that the blocks join up
+    pixels, truth = _lens_pixels(rng, 20000, dist=LENSES[name])
+    normalized, unsolved = undistort_newton(pixels[None], [K], [np.asarray(LENSES[name])])
+    assert not unsolved.any()
+    np.testing.assert_allclose(normalized[0], truth, atol=1e-11)
+    np.testing.assert_allclose(normalized[0], _opencv(pixels, K, LENSES[name]), atol=1e-10)
+
+
+def test_newton_undistorts_several_cameras_with_their_own_lenses(rng):
+    lenses = [np.asarray(LENSES[name]) for name in LENSES]
+    intrinsics = [K * np.array([[1.0 + 0.1 * i], [1.0 - 0.05 * i], [1.0]]) for i in range(4)]
+    for matrix in intrinsics:
+        matrix[2, 2] = 1.0
+    views = [_lens_pixels(rng, 500, matrix, lens) for matrix, lens in zip(intrinsics, lenses)]
+    normalized, _ = undistort_newton(np.stack([pixels for pixels, _ in views]), intrinsics, lenses)
+    np.testing.assert_allclose(normalized, np.stack([truth for _, truth in views]), atol=1e-11)
+
+
+def test_missing_and_infinite_pixels_come_out_nan_and_the_rest_untouched():
+    pixels = np.array([[540.0, 960.0], [np.nan, 10.0], [np.inf, 5.0], [100.0, -np.inf], [9, 90]])
+    normalized, unsolved = undistort_newton(pixels[None], [K], [np.asarray(LENSES["rational"])])
+    assert np.isnan(normalized[0, 1:4]).all()
+    assert np.isfinite(normalized[0, [0, 4]]).all()
+    assert not unsolved.any()
+    np.testing.assert_allclose(normalized[0, 0], [0.0, 0.0], atol=1e-12)
+
+
+def test_points_newton_cannot_solve_are_reported_and_the_camera_falls_back_to_opencv():
+    # Far outside the image of a strong barrel lens the model folds back: Newton diverges.
+    lens = np.array([-0.6, 0.2, 0.0, 0.0, 0.0])
+    far = np.array([[540.0 + 4000.0, 960.0 + 3000.0], [600.0, 1000.0]])
+    _, unsolved = undistort_newton(far[None], [K], [lens], max_steps=3)
+    assert unsolved[0].tolist() == [True, False]
+    camera = Camera(K, lens)
+    np.testing.assert_allclose(camera.undistort(far), _opencv(far, K, lens), atol=1e-9)
+
+
+def test_undistort_views_sends_thin_prism_lenses_to_opencv_and_the_rest_to_newton(rng):
+    thin_prism = np.array([-0.1, 0.02, 0.001, 0.0, 0.0, 0.0, 0.0, 0.0, 1e-3, 0, -1e-3, 0])
+    cameras = [Camera(K, LENSES["radial k1 k2"]), Camera(K, thin_prism), Camera(K)]
+    pixels = np.stack([_lens_pixels(rng, 300)[0] for _ in cameras]).reshape(3, 30, 10, 2)
+    pixels[1, 0, 0] = np.nan
+    normalized = undistort_views(cameras, pixels)
+    assert normalized.shape == pixels.shape
+    for c, camera in enumerate(cameras):
+        expected = _opencv(pixels[c].reshape(-1, 2), K, camera.dist if camera.dist.size else [])
+        np.testing.assert_allclose(normalized[c].reshape(-1, 2), expected, atol=1e-10)
+
+
+def test_newton_refuses_lens_models_it_does_not_solve():
+    with pytest.raises(ValueError, match="coefficients"):
+        undistort_newton(np.zeros((1, 2, 2)), [K], [np.zeros(14)])
