@@ -24,17 +24,26 @@ __all__ = [
 ]
 
 
+# Points per block of the DLT: its temporaries stay in the core's L2 cache.
+_BLOCK = 16384
+
+
 def _check(extrinsics: np.ndarray, normalized: np.ndarray, weights: np.ndarray | None):
     extrinsics = np.asarray(extrinsics, dtype=float)
     normalized = np.asarray(normalized, dtype=float)
     if extrinsics.ndim != 3 or extrinsics.shape[1:] != (3, 4):
         raise ValueError(f"extrinsics must be (C, 3, 4), got {extrinsics.shape}")
-    if normalized.ndim != 3 or normalized.shape[0] != extrinsics.shape[0]:
+    if (
+        normalized.ndim != 3
+        or normalized.shape[0] != extrinsics.shape[0]
+        or (normalized.shape[-1] != 2)
+    ):
         raise ValueError(
             f"points must be (C, N, 2) with C = {extrinsics.shape[0]} cameras, "
             f"got {normalized.shape}"
         )
-    valid = np.isfinite(normalized).all(axis=-1)
+    # One sum tells both coordinates finite (an overflow to inf counts as missing too).
+    valid = np.isfinite(normalized[..., 0] + normalized[..., 1])
     if weights is None:
         weights = valid.astype(float)
     else:
@@ -77,8 +86,8 @@ def triangulate_dlt(
 
     Each view contributes the two rows of x P3 - P1, y P3 - P2 scaled by its weight; with the
     homogeneous coordinate fixed to 1 (Hartley & Zisserman's inhomogeneous method) the point
-    solves a 3x3 normal system. The normal matrices of all points come from one matrix product
-    and are solved in closed form, so there is no per-point LAPACK call.
+    solves a 3x3 normal system. The normal matrices of a block of points come from one matrix
+    product and are solved in closed form, so there is no per-point LAPACK call.
 
     Args:
         extrinsics: (C, 3, 4).
@@ -89,60 +98,79 @@ def triangulate_dlt(
         (N, 3), NaN where fewer than two views have positive weight.
     """
     extrinsics, normalized, weights = _check(extrinsics, normalized, weights)
-    features, basis = _normal_parts(extrinsics, normalized, weights)
-    n_cameras = extrinsics.shape[0]
-    # sum over cameras inside one matrix product: (N, 4C) @ (4C, 16)
-    normal = np.moveaxis(features, 0, 1).reshape(-1, 4 * n_cameras) @ basis.reshape(-1, 16)
-    return _solve_normal(normal, (weights > 0).sum(axis=0))
+    n_cameras, n_points = normalized.shape[:2]
+    # the sum over cameras inside one matrix product: (9, 4C) @ (4C, B)
+    basis = np.moveaxis(_normal_basis(extrinsics), 0, 1).reshape(len(_UPPER), 4 * n_cameras)
+    points = np.empty((n_points, 3))
+    for start in range(0, n_points, _BLOCK):
+        block = slice(start, start + _BLOCK)
+        features = _view_features(normalized[:, block], weights[:, block])
+        normal = basis @ features.reshape(4 * n_cameras, -1)
+        points[block] = _solve_normal(normal, (weights[:, block] > 0).sum(axis=0))
+    return points
 
 
-def _normal_parts(extrinsics: np.ndarray, normalized: np.ndarray, weights: np.ndarray):
-    """(C, N, 4) features and (C, 4, 16) basis of the DLT normal matrices: view c's term of
-    point n's normal matrix is features[c, n] @ basis[c], and a set of views' matrix the sum
-    of their terms."""
-    x, y = np.nan_to_num(normalized[..., 0]), np.nan_to_num(normalized[..., 1])
-    squared = weights**2
-    # The normal matrix sum_c w^2 [(x^2 + y^2) Q + x S + y T + U] of the rows
-    # w (x P3 - P1), w (y P3 - P2), with per-camera constant 4x4 matrices Q, S, T, U: one matmul.
-    features = np.stack([squared * (x**2 + y**2), squared * x, squared * y, squared], axis=-1)
+def _view_features(normalized: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(C, 4, N) per-view features of the DLT normal matrices (see :func:`_normal_basis`),
+    zero for a view of zero weight; normalized (C, N, 2), weights (C, N)."""
+    seen = weights > 0
+    x = np.where(seen, normalized[..., 0], 0.0)
+    y = np.where(seen, normalized[..., 1], 0.0)
+    squared = weights * weights
+    features = np.empty((weights.shape[0], 4, weights.shape[1]))
+    np.multiply(squared, x * x + y * y, out=features[:, 0])
+    np.multiply(squared, x, out=features[:, 1])
+    np.multiply(squared, y, out=features[:, 2])
+    features[:, 3] = squared
+    return features
+
+
+# The entries of a symmetric 4x4 normal matrix its solve reads (row-major flat indices):
+# the upper triangle of the 3x3 block and the first three of the last column.
+_UPPER = [0, 1, 2, 3, 5, 6, 7, 10, 11]
+
+
+def _normal_basis(extrinsics: np.ndarray) -> np.ndarray:
+    """(C, 9, 4) basis of the DLT normal matrices: view c's term of the ``_UPPER`` entries of a
+    point's 4x4 normal matrix is basis[c] @ features[c, :, n], and a set of views' matrix the
+    sum of their terms.
+
+    The normal matrix of the rows w (x P3 - P1), w (y P3 - P2) is
+    w^2 [(x^2 + y^2) Q + x S + y T + U] with per-camera constant 4x4 matrices Q, S, T, U.
+    """
     first, second, third = extrinsics[:, 0], extrinsics[:, 1], extrinsics[:, 2]
 
     def outer(u, v):
-        return u[:, :, None] * v[:, None, :]
+        return (u[:, :, None] * v[:, None, :]).reshape(-1, 16)
 
-    basis = np.stack(
+    return np.stack(
         [
             outer(third, third),
             -(outer(third, first) + outer(first, third)),
             -(outer(third, second) + outer(second, third)),
             outer(first, first) + outer(second, second),
         ],
-        axis=1,
-    )  # fmt: skip  (C, 4, 4, 4)
-    return features, basis.reshape(-1, 4, 16)
+        axis=-1,
+    )[:, _UPPER]  # fmt: skip
 
 
 def _solve_normal(normal: np.ndarray, n_views: np.ndarray) -> np.ndarray:
-    """(*, 3) points of (*, 4, 4) DLT normal matrices, NaN where fewer than two of the
-    (*,) ``n_views`` saw the point or the system is degenerate."""
-    normal = normal.reshape(-1, 4, 4)
-    m00, m01, m02 = normal[:, 0, 0], normal[:, 0, 1], normal[:, 0, 2]
-    m11, m12, m22 = normal[:, 1, 1], normal[:, 1, 2], normal[:, 2, 2]
-    b0, b1, b2 = -normal[:, 0, 3], -normal[:, 1, 3], -normal[:, 2, 3]
+    """(N, 3) points of the (9, N) ``_UPPER`` entries of DLT normal matrices, NaN where fewer
+    than two of the (N,) ``n_views`` saw the point or the system is degenerate."""
+    m00, m01, m02, b0, m11, m12, b1, m22, b2 = normal
     # Adjugate of the symmetric 3x3 block, for the inhomogeneous solution with w = 1.
     c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
     c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
     determinant = m00 * c00 + m01 * c01 + m02 * c02
+    points = np.empty((normal.shape[1], 3))
     with np.errstate(divide="ignore", invalid="ignore"):
-        points = np.stack(
-            [c00 * b0 + c01 * b1 + c02 * b2,
-             c01 * b0 + c11 * b1 + c12 * b2,
-             c02 * b0 + c12 * b1 + c22 * b2], axis=-1,
-        ) / determinant[:, None]  # fmt: skip
-    n_views = np.asarray(n_views).reshape(-1)
-    scale = (m00 + m11 + m22) ** 3
-    degenerate = ~(np.abs(determinant) > 1e-12 * scale)
-    points[(n_views < 2) | degenerate | ~np.isfinite(points).all(axis=1)] = np.nan
+        inverse = -1.0 / determinant
+        points[:, 0] = (c00 * b0 + c01 * b1 + c02 * b2) * inverse
+        points[:, 1] = (c01 * b0 + c11 * b1 + c12 * b2) * inverse
+        points[:, 2] = (c02 * b0 + c12 * b1 + c22 * b2) * inverse
+        trace = m00 + m11 + m22
+        solvable = (n_views >= 2) & (np.abs(determinant) > 1e-12 * trace * trace * trace)
+    points[~solvable] = np.nan
     return points
 
 
@@ -349,11 +377,11 @@ def _best_pair_inliers(extrinsics, normalized, weights, focal_lengths, threshold
     """
     n_cameras, n_points = normalized.shape[:2]
     first, second = np.array(pairs).T
-    features, basis = _normal_parts(extrinsics, normalized, weights)
-    terms = np.einsum("cnk,ckm->cnm", features, basis)  # (C, N, 16)
+    features = _view_features(normalized, weights)
+    terms = np.einsum("cmk,ckn->mcn", _normal_basis(extrinsics), features)  # (9, C, N)
     proposals = _solve_normal(
-        terms[first] + terms[second],
-        (weights[first] > 0).astype(int) + (weights[second] > 0),
+        (terms[:, first] + terms[:, second]).reshape(len(_UPPER), -1),
+        ((weights[first] > 0).astype(int) + (weights[second] > 0)).reshape(-1),
     )  # (P N, 3)
     observed = np.broadcast_to(normalized[:, None], (n_cameras, len(pairs), n_points, 2))
     errors = reprojection_errors(
