@@ -105,9 +105,24 @@ def triangulate_dlt(
     for start in range(0, n_points, _BLOCK):
         block = slice(start, start + _BLOCK)
         features = _view_features(normalized[:, block], weights[:, block])
-        normal = basis @ features.reshape(4 * n_cameras, -1)
+        normal = _product_on_one_core(basis, features.reshape(4 * n_cameras, -1))
         points[block] = _solve_normal(normal, (weights[:, block] > 0).sum(axis=0))
     return points
+
+
+# OpenBLAS splits a product of more than 2^18 multiply-adds over threads and waits for them:
+# on a 2-core machine where another process is busy, that wait cost 45 ms of a 52 ms DLT.
+_SINGLE_THREAD_MULTIPLY_ADDS = 2**18
+
+
+def _product_on_one_core(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """(M, K) @ (K, N) -> (M, N), in column spans small enough for OpenBLAS to run on one
+    thread."""
+    span = max(1, _SINGLE_THREAD_MULTIPLY_ADDS // (left.shape[0] * left.shape[1]) - 1)
+    product = np.empty((left.shape[0], right.shape[1]))
+    for start in range(0, right.shape[1], span):
+        np.matmul(left, right[:, start : start + span], out=product[:, start : start + span])
+    return product
 
 
 def _view_features(normalized: np.ndarray, weights: np.ndarray) -> np.ndarray:
