@@ -10,8 +10,11 @@ Sections:
   panoptic   real 3D: CMU Panoptic joints19 from ../shared/data projected through the real
              31 HD cameras with 2 px noise and 5 % gross outliers.
   synthetic  generated scenes at several noise and outlier levels.
-  speed      batched DLT vs aniposelib's CameraGroup.triangulate (warm) on the same input, and
-             self-calibration of 4 cameras x 1000 frames.
+  speed      triangulation of 4 cameras x 17 joints x 5000 frames from distorted pixels against
+             aniposelib's CameraGroup.triangulate (warm, interleaved runs) at equal error, with
+             the parts of epipose's time (undistortion, the DLT solve alone on pre-undistorted
+             points, confidence weights), on the synthetic rig's lens and on real Qualisys
+             lenses; and self-calibration of 4 cameras x 1000 frames.
 Each accuracy section also runs the naive pipeline (bench/naive_calibration.py) on the same
 input. Real data missing on this machine makes its section print a skip line, not fail.
 """
@@ -23,6 +26,7 @@ import json
 import re
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -269,9 +273,95 @@ def _best_of(function, repeats: int) -> float:
     return min(times)
 
 
+# The Qualisys lenses of Pose2Sim's demo rig (cam01-cam04 of bags/real_Calib.qca.txt): radial
+# and tangential terms, as real calibrations have them.
+QUALISYS_LENSES = [
+    [-0.046183, 0.139983, 0.000608, 0.00069, 0.0],
+    [-0.047847, 0.136786, 0.000972, 0.000291, 0.0],
+    [-0.046705, 0.137622, -0.000542, -0.000517, 0.0],
+    [-0.047633, 0.134667, 0.000277, 0.000199, 0.0],
+]
+SPEED_FRAMES, SPEED_RUNS = 5000, 7
+
+
+def _median_ms(function, runs: int = SPEED_RUNS) -> float:
+    times = []
+    for _ in range(runs):
+        started = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - started)
+    return float(np.median(times)) * 1000
+
+
+def _median_error_mm(points: np.ndarray, truth: np.ndarray) -> float:
+    return float(np.nanmedian(np.linalg.norm(points - truth, axis=-1))) * 1000
+
+
+def _triangulation_speed(group_of, lenses: str, scene) -> list[str]:
+    """One rig's rows: aniposelib, epipose and the parts of epipose's time."""
+    import cv2
+
+    from epipose_core.camera import undistort_views
+    from epipose_core.geometry import triangulate_dlt
+
+    cameras, points2d, truth = scene.cameras, scene.points2d, scene.points3d
+    group = group_of(cameras)
+    flat = points2d.reshape(len(cameras), -1, 2)
+    n_points = flat.shape[1]
+    extrinsics = np.stack([camera.extrinsic_matrix for camera in cameras])
+    normalized = undistort_views(cameras, flat)
+    confidence = scene.confidence.reshape(len(cameras), -1)
+
+    def opencv_undistortion():
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
+        for c, camera in enumerate(cameras):
+            cv2.undistortPoints(flat[c].reshape(-1, 1, 2), camera.K, camera.dist, None, None,
+                                criteria=criteria)  # fmt: skip
+
+    def theirs():
+        return group.triangulate(flat, undistort=True, progress=False)
+
+    def ours():  # without weights, as aniposelib: the same solve, for equal error
+        return triangulate(points2d, cameras)
+
+    theirs()  # warm: jax compiles on the first call
+    times = {"theirs": [], "ours": []}
+    for _ in range(SPEED_RUNS):  # interleaved, so that a busy moment hits both
+        times["theirs"].append(_median_ms(theirs, 1))
+        times["ours"].append(_median_ms(ours, 1))
+    theirs_ms, ours_ms = (float(np.median(times[key])) for key in ("theirs", "ours"))
+    parts = {
+        "undistortion (Newton, every camera in one batch)": _median_ms(
+            lambda: undistort_views(cameras, flat)
+        ),
+        "solve alone: DLT on pre-undistorted points, no weights": _median_ms(
+            lambda: triangulate_dlt(extrinsics, normalized)
+        ),
+        "the same DLT with confidence weights": _median_ms(
+            lambda: triangulate_dlt(extrinsics, normalized, confidence)
+        ),
+        "for comparison: OpenCV undistortPoints, iterative to 1e-10": _median_ms(
+            opencv_undistortion, 3
+        ),
+    }
+    error_theirs = _median_error_mm(theirs().reshape(truth.shape), truth)
+    error_ours = _median_error_mm(ours(), truth)
+    rows = [
+        f"| {lenses}: aniposelib CameraGroup.triangulate (warm) | {theirs_ms:.1f} | "
+        f"{n_points / theirs_ms * 1000:,.0f} | {error_theirs:.3f} |",
+        f"| {lenses}: epipose triangulate (undistortion + DLT) | {ours_ms:.1f} | "
+        f"{n_points / ours_ms * 1000:,.0f} | {error_ours:.3f} |",
+    ]
+    rows += [f"| {lenses}: - {name} | {ms:.1f} | {n_points / ms * 1000:,.0f} | |"
+             for name, ms in parts.items()]  # fmt: skip
+    rows.append(
+        f"| {lenses}: **epipose / aniposelib** | **{theirs_ms / ours_ms:.1f}x faster** | | |"
+    )
+    return rows
+
+
 def bench_speed() -> list[str]:
     lines = []
-    scene = make_scene(4, 300, 1.0, 0.0, 0.0, seed=5, jitter=0.3)
     try:
         from aniposelib.cameras import Camera as AniposeCamera
         from aniposelib.cameras import CameraGroup
@@ -280,33 +370,32 @@ def bench_speed() -> list[str]:
     else:
         import cv2
 
-        group = CameraGroup([
-            AniposeCamera(matrix=c.K, dist=c.dist, size=(c.width, c.height),
-                          rvec=cv2.Rodrigues(c.R)[0].reshape(3), tvec=c.t, name=c.name)
-            for c in scene.cameras
-        ])  # fmt: skip
-        flat = scene.points2d.reshape(4, -1, 2)
-        group.triangulate(flat[:, :50], undistort=True, progress=False)  # warm (numba jit)
-        theirs_seconds = _best_of(
-            lambda: group.triangulate(flat, undistort=True, progress=False), 3
-        )
-        ours_seconds = _best_of(lambda: triangulate(scene.points2d, scene.cameras), 5)
-        theirs = group.triangulate(flat, undistort=True, progress=False).reshape(-1, 17, 3)
-        ours = triangulate(scene.points2d, scene.cameras)
-        error_theirs = np.nanmean(np.linalg.norm(theirs - scene.points3d, axis=-1)) * 1000
-        error_ours = np.nanmean(np.linalg.norm(ours - scene.points3d, axis=-1)) * 1000
-        n_points = flat.shape[1]
+        def group_of(cameras):
+            return CameraGroup([
+                AniposeCamera(matrix=c.K, dist=c.dist, size=(c.width, c.height),
+                              rvec=cv2.Rodrigues(c.R)[0].reshape(3), tvec=c.t, name=c.name)
+                for c in cameras
+            ])  # fmt: skip
+
+        rig = make_scene(4, 2, seed=5, jitter=0.3).cameras
+        real_lenses = [replace(camera, dist=np.array(lens)) for camera, lens in
+                       zip(rig, QUALISYS_LENSES)]  # fmt: skip
+        rows = []
+        for name, cameras in (("rig lens", rig), ("Qualisys lenses", real_lenses)):
+            scene = make_scene(4, SPEED_FRAMES, 1.0, 0.0, 0.0, cameras=cameras, seed=5)
+            rows += _triangulation_speed(group_of, name, scene)
+        n_points = SPEED_FRAMES * 17
         lines += [
-            f"Triangulation, 4 cameras x 17 joints x 300 frames ({n_points} points, 1 px noise), "
-            "same input, best of several runs, measured side by side:",
+            f"Triangulation, 4 cameras x 17 joints x {SPEED_FRAMES} frames ({n_points} points, "
+            "1 px noise), distorted pixels in, the same input to both; median of "
+            f"{SPEED_RUNS} runs, aniposelib and epipose interleaved. Rig lens: the synthetic "
+            "rig's radial k1 = -0.05, k2 = 0.01; Qualisys lenses: the four of Pose2Sim's demo "
+            "rig, radial and tangential. The rows marked - are parts of epipose's time; "
+            "error: median distance to the true joints.",
             "",
-            "| triangulator | time ms | points/s | mean error mm |",
+            "| triangulator | time ms | points/s | median error mm |",
             "| --- | --- | --- | --- |",
-            f"| epipose triangulate (batched DLT) | {ours_seconds * 1000:.1f} | "
-            f"{n_points / ours_seconds:,.0f} | {error_ours:.2f} |",
-            f"| aniposelib CameraGroup.triangulate (warm) | {theirs_seconds * 1000:.1f} | "
-            f"{n_points / theirs_seconds:,.0f} | {error_theirs:.2f} |",
-            f"| ratio | **{theirs_seconds / ours_seconds:.0f}x faster** | | |",
+            *rows,
             "",
         ]
     scene = make_scene(4, 1000, 2.0, 0.05, 0.05, seed=6, jitter=0.3)
