@@ -5,7 +5,7 @@ PYTHON := $(VENV)/bin/python
 INSTALLED := $(VENV)/.installed
 # This machine keeps these torch builds on disk; elsewhere set TORCH_SPEC (e.g. TORCH_SPEC=torch).
 TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
-EXTRAS ?= ros,learn,mediapipe,dev,bench
+EXTRAS ?= ros,learn,mediapipe,dev,bench,onnx
 # The main job: real footage (Pose2Sim's demo, 4 cameras) with the real BlazePose detector,
 # scored against the rig's Qualisys calibration by the pipeline itself (epipose eval's code, the
 # same figures `epipose eval OUT` prints). `make demo-synthetic`: the rendered demo bag.

@@ -37,6 +37,9 @@ setup(
         "mediapipe": ["mediapipe==0.10.14"],
         "dev": ["pytest>=7", "hypothesis>=6", "ruff>=0.5", "rosbags>=0.9"],
         "bench": ["aniposelib>=0.5"],
+        # onnx 1.23 needs protobuf >= 5, which mediapipe 0.10.14 refuses (protobuf < 5);
+        # onnxscript is what torch's default (torch.export-based) ONNX exporter runs on.
+        "onnx": ["onnx>=1.17,<1.23", "onnxscript>=0.5", "onnxruntime>=1.20"],
     },
     entry_points={
         "console_scripts": [
