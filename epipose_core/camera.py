@@ -19,6 +19,9 @@ __all__ = ["Camera", "as_cameras", "check_distortion", "undistort_views"]
 # OpenCV 4 has undistortPointsIter; OpenCV 5 folded its criteria into undistortPoints.
 _UNDISTORT_ITERATIVE = getattr(cv2, "undistortPointsIter", cv2.undistortPoints)
 _ZERO3 = np.zeros(3)
+# Below this many points in a call, OpenCV's per-point loop beats Newton's hundred-odd numpy
+# calls (17 points: 6 us against 130 us; 1000: even; 10 000: 2.1 ms against 1.1 ms).
+_NEWTON_MIN_POINTS = 2048
 
 
 def _as_matrix(value, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -135,13 +138,7 @@ class Camera:
         pixels = np.asarray(pixels, dtype=float)
         if pixels.shape[-1] != 2:
             raise ValueError(f"undistort expects (*, 2) pixels, got {pixels.shape}")
-        flat = pixels.reshape(-1, 2)
-        if self.dist.size in NEWTON_COEFFICIENTS:
-            return undistort_views([self], flat[None])[0].reshape(pixels.shape)
-        normalized = np.full_like(flat, np.nan)
-        valid = np.isfinite(flat).all(axis=1)
-        normalized[valid] = self._undistort_opencv(flat[valid])
-        return normalized.reshape(pixels.shape)
+        return undistort_views([self], pixels[None])[0]
 
     def _undistort_opencv(self, pixels: np.ndarray) -> np.ndarray:
         """(N, 2) finite distorted pixels -> (N, 2) normalized, by OpenCV's iteration."""
@@ -209,12 +206,15 @@ def undistort_views(cameras: list[Camera], pixels: np.ndarray) -> np.ndarray:
     pixels = np.asarray(pixels, dtype=float)
     flat = pixels.reshape(len(cameras), -1, 2)
     newton = [c for c, camera in enumerate(cameras) if camera.dist.size in NEWTON_COEFFICIENTS]
+    if flat.shape[0] * flat.shape[1] < _NEWTON_MIN_POINTS:
+        newton = []
     if len(newton) < len(cameras):
-        # thin-prism or tilted-sensor lenses: each through OpenCV, the others together
-        normalized = np.empty_like(flat)
+        # thin-prism or tilted-sensor lenses, or few points: each camera through OpenCV
+        normalized = np.full_like(flat, np.nan)
+        valid = np.isfinite(flat).all(axis=-1)
         for c, camera in enumerate(cameras):
             if c not in newton:
-                normalized[c] = camera.undistort(flat[c])
+                normalized[c, valid[c]] = camera._undistort_opencv(flat[c, valid[c]])
         if newton:
             normalized[newton] = undistort_views([cameras[c] for c in newton], flat[newton])
         return normalized.reshape(pixels.shape)

@@ -66,14 +66,24 @@ def test_missing_and_infinite_pixels_come_out_nan_and_the_rest_untouched():
     np.testing.assert_allclose(normalized[0, 0], [0.0, 0.0], atol=1e-12)
 
 
-def test_points_newton_cannot_solve_are_reported_and_the_camera_falls_back_to_opencv():
+def test_points_newton_cannot_solve_are_reported_and_the_camera_falls_back_to_opencv(rng):
     # Far outside the image of a strong barrel lens the model folds back: Newton diverges.
     lens = np.array([-0.6, 0.2, 0.0, 0.0, 0.0])
     far = np.array([[540.0 + 4000.0, 960.0 + 3000.0], [600.0, 1000.0]])
     _, unsolved = undistort_newton(far[None], [K], [lens], max_steps=3)
     assert unsolved[0].tolist() == [True, False]
-    camera = Camera(K, lens)
-    np.testing.assert_allclose(camera.undistort(far), _opencv(far, K, lens), atol=1e-9)
+    # enough points for the camera to take Newton's route, the far one among them
+    pixels = np.vstack([far, _lens_pixels(rng, 4000, dist=lens)[0]])
+    np.testing.assert_allclose(
+        Camera(K, lens).undistort(pixels), _opencv(pixels, K, lens), atol=1e-9
+    )
+
+
+def test_few_points_go_through_opencv_and_agree_with_newton(rng):
+    pixels, truth = _lens_pixels(rng, 3000, dist=LENSES["rational"])
+    camera = Camera(K, LENSES["rational"])
+    np.testing.assert_allclose(camera.undistort(pixels[:17]), truth[:17], atol=1e-10)
+    np.testing.assert_allclose(camera.undistort(pixels)[:17], truth[:17], atol=1e-11)
 
 
 def test_undistort_views_sends_thin_prism_lenses_to_opencv_and_the_rest_to_newton(rng):
