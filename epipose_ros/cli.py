@@ -259,6 +259,33 @@ def _refine(arguments: argparse.Namespace) -> int:
     return 0
 
 
+def _export(arguments: argparse.Namespace) -> int:
+    import numpy as np
+
+    from epipose_core.models import load_checkpoint
+    from epipose_core.models.export import (
+        OPSET,
+        example_inputs,
+        export_onnx,
+        load_onnx,
+        torch_outputs,
+    )
+
+    opset = arguments.opset or OPSET
+    model = load_checkpoint(arguments.checkpoint)
+    print(f"exporting {arguments.checkpoint} ({model.kind}: {model.config}) ...", flush=True)
+    path = export_onnx(model, arguments.out, opset=opset)
+    predictor = load_onnx(path)  # the file as the inference node will open it
+    inputs = [tensor.numpy() for tensor in example_inputs(model, batch=3, seed=1)]
+    difference = float(np.abs(predictor(*inputs) - torch_outputs(model, *inputs)).max())
+    print(
+        f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, opset {opset}, dynamic "
+        f"batch); onnxruntime against torch on 3 random inputs: max |difference| "
+        f"{difference:.1e}"
+    )
+    return 0
+
+
 def _add_bag_commands(commands) -> None:
     bag = commands.add_parser("bag", help="MCAP bags: info, play, record, synth, from-videos")
     verbs = bag.add_subparsers(dest="verb", required=True)
@@ -489,6 +516,16 @@ def build_parser() -> argparse.ArgumentParser:
     refinement.add_argument("--views", type=int, default=8, help="views per mocap pose")
     refinement.add_argument("--epochs", type=int, default=30)
     refinement.set_defaults(handler=_refine)
+
+    export = commands.add_parser(
+        "export", help="a monocular model checkpoint (either kind) to ONNX, dynamic batch"
+    )
+    export.add_argument("checkpoint", help="the model's checkpoint (run/last.pt)")
+    export.add_argument("--out", required=True, help="the .onnx file to write")
+    export.add_argument(
+        "--opset", type=int, help="ONNX opset (default: epipose_core.models.export.OPSET, 18)"
+    )
+    export.set_defaults(handler=_export)
     return parser
 
 

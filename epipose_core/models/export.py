@@ -81,11 +81,16 @@ def export_onnx(model: MonocularModel, path: str | Path, opset: int = OPSET) -> 
     file is written atomically, so an inference node watching ``path`` never reads half of it.
 
     Raises:
-        CheckpointError: the model is not one of KINDS, or the exporter fails (its message).
+        CheckpointError: the model is not one of KINDS, an opset below OPSET or one the
+            exporter cannot convert to, or the exporter fails (its message).
     """
     path = Path(path)
     if getattr(model, "kind", None) not in KINDS:
         raise CheckpointError(f"{path}: not written: {type(model).__name__} is not in {KINDS}")
+    if opset < OPSET:  # the exporter would quietly write OPSET instead
+        raise CheckpointError(
+            f"{path}: not written: torch's exporter writes opset {OPSET} or newer"
+        )
     cpu_model = copy.deepcopy(model).cpu().eval()
     inputs = example_inputs(cpu_model)
     names = INPUT_NAMES[cpu_model.kind]
@@ -107,6 +112,11 @@ def export_onnx(model: MonocularModel, path: str | Path, opset: int = OPSET) -> 
         raise CheckpointError(
             f"{path}: not written: torch.onnx.export failed: {type(error).__name__}: {error}"
         ) from error
+    written = program.model.opset_imports.get("")
+    if written != opset:
+        raise CheckpointError(
+            f"{path}: not written: asked for opset {opset}, the exporter made {written}"
+        )
     program.model.metadata_props.update(
         {
             "epipose.format": FORMAT,
