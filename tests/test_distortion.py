@@ -5,6 +5,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from epipose_core.camera import Camera, undistort_views
 from epipose_core.distortion import undistort_newton
@@ -101,3 +103,26 @@ def test_undistort_views_sends_thin_prism_lenses_to_opencv_and_the_rest_to_newto
 def test_newton_refuses_lens_models_it_does_not_solve():
     with pytest.raises(ValueError, match="coefficients"):
         undistort_newton(np.zeros((1, 2, 2)), [K], [np.zeros(14)])
+
+
+@settings(deadline=None, max_examples=40)
+@given(
+    focal=st.floats(300.0, 2000.0),
+    radial=st.tuples(*[st.floats(-1.0, 1.0)] * 3),
+    tangential=st.tuples(*[st.floats(-1.0, 1.0)] * 2),
+    rational=st.booleans(),
+    seed=st.integers(0, 2**31),
+)
+def test_property_newton_inverts_opencv_projection_for_real_lens_ranges(
+    focal, radial, tangential, rational, seed
+):
+    # Coefficient ranges of real calibrations (wide-angle barrel to mild pincushion).
+    k1, k2, k3 = 0.3 * radial[0], 0.1 * radial[1], 0.02 * radial[2]
+    p1, p2 = 2e-3 * tangential[0], 2e-3 * tangential[1]
+    lens = [k1, k2, p1, p2, k3] + ([0.1 * radial[0], 0.02 * radial[1], 0.0] if rational else [])
+    camera_matrix = np.array([[focal, 0.0, 540.0], [0.0, focal, 960.0], [0.0, 0.0, 1.0]])
+    pixels, truth = _lens_pixels(np.random.default_rng(seed), 200, camera_matrix, lens)
+    normalized, unsolved = undistort_newton(pixels[None], [camera_matrix], [np.array(lens)])
+    solved = ~unsolved[0]
+    assert solved.mean() > 0.99
+    np.testing.assert_allclose(normalized[0, solved], truth[solved], atol=1e-10)
