@@ -14,6 +14,12 @@ writes them atomically); a checkpoint that fails to load is reported and the cur
 kept. With ``refinement`` set to a file from ``epipose refine``, the paper's refinement unit
 corrects each pose before it is published.
 
+``backend`` picks what runs the model: ``torch`` (the default; ``checkpoint`` is a torch
+checkpoint) or ``onnxruntime`` (``checkpoint`` is an ``epipose export`` .onnx file, on ONNX
+Runtime's CPU provider, or CUDA for ``device`` cuda[:N]). Both reload a newer file the same
+way (``epipose export`` writes atomically), and both hand the refinement unit, which stays in
+torch, the same poses.
+
 A frame gives no skeleton, rather than an old or a broken one, when its pose2d does not come
 (image network) or holds nobody; a person gives none when it has too few keypoints for a crop
 or the model's output for it is not finite, and the frame's other people are published without
@@ -42,6 +48,7 @@ from visualization_msgs.msg import MarkerArray
 from epipose_core.camera import Camera
 from epipose_core.labeling import N_H36M
 from epipose_core.models import CheckpointError, lifter_inputs, load_checkpoint, normalise_image
+from epipose_core.models.export import OnnxPredictor, load_onnx
 from epipose_core.refinement import load_refinement, refine
 from epipose_core.training.targets import (
     Crop,
@@ -52,7 +59,13 @@ from epipose_core.training.targets import (
 )
 
 from . import conversions
-from .parameters import declare, declare_device, declare_diagnostics_period, declare_image_input
+from .parameters import (
+    declare,
+    declare_choice,
+    declare_device,
+    declare_diagnostics_period,
+    declare_image_input,
+)
 from .qos import RESULT_QOS, SENSOR_QOS
 from .rejections import RejectionLog
 from .spin import spin_node
@@ -60,6 +73,7 @@ from .work_queue import DropOldestQueue
 
 __all__ = ["InferenceNode", "main"]
 
+BACKENDS = ("torch", "onnxruntime")
 _POSES_KEPT = 120
 _POSE_WAIT_S = 0.2
 _SKIP_CAUSES = {
@@ -92,10 +106,23 @@ class InferenceNode(Node):
     def __init__(self, **node_options):
         super().__init__("inference", **node_options)
         self.camera = declare(self, "camera", "cam0", "the camera's name (topic namespace)")
-        self.checkpoint = Path(declare(self, "checkpoint", "", "the model's checkpoint file"))
+        self.checkpoint = Path(
+            declare(
+                self,
+                "checkpoint",
+                "",
+                "the model's file: a checkpoint (backend torch) or an .onnx (onnxruntime)",
+            )
+        )
         if not str(self.checkpoint) or not self.checkpoint.name:
             raise ValueError("parameter 'checkpoint' is empty: give the model's file")
-        self.device = declare_device(self, "where the model runs: 'cpu' or 'cuda[:N]'")
+        self.backend = declare_choice(
+            self, "backend", "torch", BACKENDS, "what runs the model: torch or onnxruntime"
+        )
+        # onnxruntime has providers of its own: it checks the device when it opens the file
+        self.device = declare_device(
+            self, "where the model runs: 'cpu' or 'cuda[:N]'", check_now=self.backend == "torch"
+        )
         self.person_height = declare(
             self, "person_height", 1.7, "metres; sets the scale", minimum=0.5, maximum=2.5
         )
@@ -160,7 +187,10 @@ class InferenceNode(Node):
         if mtime == self._loaded_mtime:
             return
         try:
-            model = load_checkpoint(self.checkpoint, map_location=self.device)
+            if self.backend == "onnxruntime":
+                model = load_onnx(self.checkpoint, device=self.device)
+            else:
+                model = load_checkpoint(self.checkpoint, map_location=self.device)
         except CheckpointError as error:
             self._load_error = str(error)
             self._loaded_mtime = mtime  # report a bad file once, not every period
@@ -183,7 +213,9 @@ class InferenceNode(Node):
         with self._model_lock:
             self._model, self._loaded_mtime = model, mtime
         self.reloads += 1
-        self.get_logger().info(f"loaded {self.checkpoint} ({model.kind}: {model.config})")
+        self.get_logger().info(
+            f"loaded {self.checkpoint} ({model.kind} on {self.backend}: {model.config})"
+        )
 
     # ------------------------------------------------------------ input
 
@@ -240,7 +272,8 @@ class InferenceNode(Node):
     # ------------------------------------------------------------ worker
 
     def _work(self, refinement: str) -> None:
-        # Every torch call of this node is made in this thread: once another thread had run
+        # Every torch (and onnxruntime) call of this node is made in this thread: once another
+        # thread had run
         # a torch op, torch ran this thread's forward on one core instead of two (28 vs 49
         # frames/s for ResNet-18 at 128 px on 2 cores, measured).
         try:
@@ -342,7 +375,7 @@ class InferenceNode(Node):
         if model.kind == "image":
             pixels = conversions.image_message_to_array(message, info, self._max_pixels)
             crops = [normalise_image(crop_image(pixels, person.crop)) for person in people]
-            batch = (torch.stack(crops).to(self.device),)
+            batch = (torch.stack(crops).numpy(),)  # (P, 3, S, S)
         else:
             inputs = [
                 lifter_inputs(
@@ -350,11 +383,12 @@ class InferenceNode(Node):
                 )
                 for person in people
             ]
-            batch = tuple(
-                torch.from_numpy(np.stack(arrays)).to(self.device) for arrays in zip(*inputs)
-            )
+            batch = tuple(np.stack(arrays) for arrays in zip(*inputs))  # (P, 17, 2), (P, 17)
+        if isinstance(model, OnnxPredictor):
+            return model(*batch).astype(float)
         with torch.no_grad():
-            return model(*batch).cpu().numpy().astype(float)
+            tensors = tuple(torch.from_numpy(array).to(self.device) for array in batch)
+            return model(*tensors).cpu().numpy().astype(float)
 
     def _publish_diagnostics(self) -> None:
         level = DiagnosticStatus.OK if self.errors == 0 else DiagnosticStatus.WARN
@@ -367,6 +401,7 @@ class InferenceNode(Node):
             **self._rejections.diagnostic_values(),
             "reloads": self.reloads,
             "model_kind": self.kind,
+            "backend": self.backend,
             "checkpoint": str(self.checkpoint),
             "forward_ms": round(1000 * self._forward_s / max(1, self.published), 2),
         }
