@@ -126,6 +126,7 @@ def _pipeline(arguments: argparse.Namespace) -> int:
         reference_calibration=arguments.reference_calibration,
         **({"protocols": tuple(arguments.joints)} if arguments.joints else {}),
         eval_dir=arguments.eval_dir,
+        inference_backend=arguments.inference_backend,
     )
     summary = run_pipeline(arguments.bag, arguments.out, options)
     print(summary.text())
@@ -427,6 +428,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--joints", nargs="+", metavar="PROTOCOL", help="joint protocols scored (epipose eval)"
     )
     pipeline.add_argument("--eval-dir", help="eval.json and figures (default: OUT_eval/)")
+    pipeline.add_argument(
+        "--inference-backend",
+        default="torch",
+        choices=["torch", "onnxruntime"],
+        help="what runs the monocular model in the inference pass (onnxruntime: the trained "
+        "checkpoint is exported beside it as .onnx first)",
+    )
     pipeline.set_defaults(handler=_pipeline)
 
     calibrate = commands.add_parser("calibrate", help="self-calibrate a bag's cameras offline")

@@ -107,6 +107,8 @@ class PipelineOptions:
             ground truth when it has one.
         protocols: the joint protocols scored (``epipose eval --joints``).
         eval_dir: where eval.json and the figures go (default: OUT's name + '_eval').
+        inference_backend: what runs the monocular model in the inference pass: 'torch' or
+            'onnxruntime' (the trained checkpoint exported beside it as .onnx first).
     """
 
     detector: str = "auto"
@@ -126,6 +128,7 @@ class PipelineOptions:
     reference_calibration: str | None = None
     protocols: tuple[str, ...] = DEFAULT_PROTOCOLS
     eval_dir: str | None = None
+    inference_backend: str = "torch"
 
 
 class _Monitor(Node):
@@ -335,7 +338,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
             if "error" not in summary.training:
                 summary.monocular = _inference_pass(
                     session, bag, rig, backend, inference_camera, summary.training, monitor,
-                    recorder,
+                    recorder, options.inference_backend,
                 )  # fmt: skip
     finally:
         session.close()
@@ -659,8 +662,10 @@ def _inference_pass(
     training: dict,
     monitor: _Monitor,
     recorder: BagRecorder,
+    model_backend: str = "torch",
 ) -> dict:
-    """One camera through the detector and the inference node; what it published."""
+    """One camera through the detector and the inference node (its model on
+    ``model_backend``); what it published."""
     index = rig.names.index(camera)
     image_topic = rig.image_topics[index]
     played = [image_topic, f"/{camera}/camera_info"]
@@ -669,12 +674,21 @@ def _inference_pass(
     # The first pass recorded these already; the output keeps one copy.
     recorder.stop_recording([*played, f"/{camera}/pose2d"])
     status_name = f"epipose/inference/{camera}"
+    model_file = training["checkpoint"]
+    if model_backend == "onnxruntime":  # the trained model as `epipose export` writes it
+        from epipose_core.models import load_checkpoint
+        from epipose_core.models.export import export_onnx
+
+        model_file = str(
+            export_onnx(load_checkpoint(model_file), Path(model_file).with_suffix(".onnx"))
+        )
     session.add(
         InferenceNode(
             context=session.context,
             parameter_overrides=[
                 Parameter("camera", value=camera),
-                Parameter("checkpoint", value=training["checkpoint"]),
+                Parameter("checkpoint", value=model_file),
+                Parameter("backend", value=model_backend),
                 Parameter("image_transport", value="compressed" if rig.compressed else "raw"),
                 Parameter("reliable_images", value=True),
             ],
@@ -719,6 +733,7 @@ def _inference_pass(
     )
     return {
         "camera": camera,
+        "backend": model_backend,
         "held_out": camera not in training["cameras"],
         "skeletons": published,
         "skipped": pace.sent - published,
