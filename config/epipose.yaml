@@ -69,6 +69,7 @@ inference:
   ros__parameters:
     camera: cam0
     checkpoint: epipose_run/last.pt
+    backend: torch                # torch | onnxruntime (checkpoint: a .onnx from epipose export)
     person_height: 1.7            # metres; the monocular model has no scale of its own
     reload_period_s: 1.0          # looks for a newer checkpoint this often
     image_transport: raw          # raw | compressed
