@@ -265,3 +265,30 @@ def test_the_onnxruntime_node_keeps_its_model_when_the_file_turns_corrupt(
     for model_file, cause in ((checkpoint, "a torch checkpoint"), (onnx_path, "not a readable")):
         with pytest.raises(ValueError, match=f"cannot start: .*{cause}"):
             _node(ros, model_file, "onnxruntime")
+
+
+# ------------------------------------------------------------ the pipeline and epipose eval
+
+
+def test_the_pipeline_serves_its_trained_model_on_onnxruntime_and_eval_scores_it(tmp_path):
+    from helpers import SMALL_TRAINER_PARAMS
+
+    from epipose_ros.pipeline import PipelineOptions, run_pipeline
+
+    params = tmp_path / "params.yaml"
+    params.write_text(SMALL_TRAINER_PARAMS)  # the image network, 64 px
+    options = PipelineOptions(
+        detector="ground_truth",
+        params_file=str(params),
+        train_steps=3,
+        inference_backend="onnxruntime",
+    )
+    summary = run_pipeline(BAG, tmp_path / "out.mcap", options)
+    exported = Path(summary.training["checkpoint"]).with_suffix(".onnx")
+    assert load_onnx(exported).kind == "image"
+    assert summary.monocular["backend"] == "onnxruntime"
+    assert summary.monocular["skeletons"] == read_rig(BAG).frames
+    poses = [m.message for m in BagReader(tmp_path / "out.mcap").messages(topics=["/cam2/pose3d"])]
+    assert all(np.isfinite(conversions.cloud_to_pose3d(pose)[0]).all() for pose in poses)
+    scored = summary.scored("monocular")  # epipose eval's figures of the recording
+    assert 0 < scored["pmpjpe_mm"] < 1000 and np.isfinite(scored["mpjpe_mm"])
