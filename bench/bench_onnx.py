@@ -11,12 +11,17 @@ given: export with ``epipose_core.models.export`` (opset 18, dynamic batch), the
   calls it) and onnxruntime (CPU provider), both warm, with the same thread count: the median
   of ``--runs`` runs each, the two alternating so that both see the same machine.
 
-    .venv/bin/python bench/bench_onnx.py [--runs 5] [--seconds 1.0] [--threads 1,2]
+    .venv/bin/python bench/bench_onnx.py [--runs 5] [--seconds 1.0] [--threads 1,2] [--profile]
+
+``--profile`` adds where the image network's time goes (torch: the ResNet and deconvolutions
+against the soft-argmax; onnxruntime: its profiler's time by operator type).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import json
 import os
 import statistics
 import sys
@@ -42,6 +47,7 @@ from epipose_core.models import (  # noqa: E402
     normalise_image,
 )
 from epipose_core.models.export import OPSET, export_onnx, load_onnx  # noqa: E402
+from epipose_core.models.integral import soft_argmax  # noqa: E402
 from epipose_core.training.targets import crop_around, crop_image  # noqa: E402
 from epipose_ros import conversions  # noqa: E402
 from epipose_ros.bag.reader import BagReader  # noqa: E402
@@ -129,6 +135,50 @@ def measure(
     return rows
 
 
+def milliseconds(call: Callable[[], object], calls: int = 30) -> float:
+    """Mean ms of ``call`` over ``calls`` calls after five warm ones."""
+    for _ in range(5):
+        call()
+    started = time.perf_counter()
+    for _ in range(calls):
+        call()
+    return 1000 * (time.perf_counter() - started) / calls
+
+
+def profile_image(model: IntegralPoseNet, onnx_path: Path, image: np.ndarray) -> str:
+    """Where a batch-1 forward of the image network goes on one thread: torch's ResNet and
+    deconvolutions (``volume``) and its soft-argmax, and onnxruntime's time by operator type
+    (its own profiler). ``image``: (1, 3, S, S)."""
+    torch.set_num_threads(1)
+    tensor = torch.from_numpy(image)
+    config = model.config
+    with torch.no_grad():
+        total = milliseconds(lambda: model(tensor))
+        convolutions = milliseconds(lambda: model.volume(tensor))
+        volume = model.volume(tensor)
+        head = milliseconds(lambda: soft_argmax(volume, config.n_joints, config.depth_bins))
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.enable_profiling = True
+    options.profile_file_prefix = str(onnx_path.with_suffix(""))
+    session = onnxruntime.InferenceSession(str(onnx_path), options, ["CPUExecutionProvider"])
+    feed = {"images": image}
+    runtime = milliseconds(lambda: session.run(None, feed))
+    events = json.loads(Path(session.end_profiling()).read_text())
+    by_operator: collections.Counter = collections.Counter()
+    for event in events:
+        if event.get("cat") == "Node" and event["name"].endswith("_kernel_time"):
+            by_operator[event["args"]["op_name"]] += event["dur"] / 1000 / 35  # 5 + 30 runs
+    largest = by_operator.most_common(4)
+    operators = ", ".join(f"{name} {ms:.1f}" for name, ms in largest)
+    rest = runtime - sum(ms for _, ms in largest)
+    return (
+        f"image network, batch 1, 1 thread: torch eager {total:.1f} ms (ResNet + "
+        f"deconvolutions {convolutions:.1f}, soft-argmax {head:.1f}); onnxruntime "
+        f"{runtime:.1f} ms ({operators}, the rest {rest:.1f})"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--bag", type=Path, default=ROOT / "bags" / "tiny.mcap")
@@ -141,6 +191,9 @@ def main() -> None:
         type=lambda text: [int(value) for value in text.split(",")],
         default=sorted({1, os.cpu_count() or 1}),
         help="intra-op threads of both backends, comma-separated (default: 1 and all cores)",
+    )
+    parser.add_argument(
+        "--profile", action="store_true", help="also where the image network's time goes"
     )
     arguments = parser.parse_args()
     torch.manual_seed(0)
@@ -168,11 +221,16 @@ def main() -> None:
             onnx_path = export_onnx(model, Path(folder) / f"{kind}.onnx")
             for row in measure(model, onnx_path, inputs, arguments):
                 print(row, flush=True)
+        if arguments.profile:
+            image = bag_inputs(arguments.bag, "image", models["image"].config.input_size)[0]
+            profile = profile_image(models["image"], Path(folder) / "image.onnx", image[:1])
     print()
     print(
         "lifter: LifterConfig() (512 wide, 2 blocks); image: ResNet-18, 128 px, 64 depth bins; "
         f"load average at the end {os.getloadavg()[0]:.2f}"
     )
+    if arguments.profile:
+        print(profile)
 
 
 if __name__ == "__main__":
