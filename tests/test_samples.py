@@ -82,6 +82,21 @@ def test_a_step_with_a_non_finite_loss_is_not_applied():
     assert not all(torch.equal(a, b) for a, b in zip(before, model.parameters()))
 
 
+def test_the_finiteness_check_goes_by_entries_not_by_sums():
+    # one sum per gradient decides the usual step; a sum that overflowed must not skip a step
+    # whose entries are all finite, and an infinite entry must skip it
+    model = torch.nn.Linear(2, 1, bias=False)
+    optimizer = torch.optim.SGD(model.parameters(), lr=0.0)
+    with torch.no_grad():
+        model.weight.copy_(torch.tensor([[0.5, -0.5]]))
+    assert apply_if_finite(model(torch.full((1, 2), 2e38)).sum(), model, optimizer)
+    with torch.no_grad():
+        model.weight.copy_(torch.tensor([[0.0, 4.0]]))
+    loss = model.weight.sqrt().sum()  # finite, with an infinite gradient at 0
+    assert torch.isfinite(loss)
+    assert not apply_if_finite(loss, model, optimizer)
+
+
 def test_a_model_with_nan_weights_is_never_written_and_never_loaded(tmp_path):
     model = IntegralPoseNet(SMALL)
     good = save_checkpoint(tmp_path / "last.pt", model)
