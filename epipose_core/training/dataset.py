@@ -120,12 +120,18 @@ class CropDataset(Dataset):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, position: int):
+    def __getitem__(self, position: int | tuple[int, int]):
+        """The sample at ``position``, augmented for ``self.epoch``; or, given ``(epoch,
+        position)`` (what ``loading.EpochSampler`` hands out to workers kept between epochs,
+        whose copy of ``self.epoch`` is never updated), augmented for that epoch."""
+        epoch = self.epoch
+        if isinstance(position, tuple):
+            epoch, position = position
         index = int(self.indices[position])
         image = self.cache.image(index)
         targets = self.targets[index].astype(float)
         if self.augmentation is not None:
-            rng = np.random.default_rng((self.seed, self.epoch, index))
+            rng = np.random.default_rng((self.seed, epoch, index))
             image, targets = self.augmentation.apply(image, targets, rng)
         return (
             normalise_image(image),

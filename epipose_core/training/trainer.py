@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from ..models import IntegralPoseNet, ModelConfig, read_checkpoint, save_checkpoint
@@ -30,7 +29,6 @@ from ..models.checkpoints import CheckpointError, restore_rng_state, rng_state
 from .dataset import Augmentation, CropDataset, LabelCache
 from .distributed import (
     Launch,
-    epoch_sampler,
     join_process_group,
     launch_from_environment,
     leave_process_group,
@@ -40,6 +38,7 @@ from .distributed import (
     wait_for_every_process,
     wrap_model,
 )
+from .loading import training_loader
 
 __all__ = ["TrainingOptions", "apply_if_finite", "train", "weighted_smooth_l1"]
 
@@ -133,6 +132,10 @@ def _train_in_group(
     stop_after_epoch: int | None,
 ) -> IntegralPoseNet:
     cache = dataset.cache
+    # before the model: workers forked from a small process (see loading)
+    loader, sampler = training_loader(
+        dataset, options.batch_size, options.workers, options.seed * 100_003, launch
+    )
     config = ModelConfig(
         backbone=options.backbone,
         n_joints=dataset.targets.shape[1],
@@ -168,18 +171,7 @@ def _train_in_group(
         options.epochs if stop_after_epoch is None else min(stop_after_epoch, options.epochs)
     )
     for epoch in range(start_epoch, last_epoch):
-        dataset.epoch = epoch
-        order = torch.Generator().manual_seed(options.seed * 100_003 + epoch)
-        share = epoch_sampler(dataset, launch, options.seed * 100_003, epoch)
-        loader = DataLoader(
-            dataset,
-            batch_size=options.batch_size,
-            shuffle=share is None,
-            sampler=share,
-            drop_last=True,
-            generator=order,
-            num_workers=options.workers,
-        )
+        dataset.epoch = sampler.epoch = epoch
         network.train()
         total, count, skipped, started = 0.0, 0, 0, time.perf_counter()
         bar = tqdm(
