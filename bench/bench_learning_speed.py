@@ -1,6 +1,8 @@
 """Speed of the learning side, each against its bare baseline in the same run.
 
-    .venv/bin/python bench/bench_learning_speed.py
+    .venv/bin/python bench/bench_learning_speed.py                  # both parts, on the CPU
+    .venv/bin/python bench/bench_learning_speed.py --part training  # the training part alone
+    .venv/bin/python bench/bench_learning_speed.py --device cuda --samples 9600 --batch 64
 
 - training: images/s of `epipose train`'s loop (data loading from the label cache, augmentation,
   forward, backward, Adam) against bare forward + backward + Adam on the same model with the
@@ -10,11 +12,16 @@
   worker is never idle and its queue of two never drops)
   against bare model forward on the same crops (target: at least 90 %), and its latency from
   image stamp to received pose3d, p50 / p99.
-ResNet-18 at 128 px (the CPU settings), batch 16, the demo bag's crops.
+ResNet-18 at 128 px (the CPU settings), batch 16, the demo bag's crops. Training runs bare and
+loop in turn ``--runs`` times (3) and reports the medians, each run printed as it ends: one run
+each is at the mercy of whatever else the machine does meanwhile. ``--samples`` sets the length
+of the epoch (the cache's crops repeated: a GPU finishes the demo's 600 in a fraction of a
+second); bench/gpu.sh passes these options.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -37,44 +44,65 @@ from epipose_core.training.dataset import CropDataset, LabelCache  # noqa: E402
 from epipose_core.training.trainer import TrainingOptions, train, weighted_smooth_l1  # noqa: E402
 from epipose_ros.label_cache import build_label_cache  # noqa: E402
 
-BATCH, SIZE = 16, 128
 QUIET = not os.environ.get("BENCH_VERBOSE")
-CONFIG = ModelConfig(backbone=18, n_joints=17, depth_bins=32, input_size=SIZE)
 
 
-def bare_training(dataset: CropDataset, batches: int) -> float:
-    model = IntegralPoseNet(CONFIG).train()
+def _synchronise(device: str) -> None:
+    """Wait for the device's queued work, so a host clock read after it times that work."""
+    if device.startswith("cuda"):
+        torch.cuda.synchronize(device)
+
+
+def bare_training(dataset: CropDataset, batches: int, batch: int, device: str) -> float:
+    """Images/s of forward + backward + Adam on one batch of ``dataset`` kept on ``device``:
+    what the loop would make if its data cost nothing."""
+    config = ModelConfig(backbone=18, n_joints=17, depth_bins=32, input_size=dataset.cache.size)
+    model = IntegralPoseNet(config).to(device).train()
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
-    samples = [dataset[i] for i in range(BATCH)]
-    images, targets, weights = (torch.stack([s[k] for s in samples]) for k in range(3))
+    samples = [dataset[i % len(dataset)] for i in range(batch)]
+    images, targets, weights = (torch.stack([s[k] for s in samples]).to(device) for k in range(3))
+    _synchronise(device)
     started = time.perf_counter()
     for _ in range(batches):
         loss = weighted_smooth_l1(model(images), targets, weights)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-    return batches * BATCH / (time.perf_counter() - started)
+    _synchronise(device)
+    return batches * batch / (time.perf_counter() - started)
 
 
-def loop_training(cache: Path, work: Path) -> float:
-    options = TrainingOptions(epochs=1, batch_size=BATCH, backbone=18, depth_bins=32, workers=1)
-    train(cache, work / "run", options)
-    row = (work / "run" / "loss.csv").read_text().splitlines()[1].split(",")
+def loop_training(
+    cache: Path, run: Path, indices: np.ndarray, batch: int, device: str, workers: int
+) -> float:
+    """Images/s of `epipose train`'s loop over one epoch of ``indices`` (N,) of ``cache``, as
+    its loss.csv reports it: data loading and augmentation included."""
+    options = TrainingOptions(
+        epochs=1, batch_size=batch, backbone=18, depth_bins=32, device=device, workers=workers
+    )
+    train(cache, run, options, indices=indices)
+    row = (run / "loss.csv").read_text().splitlines()[1].split(",")
     return float(row[2])
 
 
-def bare_inference(model: torch.nn.Module, dataset: CropDataset, frames: int) -> float:
-    model.eval()
-    crops = [dataset[i][0][None] for i in range(frames)]
+def bare_inference(
+    model: torch.nn.Module, dataset: CropDataset, frames: int, device: str = "cpu"
+) -> float:
+    model.to(device).eval()
+    crops = [dataset[i % len(dataset)][0][None].to(device) for i in range(frames)]
     with torch.no_grad():
         model(crops[0])
+        _synchronise(device)
         started = time.perf_counter()
         for crop in crops:
             model(crop)
+        _synchronise(device)
     return frames / (time.perf_counter() - started)
 
 
-def node_inference(bag: Path, checkpoint: Path, frames: int) -> tuple[float, list[float]]:
+def node_inference(
+    bag: Path, checkpoint: Path, frames: int, device: str = "cpu"
+) -> tuple[float, list[float]]:
     """The inference node as users run it, a process of its own (``python -m
     epipose_ros.inference_node``), fed by this process over DDS."""
     import subprocess
@@ -102,6 +130,7 @@ def node_inference(bag: Path, checkpoint: Path, frames: int) -> tuple[float, lis
             "--ros-args",
             *("-p", f"camera:={camera.name}", "-p", f"checkpoint:={checkpoint}"),
             *("-p", "image_transport:=compressed", "-p", "reliable_images:=true"),
+            *("-p", f"device:={device}"),
         ],
         stdout=subprocess.DEVNULL if QUIET else None,
         stderr=subprocess.DEVNULL if QUIET else None,
@@ -176,48 +205,113 @@ def node_inference(bag: Path, checkpoint: Path, frames: int) -> tuple[float, lis
     return rate, latencies
 
 
+def _arguments() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--part", choices=("all", "training", "inference"), default="all")
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N, for every part")
+    parser.add_argument("--runs", type=int, default=3, help="training runs of bare and loop")
+    parser.add_argument("--samples", type=int, help="samples per epoch (default: the cache's)")
+    parser.add_argument("--size", type=int, default=128, help="crop side in pixels")
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--workers", type=int, default=1, help="the loop's loader processes")
+    parser.add_argument("--frames", type=int, default=100, help="inference frames timed")
+    return parser.parse_args()
+
+
+def training_runs(
+    cache: Path, work: Path, arguments: argparse.Namespace
+) -> tuple[dict[str, float], Path]:
+    """Bare and loop in turn ``arguments.runs`` times; their medians and the median of the
+    paired ratios (each loop against the bare run just before it), and the first loop's
+    checkpoint."""
+    dataset = CropDataset(LabelCache(cache))
+    samples = arguments.samples or len(dataset)
+    indices = np.arange(samples) % len(dataset)
+    batches = samples // arguments.batch
+    # untimed: the process's first steps build oneDNN's (or CUDA's) kernels, which would
+    # otherwise be charged to whichever run came first
+    bare_training(dataset, 2, arguments.batch, arguments.device)
+    bares, loops = [], []
+    for run in range(arguments.runs):
+        bares.append(bare_training(dataset, batches, arguments.batch, arguments.device))
+        loops.append(
+            loop_training(
+                cache,
+                work / f"run{run}",
+                indices,
+                arguments.batch,
+                arguments.device,
+                arguments.workers,
+            )
+        )
+        print(
+            f"training run {run + 1}/{arguments.runs}: bare {bares[-1]:.1f}, loop "
+            f"{loops[-1]:.1f} images/s, ratio {loops[-1] / bares[-1]:.3f} "
+            f"(load average {os.getloadavg()[0]:.2f})",
+            flush=True,
+        )
+    ratios = [loop / bare for bare, loop in zip(bares, loops)]
+    figures = {
+        "bare": float(np.median(bares)),
+        "loop": float(np.median(loops)),
+        "ratio": float(np.median(ratios)),
+        "runs_bare": bares,
+        "runs_loop": loops,
+    }
+    return figures, work / "run0" / "last.pt"
+
+
 def main() -> None:
+    arguments = _arguments()
     torch.manual_seed(0)
+    device, result = arguments.device, {"device": arguments.device}
     with tempfile.TemporaryDirectory() as folder:
         work = Path(folder)
         bag = ROOT / "bags" / "demo.mcap"
-        build_label_cache(bag, work / "cache", "ground_truth", SIZE)
-        dataset = CropDataset(LabelCache(work / "cache"))
-        batches = len(dataset) // BATCH
-        bare = bare_training(dataset, batches)
-        loop = loop_training(work / "cache", work)
-        # the model the loop trained: a fresh head puts every joint at the crop's centre,
-        # which the node refuses to publish
-        checkpoint = work / "run" / "last.pt"
-        model = load_checkpoint(checkpoint)
-        forward_before = bare_inference(model, dataset, 100)
-        node_rate, latencies = node_inference(bag, checkpoint, 105)
-        forward = (forward_before + bare_inference(model, dataset, 100)) / 2  # brackets it
-    result = {
-        "training_images_per_s": {"bare": bare, "loop": loop, "ratio": loop / bare},
-        "inference_frames_per_s": {
-            "bare": forward,
-            "node": node_rate,
-            "ratio": node_rate / forward,
-        },
-        "latency_ms": {
-            "p50": float(np.percentile(latencies, 50)),
-            "p99": float(np.percentile(latencies, 99)),
-        },
-        "loadavg": os.getloadavg(),
-    }
+        build_label_cache(bag, work / "cache", "ground_truth", arguments.size)
+        if arguments.part == "inference":  # one quick epoch: the node needs a trained head
+            arguments.runs = 1
+        training, checkpoint = training_runs(work / "cache", work, arguments)
+        if arguments.part != "inference":
+            result["training_images_per_s"] = training
+        if arguments.part != "training":
+            # the model the loop trained: a fresh head puts every joint at the crop's centre,
+            # which the node refuses to publish
+            dataset = CropDataset(LabelCache(work / "cache"))
+            model = load_checkpoint(checkpoint)
+            frames = arguments.frames
+            forward_before = bare_inference(model, dataset, frames, device)
+            node_rate, latencies = node_inference(bag, checkpoint, frames + 5, device)
+            # brackets it
+            forward = (forward_before + bare_inference(model, dataset, frames, device)) / 2
+            result["inference_frames_per_s"] = {
+                "bare": forward,
+                "node": node_rate,
+                "ratio": node_rate / forward,
+            }
+            result["latency_ms"] = {
+                "p50": float(np.percentile(latencies, 50)),
+                "p99": float(np.percentile(latencies, 99)),
+            }
+    result["loadavg"] = os.getloadavg()
     print(json.dumps(result))
     print("| measured side by side | bare | ours | ratio |")
     print("| --- | --- | --- | --- |")
-    print(f"| training, images/s (batch {BATCH}) | {bare:.1f} | {loop:.1f} | {loop / bare:.2f} |")
-    print(
-        f"| inference, frames/s (one camera) | {forward:.1f} | {node_rate:.1f} | "
-        f"{node_rate / forward:.2f} |"
-    )
-    print(
-        f"inference node latency, image stamp to pose3d received: p50 "
-        f"{result['latency_ms']['p50']:.1f} ms, p99 {result['latency_ms']['p99']:.1f} ms"
-    )
+    if "training_images_per_s" in result:
+        bare, loop, ratio = (training[k] for k in ("bare", "loop", "ratio"))
+        print(
+            f"| training, images/s (batch {arguments.batch}, median of {arguments.runs}) | "
+            f"{bare:.1f} | {loop:.1f} | {ratio:.2f} |"
+        )
+    if "inference_frames_per_s" in result:
+        print(
+            f"| inference, frames/s (one camera) | {forward:.1f} | {node_rate:.1f} | "
+            f"{node_rate / forward:.2f} |"
+        )
+        print(
+            f"inference node latency, image stamp to pose3d received: p50 "
+            f"{result['latency_ms']['p50']:.1f} ms, p99 {result['latency_ms']['p99']:.1f} ms"
+        )
 
 
 if __name__ == "__main__":
