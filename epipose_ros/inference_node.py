@@ -49,6 +49,7 @@ from epipose_core.camera import Camera
 from epipose_core.labeling import N_H36M
 from epipose_core.models import CheckpointError, lifter_inputs, load_checkpoint, normalise_image
 from epipose_core.models.export import OnnxPredictor, load_onnx
+from epipose_core.models.frozen import FrozenModel, freeze_for_inference
 from epipose_core.refinement import load_refinement, refine
 from epipose_core.training.targets import (
     Crop,
@@ -190,7 +191,11 @@ class InferenceNode(Node):
             if self.backend == "onnxruntime":
                 model = load_onnx(self.checkpoint, device=self.device)
             else:
-                model = load_checkpoint(self.checkpoint, map_location=self.device)
+                # served as one frozen graph: its forward does not wait for the GIL while
+                # the executor thread handles messages (see epipose_core.models.frozen)
+                model = freeze_for_inference(
+                    load_checkpoint(self.checkpoint, map_location=self.device)
+                )
         except CheckpointError as error:
             self._load_error = str(error)
             self._loaded_mtime = mtime  # report a bad file once, not every period
@@ -213,8 +218,13 @@ class InferenceNode(Node):
         with self._model_lock:
             self._model, self._loaded_mtime = model, mtime
         self.reloads += 1
+        runs = (
+            "onnxruntime"
+            if self.backend == "onnxruntime"
+            else ("torch, frozen graph" if isinstance(model, FrozenModel) else "torch, eager")
+        )
         self.get_logger().info(
-            f"loaded {self.checkpoint} ({model.kind} on {self.backend}: {model.config})"
+            f"loaded {self.checkpoint} ({model.kind} on {runs}: {model.config})"
         )
 
     # ------------------------------------------------------------ input

@@ -307,6 +307,19 @@ def test_a_bad_choice_stops_the_node_at_start_naming_it(ros, tmp_path, name, val
         )
 
 
+class _CountingModel:
+    """The node's model (eager or frozen), noting the batch size of every forward."""
+
+    def __init__(self, model, batches: list[int]):
+        self.model, self.batches = model, batches
+        self.kind, self.config = model.kind, model.config
+
+    def __call__(self, *inputs):
+        output = self.model(*inputs)
+        self.batches.append(len(output))
+        return output
+
+
 @pytest.mark.parametrize("kind", ["image", "lifter"])
 def test_every_person_of_a_frame_is_published_in_track_id_order(ros, tmp_path, kind):
     """Three people in one pose2d, rows of track ids 7, 3 and 5: one pose3d of three rows with
@@ -321,7 +334,7 @@ def test_every_person_of_a_frame_is_published_in_track_id_order(ros, tmp_path, k
     model = _model(0) if kind == "image" else KeypointLifter(LifterConfig(hidden=32))
     node = _node(ros, save_checkpoint(tmp_path / "model.pt", model))
     batches: list[int] = []  # the batch size of every forward the node runs
-    node._model.register_forward_hook(lambda module, inputs, output: batches.append(len(output)))
+    node._model = _CountingModel(node._model, batches)
     publishers, received = _publishers(ros)
     assert wait_for(lambda: publishers["pose"].get_subscription_count() > 0)
     camera, people, image = people_frame(3)
