@@ -36,6 +36,7 @@ N_H36M = len(H36M_JOINTS)
 
 __all__ = [
     "IMAGE_TRANSPORTS",
+    "camera_info_fields",
     "POSE2D_FIELDS",
     "POSE3D_FIELDS",
     "PERSON_ID_FIELD",
@@ -411,6 +412,18 @@ def cloud_to_pose3d(message: PointCloud2) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---------------------------------------------------------------- cameras
+
+
+def camera_info_fields(message: CameraInfo) -> tuple:
+    """What ``camera_info_to_camera`` reads of a camera_info, as a hashable tuple: two
+    messages with equal fields give the same Camera."""
+    return (
+        message.distortion_model,
+        tuple(float(value) for value in message.k),
+        tuple(float(value) for value in message.d),
+        int(message.width),
+        int(message.height),
+    )
 
 
 def camera_info_to_camera(message: CameraInfo, name: str) -> Camera:

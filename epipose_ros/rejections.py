@@ -33,6 +33,10 @@ class RejectionLog:
         self._lock = threading.Lock()
         self._counts: dict[str, int] = {}
         self._last_warning: dict[str, tuple[float, int]] = {}  # cause -> (time, count then)
+        # camera -> (the intrinsics fields of its last good camera_info, their Camera): drivers
+        # send the same camera_info with every image, and checking its distortion each time
+        # cost the inference node's executor thread 8 % of its time
+        self._cameras: dict[str, tuple[tuple, Camera]] = {}
 
     def reject(self, cause: str, text: str) -> None:
         """Count one rejected message of ``cause``; ``text`` says which and why."""
@@ -52,7 +56,13 @@ class RejectionLog:
         caller keeps its last good one)."""
         try:
             conversions.message_stamp_ns(message.header)
-            return conversions.camera_info_to_camera(message, camera)
+            fields = conversions.camera_info_fields(message)
+            known = self._cameras.get(camera)
+            if known is not None and known[0] == fields:
+                return known[1]
+            result = conversions.camera_info_to_camera(message, camera)
+            self._cameras[camera] = (fields, result)
+            return result
         except conversions.MessageError as error:
             self.reject(
                 error.cause, f"{camera}/camera_info ignored (the last good one is kept): {error}"

@@ -344,3 +344,29 @@ def test_diagnostics():
     )
     status = array.status[0]
     assert status.level == DiagnosticStatus.WARN and status.values[0].value == "3"
+
+
+def test_a_repeated_camera_info_is_converted_once_and_a_changed_one_again():
+    import logging
+
+    from epipose_ros.rejections import RejectionLog
+
+    log = RejectionLog(logging.getLogger("test"))
+    camera = ring_of_cameras(2, distortion=(-0.1, 0.02, 0.001, 0.0, 0.0))[0]
+    first = log.camera_info(
+        "cam0", conversions.camera_to_camera_info(camera, conversions.header(1, "c"))
+    )
+    again = log.camera_info(
+        "cam0", conversions.camera_to_camera_info(camera, conversions.header(2, "c"))
+    )
+    assert again is first  # same intrinsics, another stamp: the Camera already made
+    zoomed = camera.__class__(camera.K * [[1.1], [1.1], [1.0]], camera.dist, width=camera.width,
+                              height=camera.height)  # fmt: skip
+    changed = log.camera_info(
+        "cam0", conversions.camera_to_camera_info(zoomed, conversions.header(3, "c"))
+    )
+    assert changed is not first and np.allclose(changed.K, zoomed.K)
+    broken = conversions.camera_to_camera_info(camera, conversions.header(4, "c"))
+    broken.d = [1e6, 0.0, 0.0, 0.0, 0.0]
+    assert log.camera_info("cam0", broken) is None
+    assert log.diagnostic_values()["rejected_camera_info"] == 1
