@@ -40,6 +40,7 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 import torch  # noqa: E402
 
 from epipose_core.models import IntegralPoseNet, ModelConfig, load_checkpoint  # noqa: E402
+from epipose_core.models.frozen import freeze_for_inference  # noqa: E402
 from epipose_core.training.dataset import CropDataset, LabelCache  # noqa: E402
 from epipose_core.training.trainer import TrainingOptions, train, weighted_smooth_l1  # noqa: E402
 from epipose_ros.label_cache import build_label_cache  # noqa: E402
@@ -85,10 +86,11 @@ def loop_training(
     return float(row[2])
 
 
-def bare_inference(
-    model: torch.nn.Module, dataset: CropDataset, frames: int, device: str = "cpu"
-) -> float:
-    model.to(device).eval()
+def bare_inference(model, dataset: CropDataset, frames: int, device: str = "cpu") -> float:
+    """Frames/s of ``model`` (an eager module, or a FrozenModel already on ``device``) called
+    on one crop at a time, the crops already on the device."""
+    if isinstance(model, torch.nn.Module):
+        model.to(device).eval()
     crops = [dataset[i % len(dataset)][0][None].to(device) for i in range(frames)]
     with torch.no_grad():
         model(crops[0])
@@ -185,7 +187,10 @@ def node_inference(
         pose_publisher.publish(
             conversions.pose2d_to_cloud(points, np.ones((1, 17)), message_header)
         )
-        with answered:  # at most two unanswered
+        # At most two unanswered: one in the model, one in the node's queue of two. With
+        # three, the answer to one reached this process and the next image the node before
+        # its worker had taken the queued one, and the queue dropped a frame.
+        with answered:
             answered.wait_for(lambda w=warmed, i=index: len(latencies) + w >= i - 1, 10)
         image_publisher.publish(image)
         if index == 4:  # the first frames warm up (and camera_info is in)
@@ -205,6 +210,45 @@ def node_inference(
     return rate, latencies
 
 
+def inference_runs(
+    bag: Path, checkpoint: Path, dataset: CropDataset, arguments: argparse.Namespace
+) -> dict[str, dict[str, float]]:
+    """Bare forward (eager, and the frozen graph the node serves) and the node in turn
+    ``arguments.inference_runs`` times: medians, the median of the paired ratios (each node
+    run against the bare runs just before it) and the latencies of every run."""
+    device, frames = arguments.device, arguments.frames
+    model = load_checkpoint(checkpoint, map_location=device)
+    frozen = freeze_for_inference(model)
+    eager_rates, frozen_rates, node_rates, latencies = [], [], [], []
+    for run in range(arguments.inference_runs):
+        eager_rates.append(bare_inference(model, dataset, frames, device))
+        frozen_rates.append(bare_inference(frozen, dataset, frames, device))
+        rate, run_latencies = node_inference(bag, checkpoint, frames + 5, device)
+        node_rates.append(rate)
+        latencies += run_latencies
+        print(
+            f"inference run {run + 1}/{arguments.inference_runs}: bare eager "
+            f"{eager_rates[-1]:.1f}, bare frozen {frozen_rates[-1]:.1f}, node {rate:.1f} "
+            f"frames/s, ratio {rate / frozen_rates[-1]:.3f} (load average "
+            f"{os.getloadavg()[0]:.2f})",
+            flush=True,
+        )
+    return {
+        "inference_frames_per_s": {
+            "bare_eager": float(np.median(eager_rates)),
+            "bare_frozen": float(np.median(frozen_rates)),
+            "node": float(np.median(node_rates)),
+            "ratio": float(np.median(np.divide(node_rates, frozen_rates))),
+            "ratio_eager": float(np.median(np.divide(node_rates, eager_rates))),
+            "runs_node": node_rates,
+        },
+        "latency_ms": {
+            "p50": float(np.percentile(latencies, 50)),
+            "p99": float(np.percentile(latencies, 99)),
+        },
+    }
+
+
 def _arguments() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--part", choices=("all", "training", "inference"), default="all")
@@ -215,6 +259,7 @@ def _arguments() -> argparse.Namespace:
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--workers", type=int, default=1, help="the loop's loader processes")
     parser.add_argument("--frames", type=int, default=100, help="inference frames timed")
+    parser.add_argument("--inference-runs", type=int, default=5, help="bare and node runs")
     return parser.parse_args()
 
 
@@ -264,7 +309,7 @@ def training_runs(
 def main() -> None:
     arguments = _arguments()
     torch.manual_seed(0)
-    device, result = arguments.device, {"device": arguments.device}
+    result = {"device": arguments.device}
     with tempfile.TemporaryDirectory() as folder:
         work = Path(folder)
         bag = ROOT / "bags" / "demo.mcap"
@@ -278,21 +323,8 @@ def main() -> None:
             # the model the loop trained: a fresh head puts every joint at the crop's centre,
             # which the node refuses to publish
             dataset = CropDataset(LabelCache(work / "cache"))
-            model = load_checkpoint(checkpoint)
-            frames = arguments.frames
-            forward_before = bare_inference(model, dataset, frames, device)
-            node_rate, latencies = node_inference(bag, checkpoint, frames + 5, device)
-            # brackets it
-            forward = (forward_before + bare_inference(model, dataset, frames, device)) / 2
-            result["inference_frames_per_s"] = {
-                "bare": forward,
-                "node": node_rate,
-                "ratio": node_rate / forward,
-            }
-            result["latency_ms"] = {
-                "p50": float(np.percentile(latencies, 50)),
-                "p99": float(np.percentile(latencies, 99)),
-            }
+            inference = inference_runs(bag, checkpoint, dataset, arguments)
+            result.update(inference)
     result["loadavg"] = os.getloadavg()
     print(json.dumps(result))
     print("| measured side by side | bare | ours | ratio |")
@@ -304,12 +336,19 @@ def main() -> None:
             f"{bare:.1f} | {loop:.1f} | {ratio:.2f} |"
         )
     if "inference_frames_per_s" in result:
+        rates = result["inference_frames_per_s"]
+        runs = arguments.inference_runs
         print(
-            f"| inference, frames/s (one camera) | {forward:.1f} | {node_rate:.1f} | "
-            f"{node_rate / forward:.2f} |"
+            f"| inference, frames/s (one camera, median of {runs}): bare forward of the frozen "
+            f"graph the node serves, and the node | {rates['bare_frozen']:.1f} | "
+            f"{rates['node']:.1f} | {rates['ratio']:.2f} |"
         )
         print(
-            f"inference node latency, image stamp to pose3d received: p50 "
+            f"| inference, frames/s: bare eager forward, and the node | {rates['bare_eager']:.1f} "
+            f"| {rates['node']:.1f} | {rates['ratio_eager']:.2f} |"
+        )
+        print(
+            f"inference node latency, image stamp to pose3d received (every run's frames): p50 "
             f"{result['latency_ms']['p50']:.1f} ms, p99 {result['latency_ms']['p99']:.1f} ms"
         )
 
