@@ -281,7 +281,7 @@ QUALISYS_LENSES = [
     [-0.046705, 0.137622, -0.000542, -0.000517, 0.0],
     [-0.047633, 0.134667, 0.000277, 0.000199, 0.0],
 ]
-SPEED_FRAMES, SPEED_RUNS = 5000, 7
+SPEED_FRAMES, SPEED_ROUNDS, SPEED_RUNS = 5000, 5, 3
 
 
 def _median_ms(function, runs: int = SPEED_RUNS) -> float:
@@ -326,9 +326,13 @@ def _triangulation_speed(group_of, lenses: str, scene) -> list[str]:
 
     theirs()  # warm: jax compiles on the first call
     times = {"theirs": [], "ours": []}
-    for _ in range(SPEED_RUNS):  # interleaved, so that a busy moment hits both
-        times["theirs"].append(_median_ms(theirs, 1))
-        times["ours"].append(_median_ms(ours, 1))
+    for _ in range(SPEED_ROUNDS):  # rounds of each in turn, so that a busy moment hits both
+        for key, function in (("theirs", theirs), ("ours", ours)):
+            # jax's (XLA's) threads spin on for a while after a call: a pause, so that they
+            # do not slow the next block; the first call of a block warms it, the rest count
+            time.sleep(0.3)
+            function()
+            times[key] += [_median_ms(function, 1) for _ in range(SPEED_RUNS)]
     theirs_ms, ours_ms = (float(np.median(times[key])) for key in ("theirs", "ours"))
     parts = {
         "undistortion (Newton, every camera in one batch)": _median_ms(
@@ -388,10 +392,12 @@ def bench_speed() -> list[str]:
         lines += [
             f"Triangulation, 4 cameras x 17 joints x {SPEED_FRAMES} frames ({n_points} points, "
             "1 px noise), distorted pixels in, the same input to both; median of "
-            f"{SPEED_RUNS} runs, aniposelib and epipose interleaved. Rig lens: the synthetic "
-            "rig's radial k1 = -0.05, k2 = 0.01; Qualisys lenses: the four of Pose2Sim's demo "
-            "rig, radial and tangential. The rows marked - are parts of epipose's time; "
-            "error: median distance to the true joints.",
+            f"{SPEED_ROUNDS} rounds of {SPEED_RUNS} warm back-to-back calls each, aniposelib's "
+            "and epipose's rounds in turn, a 0.3 s pause before each (jax's threads spin on "
+            "after a call and slowed the call after them). Rig "
+            "lens: the synthetic rig's radial k1 = -0.05, k2 = 0.01; Qualisys lenses: the "
+            "four of Pose2Sim's demo rig, radial and tangential. The rows marked - are parts "
+            "of epipose's time; error: median distance to the true joints.",
             "",
             "| triangulator | time ms | points/s | median error mm |",
             "| --- | --- | --- | --- |",
