@@ -205,24 +205,25 @@ def undistort_views(cameras: list[Camera], pixels: np.ndarray) -> np.ndarray:
     """
     pixels = np.asarray(pixels, dtype=float)
     flat = pixels.reshape(len(cameras), -1, 2)
-    newton = [c for c, camera in enumerate(cameras) if camera.dist.size in NEWTON_COEFFICIENTS]
-    if flat.shape[0] * flat.shape[1] < _NEWTON_MIN_POINTS:
-        newton = []
-    if len(newton) < len(cameras):
-        # thin-prism or tilted-sensor lenses, or few points: each camera through OpenCV
-        normalized = np.full_like(flat, np.nan)
-        valid = np.isfinite(flat).all(axis=-1)
-        for c, camera in enumerate(cameras):
-            if c not in newton:
-                normalized[c, valid[c]] = camera._undistort_opencv(flat[c, valid[c]])
-        if newton:
-            normalized[newton] = undistort_views([cameras[c] for c in newton], flat[newton])
-        return normalized.reshape(pixels.shape)
-    normalized, unsolved = undistort_newton(
-        flat, [camera.K for camera in cameras], [camera.dist for camera in cameras]
-    )
-    for c in np.flatnonzero(unsolved.any(axis=1)):
-        normalized[c, unsolved[c]] = cameras[c]._undistort_opencv(flat[c, unsolved[c]])
+    enough = flat.shape[0] * flat.shape[1] >= _NEWTON_MIN_POINTS
+    newton = [c for c, camera in enumerate(cameras)
+              if enough and camera.dist.size in NEWTON_COEFFICIENTS]  # fmt: skip
+    normalized = np.full_like(flat, np.nan)
+    if newton:
+        # a slice, not a copy, where every camera goes (the large batches)
+        which = slice(None) if len(newton) == len(cameras) else newton
+        normalized[which], unsolved = undistort_newton(
+            flat[which], [cameras[c].K for c in newton], [cameras[c].dist for c in newton]
+        )
+    # OpenCV: thin-prism or tilted-sensor lenses, calls of few points, and the points Newton
+    # did not solve
+    for c, camera in enumerate(cameras):
+        if c in newton:
+            todo = unsolved[newton.index(c)]
+        else:
+            todo = np.isfinite(flat[c]).all(axis=-1)
+        if todo.any():
+            normalized[c, todo] = camera._undistort_opencv(flat[c, todo])
     return normalized.reshape(pixels.shape)
 
 

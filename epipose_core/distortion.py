@@ -28,12 +28,17 @@ def _coefficients(dist: list[np.ndarray]) -> np.ndarray:
     return padded.T[:, :, None]
 
 
+def _cubic(r2: np.ndarray, a1, a2, a3) -> np.ndarray:
+    """1 + a1 r^2 + a2 r^4 + a3 r^6, the numerator or denominator of the radial factor."""
+    return ((a3 * r2 + a2) * r2 + a1) * r2 + 1.0
+
+
 def _radial(r2: np.ndarray, k: np.ndarray, rational: bool) -> np.ndarray:
     """The radial factor g(r^2) = (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + ...)."""
     k1, k2, _, _, k3, k4, k5, k6 = k
-    factor = ((k3 * r2 + k2) * r2 + k1) * r2 + 1.0
+    factor = _cubic(r2, k1, k2, k3)
     if rational:
-        factor /= ((k6 * r2 + k5) * r2 + k4) * r2 + 1.0
+        factor /= _cubic(r2, k4, k5, k6)
     return factor
 
 
@@ -42,10 +47,10 @@ def _newton_step(x, y, u, v, k, rational: bool, tangential: bool):
     k1, k2, p1, p2, k3, k4, k5, k6 = k
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
-    numerator = ((k3 * r2 + k2) * r2 + k1) * r2 + 1.0
+    numerator = _cubic(r2, k1, k2, k3)
     d_numerator = (3.0 * k3 * r2 + 2.0 * k2) * r2 + k1
     if rational:
-        denominator = ((k6 * r2 + k5) * r2 + k4) * r2 + 1.0
+        denominator = _cubic(r2, k4, k5, k6)
         d_denominator = (3.0 * k6 * r2 + 2.0 * k5) * r2 + k4
         g = numerator / denominator
         twice_dg = 2.0 * (d_numerator - g * d_denominator) / denominator
