@@ -264,15 +264,6 @@ def bench_synthetic() -> list[str]:
 # ---------------------------------------------------------------- speed
 
 
-def _best_of(function, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - started)
-    return min(times)
-
-
 # The Qualisys lenses of Pose2Sim's demo rig (cam01-cam04 of bags/real_Calib.qca.txt): radial
 # and tangential terms, as real calibrations have them.
 QUALISYS_LENSES = [
