@@ -221,7 +221,10 @@ def test_play_into_recorder_round_trip(tmp_path: Path, ros: tuple[Context, Multi
     assert 0.3e9 < times[-1] - times[0] < 3e9
 
     clock = [m.message for m in reader.messages(topics=["/clock"])]
-    assert len(clock) >= POSES + IMAGES
+    # /clock keeps only its newest tick (depth 1, as rosbag2's player does): on a loaded machine
+    # a tick can be replaced before the recorder takes it, so not every one arrives. A tick goes
+    # out before each of the 26 messages and 40 a second between them: half of 26 at least.
+    assert len(clock) >= (POSES + IMAGES) // 2, len(clock)
     clock_ns = [c.clock.sec * 1_000_000_000 + c.clock.nanosec for c in clock]
     assert clock_ns == sorted(clock_ns)
     # /clock comes from its own writer, so its last tick may still be in flight when the last
