@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from epipose_core.camera import Camera, undistort_views
@@ -100,6 +100,20 @@ def test_undistort_views_sends_thin_prism_lenses_to_opencv_and_the_rest_to_newto
         np.testing.assert_allclose(normalized[c].reshape(-1, 2), expected, atol=1e-10)
 
 
+def _fold_radius(lens: list[float]) -> float:
+    """The undistorted radius up to which the radial model r g(r^2) rises (inf if it always
+    does within 3), where its inverse is unique."""
+    k1, k2, _, _, k3, *rational = lens + [0.0] * 3
+    k4, k5, k6 = rational[:3]
+    r = np.linspace(0.0, 3.0, 3001)
+    r2 = r * r
+    distorted = (
+        r * (1 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
+    )
+    falling = np.flatnonzero(np.diff(distorted) <= 0)
+    return float(r[falling[0]]) if falling.size else np.inf
+
+
 def test_newton_refuses_lens_models_it_does_not_solve():
     with pytest.raises(ValueError, match="coefficients"):
         undistort_newton(np.zeros((1, 2, 2)), [K], [np.zeros(14)])
@@ -122,6 +136,11 @@ def test_property_newton_inverts_opencv_projection_for_real_lens_ranges(
     lens = [k1, k2, p1, p2, k3] + ([0.1 * radial[0], 0.02 * radial[1], 0.0] if rational else [])
     camera_matrix = np.array([[focal, 0.0, 540.0], [0.0, focal, 960.0], [0.0, 0.0, 1.0]])
     pixels, truth = _lens_pixels(np.random.default_rng(seed), 200, camera_matrix, lens)
+    # Strong barrel lenses fold (r g(r^2) falls again far out): a point beyond the fold shares
+    # its pixel with one inside it, and no undistortion can tell them apart.
+    inside = np.linalg.norm(truth, axis=1) < 0.95 * _fold_radius(lens)
+    assume(inside.mean() > 0.5)
+    pixels, truth = pixels[inside], truth[inside]
     normalized, unsolved = undistort_newton(pixels[None], [camera_matrix], [np.array(lens)])
     solved = ~unsolved[0]
     assert solved.mean() > 0.99
