@@ -1,10 +1,12 @@
 """Undistortion of many points at once: Newton's method on OpenCV's lens model, in numpy.
 
 OpenCV's ``undistortPoints`` runs a fixed-point iteration per point (about 12 ns per point and
-iteration here, 10 iterations to 1e-10); Newton's method from a radially corrected start needs
-two steps for real lenses, and numpy runs each step over thousands of points of every camera at
-once. The model is OpenCV's radial (k1, k2, k3), rational (k4, k5, k6) and tangential (p1, p2)
-terms; thin-prism and tilted-sensor models (12 and 14 coefficients) stay with OpenCV.
+iteration here, 10 iterations to 1e-10). Here Newton's method runs over thousands of points of
+every camera at once in numpy: on the undistorted radius alone for radial lenses (one unknown,
+not two), then on both coordinates where tangential terms move points off their ray, mostly in
+float32 and finished in float64. The model is OpenCV's radial (k1, k2, k3), rational (k4, k5, k6)
+and tangential (p1, p2) terms; thin-prism and tilted-sensor models (12 and 14 coefficients)
+stay with OpenCV.
 """
 
 from __future__ import annotations
@@ -126,25 +128,87 @@ def undistort_newton(
     return normalized, unsolved
 
 
+def _radial_step(r, radius, k, rational: bool):
+    """dr that Newton's method subtracts from r to solve r g(r^2) = radius, the radial model
+    along one ray from the optical axis."""
+    k1, k2, _, _, k3, k4, k5, k6 = k
+    r2 = r * r
+    numerator = _cubic(r2, k1, k2, k3)
+    d_numerator = (3.0 * k3 * r2 + 2.0 * k2) * r2 + k1
+    if rational:
+        denominator = _cubic(r2, k4, k5, k6)
+        d_denominator = (3.0 * k6 * r2 + 2.0 * k5) * r2 + k4
+        g = numerator / denominator
+        dg = (d_numerator - g * d_denominator) / denominator
+    else:
+        g, dg = numerator, d_numerator
+    return (r * g - radius) / (g + 2.0 * r2 * dg)
+
+
 def _solve_block(u, v, k, tolerance, max_steps):
     """x, y solving distort(x, y) = (u, v) and the mask of points still moving at the end."""
     rational, tangential = bool(k[5:].any()), bool(k[2:4].any())
-    # The start and the first step in float32, at half the cost: the start, the radial
-    # correction at the distorted radius, is within about 1e-3 of the answer for real lenses,
-    # the first step within 1e-6 (float32 itself holds 1e-7), and the float64 steps after it
-    # converge quadratically to full precision.
-    u32, v32, k32 = u.astype(np.float32), v.astype(np.float32), k.astype(np.float32)
-    g = _radial(u32 * u32 + v32 * v32, k32, rational)
-    x, y = u32 / g, v32 / g
-    dx, dy = _newton_step(x, y, u32, v32, k32, rational, tangential)
-    x, y = (x - dx).astype(float), (y - dy).astype(float)
-    for _ in range(max_steps):
-        dx, dy = _newton_step(x, y, u, v, k, rational, tangential)
-        x -= dx
-        y -= dy
-        # NaN compares False: missing points are never "moving"
-        moving = (np.abs(dx) > tolerance) | (np.abs(dy) > tolerance)
-        if not moving.any():
-            break
-    moving |= ~np.isfinite(x + y) & np.isfinite(u)
-    return x, y, moving
+    # A radial lens moves a point along its ray from the axis: solve the undistorted radius
+    # alone, one unknown instead of two. In float32 first, at half the cost: from the radial
+    # correction at the distorted radius (within about 1e-2 for real lenses) two steps reach
+    # float32's own 1e-7, and float64 steps after it converge quadratically to full precision.
+    radius = np.sqrt(u * u + v * v)
+    radius32, k32 = radius.astype(np.float32), k.astype(np.float32)
+    r32 = radius32 / _radial(radius32 * radius32, k32, rational)
+    for _ in range(2):
+        r32 -= _radial_step(r32, radius32, k32, rational)
+    if not tangential:
+        r = r32.astype(float)
+        unsolved = _polish(
+            lambda r, radius, k: (_radial_step(r, radius, k, rational),),
+            [r], [radius], k, tolerance, max_steps,
+        )  # fmt: skip
+        scale = np.divide(r, radius, out=np.ones_like(r), where=radius > 0)
+        x, y = u * scale, v * scale
+    else:
+        # the tangential terms (about 1e-3) move points off their ray: from the radial answer,
+        # Newton's method on both coordinates, one float32 step, then float64
+        scale = np.divide(r32, radius32, out=np.ones_like(r32), where=radius32 > 0)
+        u32, v32 = u.astype(np.float32), v.astype(np.float32)
+        x, y = u32 * scale, v32 * scale
+        dx, dy = _newton_step(x, y, u32, v32, k32, rational, tangential)
+        x, y = (x - dx).astype(float), (y - dy).astype(float)
+        unsolved = _polish(
+            lambda x, y, u, v, k: _newton_step(x, y, u, v, k, rational, tangential),
+            [x, y], [u, v], k, tolerance, max_steps,
+        )  # fmt: skip
+    return x, y, unsolved | (~np.isfinite(x + y) & np.isfinite(u))
+
+
+def _polish(step, unknowns, knowns, k, tolerance, max_steps):
+    """Newton steps in float64 on ``unknowns`` (arrays of one shape, updated in place): one over
+    the block, the rest on the few points still moving (the far corners of strong lenses).
+
+    ``step(*unknowns, *knowns, k)`` returns the steps to subtract; the result is the mask of
+    points still moving after ``max_steps``.
+    """
+    moving = _step_in_place(step, unknowns, knowns, k, tolerance)
+    if moving.any():
+        at = np.nonzero(moving)
+        few = [values[at] for values in unknowns]
+        few_knowns = [values[at] for values in knowns]
+        few_k = np.broadcast_to(k, k.shape[:1] + moving.shape)[(slice(None), *at)]
+        still = np.ones(len(at[0]), dtype=bool)
+        for _ in range(max_steps - 1):
+            still = _step_in_place(step, few, few_knowns, few_k, tolerance)
+            if not still.any():
+                break
+        for values, solved in zip(unknowns, few):
+            values[at] = solved
+        moving[at] = still
+    return moving
+
+
+def _step_in_place(step, unknowns, knowns, k, tolerance) -> np.ndarray:
+    """One Newton step on ``unknowns`` in place; the mask of points that moved more than
+    ``tolerance`` (NaN compares False: missing points never move)."""
+    moving = np.zeros(unknowns[0].shape, dtype=bool)
+    for values, delta in zip(unknowns, step(*unknowns, *knowns, k)):
+        values -= delta
+        moving |= np.abs(delta) > tolerance
+    return moving
