@@ -206,7 +206,11 @@ def node_inference(
     source.destroy_node()
     rclpy.try_shutdown(context=context)
     node.terminate()
-    node.wait(30)
+    try:
+        node.wait(90)  # beyond spin_node's own limit on a stuck teardown
+    except subprocess.TimeoutExpired:  # it would spin on and slow every run after it
+        node.kill()
+        print("inference node: did not exit on SIGTERM, killed", file=sys.stderr)
     return rate, latencies
 
 

@@ -385,6 +385,48 @@ def test_nodes_read_a_params_file_and_exit_cleanly_on_a_signal(tmp_path, signal_
     assert process.returncode == 0, output
 
 
+_STUCK_TEARDOWN = """
+import threading, time
+from rclpy.node import Node
+from epipose_ros.spin import spin_node
+
+class Stuck(Node):
+    def __init__(self):
+        super().__init__("stuck")
+        print("spinning", flush=True)
+
+    def destroy_node(self):  # as Fast DDS once did in rclpy's teardown: never returns
+        threading.Event().wait()
+
+spin_node(Stuck, shutdown_limit_s=1.0)
+"""
+
+
+def test_a_node_whose_teardown_hangs_still_exits_on_sigterm():
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    process = subprocess.Popen(
+        [sys.executable, "-c", _STUCK_TEARDOWN],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ),
+    )
+    try:
+        assert process.stdout.readline().strip() == "spinning"
+        started = time.monotonic()
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=20)
+    finally:
+        process.kill()
+    assert time.monotonic() - started < 15
+    assert process.returncode == 1
+    assert "stuck in the middleware's teardown" in output, output
+
+
 def test_a_params_file_that_breaks_a_range_is_refused(tmp_path):
     import subprocess
     import sys
