@@ -314,10 +314,15 @@ def height_scale(points3d: np.ndarray, height: float) -> float:
         The median over :data:`LIMB_BONES` of ``height * HUMAN_PROPORTIONS[bone] / length``,
         NaN when no limb has a length.
     """
-    measured = np.nanmedian(bone_lengths(points3d).reshape(-1, len(H36M_BONES)), axis=0)
-    ratios = []
-    for bone in LIMB_BONES:
-        length = measured[H36M_BONES.index(bone)]
-        if np.isfinite(length) and length > 0:
-            ratios.append(height * HUMAN_PROPORTIONS[bone] / length)
-    return float(np.median(ratios)) if ratios else float("nan")
+    lengths = bone_lengths(points3d).reshape(-1, len(H36M_BONES))[:, _LIMB_INDEX]
+    # one pose (the inference node's case, every frame): its own lengths, without nanmedian's
+    # 100 us
+    measured = lengths[0] if len(lengths) == 1 else np.nanmedian(lengths, axis=0)
+    usable = np.isfinite(measured) & (measured > 0)
+    if not usable.any():
+        return float("nan")
+    return float(np.median(height * _LIMB_PROPORTION[usable] / measured[usable]))
+
+
+_LIMB_INDEX = np.array([H36M_BONES.index(bone) for bone in LIMB_BONES])
+_LIMB_PROPORTION = np.array([HUMAN_PROPORTIONS[bone] for bone in LIMB_BONES])

@@ -374,9 +374,10 @@ class InferenceNode(Node):
             return
         joints, published = joints[finite], np.array(published)[finite]
         self._pose3d.publish(conversions.pose3d_to_cloud(joints, None, message_header, published))
-        self._skeleton.publish(
-            conversions.skeleton_markers(joints, message_header, f"epipose/{self.camera}")
-        )
+        if self._skeleton.get_subscription_count() > 0:  # RViz's view: 0.3-0.7 ms a frame
+            self._skeleton.publish(
+                conversions.skeleton_markers(joints, message_header, f"epipose/{self.camera}")
+            )
         self.published += 1
         self.people_published += len(joints)
 

@@ -12,6 +12,7 @@ torch = pytest.importorskip("torch")
 from rclpy.parameter import Parameter  # noqa: E402
 from ros_fixtures import RosHarness, wait_for  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
+from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from epipose_core.models import IntegralPoseNet, ModelConfig, save_checkpoint  # noqa: E402
 from epipose_core.synthetic import (  # noqa: E402
@@ -236,7 +237,13 @@ def test_a_lifter_checkpoint_serves_skeletons_from_pose2d_alone(ros, tmp_path):
     assert wait_for(lambda: publishers["pose"].get_subscription_count() > 0)
     assert publishers["image"].get_subscription_count() == 0  # no image needed
     camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+    markers: list[MarkerArray] = []
     for frame, joints in enumerate(walking_person(3)):
+        if frame == 1:  # markers are built only for a subscriber (RViz): from frame 1 on
+            ros.node("viewer").create_subscription(
+                MarkerArray, "cam0/skeleton", markers.append, 10
+            )
+            assert wait_for(lambda: node._skeleton.get_subscription_count() > 0)
         header = conversions.header(1_000 + frame, "cam0_optical_frame")
         publishers["info"].publish(conversions.camera_to_camera_info(camera, header))
         assert wait_for(lambda: node._info is not None)  # camera_info is best effort
@@ -249,6 +256,8 @@ def test_a_lifter_checkpoint_serves_skeletons_from_pose2d_alone(ros, tmp_path):
     skeleton, _ = conversions.cloud_to_pose3d(received[-1])
     assert skeleton.shape == (1, 17, 3) and np.isfinite(skeleton).all()
     assert (skeleton[0, :, 2] > 0).all()
+    assert wait_for(lambda: len(markers) == 2, 10)  # frames 1 and 2, not 0
+    assert markers[-1].markers[0].header.stamp == received[-1].header.stamp
     # an image model written over it is refused: the node serves one kind
     _replace(checkpoint, lambda path: save_checkpoint(path, _model(0)), 10**18)
     assert wait_for(lambda: "this node serves a lifter model" in node._load_error, 10)
