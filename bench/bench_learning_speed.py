@@ -176,17 +176,25 @@ def node_inference(
         if time.monotonic() > deadline or node.poll() is not None:
             raise RuntimeError("the inference node did not come up")
         time.sleep(0.05)
+    # Every message is built before the timed loop, which only stamps and sends them: the feeder
+    # stands in for a camera driver and a detector in other processes (C++ drivers, on a robot)
+    # and shares this machine's two cores with the node, so its own Python work is kept small.
     reference = rig.reference[0]
-    started, warmed = None, 0
-    for index, image in enumerate(images):
-        stamp = conversions.stamp_to_ns(image.header.stamp)
-        message_header = conversions.header(time.time_ns(), image.header.frame_id)
-        image.header = message_header
-        points = reference.project(truth[stamp][0])[None]
-        info_publisher.publish(conversions.camera_to_camera_info(camera, message_header))
-        pose_publisher.publish(
-            conversions.pose2d_to_cloud(points, np.ones((1, 17)), message_header)
+    info = conversions.camera_to_camera_info(camera, images[0].header)
+    poses = [
+        conversions.pose2d_to_cloud(
+            reference.project(truth[conversions.stamp_to_ns(image.header.stamp)][0])[None],
+            np.ones((1, 17)),
+            image.header,
         )
+        for image in images
+    ]
+    started, warmed = None, 0
+    for index, (image, pose) in enumerate(zip(images, poses)):
+        message_header = conversions.header(time.time_ns(), image.header.frame_id)
+        image.header = info.header = pose.header = message_header
+        info_publisher.publish(info)
+        pose_publisher.publish(pose)
         # At most two unanswered: one in the model, one in the node's queue of two. With
         # three, the answer to one reached this process and the next image the node before
         # its worker had taken the queued one, and the queue dropped a frame.
