@@ -76,7 +76,8 @@ ARRIVAL_SPREAD_NS = 1_000_000
 WARMUP_S = 3.0
 GRACE_S = 2.5  # after the last frame: the tail of labels and one more /diagnostics
 TARGET_DROPPED_PERCENT = 0.1
-TARGET_P99_MS = 20.0
+TARGET_P99_MS = 20.0  # one person (the load issue)
+TARGET_P99_PEOPLE_MS = 25.0  # several people: association and one label each (issue 12)
 WINDOW = 2  # detector section: images per camera published and not yet answered
 DETECTOR_WARMUP_FRAMES = 5
 CLOCK_TICK_S = 1.0 / os.sysconf("SC_CLK_TCK")
@@ -553,8 +554,9 @@ def _py_spy_summary(spy: subprocess.Popen | None, path: Path) -> str:
 
 def _load_row(result: dict) -> str:
     latency, receive = result["latency_publish_ms"], result["latency_receive_ms"]
+    target_ms = TARGET_P99_MS if result.get("people", 1) == 1 else TARGET_P99_PEOPLE_MS
     ok = (result["dropped_percent"] <= TARGET_DROPPED_PERCENT
-          and latency["p99"] <= TARGET_P99_MS)  # fmt: skip
+          and latency["p99"] <= target_ms)  # fmt: skip
     return (
         f"| {result['cameras']} | {result.get('people', 1)} | {result['arrival']} "
         f"| {result['executor']} | {result['frames']} "
@@ -600,7 +602,7 @@ def bench_load(
         "source timestamp (the node's publish) - its pose stamp; receive = reception in a third "
         "process; pipeline = label published - the set's last pose2d published. Dropped = frames "
         f"without any label. Targets: <= {TARGET_DROPPED_PERCENT} % dropped, p99 <= "
-        f"{TARGET_P99_MS:.0f} ms.",
+        f"{TARGET_P99_MS:.0f} ms (one person) or {TARGET_P99_PEOPLE_MS:.0f} ms (several).",
         "",
         "| cameras | people | arrival | executor | frames | labelled | dropped "
         "| latency p50 / p95 / p99 / max ms | receive p99 ms | pipeline p50 / p99 ms "
