@@ -476,6 +476,15 @@ class CalibrationNode(Node):
             "time_offsets_ms": [round(1e3 * float(v), 2) for v in offsets],
             "time_offsets": "known" if self._known_offsets is not None else "estimated",
         }
+        if found.rejected_offsets_s is not None:
+            rejected = [round(1e3 * float(v), 2) for v in found.rejected_offsets_s]
+            self.quality["time_offsets"] = (
+                f"estimated {rejected} ms, not used: the rig did not calibrate with them"
+            )
+            self.get_logger().warning(
+                f"the estimated clock offsets {rejected} ms left the rig uncalibrated; "
+                "calibrated with none (set time_offsets_ms if the clocks are known to differ)"
+            )
         self.get_logger().info(f"calibrated: {self.quality}")
         self._install(result.cameras, offsets)
 

@@ -132,6 +132,31 @@ def test_calibrate_people_uses_everyone_and_reports_the_offsets():
         calibrate_people(empty, intrinsics, options)
 
 
+def test_offsets_the_rig_does_not_calibrate_with_are_dropped(monkeypatch):
+    """On real footage whose detector swaps people between frames, the offset search found a
+    wrong offset significant and the calibration then failed. Here the wrong estimate is put in
+    the estimator's place (a real one is wrong only on such footage): 100 s moves camera 2's
+    tracks off every other camera's, so that it shares no joint with them."""
+    from epipose_core.people import labels
+
+    cameras = ring_of_cameras(4, seed=0)
+    history = _history(cameras, _people(150), np.zeros(4), 150)
+    intrinsics = [camera.with_pose(np.eye(3), np.zeros(3)) for camera in cameras]
+    options = LabelingOptions(min_frames=50, person_height=0.0)
+    wrong = labels.TimeOffsets(np.array([0.0, 0.0, 100.0, 0.0]), np.zeros(4), np.zeros(4))
+    monkeypatch.setattr(labels, "estimate_time_offsets", lambda *arguments: wrong)
+    found = calibrate_people(history, intrinsics, options)
+    assert found.rejected_offsets_s.tolist() == [0.0, 0.0, 100.0, 0.0]
+    assert not found.offsets.offsets_s.any()
+    for true, estimated in zip(cameras[1:], found.result.cameras[1:], strict=True):
+        relative = true.R @ cameras[0].R.T
+        angle = np.degrees(np.arccos(np.clip((np.trace(relative.T @ estimated.R) - 1) / 2, -1, 1)))
+        assert angle < 0.3
+    # offsets that were known are not second-guessed: the error is the caller's to see
+    with pytest.raises(CalibrationError):
+        calibrate_people(history, intrinsics, options, known_offsets_s=wrong.offsets_s)
+
+
 def test_views_of_three_people_are_grouped_and_labelled_with_stable_ids():
     cameras = ring_of_cameras(4, seed=2)
     walkers = [walking_person(40, fps=FPS, seed=s) + [dx, dy, 0]

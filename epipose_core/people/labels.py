@@ -49,12 +49,15 @@ class PeopleCalibration:
         offsets: each camera's clock offset (estimated, or the known ones given).
         people: the association of tracks into people.
         frames: person-frames that calibrated (after the motion filter).
+        rejected_offsets_s: (C,) estimated offsets the rig did not calibrate with, so that it
+            was calibrated with none; None when the offsets were used.
     """
 
     result: CalibrationResult
     offsets: TimeOffsets
     people: People
     frames: int
+    rejected_offsets_s: np.ndarray | None = None
 
 
 def calibrate_people(
@@ -107,8 +110,32 @@ def calibrate_people(
     else:
         known = np.asarray(known_offsets_s, dtype=float)
         offsets = TimeOffsets(known, np.full(n_cameras, np.nan), np.full(n_cameras, -1))
+    try:
+        result, frames = _calibrate_at(history, raw, people, offsets, cameras, options)
+    except CalibrationError as error:
+        if known_offsets_s is not None or not offsets.offsets_s.any():
+            raise
+        # An estimated offset is believed only if the rig calibrates with it. On real footage
+        # where the detector swaps people between frames (Demo_MultiPerson's cam02), the
+        # epipolar cost found a wrong offset significant, and the calibration then failed.
+        logger.warning(
+            "the rig did not calibrate with the estimated offsets %s ms (%s): calibrating "
+            "with none",
+            np.round(1e3 * offsets.offsets_s, 1).tolist(),
+            error,
+        )
+        rejected = offsets.offsets_s
+        none = np.zeros(n_cameras)
+        offsets = TimeOffsets(none, np.full(n_cameras, np.nan), np.full(n_cameras, -1))
+        result, frames = _calibrate_at(history, raw, people, offsets, cameras, options)
+        return PeopleCalibration(result, offsets, people, frames, rejected)
+    return PeopleCalibration(result, offsets, people, frames)
+
+
+def _calibrate_at(history, raw, people, offsets: TimeOffsets, cameras, options):
+    """The self-calibration from every person-frame at these offsets, and the frame count."""
     points, confidence, _, persons = person_frames(history, raw, people, offsets.offsets_s)
-    buffer = CorrespondenceBuffer(n_cameras, options)
+    buffer = CorrespondenceBuffer(len(cameras), options)
     for frame in range(points.shape[1]):
         buffer.add(points[:, frame], confidence[:, frame], int(persons[frame]))
     if len(buffer) < 2:
@@ -119,8 +146,7 @@ def calibrate_people(
         np.round(1e3 * offsets.offsets_s, 1).tolist(),
         len(buffer),
     )
-    result = calibrate_from_buffer(buffer, cameras, options)
-    return PeopleCalibration(result, offsets, people, len(buffer))
+    return calibrate_from_buffer(buffer, cameras, options), len(buffer)
 
 
 @dataclass(frozen=True)
