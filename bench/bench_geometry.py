@@ -326,7 +326,10 @@ def _triangulation_speed(group_of, lenses: str, scene) -> list[str]:
             times[key] += [_median_ms(function, 1) for _ in range(SPEED_RUNS)]
     theirs_ms, ours_ms = (float(np.median(times[key])) for key in ("theirs", "ours"))
     parts = {
-        "undistortion (Newton, every camera in one batch)": _median_ms(
+        "undistortion (Newton to float32's 1e-7, every camera in one batch)": _median_ms(
+            lambda: undistort_views(cameras, flat, exact=False)
+        ),
+        "the same undistortion finished in float64 (1e-12)": _median_ms(
             lambda: undistort_views(cameras, flat)
         ),
         "solve alone: DLT on pre-undistorted points, no weights": _median_ms(

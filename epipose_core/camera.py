@@ -193,12 +193,14 @@ def as_cameras(cameras) -> list[Camera]:
     return result
 
 
-def undistort_views(cameras: list[Camera], pixels: np.ndarray) -> np.ndarray:
+def undistort_views(cameras: list[Camera], pixels: np.ndarray, exact: bool = True) -> np.ndarray:
     """Every camera's distorted pixels -> normalized coordinates, in one batch where it can.
 
     Args:
         cameras: C cameras.
         pixels: (C, *, 2) distorted pixels, NaN for missing.
+        exact: to about 1e-12; False takes float32's 1e-7 (1e-4 px at f = 1000 px) for large
+            batches, which Newton's method solves 25-40 % faster (see :func:`undistort_newton`).
 
     Returns:
         (C, *, 2) normalized coordinates, NaN where the input was missing.
@@ -213,7 +215,10 @@ def undistort_views(cameras: list[Camera], pixels: np.ndarray) -> np.ndarray:
         # a slice, not a copy, where every camera goes (the large batches)
         which = slice(None) if len(newton) == len(cameras) else newton
         normalized[which], unsolved = undistort_newton(
-            flat[which], [cameras[c].K for c in newton], [cameras[c].dist for c in newton]
+            flat[which],
+            [cameras[c].K for c in newton],
+            [cameras[c].dist for c in newton],
+            exact=exact,
         )
     # OpenCV: thin-prism or tilted-sensor lenses, calls of few points, and the points Newton
     # did not solve

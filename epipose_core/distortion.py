@@ -4,9 +4,9 @@ OpenCV's ``undistortPoints`` runs a fixed-point iteration per point (about 12 ns
 iteration here, 10 iterations to 1e-10). Here Newton's method runs over thousands of points of
 every camera at once in numpy: on the undistorted radius alone for radial lenses (one unknown,
 not two), then on both coordinates where tangential terms move points off their ray, mostly in
-float32 and finished in float64. The model is OpenCV's radial (k1, k2, k3), rational (k4, k5, k6)
-and tangential (p1, p2) terms; thin-prism and tilted-sensor models (12 and 14 coefficients)
-stay with OpenCV.
+float32 and finished in float64 (or not, where float32's 1e-7 is precise enough). The model is
+OpenCV's radial (k1, k2, k3), rational (k4, k5, k6) and tangential (p1, p2) terms; thin-prism
+and tilted-sensor models (12 and 14 coefficients) stay with OpenCV.
 """
 
 from __future__ import annotations
@@ -138,6 +138,7 @@ def undistort_newton(
     dist: list[np.ndarray],
     tolerance: float = 1e-6,
     max_steps: int = 8,
+    exact: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Distorted pixels of C cameras -> normalized coordinates, by Newton's method.
 
@@ -150,6 +151,9 @@ def undistort_newton(
             about M s^2, with M of the order of the distortion coefficients, so 1e-6 leaves
             about 1e-12 (1e-9 pixels).
         max_steps: steps before the points still moving are given up.
+        exact: finish in float64, to about 1e-12. False stops at float32's own precision,
+            about 1e-7 (1e-4 pixels at a focal length of 1000 px, far below any detector's
+            noise), for 25-40 % less time; ``tolerance`` then does not apply.
 
     Returns:
         (C, N, 2) normalized coordinates, NaN where the input was not finite, and the (C, N)
@@ -176,7 +180,7 @@ def undistort_newton(
         if missing.any():  # infinite input comes out NaN, as NaN does
             u[missing] = v[missing] = np.nan
         if k.any():
-            x, y, unsolved[:, block] = _solve_block(u, v, k, tolerance, max_steps)
+            x, y, unsolved[:, block] = _solve_block(u, v, k, tolerance, max_steps, exact)
         else:
             x, y = u, v
         normalized[:, block, 0], normalized[:, block, 1] = x, y
@@ -198,44 +202,60 @@ def _radial_step(r, radius, k, rational: bool):
     return g
 
 
-def _solve_block(u, v, k, tolerance, max_steps):
+# In float32, the size of the last step below which a point counts as solved: after a step of
+# size s the error left is about M s^2 (M of the order of the distortion coefficients), so 1e-4
+# leaves about 1e-8, below float32's own 1e-7.
+_FLOAT32_TOLERANCE = 1e-4
+
+
+def _solve_block(u, v, k, tolerance, max_steps, exact: bool):
     """x, y solving distort(x, y) = (u, v) and the mask of points still moving at the end."""
     rational, tangential = bool(k[5:].any()), bool(k[2:4].any())
     # Float32 first, at half the memory traffic, from the radial correction at the distorted
     # radius (within about 1e-2 of the answer for real lenses); float32 holds 1e-7, and the
-    # float64 steps after it converge quadratically to full precision.
+    # float64 steps after it (when exact) converge quadratically to full precision.
     radius = np.sqrt(u * u + v * v)
     radius32, k32 = radius.astype(np.float32), k.astype(np.float32)
     start = _radial(radius32 * radius32, k32, rational)
     if not tangential:
         # a radial lens moves a point along its ray from the axis: Newton's method on the
         # undistorted radius alone, one unknown instead of two; two float32 steps reach 1e-7
+        def step(r, radius, k):
+            return (_radial_step(r, radius, k, rational),)
+
         r32 = radius32 / start
-        for _ in range(2):
+        r32 -= _radial_step(r32, radius32, k32, rational)
+        if exact:
             r32 -= _radial_step(r32, radius32, k32, rational)
-        r = r32.astype(float)
-        unsolved = _polish(
-            lambda r, radius, k: (_radial_step(r, radius, k, rational),),
-            [r], [radius], k, tolerance, max_steps,
-        )  # fmt: skip
+            r = r32.astype(float)
+            unsolved = _polish(step, [r], [radius], k, tolerance, max_steps)
+        else:
+            r, radius = r32, radius32
+            unsolved = _polish(step, [r], [radius], k32, _FLOAT32_TOLERANCE, max_steps)
         scale = np.divide(r, radius, out=np.ones_like(r), where=radius > 0)
         x, y = u * scale, v * scale
     else:
         # tangential terms move points off their ray: both coordinates, one float32 step
+        def step(x, y, u, v, k):
+            return _newton_step(x, y, u, v, k, rational, tangential)
+
         u32, v32 = u.astype(np.float32), v.astype(np.float32)
         x, y = u32 / start, v32 / start
         dx, dy = _newton_step(x, y, u32, v32, k32, rational, tangential)
-        x, y = (x - dx).astype(float), (y - dy).astype(float)
-        unsolved = _polish(
-            lambda x, y, u, v, k: _newton_step(x, y, u, v, k, rational, tangential),
-            [x, y], [u, v], k, tolerance, max_steps,
-        )  # fmt: skip
+        x -= dx
+        y -= dy
+        if exact:
+            x, y = x.astype(float), y.astype(float)
+            unsolved = _polish(step, [x, y], [u, v], k, tolerance, max_steps)
+        else:
+            unsolved = _polish(step, [x, y], [u32, v32], k32, _FLOAT32_TOLERANCE, max_steps)
+            x, y = x.astype(float), y.astype(float)
     return x, y, unsolved | (~np.isfinite(x + y) & np.isfinite(u))
 
 
 def _polish(step, unknowns, knowns, k, tolerance, max_steps):
-    """Newton steps in float64 on ``unknowns`` (arrays of one shape, updated in place): one over
-    the block, the rest on the few points still moving (the far corners of strong lenses).
+    """Newton steps on ``unknowns`` (arrays of one shape, updated in place): one over the block,
+    the rest on the few points still moving (the far corners of strong lenses).
 
     ``step(*unknowns, *knowns, k)`` returns the steps to subtract; the result is the mask of
     points still moving after ``max_steps``.

@@ -49,6 +49,24 @@ def test_newton_matches_opencv_over_the_whole_image(name, rng):
     np.testing.assert_allclose(normalized[0], _opencv(pixels, K, LENSES[name]), atol=1e-10)
 
 
+@pytest.mark.parametrize("name", list(LENSES))
+def test_float32_newton_is_within_float32_precision_and_reports_the_same_fallbacks(name, rng):
+    pixels, truth = _lens_pixels(rng, 20000, dist=LENSES[name])
+    pixels[7] = np.nan
+    lens = [np.asarray(LENSES[name])]
+    normalized, unsolved = undistort_newton(pixels[None], [K], lens, exact=False)
+    assert normalized.dtype == np.float64 and not unsolved.any()
+    assert np.isnan(normalized[0, 7]).all()
+    error = np.abs(normalized[0] - truth)
+    assert np.nanmax(error) < 5e-7  # 5e-4 px at this focal length
+    assert np.nanmax(error) > 1e-12  # it did stop at float32 (exact gives 1e-12)
+    # strong barrel lens, a point far outside the image: unsolved in float32 too
+    far = np.array([[540.0 + 4000.0, 960.0 + 3000.0], [600.0, 1000.0]])
+    barrel = np.array([-0.6, 0.2, 0.0, 0.0, 0.0])
+    _, unsolved = undistort_newton(far[None], [K], [barrel], max_steps=3, exact=False)
+    assert unsolved[0].tolist() == [True, False]
+
+
 def test_newton_undistorts_several_cameras_with_their_own_lenses(rng):
     lenses = [np.asarray(LENSES[name]) for name in LENSES]
     intrinsics = [K * np.array([[1.0 + 0.1 * i], [1.0 - 0.05 * i], [1.0]]) for i in range(4)]

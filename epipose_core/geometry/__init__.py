@@ -86,7 +86,8 @@ def triangulate(
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     batch_shape = points2d.shape[1:-1]
     flat = points2d.reshape(len(camera_list), -1, 2)
-    normalized = undistort_views(camera_list, flat)
+    # float32's 1e-7 in normalized units is 1e-4 px: detections are 1000 times noisier
+    normalized = undistort_views(camera_list, flat, exact=False)
     weights = None
     if confidence is not None:
         confidence = np.asarray(confidence, dtype=float)
