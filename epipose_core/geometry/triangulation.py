@@ -128,15 +128,17 @@ def _product_on_one_core(left: np.ndarray, right: np.ndarray) -> np.ndarray:
 def _view_features(normalized: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """(C, 4, N) per-view features of the DLT normal matrices (see :func:`_normal_basis`),
     zero for a view of zero weight; normalized (C, N, 2), weights (C, N)."""
-    seen = weights > 0
-    x = np.where(seen, normalized[..., 0], 0.0)
-    y = np.where(seen, normalized[..., 1], 0.0)
-    squared = weights * weights
+    # in place: each new temporary of a block's size costs page faults (see distortion.py)
+    x, y = normalized[..., 0], normalized[..., 1]
     features = np.empty((weights.shape[0], 4, weights.shape[1]))
-    np.multiply(squared, x * x + y * y, out=features[:, 0])
-    np.multiply(squared, x, out=features[:, 1])
-    np.multiply(squared, y, out=features[:, 2])
-    features[:, 3] = squared
+    squared = features[:, 3]
+    np.multiply(weights, weights, out=squared)
+    np.multiply(x, squared, out=features[:, 1])
+    np.multiply(y, squared, out=features[:, 2])
+    np.multiply(features[:, 1], x, out=features[:, 0])
+    features[:, 0] += features[:, 2] * y
+    # a missing point is NaN, and NaN times a zero weight is still NaN
+    np.copyto(features[:, :3], 0.0, where=~(weights > 0)[:, None, :])
     return features
 
 
@@ -174,19 +176,40 @@ def _solve_normal(normal: np.ndarray, n_views: np.ndarray) -> np.ndarray:
     than two of the (N,) ``n_views`` saw the point or the system is degenerate."""
     m00, m01, m02, b0, m11, m12, b1, m22, b2 = normal
     # Adjugate of the symmetric 3x3 block, for the inhomogeneous solution with w = 1.
-    c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
-    c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
-    determinant = m00 * c00 + m01 * c01 + m02 * c02
+    c00, c01, c02 = (
+        _minor(m11, m22, m12, m12),
+        _minor(m02, m12, m01, m22),
+        _minor(m01, m12, m02, m11),
+    )
+    c11, c12, c22 = (
+        _minor(m00, m22, m02, m02),
+        _minor(m01, m02, m00, m12),
+        _minor(m00, m11, m01, m01),
+    )
+    determinant = m00 * c00
+    determinant += m01 * c01
+    determinant += m02 * c02
     points = np.empty((normal.shape[1], 3))
     with np.errstate(divide="ignore", invalid="ignore"):
-        inverse = -1.0 / determinant
-        points[:, 0] = (c00 * b0 + c01 * b1 + c02 * b2) * inverse
-        points[:, 1] = (c01 * b0 + c11 * b1 + c12 * b2) * inverse
-        points[:, 2] = (c02 * b0 + c12 * b1 + c22 * b2) * inverse
+        inverse = np.divide(-1.0, determinant)
+        for axis, (first, second, third) in enumerate(
+            ((c00, c01, c02), (c01, c11, c12), (c02, c12, c22))
+        ):
+            coordinate = first * b0
+            coordinate += second * b1
+            coordinate += third * b2
+            np.multiply(coordinate, inverse, out=points[:, axis])
         trace = m00 + m11 + m22
         solvable = (n_views >= 2) & (np.abs(determinant) > 1e-12 * trace * trace * trace)
     points[~solvable] = np.nan
     return points
+
+
+def _minor(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """a b - c d, with one temporary."""
+    value = a * b
+    value -= c * d
+    return value
 
 
 def essential_between(extrinsic1: np.ndarray, extrinsic2: np.ndarray) -> np.ndarray:
