@@ -56,7 +56,8 @@ def worker(arguments: argparse.Namespace) -> None:
     # train() would choose NCCL for a GPU; a group already made is the one it uses
     dist.init_process_group(arguments.backend)
     cache, run = (Path(path) for path in arguments.worker)
-    samples = arguments.samples or len(np.load(cache / "labels.npz")["targets"])
+    samples_of_cache = len(np.load(cache / "labels.npz")["targets"])
+    samples = arguments.samples or samples_of_cache
     options = TrainingOptions(
         epochs=1,
         batch_size=arguments.batch,
@@ -65,7 +66,6 @@ def worker(arguments: argparse.Namespace) -> None:
         device="cuda" if arguments.device.startswith("cuda") else "cpu",
         workers=arguments.workers,
     )
-    samples_of_cache = len(np.load(cache / "labels.npz")["targets"])
     train(cache, run, options, indices=np.arange(samples) % samples_of_cache)
     dist.destroy_process_group()
 

@@ -108,8 +108,7 @@ def calibrate_people(
         offsets = TimeOffsets(np.where(small, 0.0, offsets.offsets_s), offsets.residual_px,
                               offsets.timed_against)  # fmt: skip
     else:
-        known = np.asarray(known_offsets_s, dtype=float)
-        offsets = TimeOffsets(known, np.full(n_cameras, np.nan), np.full(n_cameras, -1))
+        offsets = _not_estimated(np.asarray(known_offsets_s, dtype=float))
     try:
         result, frames = _calibrate_at(history, raw, people, offsets, cameras, options)
     except CalibrationError as error:
@@ -125,11 +124,15 @@ def calibrate_people(
             error,
         )
         rejected = offsets.offsets_s
-        none = np.zeros(n_cameras)
-        offsets = TimeOffsets(none, np.full(n_cameras, np.nan), np.full(n_cameras, -1))
+        offsets = _not_estimated(np.zeros(n_cameras))
         result, frames = _calibrate_at(history, raw, people, offsets, cameras, options)
         return PeopleCalibration(result, offsets, people, frames, rejected)
     return PeopleCalibration(result, offsets, people, frames)
+
+
+def _not_estimated(offsets_s: np.ndarray) -> TimeOffsets:
+    """(C,) offsets taken as given: no residual, timed against no camera."""
+    return TimeOffsets(offsets_s, np.full(len(offsets_s), np.nan), np.full(len(offsets_s), -1))
 
 
 def _calibrate_at(history, raw, people, offsets: TimeOffsets, cameras, options):
