@@ -176,14 +176,21 @@ def test_scale_camera_keeps_its_distance_from_the_fixed_camera(problem):
     assert np.nanmax(result.residuals_px) < 1e-6
 
 
-@pytest.mark.parametrize("loss", ["linear", "huber", "soft_l1", "cauchy"])
-def test_every_loss_converges_on_noise_free_data(problem, loss):
+@pytest.mark.parametrize("loss", ["linear", "huber", "soft_l1", "cauchy", "arctan"])
+def test_every_loss_converges_on_noise_free_data_from_every_start(problem, loss):
+    # Many starts, not one: from a single start cauchy converged on one machine and stopped in
+    # a local minimum (208 px) on another; ungraduated, it failed 27 of 40 of these seeds.
     extrinsics, points, observed, focal = problem
-    start_extrinsics, start_points = _perturbed(extrinsics, points, np.random.default_rng(5))
-    result = bundle_adjust(
-        start_extrinsics, start_points, observed, np.ones((4, N_POINTS)), focal, loss=loss
-    )
-    assert np.nanmax(result.residuals_px) < 1e-6
+    worst = []
+    for seed in range(12):
+        start_extrinsics, start_points = _perturbed(
+            extrinsics, points, np.random.default_rng(seed)
+        )
+        result = bundle_adjust(
+            start_extrinsics, start_points, observed, np.ones((4, N_POINTS)), focal, loss=loss
+        )
+        worst.append(np.nanmax(result.residuals_px))
+    assert max(worst) < 1e-6, [f"{value:.3g}" for value in worst]
 
 
 def test_default_robust_loss_shrugs_off_gross_outliers_that_drag_least_squares(problem):
