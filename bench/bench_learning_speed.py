@@ -169,8 +169,9 @@ def node_inference(
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
     deadline = time.monotonic() + 60
+    publishers = (image_publisher, info_publisher, pose_publisher)
     while (
-        image_publisher.get_subscription_count() == 0
+        any(publisher.get_subscription_count() == 0 for publisher in publishers)
         or source.count_publishers(f"{camera.name}/pose3d") == 0
     ):
         if time.monotonic() > deadline or node.poll() is not None:
@@ -189,24 +190,45 @@ def node_inference(
         )
         for image in images
     ]
-    started, warmed = None, 0
-    for index, (image, pose) in enumerate(zip(images, poses)):
+
+    def send(index: int) -> None:
+        image, pose = images[index], poses[index]
         message_header = conversions.header(time.time_ns(), image.header.frame_id)
         image.header = info.header = pose.header = message_header
         info_publisher.publish(info)
         pose_publisher.publish(pose)
+        image_publisher.publish(image)
+
+    # Warm-up until the node answers: a matched subscription does not mean its first messages
+    # arrive, and a frame sent before the node has camera_info gets no answer at all (the loop
+    # below once waited 10 s on each such frame and the step ran out of time).
+    while not latencies:
+        if time.monotonic() > deadline or node.poll() is not None:
+            raise RuntimeError("the inference node answered no frame in 60 s")
+        send(0)
+        with answered:
+            answered.wait_for(lambda: bool(latencies), 1.0)
+    for index in range(1, 5):  # a few more: the first answers are the slowest
+        send(index)
+        with answered:
+            answered.wait_for(lambda i=index: len(latencies) > i, 5.0)
+    with answered:
+        latencies[:] = []
+    lost = 0  # frames the node dropped (its queue, or a message DDS lost): never answered
+    started = time.perf_counter()
+    for index in range(5, len(images)):
         # At most two unanswered: one in the model, one in the node's queue of two. With
         # three, the answer to one reached this process and the next image the node before
         # its worker had taken the queued one, and the queue dropped a frame.
+        sent = index - 5
         with answered:
-            answered.wait_for(lambda w=warmed, i=index: len(latencies) + w >= i - 1, 10)
-        image_publisher.publish(image)
-        if index == 4:  # the first frames warm up (and camera_info is in)
-            with answered:
-                answered.wait_for(lambda: len(latencies) >= 5, 30)
-                started, warmed, latencies[:] = time.perf_counter(), len(latencies), []
+            if not answered.wait_for(lambda s=sent, n=lost: len(latencies) + n >= s - 1, 2.0):
+                lost += 1
+        send(index)
     with answered:
-        answered.wait_for(lambda: len(latencies) + warmed >= len(images), 10)
+        answered.wait_for(lambda: len(latencies) + lost >= len(images) - 5, 5.0)
+    if lost:
+        print(f"inference node: {lost} frames got no answer", file=sys.stderr)
     rate = len(latencies) / (time.perf_counter() - started)
     time.sleep(1.5)  # one more diagnostics message, with every frame in it
     print(f"inference node diagnostics: {diagnostics}", file=sys.stderr)
