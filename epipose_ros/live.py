@@ -80,7 +80,9 @@ def run_live(
     if inference_camera not in cameras:
         raise ValueError(f"--inference-camera {inference_camera} is not one of {list(cameras)}")
     import rclpy  # the CLI imports this module; rclpy only when the nodes run
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
+
+    from .spin import ended_by_shutdown
 
     arguments = [*(["--params-file", params_file] if params_file else []), *ros_arguments]
     rclpy.init(args=["epipose_live", *(["--ros-args", *arguments] if arguments else [])])
@@ -97,29 +99,28 @@ def run_live(
         executor.add_node(node)
 
     try:
-        names = list(dict.fromkeys(nodes))
-        checkpoint = _awaited_checkpoint(names, params_file)
-        for name in names:
-            if name != "inference" or checkpoint is None:
-                start(name)
-        logger = rclpy.logging.get_logger("epipose_live")
-        logger.info(f"{', '.join(names)} on {', '.join(cameras)}")
-        if checkpoint is not None:
-            # The trainer beside it writes the model: the inference node starts once it exists.
-            logger.info(f"inference: starts once {checkpoint} exists (the trainer writes it)")
-            watcher = rclpy.create_node("epipose_live")
-            executor.add_node(watcher)
-            started.insert(0, watcher)
+        with ended_by_shutdown():
+            names = list(dict.fromkeys(nodes))
+            checkpoint = _awaited_checkpoint(names, params_file)
+            for name in names:
+                if name != "inference" or checkpoint is None:
+                    start(name)
+            logger = rclpy.logging.get_logger("epipose_live")
+            logger.info(f"{', '.join(names)} on {', '.join(cameras)}")
+            if checkpoint is not None:
+                # The trainer beside it writes the model: the inference node starts once it exists.
+                logger.info(f"inference: starts once {checkpoint} exists (the trainer writes it)")
+                watcher = rclpy.create_node("epipose_live")
+                executor.add_node(watcher)
+                started.insert(0, watcher)
 
-            def start_inference() -> None:
-                if checkpoint.exists():
-                    timer.cancel()
-                    start("inference")
+                def start_inference() -> None:
+                    if checkpoint.exists():
+                        timer.cancel()
+                        start("inference")
 
-            timer = watcher.create_timer(1.0, start_inference)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+                timer = watcher.create_timer(1.0, start_inference)
+            executor.spin()
     finally:
         executor.shutdown(timeout_sec=5)
         for node in reversed(started):

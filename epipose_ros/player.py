@@ -27,7 +27,6 @@ from collections.abc import Callable, Iterable, Sequence
 
 import rclpy
 import rclpy.logging
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -36,6 +35,7 @@ from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
 from epipose_ros.bag import BagError, BagReader, OfferedQoS, message_class
+from epipose_ros.spin import ended_by_shutdown
 
 __all__ = ["BagPlayer", "main", "playback_qos"]
 
@@ -277,25 +277,24 @@ def main(args: Sequence[str] | None = None) -> None:
     player = None
     failure = None
     try:
-        player = BagPlayer(
-            arguments.bag,
-            rate=arguments.rate,
-            loop=arguments.loop,
-            clock=arguments.clock is not None,
-            clock_hz=arguments.clock or 40.0,
-            topics=arguments.topics,
-            start_delay_s=arguments.delay,
-        )
-        player.get_logger().info(
-            f"playing {arguments.bag} at rate {arguments.rate}: {', '.join(player.topics)}"
-        )
-        player.start()
-        rclpy.spin_until_future_complete(player, player.finished)
-        if player.finished.done() and player.error is None:
-            player.get_logger().info(f"published {player.published} messages")
-        failure = player.error
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        with ended_by_shutdown():
+            player = BagPlayer(
+                arguments.bag,
+                rate=arguments.rate,
+                loop=arguments.loop,
+                clock=arguments.clock is not None,
+                clock_hz=arguments.clock or 40.0,
+                topics=arguments.topics,
+                start_delay_s=arguments.delay,
+            )
+            player.get_logger().info(
+                f"playing {arguments.bag} at rate {arguments.rate}: {', '.join(player.topics)}"
+            )
+            player.start()
+            rclpy.spin_until_future_complete(player, player.finished)
+            if player.finished.done() and player.error is None:
+                player.get_logger().info(f"published {player.published} messages")
+            failure = player.error
     except (BagError, ValueError) as error:
         failure = error
         rclpy.logging.get_logger("epipose_bag_player").error(str(error))

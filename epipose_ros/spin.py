@@ -5,13 +5,16 @@ from __future__ import annotations
 import os
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import rclpy
+from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 
-__all__ = ["spin_node"]
+__all__ = ["ended_by_shutdown", "spin_node"]
 
 # After Ctrl-C or SIGTERM, rclpy's teardown of a node waits in the middleware. Once (one of six
 # inference node runs of a bench) Fast DDS spun there at full CPU for good and the process never
@@ -30,15 +33,32 @@ def spin_node(
     rclpy.init(args=args)
     node = None
     try:
-        node = make_node()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        with ended_by_shutdown():
+            node = make_node()
+            rclpy.spin(node)
     finally:
         _exit_if_still_here_after(shutdown_limit_s)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+@contextmanager
+def ended_by_shutdown(context: Context | None = None) -> Iterator[None]:
+    """Let Ctrl-C or SIGTERM end the block quietly, however the executor learns of it.
+
+    rclpy's executor checks the context, then builds its wait set on it: a signal that shuts
+    the context down between the two makes the wait set raise RCLError ("the given context is
+    not valid") instead of ExternalShutdownException (``epipose live`` once exited 2 with it on
+    SIGTERM). That error is the same shutdown; with the context still up it is re-raised.
+    """
+    try:
+        yield
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except rclpy_implementation.RCLError:
+        if rclpy.ok(context=context):
+            raise
 
 
 def _exit_if_still_here_after(seconds: float) -> None:

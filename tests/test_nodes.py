@@ -563,3 +563,34 @@ def test_a_full_backlog_counts_the_sets_it_drops(ros, scene):
         source.publish(scene, frame)
     assert wait_for(lambda: node.counts["sets"] == 8)
     assert node.counts["backlog_dropped"] == 5 and len(node._backlog) == 3
+
+
+def test_a_shutdown_that_lands_while_the_executor_builds_its_wait_set_ends_quietly():
+    # The race `epipose live` lost on SIGTERM: spin() checked the context, a signal shut it
+    # down, and the wait set built on it raised RCLError instead of ExternalShutdownException.
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.impl.implementation_singleton import rclpy_implementation
+
+    from epipose_ros.spin import ended_by_shutdown
+
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("shutdown_race", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    rclpy.shutdown(context=context)
+    with pytest.raises(rclpy_implementation.RCLError, match="context is not valid"):
+        executor.spin_once(timeout_sec=0.1)  # what the executor meets in the race
+    with ended_by_shutdown(context):
+        executor.spin_once(timeout_sec=0.1)
+    node.destroy_node()
+
+    live = Context()
+    rclpy.init(context=live)
+    try:  # with the context up the same error is a real one, and is raised
+        with pytest.raises(rclpy_implementation.RCLError), ended_by_shutdown(live):
+            raise rclpy_implementation.RCLError("failed for another reason")
+    finally:
+        rclpy.try_shutdown(context=live)
