@@ -6,6 +6,10 @@ INSTALLED := $(VENV)/.installed
 # This machine keeps these torch builds on disk; elsewhere set TORCH_SPEC (e.g. TORCH_SPEC=torch).
 TORCH_SPEC ?= torch==2.14.1 torchvision==0.29.1
 EXTRAS ?= ros,learn,mediapipe,dev,bench,onnx
+# The tested set of versions `make venv` installs; `make lock` refreshes it on purpose. Torch and
+# its CUDA wheels are TORCH_SPEC's, tf2_msgs is built here: neither is in the file.
+LOCK := constraints.txt
+LOCK_EXCLUDES := ^(torch|torchvision|triton|nvidia-|cuda-|tf2.msgs)
 # The main job: real footage (Pose2Sim's demo, 4 cameras) with the real BlazePose detector,
 # scored against the rig's Qualisys calibration by the pipeline itself (epipose eval's code, the
 # same figures `epipose eval OUT` prints). `make demo-synthetic`: the rendered demo bag.
@@ -15,15 +19,15 @@ DEMO_OUT ?= out/demo
 SYNTHETIC_BAG ?= bags/demo.mcap
 SYNTHETIC_OUT ?= out/demo_synthetic
 
-.PHONY: demo demo-synthetic test venv clean
+.PHONY: demo demo-synthetic test venv lock clean
 
 venv: $(INSTALLED)
 
-$(INSTALLED): setup.py setup.cfg
+$(INSTALLED): setup.py setup.cfg $(LOCK)
 	test -x $(PYTHON) || python3 -m venv $(VENV)
 	$(PYTHON) -m pip install --quiet --upgrade pip
 	$(PYTHON) -m pip install --quiet $(TORCH_SPEC)
-	$(PYTHON) -m pip install --quiet -e '.[$(EXTRAS)]'
+	$(PYTHON) -m pip install --quiet -c $(LOCK) -e '.[$(EXTRAS)]'
 	$(PYTHON) tools/build_interfaces.py  # tf2_msgs: no wheel on PyPI (see the script)
 	touch $(INSTALLED)
 
@@ -37,6 +41,19 @@ demo-synthetic: $(INSTALLED)
 
 test: $(INSTALLED)
 	$(PYTHON) -m pytest -q
+
+# A fresh venv from setup.py's open ranges, then its versions into $(LOCK): run it on purpose,
+# then `make test`, and commit the file with what changed.
+lock:
+	rm -rf .venv-lock
+	python3 -m venv .venv-lock
+	.venv-lock/bin/python -m pip install --quiet --upgrade pip
+	.venv-lock/bin/python -m pip install --quiet $(TORCH_SPEC)
+	.venv-lock/bin/python -m pip install --quiet -e '.[$(EXTRAS)]'
+	.venv-lock/bin/python -m pip check
+	{ echo "# The tested set of versions make venv installs (make lock refreshes it; see the Makefile)."; \
+	  .venv-lock/bin/python -m pip freeze --exclude-editable | grep -v -E '$(LOCK_EXCLUDES)'; } > $(LOCK)
+	rm -rf .venv-lock
 
 clean:
 	rm -rf $(VENV) out build *.egg-info

@@ -23,7 +23,8 @@ setup(
         "numpy>=1.24",
         "scipy>=1.10",
         "scikit-learn>=1.3",
-        "opencv-python-headless>=4.8",
+        # mediapipe requires this one; one OpenCV package, since each of them writes cv2/
+        "opencv-contrib-python>=4.8",
         "matplotlib>=3.7",
         "pyyaml>=6",
         "tqdm>=4.60",
@@ -34,7 +35,9 @@ setup(
         # Users with an apt ROS 2 Jazzy install leave this out and use the system rclpy.
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
         "learn": ["torch>=2.1", "torchvision>=0.16"],
-        "mediapipe": ["mediapipe==0.10.14"],
+        # the wheel carries BlazePose's two models; ai-edge-litert runs them for the
+        # multi-person detector (mediapipe's own graph is the legacy single-person path)
+        "mediapipe": ["mediapipe==0.10.14", "ai-edge-litert>=2.4"],
         "dev": ["pytest>=7", "hypothesis>=6", "ruff>=0.5", "rosbags>=0.9"],
         "bench": ["aniposelib>=0.5"],
         # onnx 1.23 needs protobuf >= 5, which mediapipe 0.10.14 refuses (protobuf < 5);
