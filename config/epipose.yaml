@@ -5,8 +5,12 @@
 detector:
   ros__parameters:
     cameras: [cam0, cam1, cam2, cam3]
-    backend: mediapipe          # mediapipe | ground_truth | torch
+    backend: mediapipe          # mediapipe | mediapipe_tasks | ground_truth | torch
     max_people: 4               # mediapipe: the most people looked for per image (1: one person)
+    tiles: 3                    # mediapipe: detector windows along the long side, besides the frame
+    detect_every: 10            # mediapipe: frames between detector runs while all are followed
+    landmark_passes: 2          # mediapipe: landmark passes for a new person (1 | 2)
+    tracking_horizon: 30        # mediapipe: frames a lost person is looked for where they were
     image_transport: raw        # raw (sensor_msgs/Image) | compressed
     reliable_images: false      # true to replay a bag without losing frames
     image_queue_depth: 5        # images kept per camera in the subscription (keep last)

@@ -6,10 +6,13 @@ backend's own extra keypoints. A backend instance serves one camera, because vid
 follow the people from frame to frame; a person keeps their id in that camera while seen.
 
 - ``mediapipe``: BlazePose (pose_detection and pose_landmark_full, bundled in mediapipe==0.10.14)
-  through the Tasks PoseLandmarker, up to ``max_people`` people (``epipose_core.blazepose_task``
-  adds the metadata that API needs); ids from :class:`~epipose_core.tracking.PoseTracker`.
-  K = 17 + 22 (BlazePose landmarks 11-32, shoulders to toes, hands included; the face landmarks
-  are left out because BlazePose places them even on a person seen from behind).
+  run with LiteRT for every person in the frame: the detector on the whole frame and on tiles,
+  each person then followed by the landmark model (:mod:`epipose_core.blazepose`); ids are the
+  tracks'. K = 17 + 22 (BlazePose landmarks 11-32, shoulders to toes, hands included; the face
+  landmarks are left out because BlazePose places them even on a person seen from behind).
+- ``mediapipe_tasks``: the same models through mediapipe's Tasks PoseLandmarker (one look at the
+  letterboxed frame; ``epipose_core.blazepose_task`` adds the metadata that API needs), ids from
+  :class:`~epipose_core.tracking.PoseTracker`. It misses people who are small in the frame.
 - ``ground_truth``: projects known 3D joints of every person through the true camera, with
   optional noise (synthetic bags carry both); K = 17; ids are the ground truth's person ids.
 - ``torch``: a 2D pose checkpoint, ours or the authors' MPII model (``epipose_core.models.
@@ -183,6 +186,12 @@ class DetectorSettings:
         checkpoint: the 2D model file of ``torch``.
         device: where ``torch`` runs, 'cpu' or 'cuda[:N]'.
         max_people: the most people ``mediapipe`` looks for in an image (1: one person).
+        tiles: ``mediapipe``: square windows along the long side the person detector also
+            looks through (0: the whole frame only).
+        detect_every: ``mediapipe``: frames between person detector runs while everybody is
+            followed.
+        landmark_passes: ``mediapipe``: landmark passes for a new detection (1 or 2).
+        tracking_horizon: ``mediapipe``: frames a lost person is looked for where they were.
     """
 
     camera: Camera | None = None
@@ -191,6 +200,10 @@ class DetectorSettings:
     checkpoint: str = ""
     device: str = "cpu"
     max_people: int = 4
+    tiles: int = 3
+    detect_every: int = 10
+    landmark_passes: int = 2
+    tracking_horizon: int = 30
 
 
 @dataclass(frozen=True)
@@ -212,6 +225,20 @@ class Backend:
 
 
 def _mediapipe(settings: DetectorSettings) -> PoseDetector:
+    from .blazepose import BlazePoseSettings, MultiPersonBlazePose
+
+    return MultiPersonBlazePose(
+        BlazePoseSettings(
+            max_people=settings.max_people,
+            tiles=settings.tiles,
+            detect_every=settings.detect_every,
+            passes=settings.landmark_passes,
+            tracking_horizon=settings.tracking_horizon,
+        )
+    )
+
+
+def _mediapipe_tasks(settings: DetectorSettings) -> PoseDetector:
     return MediapipeDetector(settings.max_people)
 
 
@@ -230,8 +257,10 @@ def _torch(settings: DetectorSettings) -> PoseDetector:
 BACKENDS: dict[str, Backend] = {
     backend.name: backend
     for backend in (
-        Backend("mediapipe", "BlazePose from the mediapipe wheel, up to max_people people",
-                _mediapipe),
+        Backend("mediapipe", "BlazePose from the mediapipe wheel on LiteRT, every person "
+                "(up to max_people), tiled detection and tracking", _mediapipe),
+        Backend("mediapipe_tasks", "BlazePose through mediapipe's Tasks API (legacy: misses "
+                "small people)", _mediapipe_tasks),
         Backend(
             "ground_truth",
             "the bag's true joints projected through the true camera (synthetic bags)",

@@ -60,6 +60,23 @@ class DetectorNode(Node):
         self.max_people = declare(
             self, "max_people", 4, "mediapipe: the most people looked for in an image", minimum=1
         )
+        self._blazepose = {
+            "tiles": declare(
+                self, "tiles", 3, "mediapipe: detector tiles along the long side", minimum=0
+            ),
+            "detect_every": declare(
+                self, "detect_every", 10, "mediapipe: frames between detector runs while "
+                "everybody is followed", minimum=1,
+            ),
+            "landmark_passes": declare(
+                self, "landmark_passes", 2, "mediapipe: landmark passes for a new person",
+                minimum=1, maximum=2,
+            ),
+            "tracking_horizon": declare(
+                self, "tracking_horizon", 30, "mediapipe: frames a lost person is looked for",
+                minimum=0,
+            ),
+        }  # fmt: skip
         self.device = declare_device(
             self, "torch: 'cpu' or 'cuda[:N]'", check_now=self._backend.needs_checkpoint
         )
@@ -235,6 +252,7 @@ class DetectorNode(Node):
                 checkpoint=self.checkpoint,
                 device=self.device,
                 max_people=self.max_people,
+                **self._blazepose,
             )
             self._detectors[camera] = make_detector(self.backend, settings)
         return self._detectors[camera]

@@ -78,10 +78,10 @@ def _legacy_landmarks(frames: list[np.ndarray]) -> list[np.ndarray | None]:
     return found
 
 
-def _agreement(frames: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def _agreement(frames: list[np.ndarray], backend: str) -> tuple[np.ndarray, np.ndarray]:
     """Per frame, the median distance (px) between the backend's BlazePose landmarks 11-32
     and the legacy path's, and the largest visibility difference."""
-    detector = make_detector("mediapipe", DetectorSettings(max_people=1))
+    detector = make_detector(backend, DetectorSettings(max_people=1))
     legacy = _legacy_landmarks(frames)
     distances, visibility = [], []
     try:
@@ -132,30 +132,33 @@ def test_the_bundle_holds_both_models_with_their_metadata():
             assert (options["mean"], options["std"]) == ([mean], [std]), name
 
 
-def test_max_people_below_one_is_refused():
+@pytest.mark.parametrize("backend", ["mediapipe", "mediapipe_tasks"])
+def test_max_people_below_one_is_refused(backend):
     pytest.importorskip("mediapipe")
     with pytest.raises(ValueError, match="max_people must be 1 or more"):
-        make_detector("mediapipe", DetectorSettings(max_people=0))
+        make_detector(backend, DetectorSettings(max_people=0))
 
 
 # --- accuracy -----------------------------------------------------------------------------
 
 
-def test_one_person_agrees_with_the_legacy_solutions_pose_path_on_the_real_bag():
+@pytest.mark.parametrize("backend", ["mediapipe", "mediapipe_tasks"])
+def test_one_person_agrees_with_the_legacy_solutions_pose_path_on_the_real_bag(backend):
     """bags/real.mcap, cam01 (270x480): the landmarks lie within 3 px (median) of the legacy
     path's, frame by frame (measured: about 1.7 px), visibilities within 0.25."""
     pytest.importorskip("mediapipe")
-    distances, visibility = _agreement(_real_bag_frames("cam01", 15))
+    distances, visibility = _agreement(_real_bag_frames("cam01", 15), backend)
     assert np.median(distances) < 3.0 and distances.max() < 6.0, distances.round(2)
     assert visibility.max() < 0.25, visibility.round(2)
 
 
-def test_one_person_agrees_with_the_legacy_path_at_full_resolution():
+@pytest.mark.parametrize("backend", ["mediapipe", "mediapipe_tasks"])
+def test_one_person_agrees_with_the_legacy_path_at_full_resolution(backend):
     """Demo_SinglePerson cam01 (1088x1920): within 8 px (median) of the legacy path's landmarks
     on 8 frames (measured: about 5 px; the two paths crop the person a little differently from
     the second frame on), visibilities within 0.25."""
     pytest.importorskip("mediapipe")
-    distances, visibility = _agreement(_video("Demo_SinglePerson", "cam01", 0, 8))
+    distances, visibility = _agreement(_video("Demo_SinglePerson", "cam01", 0, 8), backend)
     assert np.median(distances) < 8.0 and distances.max() < 15.0, distances.round(2)
     assert visibility.max() < 0.25, visibility.round(2)
 
