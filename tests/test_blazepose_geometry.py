@@ -16,7 +16,6 @@ from epipose_core.blazepose.geometry import (
     weighted_nms,
 )
 
-
 # --- shapes -------------------------------------------------------------------------------
 
 
