@@ -635,6 +635,7 @@ class CalibrationNode(Node):
             **self._rejections.diagnostic_values(),
             **self.quality,
             **{f"sync/{k}": v for k, v in vars(statistics).items()},
+            **self._left_right_repairs(),
         }
         self._diagnostics.publish(
             conversions.diagnostic_array(
@@ -645,6 +646,16 @@ class CalibrationNode(Node):
                 values,
             )
         )
+
+    def _left_right_repairs(self) -> dict[str, int]:
+        """Per camera, the labelled people whose left and right the other views swapped."""
+        labeler = self._labeler
+        if labeler is None:
+            return {}
+        return {
+            f"left_right_repairs/{camera}": int(count)
+            for camera, count in zip(self.cameras, labeler.left_right_repairs, strict=True)
+        }
 
     def finish(self, timeout_s: float = 120.0) -> None:
         """Emit what the synchroniser still holds and wait for a running calibration."""

@@ -31,6 +31,7 @@ from .association import AssociationOptions, People, associate_tracks
 from .epipolar import normalized_track
 from .frames import person_frames
 from .identities import PersonIdentities
+from .left_right import repair_left_right
 from .multiview import associate_views, essential_table
 from .time_offsets import OffsetOptions, TimeOffsets, estimate_time_offsets
 from .tracks import TrackHistory
@@ -182,6 +183,8 @@ class PeopleLabeler:
         self.association_px = association_px
         self.identities = PersonIdentities()
         self._essentials = essential_table(cameras)
+        # per camera: people whose left and right the other views swapped back
+        self.left_right_repairs = np.zeros(len(cameras), dtype=np.int64)
 
     def label(
         self,
@@ -218,6 +221,14 @@ class PeopleLabeler:
             for camera, row in group.items():
                 points[camera, person] = views[camera][0][row, :N_H36M]
                 confidence[camera, person] = views[camera][1][row, :N_H36M]
+        if groups:
+            repair = repair_left_right(
+                self.cameras, points, confidence,
+                min_confidence=self.options.min_confidence,
+                min_error_px=self.options.max_reprojection_px,
+            )  # fmt: skip
+            points, confidence = repair.points2d, repair.confidence
+            self.left_right_repairs += repair.repairs_per_camera()
         labels = label_frames(self.cameras, points, confidence, self.options) if groups else []
         accepted = [(label, group) for label, group in zip(labels, groups, strict=True)
                     if label.accepted]  # fmt: skip

@@ -1,0 +1,162 @@
+"""Left and right that the views agree on, before a person is triangulated.
+
+A 2D detector now and then swaps a person's left and right in one view (BlazePose does, most
+often on the legs of a person seen from behind or side-on), and the triangulation then mixes
+the left leg of three views with the right leg of the fourth. With a calibrated rig the other
+views settle it: each view's detection is compared, as detected and with its left and right
+swapped (the whole body, the legs alone, the arms alone), with the person triangulated from
+the other views and projected into it, and the swap is kept where it agrees clearly better.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera import Camera
+from ..geometry import triangulate
+from ..metrics import masked_median
+from ..skeleton import H36M_JOINTS
+
+__all__ = ["SWAPS", "LeftRightRepair", "repair_left_right"]
+
+_LEGS = ((4, 1), (5, 2), (6, 3))
+_ARMS = ((11, 14), (12, 15), (13, 16))
+
+
+def _swapping(pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
+    permutation = np.arange(len(H36M_JOINTS))
+    for left, right in pairs:
+        permutation[[left, right]] = right, left
+    return permutation
+
+
+# Hypotheses, by name: the column each H36M joint takes its detection from.
+SWAPS: dict[str, np.ndarray] = {
+    "all": _swapping(_LEGS + _ARMS),
+    "legs": _swapping(_LEGS),
+    "arms": _swapping(_ARMS),
+}
+
+
+@dataclass(frozen=True)
+class LeftRightRepair:
+    """What :func:`repair_left_right` did.
+
+    Attributes:
+        points2d: (C, P, J, 2) the detections, repaired.
+        confidence: (C, P, J) their confidences, moved with them.
+        swaps: (C, P) the swap applied to each view of each person ('' where none).
+    """
+
+    points2d: np.ndarray
+    confidence: np.ndarray
+    swaps: np.ndarray
+
+    def repairs_per_camera(self) -> np.ndarray:
+        """(C,) how many people each camera's detections were repaired for."""
+        return (self.swaps != "").sum(axis=1)
+
+
+def repair_left_right(
+    cameras: list[Camera],
+    points2d: np.ndarray,
+    confidence: np.ndarray,
+    *,
+    min_confidence: float = 0.3,
+    min_error_px: float = 15.0,
+    better_by: float = 0.5,
+    rounds: int = 2,
+) -> LeftRightRepair:
+    """Swap left and right in the views where the other views say so.
+
+    For each view of each person seen by two more views: the person triangulated from the
+    others (robustly) is projected into the view; the median distance over the joints a swap
+    moves (the legs', the arms') decides. A swap is kept when the detection as it is lies more
+    than ``min_error_px`` off there and the swapped one less than ``better_by`` times that. Two rounds: a view repaired in the first helps judge the others.
+
+    Args:
+        cameras: the C calibrated cameras.
+        points2d: (C, P, J, 2) pixels of the H36M joints, NaN where missing.
+        confidence: (C, P, J) confidences; below ``min_confidence`` a joint is unseen.
+    """
+    points2d = np.array(points2d, dtype=float)
+    confidence = np.array(confidence, dtype=float)
+    n_cameras, n_people, n_joints = points2d.shape[:3]
+    if n_joints != len(H36M_JOINTS) or confidence.shape != points2d.shape[:3]:
+        raise ValueError(
+            f"(C, P, {len(H36M_JOINTS)}, 2) points and (C, P, {len(H36M_JOINTS)}) confidences "
+            f"expected, got {points2d.shape} and {confidence.shape}"
+        )
+    swaps = np.full((n_cameras, n_people), "", dtype=object)
+    if n_cameras < 3 or n_people == 0:
+        return LeftRightRepair(points2d, confidence, swaps)
+    for _ in range(rounds):
+        seen = (confidence >= min_confidence) & np.isfinite(points2d).all(-1)  # (C, P, J)
+        masked = np.where(seen[..., None], points2d, np.nan)
+        weights = np.where(seen, confidence, 0.0)
+        decided = []
+        for camera in range(n_cameras):
+            others = weights.copy()
+            others[camera] = 0.0
+            from_others = triangulate(masked, cameras, others, method="robust")  # (P, J, 3)
+            expected = cameras[camera].project(from_others)  # (P, J, 2)
+            decided.append(_best_swap(masked[camera], seen[camera], expected, min_error_px,
+                                      better_by))  # fmt: skip
+        changed = False
+        for camera, chosen in enumerate(decided):
+            for person, name in enumerate(chosen):
+                if not name:
+                    continue
+                order = SWAPS[name]
+                points2d[camera, person] = points2d[camera, person, order]
+                confidence[camera, person] = confidence[camera, person, order]
+                previous = swaps[camera, person]
+                if previous == name:  # swapped back: as detected after all
+                    swaps[camera, person] = ""
+                else:
+                    swaps[camera, person] = f"{previous}+{name}" if previous else name
+                changed = True
+        if not changed:
+            break
+    return LeftRightRepair(points2d, confidence, swaps)
+
+
+def _best_swap(
+    detected: np.ndarray,
+    seen: np.ndarray,
+    expected: np.ndarray,
+    min_error_px: float,
+    better_by: float,
+) -> list[str]:
+    """Per person, the swap of :data:`SWAPS` that brings the (P, J, 2) detections onto the
+    (P, J, 2) projections of the others' triangulation, or ''. Each swap is judged on the
+    joints it moves (a median over the whole body would not see the legs alone swapped); legs
+    and arms both swapped are the whole body."""
+    wins = {}
+    for name in ("legs", "arms"):
+        order = SWAPS[name]
+        moved = order != np.arange(len(order))
+        as_detected = _median_distance(detected[:, moved], seen[:, moved], expected[:, moved])
+        swapped = _median_distance(
+            detected[:, order][:, moved], seen[:, order][:, moved], expected[:, moved]
+        )
+        wins[name] = (
+            np.isfinite(as_detected)
+            & (as_detected > min_error_px)
+            & (swapped < better_by * as_detected)
+        )
+    chosen = []
+    for legs, arms in zip(wins["legs"], wins["arms"], strict=True):
+        chosen.append("all" if legs and arms else "legs" if legs else "arms" if arms else "")
+    return chosen
+
+
+def _median_distance(detected: np.ndarray, seen: np.ndarray, expected: np.ndarray) -> np.ndarray:
+    """(P,) median pixel distance over the joints seen and triangulated; inf with fewer than 3
+    such joints (too few to judge)."""
+    distance = np.linalg.norm(detected - expected, axis=-1)  # (P, J)
+    usable = seen & np.isfinite(distance)
+    medians = masked_median(np.where(usable, distance, 0.0), usable)
+    return np.where(usable.sum(axis=1) >= 3, medians, np.inf)
