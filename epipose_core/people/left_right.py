@@ -74,7 +74,8 @@ def repair_left_right(
     For each view of each person seen by two more views: the person triangulated from the
     others (robustly) is projected into the view; the median distance over the joints a swap
     moves (the legs', the arms') decides. A swap is kept when the detection as it is lies more
-    than ``min_error_px`` off there and the swapped one less than ``better_by`` times that. Two rounds: a view repaired in the first helps judge the others.
+    than ``min_error_px`` off there and the swapped one less than ``better_by`` times that.
+    Two rounds: a view repaired in the first helps judge the others.
 
     Args:
         cameras: the C calibrated cameras.
