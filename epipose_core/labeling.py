@@ -168,22 +168,6 @@ class CorrespondenceBuffer:
             self._confidence = self._confidence[::2]
         return True
 
-    def with_frames(self, points2d: np.ndarray, confidence: np.ndarray) -> CorrespondenceBuffer:
-        """A buffer like this one holding (C, F, K, 2) pixels and (C, F, K) confidences as
-        they are, no frame filtered: this buffer's frames, edited."""
-        if (
-            points2d.shape[:2] != (self.n_cameras, len(self))
-            or confidence.shape != points2d.shape[:3]
-        ):
-            raise ValueError(
-                f"({self.n_cameras}, {len(self)}, K, 2) frames expected, got {points2d.shape}"
-            )
-        edited = CorrespondenceBuffer(self.n_cameras, self.options)
-        edited._points = [frame.copy() for frame in np.moveaxis(points2d, 1, 0)]
-        edited._confidence = [frame.copy() for frame in np.moveaxis(confidence, 1, 0)]
-        edited.frames_seen = self.frames_seen
-        return edited
-
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         """(C, F, K, 2) pixels and (C, F, K) confidences of the frames kept."""
         if not self._points:

@@ -31,7 +31,7 @@ from .association import AssociationOptions, People, associate_tracks
 from .epipolar import normalized_track
 from .frames import person_frames
 from .identities import PersonIdentities
-from .left_right import repair_left_right, swapped_columns
+from .left_right import repair_left_right
 from .multiview import associate_views, essential_table
 from .time_offsets import OffsetOptions, TimeOffsets, estimate_time_offsets
 from .tracks import TrackHistory
@@ -150,36 +150,7 @@ def _calibrate_at(history, raw, people, offsets: TimeOffsets, cameras, options):
         np.round(1e3 * offsets.offsets_s, 1).tolist(),
         len(buffer),
     )
-    first = calibrate_from_buffer(buffer, cameras, options)
-    # Once calibrated, the views say where the detector swapped left and right; the rig is
-    # calibrated again from the repaired frames (the first pass's robust loss only discounts
-    # the swapped limbs).
-    repaired, repairs = _repaired_buffer(buffer, first.cameras, options)
-    if not repairs:
-        return first, len(buffer)
-    logger.info("left and right swapped back in %d camera-frames; calibrating again", repairs)
-    try:
-        return calibrate_from_buffer(repaired, cameras, options), len(buffer)
-    except CalibrationError as error:
-        logger.warning("the repaired frames did not calibrate (%s): keeping the first pass", error)
-        return first, len(buffer)
-
-
-def _repaired_buffer(
-    buffer: CorrespondenceBuffer, calibrated: list[Camera], options: LabelingOptions
-) -> tuple[CorrespondenceBuffer, int]:
-    """The buffer's frames with left and right swapped back where the calibrated views say so,
-    and how many camera-frames were repaired."""
-    points, confidence = buffer.arrays()  # (C, F, K, 2), (C, F, K)
-    repair = repair_left_right(
-        calibrated, points[:, :, :N_H36M], confidence[:, :, :N_H36M],
-        min_confidence=options.min_confidence, min_error_px=options.max_reprojection_px,
-    )  # fmt: skip
-    for camera, frame in zip(*np.nonzero(repair.swaps != ""), strict=True):
-        order = swapped_columns(points.shape[2], repair.swaps[camera, frame])
-        points[camera, frame] = points[camera, frame, order]
-        confidence[camera, frame] = confidence[camera, frame, order]
-    return buffer.with_frames(points, confidence), int((repair.swaps != "").sum())
+    return calibrate_from_buffer(buffer, cameras, options), len(buffer)
 
 
 @dataclass(frozen=True)

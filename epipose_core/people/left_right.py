@@ -19,7 +19,7 @@ from ..geometry import triangulate
 from ..metrics import masked_median
 from ..skeleton import H36M_JOINTS
 
-__all__ = ["SWAPS", "LeftRightRepair", "repair_left_right", "swapped_columns"]
+__all__ = ["SWAPS", "LeftRightRepair", "repair_left_right"]
 
 _LEGS = ((4, 1), (5, 2), (6, 3))
 _ARMS = ((11, 14), (12, 15), (13, 16))
@@ -38,36 +38,6 @@ SWAPS: dict[str, np.ndarray] = {
     "legs": _swapping(_LEGS),
     "arms": _swapping(_ARMS),
 }
-
-
-# BlazePose's body landmarks 11-32 (the columns after the H36M joints): left odd, right even;
-# 11-22 shoulders to thumbs, 23-32 hips to toes.
-_BODY_FIRST = 11
-_BODY_ARMS = tuple((left, left + 1) for left in range(11, 23, 2))
-_BODY_LEGS = tuple((left, left + 1) for left in range(23, 33, 2))
-
-
-def swapped_columns(n_keypoints: int, name: str) -> np.ndarray:
-    """(K,) the column order that applies swap ``name`` ('legs', 'arms', 'all', or several
-    joined by '+') to rows of K = 17 H36M joints, or 17 + 22 BlazePose body landmarks."""
-    order = np.arange(n_keypoints)
-    for part in name.split("+"):
-        order = order[_swap_order(n_keypoints, part)]
-    return order
-
-
-def _swap_order(n_keypoints: int, name: str) -> np.ndarray:
-    order = np.arange(n_keypoints)
-    order[: len(H36M_JOINTS)] = SWAPS[name]
-    if n_keypoints == len(H36M_JOINTS):
-        return order
-    if n_keypoints != len(H36M_JOINTS) + 22:
-        raise ValueError(f"rows of 17 or 17 + 22 keypoints expected, got {n_keypoints}")
-    pairs = {"legs": _BODY_LEGS, "arms": _BODY_ARMS, "all": _BODY_LEGS + _BODY_ARMS}[name]
-    for left, right in pairs:
-        column = len(H36M_JOINTS) - _BODY_FIRST
-        order[[column + left, column + right]] = column + right, column + left
-    return order
 
 
 @dataclass(frozen=True)
