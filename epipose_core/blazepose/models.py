@@ -13,7 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["LandmarkOutput", "TfliteModel", "landmark_model", "person_detector", "wheel_model"]
+__all__ = [
+    "LandmarkOutput",
+    "TfliteModel",
+    "landmark_model",
+    "person_detector",
+    "refined_by_heatmap",
+    "wheel_model",
+]
 
 _WHEEL = "mediapipe==0.10.14"
 _DETECTOR = "modules/pose_detection/pose_detection.tflite"
@@ -78,12 +85,50 @@ class LandmarkOutput:
     """The landmark model's answer for one region: (39, 2) points in crop pixels, (39,)
     visibility and presence probabilities, and the person's presence probability."""
 
-    def __init__(self, outputs: dict[str, np.ndarray]):
+    def __init__(self, outputs: dict[str, np.ndarray], input_size: int = 256):
         raw = outputs["Identity"].reshape(39, 5)
-        self.points = raw[:, :2].astype(float)
+        self.points = refined_by_heatmap(raw[:, :2].astype(float), outputs["Identity_3"],
+                                         input_size)  # fmt: skip
         self.visibility = _sigmoid(raw[:, 3])
         self.presence = _sigmoid(raw[:, 4])
         self.person = float(_sigmoid(outputs["Identity_1"].reshape(-1)[0]))
+
+
+def refined_by_heatmap(
+    points: np.ndarray,
+    heatmap: np.ndarray,
+    input_size: int,
+    kernel: int = 7,
+    min_confidence: float = 0.5,
+) -> np.ndarray:
+    """(J, 2) landmarks in input pixels moved to the confidence-weighted mean of their
+    heatmap's (kernel x kernel) cells about them, where the heatmap is confident there
+    (MediaPipe's RefineLandmarksFromHeatmap step: the regressed landmarks alone are coarser).
+
+    Args:
+        points: (J, 2) regressed landmarks in input pixels.
+        heatmap: (H, W, J) logits.
+    """
+    height, width, n_joints = heatmap.shape
+    refined = points.copy()
+    half = (kernel - 1) // 2
+    cells = (points / input_size * [width, height]).astype(int)  # (J, 2) column, row
+    for joint in range(min(n_joints, len(points))):
+        column, row = cells[joint]
+        if not (0 <= column < width and 0 <= row < height):
+            continue
+        rows = slice(max(0, row - half), min(height, row + half + 1))
+        columns = slice(max(0, column - half), min(width, column + half + 1))
+        confidence = _sigmoid(heatmap[rows, columns, joint])
+        if confidence.max() < min_confidence:
+            continue
+        grid_rows, grid_columns = np.mgrid[rows, columns]
+        total = confidence.sum()
+        refined[joint] = [
+            (grid_columns * confidence).sum() / total / width * input_size,
+            (grid_rows * confidence).sum() / total / height * input_size,
+        ]
+    return refined
 
 
 def _sigmoid(logits: np.ndarray) -> np.ndarray:
