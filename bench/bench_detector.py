@@ -58,13 +58,23 @@ def _draw(frame: np.ndarray, found, path: Path) -> None:
     cv2.imwrite(str(path), cv2.resize(shown, None, fx=0.4, fy=0.4))
 
 
-def camera_run(video: Path, frames: int, draw: Path | None, tasks: bool) -> dict:
-    """One camera's figures (see the module's text)."""
+def camera_run(
+    video: Path, frames: int, draw: Path | None, tasks: bool
+) -> tuple[dict, np.ndarray, np.ndarray]:
+    """One camera's figures (see the module's text), and its first person's (F, 17, 2) H36M
+    joints and (F, 17) confidences (NaN and 0 where nobody was found)."""
     detector = MultiPersonBlazePose(BlazePoseSettings(threads=1))
     legacy = MediapipeDetector(max_people=4) if tasks else None
     people, legacy_people, tracked_ms, untracked_ms, ids = [], [], [], [], set()
+    first_points = np.full((frames, 17, 2), np.nan)
+    first_confidence = np.zeros((frames, 17))
     for index, frame in enumerate(_frames(video, frames)):
         found = detector.detect(frame, index * _FRAME_NS)
+        if len(found.ids):
+            first_points[index], first_confidence[index] = (
+                found.points[0, :17],
+                found.confidence[0, :17],
+            )
         cost = detector.last_cost
         (untracked_ms if cost.detected else tracked_ms).append(1e3 * cost.seconds)
         people.append(len(found.ids))
@@ -91,7 +101,48 @@ def camera_run(video: Path, frames: int, draw: Path | None, tasks: bool) -> dict
     }
     if legacy is not None:
         result["tasks_frames_with_n_people"] = np.bincount(legacy_people, minlength=3).tolist()
-    return result
+    return result, first_points, first_confidence
+
+
+def left_right_through_qualisys(
+    points: np.ndarray, confidence: np.ndarray, qualisys: Path, calibration: Path | None
+) -> dict:
+    """Demo_SinglePerson's (C, F, 17, 2) detections triangulated through the Qualisys rig and
+    reprojected: the median pixel error per frame, as detected and after
+    :func:`repair_left_right` judged with the Qualisys rig (and with ``calibration``, a
+    self-calibration, when given), in frames 40-69 (where BlazePose swaps sides) and the rest.
+    """
+    from epipose_core.calibration_io import load_calibration
+    from epipose_core.geometry import triangulate
+    from epipose_core.people.left_right import repair_left_right
+
+    by_name = {camera.name: camera for camera in load_calibration(qualisys)}
+    reference = [by_name[name] for name in DEMO_NAMES]
+
+    def errors(points: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+        weights = np.where(confidence >= 0.3, confidence, 0.0)
+        seen = np.where(weights[..., None] > 0, points, np.nan)
+        joints = triangulate(seen, reference, weights, method="dlt")
+        distance = np.stack([c.project(joints) for c in reference]) - seen
+        per_view = np.linalg.norm(distance, axis=-1)  # (C, F, J)
+        return np.nanmedian(per_view.transpose(1, 0, 2).reshape(points.shape[1], -1), axis=1)
+
+    def summary(per_frame: np.ndarray) -> dict:
+        swapping = np.zeros(len(per_frame), bool)
+        swapping[40:70] = True
+        return {"frames_40_69_px": float(np.nanmedian(per_frame[swapping])),
+                "other_frames_px": float(np.nanmedian(per_frame[~swapping]))}  # fmt: skip
+
+    results = {"as_detected": summary(errors(points, confidence))}
+    judges = {"repaired_with_qualisys": reference}
+    if calibration is not None:
+        by_name = {camera.name: camera for camera in load_calibration(calibration)}
+        judges["repaired_with_self_calibration"] = [by_name[name] for name in DEMO_NAMES]
+    for name, cameras in judges.items():
+        repair = repair_left_right(cameras, points, confidence)
+        results[name] = {**summary(errors(repair.points2d, repair.confidence)),
+                         "repairs_per_camera": repair.repairs_per_camera().tolist()}  # fmt: skip
+    return results
 
 
 def main() -> None:
@@ -99,6 +150,9 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--draw", type=Path, default=None, help="folder for drawn frames")
     parser.add_argument("--no-tasks", action="store_true", help="skip the Tasks comparison")
+    parser.add_argument("--calibration", type=Path, default=None,
+                        help="a self-calibration of Demo_SinglePerson to judge left and right "
+                        "with too (epipose pipeline --calibration-out)")  # fmt: skip
     arguments = parser.parse_args()
     if pose2sim_demo() is None:
         print("skipped: no Pose2Sim footage (pip download --no-deps pose2sim needs PyPI)")
@@ -111,12 +165,21 @@ def main() -> None:
         if not folder.is_dir():
             print(f"{demo}: skipped, {folder} is absent (unzip it from the cached wheel)")
             continue
+        points, confidence = [], []
         for camera in DEMO_NAMES:
-            found = camera_run(
+            found, first_points, first_confidence = camera_run(
                 folder / f"{camera}.mp4", arguments.frames, arguments.draw, not arguments.no_tasks
             )
             results[f"{demo}/{camera}"] = found
+            points.append(first_points)
+            confidence.append(first_confidence)
             print(f"{demo}/{camera}: {json.dumps(found)}", flush=True)
+        if demo == "Demo_SinglePerson":
+            qualisys = folder.parent / "calibration" / "Calib.qca.txt"
+            repaired = left_right_through_qualisys(
+                np.stack(points), np.stack(confidence), qualisys, arguments.calibration
+            )
+            print(f"left and right, reprojected through Qualisys: {json.dumps(repaired)}")
     tracked = [r["tracked_ms_median"] for k, r in results.items() if "Multi" in k]
     untracked = [r["untracked_ms_median"] for k, r in results.items() if "Multi" in k]
     if tracked:

@@ -13,7 +13,8 @@ DDS) and is scored with ``epipose eval``'s code or against Qualisys:
   beside the same bag synchronised: each offset recovered, extrinsics and labels.
 - ``multi``: Pose2Sim's real Demo_MultiPerson (4 cameras, 2 people, mediapipe): extrinsics vs
   the Qualisys calibration, and both people labelled in the frames where two cameras see both.
-- ``shifted``: Pose2Sim's real Demo_SinglePerson with cam02's stamps moved by +33 ms: the
+- ``shifted``: Pose2Sim's real Demo_SinglePerson, synchronised and with one camera's stamps
+  moved (``--shifts cam02:33.3 cam03:-25 ...``, one run each; default cam02 +33 ms): each
   offset recovered, extrinsics vs Qualisys.
 """
 
@@ -204,21 +205,36 @@ def _shift_camera(source: Path, target: Path, camera: str, shift_ns: int) -> Non
             writer.write(item.topic, item.message, log_time, qos=qos[item.topic] or None)
 
 
-def shifted(folder: Path) -> dict | None:
+def shifted(folder: Path, shifts: list[tuple[str, float]] | None = None) -> dict | None:
+    """Demo_SinglePerson synchronised, then once per (camera, ms) of ``shifts`` with that
+    camera's clock moved: each offset recovered and the extrinsics vs Qualisys."""
     demo = pose2sim_demo()
     if demo is None:
         return None
-    bag, moved = folder / "single.mcap", folder / "single_shifted.mcap"
+    bag = folder / "single.mcap"
     qualisys = _bag_from_videos(demo, bag)
-    _shift_camera(bag, moved, SHIFTED_CAMERA, round(SHIFT_MS * 1e6))
+    runs = [("synchronised", bag, None, 0.0)]
+    for camera, shift_ms in shifts or [(SHIFTED_CAMERA, SHIFT_MS)]:
+        moved = folder / f"single_{camera}_{shift_ms:+g}ms.mcap"
+        _shift_camera(bag, moved, camera, round(shift_ms * 1e6))
+        runs.append((f"{camera} {shift_ms:+g} ms", moved, camera, shift_ms))
     results = {}
-    for name, source in (("synchronised", bag), ("shifted", moved)):
-        run = _pipeline(source, folder / f"{name}_real_out.mcap", "mediapipe")
+    for name, source, camera, shift_ms in runs:
+        run = _pipeline(source, folder / f"{source.stem}_out.mcap", "mediapipe")
         results[name] = {**_against_qualisys(run["calibration"], qualisys),
                          "offsets_ms": run["offsets_ms"]}  # fmt: skip
-    estimate = results["shifted"]["offsets_ms"][SHIFTED_CAMERA]
-    results["offset_error_ms"] = estimate - SHIFT_MS
+        if camera is not None:  # against cam01: a camera moved earlier becomes camera 0
+            estimated = run["offsets_ms"][camera] - run["offsets_ms"][DEMO_NAMES[0]]
+            results[name]["offset_error_ms"] = estimated - shift_ms
+        print(f"  {name}: {json.dumps(results[name])}", flush=True)
     return results
+
+
+def _shift(text: str) -> tuple[str, float]:
+    camera, _, milliseconds = text.partition(":")
+    if camera not in DEMO_NAMES or not milliseconds:
+        raise argparse.ArgumentTypeError(f"CAMERA:MS with a camera of {DEMO_NAMES}, got {text}")
+    return camera, float(milliseconds)
 
 
 SCENES = {"crowd": crowd, "offsets": offsets, "multi": multi, "shifted": shifted}
@@ -229,6 +245,10 @@ def main() -> None:
     parser.add_argument("--scenes", nargs="+", default=list(SCENES),
                         choices=[*SCENES, "synthetic", "real"])  # fmt: skip
     parser.add_argument("--out", default=None, help="folder for the bags (default: a temp one)")
+    parser.add_argument(
+        "--shifts", nargs="+", type=_shift, default=None, metavar="CAMERA:MS",
+        help="shifted: the clocks to move, one run each (default cam02:33)",
+    )  # fmt: skip
     arguments = parser.parse_args()
     groups = {"synthetic": ["crowd", "offsets"], "real": ["multi", "shifted"]}
     scenes = [s for name in arguments.scenes for s in groups.get(name, [name])]
@@ -240,7 +260,8 @@ def main() -> None:
     for name in scenes:
         started = time.perf_counter()
         try:
-            found = SCENES[name](folder)
+            found = (shifted(folder, arguments.shifts) if name == "shifted"
+                     else SCENES[name](folder))  # fmt: skip
         except SceneError as failure:  # measured too: the next scenes still run
             found = {"failed": str(failure)}
         if found is None:

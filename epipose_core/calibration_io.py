@@ -228,10 +228,12 @@ def write_epipose_json(
     units: str | None = None,
     scale: str | None = None,
     time_offsets_s: list[float] | None = None,
+    time_offsets_note: str | None = None,
 ) -> None:
     """The epipose JSON (see the module's docstring); ``units`` and ``scale`` as in
     :func:`describe_scale`; ``time_offsets_s``: each camera's clock offset against camera 0
-    (its stamp minus camera 0's for one instant), written as the cameras' ``time_offset_s``."""
+    (its stamp minus camera 0's for one instant), written as the cameras' ``time_offset_s``;
+    ``time_offsets_note``: how they were found, or why an estimate was not used."""
     if time_offsets_s is not None and len(time_offsets_s) != len(cameras):
         raise ValueError(f"{len(time_offsets_s)} time offsets for {len(cameras)} cameras")
     units, description = describe_scale(scale, units)
@@ -242,6 +244,7 @@ def write_epipose_json(
         "scale": scale,
         "scale_description": description,
         "world_frame": cameras[0].name,
+        **({} if time_offsets_note is None else {"time_offsets_note": time_offsets_note}),
         "cameras": [
             {
                 "name": camera.name,
@@ -571,6 +574,7 @@ def save_calibration(
     units: str | None = None,
     scale: str | None = None,
     time_offsets_s: list[float] | None = None,
+    time_offsets_note: str | None = None,
 ) -> None:
     """Write by extension: .json (epipose), .toml (Pose2Sim) or .yaml (one camera_info).
 
@@ -580,10 +584,11 @@ def save_calibration(
             epipose JSON records these, but a Pose2Sim TOML, which is metric by definition,
             refuses a calibration known to be in baselines.
         time_offsets_s: each camera's clock offset; only the epipose JSON records it.
+        time_offsets_note: how the offsets were found or why one was not used (epipose JSON).
     """
     name = str(path).lower()
     if name.endswith(".json"):
-        write_epipose_json(path, cameras, units, scale, time_offsets_s)
+        write_epipose_json(path, cameras, units, scale, time_offsets_s, time_offsets_note)
     elif name.endswith(".toml"):
         stated, _ = describe_scale(scale, units)
         if stated not in ("m", UNKNOWN_UNITS):

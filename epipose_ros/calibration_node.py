@@ -446,7 +446,6 @@ class CalibrationNode(Node):
                 self.options,
                 self._known_offsets,
                 self.max_offset_s,
-                min_offset_s=self._sync_settings["slop_ns"] / 1e9,
             )
         except Exception as error:  # the node keeps collecting and may try again
             self.counts["failed_calibrations"] += 1
@@ -476,6 +475,14 @@ class CalibrationNode(Node):
             "time_offsets_ms": [round(1e3 * float(v), 2) for v in offsets],
             "time_offsets": "known" if self._known_offsets is not None else "estimated",
         }
+        if found.ignored_offsets_s is not None:
+            ignored = [round(1e3 * float(v), 2) for v in found.ignored_offsets_s]
+            self.quality["time_offsets_ignored_ms"] = ignored
+            self.quality["time_offsets"] = (
+                f"estimated; {ignored} ms lie below half a frame "
+                f"({1e3 * found.min_offset_s:.1f} ms) and were counted as none"
+            )
+            self.get_logger().info(f"clock offsets: {self.quality['time_offsets']}")
         if found.rejected_offsets_s is not None:
             rejected = [round(1e3 * float(v), 2) for v in found.rejected_offsets_s]
             self.quality["time_offsets"] = (
@@ -535,6 +542,7 @@ class CalibrationNode(Node):
                     units=units,
                     scale=scale,
                     time_offsets_s=None if offsets_s is None else list(offsets_s),
+                    time_offsets_note=self.quality.get("time_offsets"),
                 )
                 self.get_logger().info(f"wrote {self.calibration_file}")
             except (OSError, ValueError) as error:

@@ -52,6 +52,9 @@ class PeopleCalibration:
         frames: person-frames that calibrated (after the motion filter).
         rejected_offsets_s: (C,) estimated offsets the rig did not calibrate with, so that it
             was calibrated with none; None when the offsets were used.
+        ignored_offsets_s: (C,) estimates below ``min_offset_s`` that were counted as none
+            (0 where an offset was kept or none estimated); None when there were none.
+        min_offset_s: the floor the estimates were held to.
     """
 
     result: CalibrationResult
@@ -59,6 +62,8 @@ class PeopleCalibration:
     people: People
     frames: int
     rejected_offsets_s: np.ndarray | None = None
+    ignored_offsets_s: np.ndarray | None = None
+    min_offset_s: float = 0.0
 
 
 def calibrate_people(
@@ -67,7 +72,7 @@ def calibrate_people(
     options: LabelingOptions,
     known_offsets_s: np.ndarray | None = None,
     max_offset_s: float = 0.2,
-    min_offset_s: float = 0.015,
+    min_offset_s: float | None = None,
 ) -> PeopleCalibration:
     """Self-calibrate ``cameras`` (intrinsics as given) from every person in the history.
 
@@ -77,9 +82,10 @@ def calibrate_people(
         options: the node's labelling options (columns, confidence, frames, motion).
         known_offsets_s: (C,) the clock offsets when they are known: no estimation.
         max_offset_s: offsets are searched within +-this.
-        min_offset_s: smaller estimated offsets count as none (the synchroniser's slop: a
-            frame stays in its set anyway, and on low-resolution bags the estimate found
-            spurious offsets of -12.6 and +4.2 ms that made the calibration worse).
+        min_offset_s: smaller estimated offsets count as none; None: half the rig's frame
+            period (8.3 ms at 60 fps). On the low-resolution 30 fps tiny bag the estimate found
+            spurious -12.6 and +4.2 ms that made the calibration worse; a floor of 15 ms (the
+            synchroniser's slop) also hid a real +12.5 ms at 60 fps (estimated 12.4 ms).
 
     Raises:
         CalibrationError: no person seen by two cameras, or what ``calibrate`` raises.
@@ -97,6 +103,7 @@ def calibrate_people(
             "no person was matched between two cameras: the cameras must see the same people "
             "at the same time (check the detections and that camera_info is each camera's own)"
         )
+    ignored = None
     if known_offsets_s is None:
         offsets = estimate_time_offsets(
             people,
@@ -105,7 +112,16 @@ def calibrate_people(
             focal,
             OffsetOptions(max_offset_s=max_offset_s, min_confidence=options.min_confidence),
         )
-        small = np.abs(offsets.offsets_s) < min_offset_s
+        if min_offset_s is None:
+            min_offset_s = 0.5 * float(np.median(periods)) / 1e9
+        small = (np.abs(offsets.offsets_s) < min_offset_s) & (offsets.offsets_s != 0)
+        if small.any():
+            ignored = np.where(small, offsets.offsets_s, 0.0)
+            logger.info(
+                "estimated clock offsets %s ms lie below %.1f ms (half a frame): counted as none",
+                np.round(1e3 * ignored, 1).tolist(),
+                1e3 * min_offset_s,
+            )
         offsets = TimeOffsets(np.where(small, 0.0, offsets.offsets_s), offsets.residual_px,
                               offsets.timed_against)  # fmt: skip
     else:
@@ -127,8 +143,9 @@ def calibrate_people(
         rejected = offsets.offsets_s
         offsets = _not_estimated(np.zeros(n_cameras))
         result, frames = _calibrate_at(history, raw, people, offsets, cameras, options)
-        return PeopleCalibration(result, offsets, people, frames, rejected)
-    return PeopleCalibration(result, offsets, people, frames)
+        return PeopleCalibration(result, offsets, people, frames, rejected, ignored,
+                                 min_offset_s or 0.0)  # fmt: skip
+    return PeopleCalibration(result, offsets, people, frames, None, ignored, min_offset_s or 0.0)
 
 
 def _not_estimated(offsets_s: np.ndarray) -> TimeOffsets:
