@@ -191,7 +191,8 @@ def _shift_camera(source: Path, target: Path, camera: str, shift_ns: int) -> Non
     from epipose_ros.bag import BagReader, BagWriter
 
     reader = BagReader(source)
-    qos = {topic.name: topic.qos_profiles for topic in reader.topics()}
+    topics = reader.topics()
+    qos = {topic.name: topic.qos_profiles for topic in topics}
     items = []
     for item in reader.messages():
         log_time = item.log_time_ns
@@ -201,6 +202,10 @@ def _shift_camera(source: Path, target: Path, camera: str, shift_ns: int) -> Non
             log_time += shift_ns
         items.append((log_time, item))
     with BagWriter(target) as writer:
+        # the topics in the source's order: a camera moved earlier stays where the rig lists
+        # it instead of becoming camera 0 (a live rig's order is its 'cameras' parameter)
+        for topic in topics:
+            writer.add_topic(topic.name, topic.type_name, topic.qos_profiles or None)
         for log_time, item in sorted(items, key=lambda entry: entry[0]):
             writer.write(item.topic, item.message, log_time, qos=qos[item.topic] or None)
 
@@ -224,8 +229,12 @@ def shifted(folder: Path, shifts: list[tuple[str, float]] | None = None) -> dict
         results[name] = {**_against_qualisys(run["calibration"], qualisys),
                          "offsets_ms": run["offsets_ms"]}  # fmt: skip
         if camera is not None:  # against cam01: a camera moved earlier becomes camera 0
-            estimated = run["offsets_ms"][camera] - run["offsets_ms"][DEMO_NAMES[0]]
-            results[name]["offset_error_ms"] = estimated - shift_ms
+            found = run["offsets_ms"]
+            errors = {other: found[other] - found[DEMO_NAMES[0]] - (shift_ms if other == camera
+                                                                     else 0.0)
+                      for other in DEMO_NAMES[1:]}  # fmt: skip
+            results[name]["offset_error_ms"] = errors[camera]
+            results[name]["worst_offset_error_ms"] = max(errors.values(), key=abs)
         print(f"  {name}: {json.dumps(results[name])}", flush=True)
     return results
 
