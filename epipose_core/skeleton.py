@@ -27,6 +27,7 @@ __all__ = [
     "FROM_BLAZEPOSE",
     "MAPPINGS",
     "bone_lengths",
+    "flip_permutation",
     "height_scale",
     "HUMAN_PROPORTIONS",
     "LIMB_BONES",
@@ -66,7 +67,8 @@ H36M_LEFT_RIGHT_PAIRS: tuple[tuple[int, int], ...] = (
 )  # fmt: skip
 
 
-def _flip_permutation(n_joints: int, pairs: tuple[tuple[int, int], ...]) -> tuple[int, ...]:
+def flip_permutation(n_joints: int, pairs: tuple[tuple[int, int], ...]) -> tuple[int, ...]:
+    """The column order that swaps each (left, right) of ``pairs`` among ``n_joints``."""
     permutation = list(range(n_joints))
     for left, right in pairs:
         permutation[left], permutation[right] = right, left
@@ -74,7 +76,7 @@ def _flip_permutation(n_joints: int, pairs: tuple[tuple[int, int], ...]) -> tupl
 
 
 # Index array that swaps left and right joints, for mirrored images.
-H36M_FLIP_PERMUTATION = _flip_permutation(len(H36M_JOINTS), H36M_LEFT_RIGHT_PAIRS)
+H36M_FLIP_PERMUTATION = flip_permutation(len(H36M_JOINTS), H36M_LEFT_RIGHT_PAIRS)
 
 MPII_JOINTS: tuple[str, ...] = (
     "right_ankle", "right_knee", "right_hip", "left_hip", "left_knee", "left_ankle",

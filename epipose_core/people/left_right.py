@@ -17,26 +17,18 @@ import numpy as np
 from ..camera import Camera
 from ..geometry import triangulate
 from ..metrics import masked_median
-from ..skeleton import H36M_JOINTS
+from ..skeleton import H36M_FLIP_PERMUTATION, H36M_JOINTS, H36M_LEFT_RIGHT_PAIRS, flip_permutation
 
 __all__ = ["SWAPS", "LeftRightRepair", "repair_left_right"]
 
-_LEGS = ((4, 1), (5, 2), (6, 3))
-_ARMS = ((11, 14), (12, 15), (13, 16))
-
-
-def _swapping(pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
-    permutation = np.arange(len(H36M_JOINTS))
-    for left, right in pairs:
-        permutation[[left, right]] = right, left
-    return permutation
-
+_LEGS = tuple(pair for pair in H36M_LEFT_RIGHT_PAIRS if pair[0] < 7)  # hips, knees, ankles
+_ARMS = tuple(pair for pair in H36M_LEFT_RIGHT_PAIRS if pair[0] >= 7)  # shoulders to wrists
 
 # Hypotheses, by name: the column each H36M joint takes its detection from.
 SWAPS: dict[str, np.ndarray] = {
-    "all": _swapping(_LEGS + _ARMS),
-    "legs": _swapping(_LEGS),
-    "arms": _swapping(_ARMS),
+    "all": np.array(H36M_FLIP_PERMUTATION),
+    "legs": np.array(flip_permutation(len(H36M_JOINTS), _LEGS)),
+    "arms": np.array(flip_permutation(len(H36M_JOINTS), _ARMS)),
 }
 
 
@@ -97,8 +89,20 @@ def repair_left_right(
         seen = (confidence >= min_confidence) & np.isfinite(points2d).all(-1)  # (C, P, J)
         masked = np.where(seen[..., None], points2d, np.nan)
         weights = np.where(seen, confidence, 0.0)
+        # Only a view whose legs or arms lie off the all-view triangulation can gain from a
+        # swap; the one-view-out triangulations are made for those alone (for every view,
+        # they cost 24 ms a set of 16 cameras and 3 people, against the load bench's 25 ms).
+        from_all = triangulate(masked, cameras, weights, method="robust")  # (P, J, 3)
+        projected = np.stack([camera.project(from_all) for camera in cameras])  # (C, P, J, 2)
+        off = _limb_errors(masked, seen, projected)  # each (C, P)
+        suspect = np.zeros(n_cameras, bool)
+        for errors in off.values():
+            suspect |= (np.isfinite(errors) & (errors > min_error_px)).any(axis=1)
         decided = []
         for camera in range(n_cameras):
+            if not suspect[camera]:
+                decided.append([""] * n_people)
+                continue
             others = weights.copy()
             others[camera] = 0.0
             from_others = triangulate(masked, cameras, others, method="robust")  # (P, J, 3)
@@ -136,10 +140,10 @@ def _best_swap(
     joints it moves (a median over the whole body would not see the legs alone swapped); legs
     and arms both swapped are the whole body."""
     wins = {}
-    for name in ("legs", "arms"):
+    as_detected_by_limb = _limb_errors(detected, seen, expected)
+    for name, as_detected in as_detected_by_limb.items():
         order = SWAPS[name]
         moved = order != np.arange(len(order))
-        as_detected = _median_distance(detected[:, moved], seen[:, moved], expected[:, moved])
         swapped = _median_distance(
             detected[:, order][:, moved], seen[:, order][:, moved], expected[:, moved]
         )
@@ -154,10 +158,24 @@ def _best_swap(
     return chosen
 
 
+def _limb_errors(
+    detected: np.ndarray, seen: np.ndarray, expected: np.ndarray
+) -> dict[str, np.ndarray]:
+    """{'legs': (*,), 'arms': (*,)}: the median distance over the joints each swap moves,
+    between the (*, J, 2) detections as they are and the (*, J, 2) expected positions."""
+    errors = {}
+    for name in ("legs", "arms"):
+        moved = SWAPS[name] != np.arange(len(SWAPS[name]))
+        errors[name] = _median_distance(
+            detected[..., moved, :], seen[..., moved], expected[..., moved, :]
+        )
+    return errors
+
+
 def _median_distance(detected: np.ndarray, seen: np.ndarray, expected: np.ndarray) -> np.ndarray:
-    """(P,) median pixel distance over the joints seen and triangulated; inf with fewer than 3
-    such joints (too few to judge)."""
-    distance = np.linalg.norm(detected - expected, axis=-1)  # (P, J)
+    """(*,) median pixel distance over the joints seen and triangulated of (*, J, 2) points;
+    inf with fewer than 3 such joints (too few to judge)."""
+    distance = np.linalg.norm(detected - expected, axis=-1)  # (*, J)
     usable = seen & np.isfinite(distance)
     medians = masked_median(np.where(usable, distance, 0.0), usable)
-    return np.where(usable.sum(axis=1) >= 3, medians, np.inf)
+    return np.where(usable.sum(axis=-1) >= 3, medians, np.inf)
