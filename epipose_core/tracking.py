@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["PoseTracker", "TrackerSettings", "distinct_people", "match_cost"]
+__all__ = ["PoseTracker", "TrackerSettings", "box_diagonal", "distinct_people", "match_cost"]
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,7 @@ class _Track:
 
     def size(self) -> float:
         """Diagonal of the bounding box of its keypoints, at least one pixel."""
-        return _box_diagonal(self.points)
+        return box_diagonal(self.points)
 
 
 def match_cost(
@@ -102,7 +102,7 @@ def distinct_people(
     confidence = np.nan_to_num(np.asarray(confidence, dtype=float))
     if len(points) < 2:
         return np.arange(len(points))
-    sizes = np.array([_box_diagonal(person) for person in points])
+    sizes = np.array([box_diagonal(person) for person in points])
     cost = match_cost(points, sizes, points)
     same = np.minimum(cost, cost.T) < same_below
     kept: list[int] = []
@@ -112,7 +112,7 @@ def distinct_people(
     return np.array(sorted(kept), dtype=np.int64)
 
 
-def _box_diagonal(points: np.ndarray) -> float:
+def box_diagonal(points: np.ndarray) -> float:
     """Diagonal of the bounding box of (K, 2) keypoints' finite ones, at least one pixel."""
     seen = points[np.isfinite(points).all(-1)]
     if len(seen) == 0:

@@ -18,12 +18,12 @@ at the letterboxed frame) and so misses people who are small in a portrait frame
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..skeleton import FROM_BLAZEPOSE, H36M_JOINTS
-from ..tracking import match_cost
+from ..tracking import box_diagonal, match_cost
 from .geometry import (
     DETECTOR_INPUT,
     Region,
@@ -112,7 +112,6 @@ class _Counts:
     faces_rejected: int = 0
     duplicates_dropped: int = 0
     found_again: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 class MultiPersonBlazePose:
@@ -242,7 +241,7 @@ class MultiPersonBlazePose:
         """The track whose last landmarks lie closest to ``points`` (39, 2), and the cost."""
         body = slice(0, 33)
         known = np.stack([t.points[body] for t in tracks])
-        sizes = np.array([_size(t.points) for t in tracks])
+        sizes = np.array([box_diagonal(t.points[body]) for t in tracks])
         costs = match_cost(known, sizes, points[None, body])[:, 0]
         best = int(np.argmin(costs))
         return tracks[best], float(costs[best])
@@ -258,11 +257,6 @@ class MultiPersonBlazePose:
                 continue
             kept.append(track)
         self._tracks = kept
-
-
-def _size(points: np.ndarray) -> float:
-    body = points[:33]
-    return max(float(np.linalg.norm(body.max(0) - body.min(0))), 1.0)
 
 
 def _published(track: _Track) -> tuple[np.ndarray, np.ndarray]:
