@@ -28,6 +28,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from .blazepose.people import BlazePoseSettings
 from .camera import Camera
 from .skeleton import FROM_BLAZEPOSE, H36M_JOINTS
 from .tracking import PoseTracker, distinct_people
@@ -199,11 +200,11 @@ class DetectorSettings:
     seed: int = 0
     checkpoint: str = ""
     device: str = "cpu"
-    max_people: int = 4
-    tiles: int = 3
-    detect_every: int = 10
-    landmark_passes: int = 2
-    tracking_horizon: int = 30
+    max_people: int = BlazePoseSettings.max_people
+    tiles: int = BlazePoseSettings.tiles
+    detect_every: int = BlazePoseSettings.detect_every
+    landmark_passes: int = BlazePoseSettings.passes
+    tracking_horizon: int = BlazePoseSettings.tracking_horizon
 
 
 @dataclass(frozen=True)
@@ -225,7 +226,7 @@ class Backend:
 
 
 def _mediapipe(settings: DetectorSettings) -> PoseDetector:
-    from .blazepose import BlazePoseSettings, MultiPersonBlazePose
+    from .blazepose import MultiPersonBlazePose
 
     return MultiPersonBlazePose(
         BlazePoseSettings(

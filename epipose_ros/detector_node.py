@@ -57,24 +57,27 @@ class DetectorNode(Node):
         self.noise_px = declare(self, "noise_px", 0.0, "ground_truth: pixel noise", minimum=0.0)
         self.seed = declare(self, "seed", 0, "ground_truth: noise seed")
         self.checkpoint = declare(self, "checkpoint", "", "torch: the 2D model's checkpoint")
+        defaults = DetectorSettings()
         self.max_people = declare(
-            self, "max_people", 4, "mediapipe: the most people looked for in an image", minimum=1
-        )
+            self, "max_people", defaults.max_people,
+            "mediapipe: the most people looked for in an image", minimum=1,
+        )  # fmt: skip
         self._blazepose = {
             "tiles": declare(
-                self, "tiles", 3, "mediapipe: detector tiles along the long side", minimum=0
+                self, "tiles", defaults.tiles, "mediapipe: detector tiles along the long side",
+                minimum=0,
             ),
             "detect_every": declare(
-                self, "detect_every", 10, "mediapipe: frames between detector runs while "
-                "everybody is followed", minimum=1,
+                self, "detect_every", defaults.detect_every, "mediapipe: frames between "
+                "detector runs while everybody is followed", minimum=1,
             ),
             "landmark_passes": declare(
-                self, "landmark_passes", 2, "mediapipe: landmark passes for a new person",
-                minimum=1, maximum=2,
+                self, "landmark_passes", defaults.landmark_passes,
+                "mediapipe: landmark passes for a new person", minimum=1, maximum=2,
             ),
             "tracking_horizon": declare(
-                self, "tracking_horizon", 30, "mediapipe: frames a lost person is looked for",
-                minimum=0,
+                self, "tracking_horizon", defaults.tracking_horizon,
+                "mediapipe: frames a lost person is looked for", minimum=0,
             ),
         }  # fmt: skip
         self.device = declare_device(
