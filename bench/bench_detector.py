@@ -113,18 +113,15 @@ def left_right_through_qualisys(
     self-calibration, when given), in frames 40-69 (where BlazePose swaps sides) and the rest.
     """
     from epipose_core.calibration_io import load_calibration
-    from epipose_core.geometry import triangulate
     from epipose_core.people.left_right import repair_left_right
+    from epipose_core.triangulated_reference import triangulate_reference
 
     by_name = {camera.name: camera for camera in load_calibration(qualisys)}
     reference = [by_name[name] for name in DEMO_NAMES]
 
     def errors(points: np.ndarray, confidence: np.ndarray) -> np.ndarray:
         weights = np.where(confidence >= 0.3, confidence, 0.0)
-        seen = np.where(weights[..., None] > 0, points, np.nan)
-        joints = triangulate(seen, reference, weights, method="dlt")
-        distance = np.stack([c.project(joints) for c in reference]) - seen
-        per_view = np.linalg.norm(distance, axis=-1)  # (C, F, J)
+        per_view = triangulate_reference(points, reference, weights, "dlt").reprojection_px
         return np.nanmedian(per_view.transpose(1, 0, 2).reshape(points.shape[1], -1), axis=1)
 
     def summary(per_frame: np.ndarray) -> dict:
