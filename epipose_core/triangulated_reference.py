@@ -24,6 +24,7 @@ from .camera import Camera
 from .geometry import triangulate
 from .geometry.errors import InputShapeError
 from .metrics import H36M_LIMB_JOINTS
+from .people.multiview import DEFAULT_ASSOCIATION_PX, associate_views
 
 __all__ = [
     "DEFAULT_METHOD",
@@ -34,6 +35,7 @@ __all__ = [
     "TriangulatedReference",
     "camera_at_image_size",
     "match_reference_cameras",
+    "reference_people",
     "triangulate_reference",
 ]
 
@@ -154,6 +156,49 @@ def triangulate_reference(
         method,
         float(threshold_px),
     )
+
+
+def reference_people(
+    cameras: Sequence[Camera],
+    views: Mapping[int, tuple[np.ndarray, np.ndarray]],
+    association_px: float = DEFAULT_ASSOCIATION_PX,
+    min_confidence: float = 0.3,
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Every person two or more cameras saw in one synchronised set, ready to triangulate.
+
+    One person in every view is that person (the robust triangulation drops a view that
+    disagrees); several are told apart through the reference ``cameras`` by their epipolar
+    distances (:func:`epipose_core.people.multiview.associate_views`), so the reference shares
+    no error with a self-calibration.
+
+    Args:
+        cameras: the C posed reference cameras.
+        views: camera index -> ((P, J, 2) distorted pixels, (P, J) confidences).
+        association_px: the largest median Sampson distance of one person's detections.
+        min_confidence: keypoints below it do not count for the association.
+
+    Returns:
+        One ((C, J, 2) pixels NaN where unseen, (C, J) confidences) per person, those seen by
+        the most cameras first.
+    """
+    seen = {camera: item for camera, item in views.items() if len(item[0])}
+    if not seen:
+        return []
+    if all(len(points) == 1 for points, _ in seen.values()):
+        groups = [{camera: 0 for camera in seen}]
+    else:
+        groups = associate_views(list(cameras), seen, association_px, min_confidence)
+    n_joints = next(iter(seen.values()))[0].shape[1]
+    people = []
+    for group in groups:
+        if len(group) < 2:
+            continue
+        points = np.full((len(cameras), n_joints, 2), np.nan)
+        confidence = np.zeros((len(cameras), n_joints))
+        for camera, row in group.items():
+            points[camera], confidence[camera] = seen[camera][0][row], seen[camera][1][row]
+        people.append((points, confidence))
+    return people
 
 
 def threshold_for_images(sizes: list[tuple[int, int]]) -> float:

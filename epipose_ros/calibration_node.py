@@ -48,6 +48,7 @@ from epipose_core.camera import Camera
 from epipose_core.labeling import CALIBRATION_COLUMNS, TRIANGULATION_METHODS, LabelingOptions
 from epipose_core.people import TrackHistory
 from epipose_core.people.labels import PeopleLabeler, calibrate_people
+from epipose_core.people.multiview import DEFAULT_ASSOCIATION_PX
 from epipose_core.sync import ApproximateTimeSync
 
 from . import conversions
@@ -207,7 +208,7 @@ class CalibrationNode(Node):
         self.association_px = declare(
             self,
             "association_px",
-            20.0,
+            DEFAULT_ASSOCIATION_PX,
             "detections of one person in two cameras lie within this (median Sampson distance, "
             "pixels) of each other's epipolar lines",
             minimum=0.1,

@@ -5,16 +5,18 @@ From OUT.mcap it reads what ``epipose pipeline`` recorded: the monocular skeleto
 frame, metres), the recovered extrinsics ``/epipose/extrinsics`` (camera 0's frame, scale from
 the person's height) and, where the input bag had them, ``/epipose/ground_truth`` (world joints)
 and ``/epipose/reference_extrinsics``. The truth can come from the input bag instead (``truth``).
-Each skeleton or label is compared with the first true person at the same stamp, brought into
-the same camera's frame by the reference extrinsics; the recovered extrinsics are compared with
-the reference per camera pair and, after one similarity, by camera position.
+Each skeleton or label is compared with the true person it lies nearest at the same stamp
+(one true person per pose), brought into the same camera's frame by the reference
+extrinsics; the recovered extrinsics are compared with the reference per camera pair and,
+after one similarity, by camera position.
 
 Without ground truth (real footage), a reference calibration (a mocap system's) serves instead
 (``reference_calibration``): the recorded 2D detections ``/<cam>/pose2d`` of all cameras,
-synchronised and triangulated through it (:mod:`epipose_core.triangulated_reference`), are the
-reference joints, and its cameras the reference extrinsics. That reference is in the
-calibration's units (metres for a mocap system) while labels and skeletons may have another
-scale, so PMPJPE and NMPJPE are what it measures best.
+synchronised, matched into people and triangulated through it
+(:mod:`epipose_core.triangulated_reference`), are the reference joints, and its cameras the
+reference extrinsics. That reference is in the calibration's units (metres for a mocap
+system) while labels and skeletons may have another scale, so PMPJPE and NMPJPE are what it
+measures best.
 
 The scoring is :mod:`epipose_core.evaluation`, the figures :mod:`epipose_core.plots`; this
 module reads the bag, pairs poses with their truth and writes ``eval.json`` and the PNGs.
@@ -50,12 +52,13 @@ from epipose_core.evaluation import (
 )
 from epipose_core.geometry import similarity_transform
 from epipose_core.geometry.rotations import apply_similarity
-from epipose_core.labeling import single_person_frame
+from epipose_core.people.identities import PersonIdentities
 from epipose_core.skeleton import H36M_JOINTS
 from epipose_core.sync import ApproximateTimeSync
 from epipose_core.triangulated_reference import (
     DEFAULT_METHOD,
     match_reference_cameras,
+    reference_people,
     threshold_for_images,
     triangulate_reference,
 )
@@ -121,8 +124,8 @@ class Truth:
     Attributes:
         source: what the reference is, for the printed header and eval.json.
         cameras: {name: posed reference camera}.
-        ground_truth: {stamp_ns: (P, 17, 3)} world joints; the first person is scored.
-        by_camera: {name: {stamp_ns: (17, 3)}} where each camera's stamps differ (a
+        ground_truth: {stamp_ns: (P, 17, 3)} world joints of every person.
+        by_camera: {name: {stamp_ns: (P, 17, 3)}} where each camera's stamps differ (a
             triangulation: one synchronised frame under each member's stamp); None: every
             camera looks up ``ground_truth``.
         complete: False when reference joints may be NaN (not triangulated): those joints are
@@ -141,8 +144,7 @@ class Truth:
         """(T, 17, 3) world joints of every person for ``camera``'s pose stamped ``stamp``,
         or None."""
         if self.by_camera is not None:
-            joints = self.by_camera.get(camera, {}).get(stamp)
-            return None if joints is None else joints[None]
+            return self.by_camera.get(camera, {}).get(stamp)
         return self.ground_truth.get(stamp)
 
 
@@ -166,23 +168,37 @@ def _people(message) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.where(valid[..., None], points, np.nan), valid, reading.ids
 
 
-# Two people's joints lie further apart than this (camera frame): not one person.
-_MAX_MATCH_M = 0.5
+# A pose and a true person whose joints' directions from the camera lie further apart than
+# this share of the true person's size (the diagonal of its box in normalised image
+# coordinates) are two people. In directions, not metres: labels and skeletons may have
+# another scale than the truth, and a pose scaled about the camera keeps its directions.
+_MAX_MATCH_SIZES = 0.5
+
+
+def _directions(points: np.ndarray) -> np.ndarray:
+    """(..., 17, 2) normalised image coordinates x/z, y/z of camera-frame joints, NaN behind
+    the camera."""
+    depth = points[..., 2:3]
+    with np.errstate(all="ignore"):
+        return np.where(depth > 0, points[..., :2] / depth, np.nan)
 
 
 def _matched(people: tuple, truth_world: np.ndarray, camera: Camera):
     """Pairs of a message's people and the true people at its stamp: [(row, truth index)],
-    by least mean joint distance in the camera's frame (linear_sum_assignment), at most
-    ``_MAX_MATCH_M`` apart."""
+    by least mean joint distance in the image (linear_sum_assignment), at most
+    ``_MAX_MATCH_SIZES`` of the true person's size apart."""
     points, _, _ = people
     truth = camera.to_camera_frame(truth_world)
     if len(points) == 1 and len(truth) == 1:
         return [(0, 0)]
+    seen, true = _directions(points), _directions(truth)
     with np.errstate(all="ignore"):
-        cost = np.nanmean(np.linalg.norm(points[:, None] - truth[None], axis=-1), axis=-1)
+        size = np.linalg.norm(np.nanmax(true, axis=1) - np.nanmin(true, axis=1), axis=-1)
+        distance = np.nanmean(np.linalg.norm(seen[:, None] - true[None], axis=-1), axis=-1)
+        cost = distance / size[None]
     cost = np.where(np.isfinite(cost), cost, 1e9)
     rows, columns = linear_sum_assignment(cost)
-    return [(r, c) for r, c in zip(rows, columns, strict=True) if cost[r, c] <= _MAX_MATCH_M]
+    return [(r, c) for r, c in zip(rows, columns, strict=True) if cost[r, c] <= _MAX_MATCH_SIZES]
 
 
 def _camera_order(path: Path, names: list[str]) -> list[str]:
@@ -290,12 +306,13 @@ def truth_from_bag(path: str | Path, run: RecordedRun) -> Truth:
     return Truth(str(path), {c.name: c for c in rig.reference}, dict(rig.ground_truth))
 
 
-def _synchronised_detections(run: RecordedRun) -> tuple[list, int]:
-    """The recorded detections grouped into frames of one person seen by 2+ cameras.
+def _synchronised_people(run: RecordedRun, cameras: list[Camera]) -> tuple[list, int]:
+    """The recorded detections grouped into synchronised sets, and in each set into the people
+    two or more cameras saw (told apart through the reference ``cameras``).
 
     Returns:
-        ([({camera: stamp}, (C, 17, 2) pixels NaN where unseen, (C, 17) confidences)], the
-        number of frames left out because a camera saw several people).
+        ([({camera: stamp}, [((C, 17, 2) pixels NaN where unseen, (C, 17) confidences) per
+        person])] for the sets with anybody in them, how many of those sets had several people).
     """
     sync = ApproximateTimeSync(run.cameras, int(_SLOP_MS * 1e6), min_sources=2)
     events = sorted(
@@ -307,15 +324,38 @@ def _synchronised_detections(run: RecordedRun) -> tuple[list, int]:
     for stamp, _, name in events:
         sets += sync.add(name, stamp, run.detections[name][stamp])
     sets += sync.flush()
-    frames, crowded = [], 0
+    found, crowded = [], 0
     for synced in sets:
         views = {run.cameras.index(name): item for name, (_, item) in synced.members.items()}
-        frame = single_person_frame(len(run.cameras), views)
-        if frame is None:
-            crowded += 1
-            continue
-        frames.append(({name: stamp for name, (stamp, _) in synced.members.items()}, *frame))
-    return frames, crowded
+        people = reference_people(cameras, views)
+        if people:
+            found.append(({name: stamp for name, (stamp, _) in synced.members.items()}, people))
+            crowded += len(people) > 1
+    return found, crowded
+
+
+def _rows_by_identity(sets: list, world: np.ndarray) -> list[np.ndarray]:
+    """Each set's triangulated people in rows by a person id that holds over time, so that a
+    pose matched to another row than before is a real identity switch.
+
+    Args:
+        sets: ``_synchronised_people``'s sets, in time order.
+        world: (N, 17, 3) the people of every set, one after another.
+
+    Returns:
+        per set, (I, 17, 3): row i is person i, NaN where absent from the set.
+    """
+    identities, rows, first = PersonIdentities(), [], 0
+    for members, found in sets:
+        people = world[first : first + len(found)]
+        first += len(found)
+        people = people[np.isfinite(people).all(axis=-1).any(axis=-1)]  # a joint at least
+        centres = np.array([np.nanmean(person, axis=0) for person in people]).reshape(-1, 3)
+        ids = identities.assign(min(members.values()), centres, [set() for _ in people])
+        by_id = np.full((max(ids, default=-1) + 1, *world.shape[1:]), np.nan)
+        by_id[ids] = people
+        rows.append(by_id)
+    return rows
 
 
 def truth_from_calibration(
@@ -328,8 +368,9 @@ def truth_from_calibration(
     (``threshold_px`` None: scaled to the images, see ``threshold_for_images``).
 
     ``run`` must have been read with its detections. The calibration's cameras are matched to
-    the run's by name (else by order) and resized to its camera_info's image size; each
-    synchronised frame of one person seen by two or more cameras gives one reference pose.
+    the run's by name (else by order) and resized to its camera_info's image size; in each
+    synchronised frame every person two or more cameras saw (matched across the cameras
+    through the calibration) gives one reference pose.
     """
     if not run.detections or not any(run.detections.values()):
         raise ValueError(
@@ -343,22 +384,23 @@ def truth_from_calibration(
         name: (run.intrinsics[name].width, run.intrinsics[name].height) for name in run.cameras
     }
     cameras, matched = match_reference_cameras(load_calibration(calibration), run.cameras, sizes)
-    frames, crowded = _synchronised_detections(run)
-    if not frames:
+    sets, crowded = _synchronised_people(run, cameras)
+    if not sets:
         raise ValueError(
-            f"no frame of {run.path} has one person detected by two or more cameras within "
+            f"no frame of {run.path} has a person detected by two or more cameras within "
             f"{_SLOP_MS:.0f} ms: nothing to triangulate"
         )
-    points2d = np.stack([points for _, points, _ in frames], axis=1)  # (C, F, 17, 2)
-    confidence = np.stack([weights for _, _, weights in frames], axis=1)
+    people = [person for _, found in sets for person in found]
+    points2d = np.stack([points for points, _ in people], axis=1)  # (C, people, 17, 2)
+    confidence = np.stack([weights for _, weights in people], axis=1)
     if threshold_px is None:
         threshold_px = threshold_for_images(list(sizes.values()))
     reference = triangulate_reference(points2d, cameras, confidence, method, threshold_px)
     ground_truth, by_camera = {}, {name: {} for name in run.cameras}
-    for frame, (members, _, _) in enumerate(frames):
-        ground_truth[min(members.values())] = reference.world[frame][None]
+    for (members, _), world in zip(sets, _rows_by_identity(sets, reference.world), strict=True):
+        ground_truth[min(members.values())] = world
         for name, stamp in members.items():
-            by_camera[name][stamp] = reference.world[frame]
+            by_camera[name][stamp] = world
     units = calibration_units(calibration)
     by_order = any(name != original for name, original in matched.items())
     details = {
@@ -367,9 +409,11 @@ def truth_from_calibration(
         "units": units,
         "cameras": matched,
         "matched_by": "order" if by_order else "name",
-        "detections": "/<cam>/pose2d, the 17 H36M columns, frames of one person",
-        "frames_with_several_people": crowded,
+        "detections": "/<cam>/pose2d, the 17 H36M columns, every person 2+ cameras saw",
         **reference.summary(),
+        "people": reference.summary()["frames"],
+        "frames": len(sets),
+        "frames_with_several_people": crowded,
     }
     source = (
         f"the 2D detections in {run.path} (<cam>/pose2d) triangulated ({method}) through "
@@ -392,8 +436,9 @@ def _reference_lines(truth: Truth) -> list[str]:
     wording = {"m": "metric", "baseline": "in camera 0-1 distances", "unknown": "of unknown scale"}
     scale = wording.get(units, f"in {units}")
     return [
-        f"  reference: {details['frames']} frames of one person seen by 2+ cameras "
-        f"({details['frames_with_several_people']} with several people left out), "
+        f"  reference: {details['people']} people in {details['frames']} frames, each seen by 2+ "
+        f"cameras ({details['frames_with_several_people']} frames with several people, told "
+        "apart through the reference calibration), "
         f"{100 * details['joints_triangulated_fraction']:.0f} % of joints triangulated, "
         f"{details['views_per_joint_mean']:.1f} views per joint, detections reprojected "
         f"within {details['reprojection_median_px']:.1f} px (median), "

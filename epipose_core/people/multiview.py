@@ -18,7 +18,12 @@ from ..camera import Camera
 from ..geometry.triangulation import essential_between
 from ..metrics import masked_median
 
-__all__ = ["associate_views", "essential_table"]
+__all__ = ["DEFAULT_ASSOCIATION_PX", "associate_views", "essential_table"]
+
+# One person's detections in two cameras lie this close (median Sampson distance, pixels) to
+# each other's epipolar lines: the calibration node's default, which labelled both people of
+# Pose2Sim's Demo_MultiPerson (1080 x 1920) in all 100 frames.
+DEFAULT_ASSOCIATION_PX = 20.0
 
 Detection = tuple[int, int]  # (camera index, row in that camera's detections)
 
