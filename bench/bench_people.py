@@ -11,8 +11,10 @@ DDS) and is scored with ``epipose eval``'s code or against Qualisys:
   switches.
 - ``offsets``: synthetic, 4 cameras at 30 fps whose clocks are off by 0, +17, -33, +50 ms,
   beside the same bag synchronised: each offset recovered, extrinsics and labels.
-- ``multi``: Pose2Sim's real Demo_MultiPerson (4 cameras, 2 people, mediapipe): extrinsics vs
-  the Qualisys calibration, and both people labelled in the frames where two cameras see both.
+- ``multi``: Pose2Sim's real Demo_MultiPerson (4 cameras, 2 people, mediapipe, the lifter
+  trained and run on held-out cam04): extrinsics vs the Qualisys calibration, both people
+  labelled in the frames where two cameras see both, and every person's labels and held-out
+  skeletons scored against the detections triangulated through Qualisys.
 - ``shifted``: Pose2Sim's real Demo_SinglePerson, synchronised and with one camera's stamps
   moved (``--shifts cam02:33.3 cam03:-25 ...``, one run each; default cam02 +33 ms): each
   offset recovered, extrinsics vs Qualisys.
@@ -55,12 +57,13 @@ def _epipose(*arguments: str) -> float:
     return time.perf_counter() - started
 
 
-def _pipeline(bag: Path, out: Path, detector: str, **extra: str) -> dict:
-    """Run the pipeline (no learning); its calibration file and wall time."""
+def _pipeline(bag: Path, out: Path, detector: str, learn: bool = False, **extra: str) -> dict:
+    """Run the pipeline (no learning unless ``learn``); its calibration file and wall time."""
     calibration = out.with_suffix(".json")
     options = [f"--{key.replace('_', '-')}={value}" for key, value in extra.items()]
+    options += [] if learn else ["--no-learn"]
     seconds = _epipose("pipeline", str(bag), "--out", str(out), "--detector", detector,
-                       "--no-learn", "--calibration-out", str(calibration), *options)  # fmt: skip
+                       "--calibration-out", str(calibration), *options)  # fmt: skip
     document = json.loads(calibration.read_text())
     offsets = {c["name"]: 1e3 * c.get("time_offset_s", 0.0) for c in document["cameras"]}
     return {"seconds": seconds, "offsets_ms": offsets, "calibration": calibration}
@@ -179,10 +182,29 @@ def multi(folder: Path) -> dict | None:
         return None
     bag = folder / "multi.mcap"
     qualisys = _bag_from_videos(demo, bag)
-    run = _pipeline(bag, folder / "multi_out.mcap", "mediapipe")
-    return {**_against_qualisys(run["calibration"], qualisys),
-            **_coverage(folder / "multi_out.mcap"), "offsets_ms": run["offsets_ms"],
+    out = folder / "multi_out.mcap"
+    run = _pipeline(bag, out, "mediapipe", learn=True)  # the lifter infers on held-out cam04
+    return {**_against_qualisys(run["calibration"], qualisys), **_coverage(out),
+            "against_qualisys": _people_scored(out, qualisys), "offsets_ms": run["offsets_ms"],
             "seconds": round(run["seconds"], 1)}  # fmt: skip
+
+
+def _people_scored(out: Path, qualisys: Path) -> dict:
+    """Labels and held-out skeletons of every person against the detections triangulated
+    through Qualisys (``epipose eval --reference-calibration``, the 12 limb joints)."""
+    from epipose_ros.evaluation import evaluate_recording
+
+    report = evaluate_recording(out, out_dir=out.with_name(out.stem + "_eval"),
+                                reference_calibration=qualisys, protocols=["limbs12"])  # fmt: skip
+    reference = report.numbers["settings"]["reference"]
+    scored = {"reference": {key: reference[key] for key in
+                            ("people", "frames", "reprojection_median_px")}}  # fmt: skip
+    for name, numbers in report.numbers["sets"].items():
+        limbs = numbers["protocols"]["limbs12"]
+        scored[name] = {"poses": numbers["scored_poses"], "pmpjpe_mm": limbs["pmpjpe_mm"],
+                        "nmpjpe_mm": limbs["nmpjpe_mm"],
+                        "identity_switches": numbers.get("identity_switches")}  # fmt: skip
+    return scored
 
 
 def _shift_camera(source: Path, target: Path, camera: str, shift_ns: int) -> None:

@@ -644,7 +644,7 @@ class CalibrationNode(Node):
             **self._rejections.diagnostic_values(),
             **self.quality,
             **{f"sync/{k}": v for k, v in vars(statistics).items()},
-            **self._left_right_repairs(),
+            **self._view_repairs(),
         }
         self._diagnostics.publish(
             conversions.diagnostic_array(
@@ -656,14 +656,18 @@ class CalibrationNode(Node):
             )
         )
 
-    def _left_right_repairs(self) -> dict[str, int]:
-        """Per camera, the labelled people whose left and right the other views swapped."""
+    def _view_repairs(self) -> dict[str, int]:
+        """Per camera, the labelled people whose left and right the other views swapped, and
+        the body parts no other view confirmed (dropped before triangulating)."""
         labeler = self._labeler
         if labeler is None:
             return {}
+        counts = {"left_right_repairs": labeler.left_right_repairs,
+                  "unconfirmed_parts": labeler.unconfirmed_parts}  # fmt: skip
         return {
-            f"left_right_repairs/{camera}": int(count)
-            for camera, count in zip(self.cameras, labeler.left_right_repairs, strict=True)
+            f"{name}/{camera}": int(count)
+            for name, per_camera in counts.items()
+            for camera, count in zip(self.cameras, per_camera, strict=True)
         }
 
     def finish(self, timeout_s: float = 120.0) -> None:

@@ -502,7 +502,7 @@ def _pose_set(
                 sequence.append(camera)
                 times.append((stamp - start_ns) / 1e9)
                 # CLEAR-MOT identity switch: a true person matched by another id than before
-                in_camera += matched_id.get(person, ids[row]) != ids[row]
+                in_camera += int(matched_id.get(person, ids[row]) != ids[row])
                 matched_id[person] = int(ids[row])
         switches = max(switches, in_camera)
     if not pred:

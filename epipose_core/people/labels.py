@@ -33,6 +33,7 @@ from .frames import person_frames
 from .identities import PersonIdentities
 from .left_right import repair_left_right
 from .multiview import associate_views, essential_table
+from .parts import reject_unconfirmed_parts
 from .time_offsets import OffsetOptions, TimeOffsets, estimate_time_offsets
 from .tracks import TrackHistory
 
@@ -200,8 +201,10 @@ class PeopleLabeler:
         self.association_px = association_px
         self.identities = PersonIdentities()
         self._essentials = essential_table(cameras)
-        # per camera: people whose left and right the other views swapped back
+        # per camera: people whose left and right the other views swapped back, and body parts
+        # no other view confirmed (dropped)
         self.left_right_repairs = np.zeros(len(cameras), dtype=np.int64)
+        self.unconfirmed_parts = np.zeros(len(cameras), dtype=np.int64)
 
     def label(
         self,
@@ -244,8 +247,16 @@ class PeopleLabeler:
                 min_confidence=self.options.min_confidence,
                 min_error_px=self.options.max_reprojection_px,
             )  # fmt: skip
-            points, confidence = repair.points2d, repair.confidence
+            points = repair.points2d
             self.left_right_repairs += repair.repairs_per_camera()
+            parts = reject_unconfirmed_parts(
+                self.cameras, points, repair.confidence,
+                min_confidence=self.options.min_confidence,
+                max_error_px=self.options.max_reprojection_px,
+                triangulated=repair.triangulated,
+            )  # fmt: skip
+            confidence = parts.confidence
+            self.unconfirmed_parts += parts.drops_per_camera()
         labels = label_frames(self.cameras, points, confidence, self.options) if groups else []
         accepted = [(label, group) for label, group in zip(labels, groups, strict=True)
                     if label.accepted]  # fmt: skip

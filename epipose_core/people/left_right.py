@@ -19,7 +19,7 @@ from ..geometry import triangulate
 from ..metrics import masked_median
 from ..skeleton import H36M_FLIP_PERMUTATION, H36M_JOINTS, H36M_LEFT_RIGHT_PAIRS, flip_permutation
 
-__all__ = ["SWAPS", "LeftRightRepair", "repair_left_right"]
+__all__ = ["SWAPS", "LeftRightRepair", "observed", "repair_left_right"]
 
 _LEGS = tuple(pair for pair in H36M_LEFT_RIGHT_PAIRS if pair[0] < 7)  # hips, knees, ankles
 _ARMS = tuple(pair for pair in H36M_LEFT_RIGHT_PAIRS if pair[0] >= 7)  # shoulders to wrists
@@ -40,11 +40,14 @@ class LeftRightRepair:
         points2d: (C, P, J, 2) the detections, repaired.
         confidence: (C, P, J) their confidences, moved with them.
         swaps: (C, P) the swap applied to each view of each person ('' where none).
+        triangulated: (P, J, 3) the people triangulated robustly from every view as repaired,
+            for the next step to reuse; None with fewer than 3 cameras or nobody.
     """
 
     points2d: np.ndarray
     confidence: np.ndarray
     swaps: np.ndarray
+    triangulated: np.ndarray | None = None
 
     def repairs_per_camera(self) -> np.ndarray:
         """(C,) how many people each camera's detections were repaired for."""
@@ -85,10 +88,9 @@ def repair_left_right(
     swaps = np.full((n_cameras, n_people), "", dtype=object)
     if n_cameras < 3 or n_people == 0:
         return LeftRightRepair(points2d, confidence, swaps)
+    changed = True
     for _ in range(rounds):
-        seen = (confidence >= min_confidence) & np.isfinite(points2d).all(-1)  # (C, P, J)
-        masked = np.where(seen[..., None], points2d, np.nan)
-        weights = np.where(seen, confidence, 0.0)
+        masked, seen, weights = observed(points2d, confidence, min_confidence)
         # Only a view whose legs or arms lie off the all-view triangulation can gain from a
         # swap; the one-view-out triangulations are made for those alone (for every view,
         # they cost 24 ms a set of 16 cameras and 3 people, against the load bench's 25 ms).
@@ -125,7 +127,17 @@ def repair_left_right(
                 changed = True
         if not changed:
             break
-    return LeftRightRepair(points2d, confidence, swaps)
+    if changed:  # the last round moved joints: triangulate what it left
+        masked, _, weights = observed(points2d, confidence, min_confidence)
+        from_all = triangulate(masked, cameras, weights, method="robust")
+    return LeftRightRepair(points2d, confidence, swaps, from_all)
+
+
+def observed(points2d: np.ndarray, confidence: np.ndarray, min_confidence: float):
+    """(C, P, J, 2) points NaN where unseen, (C, P, J) seen, (C, P, J) weights 0 where
+    unseen, of (C, P, J, 2) detections and their confidences."""
+    seen = (confidence >= min_confidence) & np.isfinite(points2d).all(-1)
+    return np.where(seen[..., None], points2d, np.nan), seen, np.where(seen, confidence, 0.0)
 
 
 def _best_swap(
