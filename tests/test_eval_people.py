@@ -41,27 +41,26 @@ def scene(tmp_path_factory) -> tuple[Path, Path, np.ndarray, list]:
             stamp = 1_000_000_000 + frame * PERIOD_NS
             for index, camera in enumerate(cameras):
                 header = conversions.header(stamp + index * 1_000_000, f"cam{index}_optical")
+                topic = f"/cam{index}/"
                 if frame == 0:
-                    writer.write(f"/cam{index}/camera_info",
-                                 conversions.camera_to_camera_info(camera, header), stamp)  # fmt: skip
+                    info = conversions.camera_to_camera_info(camera, header)
+                    writer.write(topic + "camera_info", info, stamp)
                 order = rng.permutation(2)  # every camera lists the people its own way
                 world = people[order, frame]
+                track_ids = 10 * index + order
                 if index == 0 and frame in LONER_FRAMES:
                     world = np.concatenate([world, loner[None, frame]])
+                    track_ids = np.append(track_ids, 99)
                 pixels = camera.project(world) + rng.normal(scale=0.5, size=(len(world), 17, 2))
-                track_ids = np.array([10 * index + person for person in order]
-                                     + ([99] if len(world) == 3 else []))  # fmt: skip
-                writer.write(f"/cam{index}/pose2d",
-                             conversions.pose2d_to_cloud(pixels, np.ones(pixels.shape[:2]),
-                                                         header, track_ids), stamp)  # fmt: skip
+                confidence = np.ones(pixels.shape[:2])
+                detections = conversions.pose2d_to_cloud(pixels, confidence, header, track_ids)
+                writer.write(topic + "pose2d", detections, stamp)
                 in_camera = SCALE * camera.to_camera_frame(people[::-1, frame])
-                writer.write(f"/cam{index}/pose3d_label",
-                             conversions.pose3d_to_cloud(in_camera, None, header,
-                                                         np.array([1, 0])), stamp)  # fmt: skip
+                labels = conversions.pose3d_to_cloud(in_camera, None, header, np.array([1, 0]))
+                writer.write(topic + "pose3d_label", labels, stamp)
                 skeletons = in_camera[order] + rng.normal(scale=0.01, size=in_camera.shape)
-                writer.write(f"/cam{index}/pose3d",
-                             conversions.pose3d_to_cloud(skeletons, None, header,
-                                                         track_ids[:2]), stamp)  # fmt: skip
+                predicted = conversions.pose3d_to_cloud(skeletons, None, header, track_ids[:2])
+                writer.write(topic + "pose3d", predicted, stamp)
     calibration = folder / "mocap.json"
     write_epipose_json(calibration, cameras, units="m", scale="mocap")
     return bag, calibration, people, cameras

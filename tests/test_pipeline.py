@@ -291,8 +291,10 @@ def test_pipeline_labels_every_person_with_stable_ids_on_cameras_whose_clocks_di
     assert summary.evaluation["extrinsics"]["max_deg"] < 1.0
     # what the views settled, per camera, in the node's /diagnostics (recorded into OUT):
     # nothing, for detections that are the truth and 0.5 px of noise
-    statuses = [conversions.diagnostic_values(item.message).get("epipose/calibration", {})
-                for item in BagReader(tmp_path / "out.mcap").messages(topics=["/diagnostics"])]
+    statuses = [
+        conversions.diagnostic_values(item.message).get("epipose/calibration", {})
+        for item in BagReader(tmp_path / "out.mcap").messages(topics=["/diagnostics"])
+    ]
     last = [status for status in statuses if "left_right_repairs/cam0" in status][-1]
     for name in ("left_right_repairs", "unconfirmed_parts"):
         counts = [int(last[f"{name}/cam{index}"]) for index in range(4)]
