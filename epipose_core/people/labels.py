@@ -31,9 +31,9 @@ from .association import AssociationOptions, People, associate_tracks
 from .epipolar import normalized_track
 from .frames import person_frames
 from .identities import PersonIdentities
-from .left_right import repair_left_right
+from .left_right import observed, repair_left_right
 from .multiview import associate_views, essential_table
-from .parts import reject_unconfirmed_parts
+from .parts import parts_off, reject_unconfirmed_parts
 from .time_offsets import OffsetOptions, TimeOffsets, estimate_time_offsets
 from .tracks import TrackHistory
 
@@ -241,23 +241,10 @@ class PeopleLabeler:
             for camera, row in group.items():
                 points[camera, person] = views[camera][0][row, :N_H36M]
                 confidence[camera, person] = views[camera][1][row, :N_H36M]
-        if groups:
-            repair = repair_left_right(
-                self.cameras, points, confidence,
-                min_confidence=self.options.min_confidence,
-                min_error_px=self.options.max_reprojection_px,
-            )  # fmt: skip
-            points = repair.points2d
-            self.left_right_repairs += repair.repairs_per_camera()
-            parts = reject_unconfirmed_parts(
-                self.cameras, points, repair.confidence,
-                min_confidence=self.options.min_confidence,
-                max_error_px=self.options.max_reprojection_px,
-                triangulated=repair.triangulated,
-            )  # fmt: skip
-            confidence = parts.confidence
-            self.unconfirmed_parts += parts.drops_per_camera()
         labels = label_frames(self.cameras, points, confidence, self.options) if groups else []
+        if groups and self._views_disagree(points, confidence, labels):
+            points, confidence = self._agreed(points, confidence)
+            labels = label_frames(self.cameras, points, confidence, self.options)
         accepted = [(label, group) for label, group in zip(labels, groups, strict=True)
                     if label.accepted]  # fmt: skip
         rejected = len(groups) - len(accepted)
@@ -272,3 +259,32 @@ class PeopleLabeler:
             for pid, (label, group) in zip(ids, accepted, strict=True)
         ]
         return sorted(people, key=lambda person: person.person_id), rejected
+
+    def _views_disagree(self, points: np.ndarray, confidence: np.ndarray, labels) -> bool:
+        """Whether a label was rejected or a part of a view lies off its label by more than
+        the gate: only then are left/right and the parts put to the other views, which on
+        agreeing views (a synthetic rig) would cost 16 cameras and 3 people 3 ms a set."""
+        if not all(label.accepted for label in labels):
+            return True
+        masked, seen, _ = observed(points, confidence, self.options.min_confidence)
+        triangulated = np.stack([label.points3d for label in labels])
+        off = parts_off(self.cameras, masked, seen, triangulated, self.options.max_reprojection_px)
+        return bool(off.any())
+
+    def _agreed(self, points: np.ndarray, confidence: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(C, P, J, 2) points and (C, P, J) confidences with left and right made to agree
+        across the views and the parts no other view confirms dropped; counted per camera."""
+        repair = repair_left_right(
+            self.cameras, points, confidence,
+            min_confidence=self.options.min_confidence,
+            min_error_px=self.options.max_reprojection_px,
+        )  # fmt: skip
+        self.left_right_repairs += repair.repairs_per_camera()
+        parts = reject_unconfirmed_parts(
+            self.cameras, repair.points2d, repair.confidence,
+            min_confidence=self.options.min_confidence,
+            max_error_px=self.options.max_reprojection_px,
+            triangulated=repair.triangulated,
+        )  # fmt: skip
+        self.unconfirmed_parts += parts.drops_per_camera()
+        return repair.points2d, parts.confidence

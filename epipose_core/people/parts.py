@@ -21,7 +21,7 @@ from ..metrics import masked_median
 from ..skeleton import H36M_JOINTS
 from .left_right import observed
 
-__all__ = ["BODY_PARTS", "GATE_SHARE", "PartRejection", "reject_unconfirmed_parts"]
+__all__ = ["BODY_PARTS", "GATE_SHARE", "PartRejection", "parts_off", "reject_unconfirmed_parts"]
 
 # H36M joints by part: what a detector takes from one person or the other as a whole.
 BODY_PARTS: dict[str, tuple[int, ...]] = {
@@ -101,11 +101,12 @@ def reject_unconfirmed_parts(
     judged = views & (views.sum(axis=0) >= 3)[None]  # two more views to confirm a part
     if triangulated is None:
         triangulated = triangulate(masked, cameras, weights, method="robust")  # (P, J, 3)
-    projected = np.stack([camera.project(triangulated) for camera in cameras])  # (C, P, J, 2)
-    with np.errstate(all="ignore"):  # the gate grows with the person's size in the view
-        size = np.linalg.norm(np.nanmax(masked, axis=2) - np.nanmin(masked, axis=2), axis=-1)
-    gate = np.maximum(max_error_px, max_error_share * np.nan_to_num(size))[..., None]  # (C, P, 1)
-    off = _part_errors(masked, seen, projected, min_joints) > gate  # (C, P, parts)
+    # the gate grows with the person's size in the view (its box diagonal; 0 where unseen)
+    high = np.where(seen[..., None], masked, -np.inf).max(axis=2)  # (C, P, 2)
+    low = np.where(seen[..., None], masked, np.inf).min(axis=2)
+    size = np.where(views, np.linalg.norm(high - low, axis=-1), 0.0)  # (C, P)
+    gate = np.maximum(max_error_px, max_error_share * size)[..., None]  # (C, P, 1)
+    off = parts_off(cameras, masked, seen, triangulated, gate, min_joints)  # (C, P, parts)
     for camera in np.flatnonzero((off & judged[..., None]).any(axis=(1, 2))):
         others = weights.copy()
         others[camera] = 0.0
@@ -119,6 +120,29 @@ def reject_unconfirmed_parts(
             confidence[camera][np.ix_(rows, joints)] = 0.0
         dropped[camera] = unconfirmed.sum(axis=1)
     return PartRejection(confidence, dropped)
+
+
+def parts_off(
+    cameras: list[Camera],
+    masked: np.ndarray,
+    seen: np.ndarray,
+    triangulated: np.ndarray,
+    gate_px: float | np.ndarray,
+    min_joints: int = 2,
+) -> np.ndarray:
+    """(C, P, parts) which parts of which views lie off ``triangulated`` projected into them.
+
+    Args:
+        masked: (C, P, J, 2) the detections, NaN where unseen; seen: (C, P, J).
+        triangulated: (P, J, 3) the people, NaN where not triangulated.
+        gate_px: the largest median distance of a part's joints, or (C, P, 1) per view.
+    """
+    projected = np.stack([camera.project(triangulated) for camera in cameras])  # (C, P, J, 2)
+    with np.errstate(invalid="ignore"):
+        distance = np.linalg.norm(masked - projected, axis=-1)  # (C, P, J)
+        if not (distance > gate_px).any():  # no joint off: no part's median either
+            return np.zeros((*masked.shape[:2], len(BODY_PARTS)), dtype=bool)
+        return _part_errors(masked, seen, projected, min_joints) > gate_px
 
 
 def _part_errors(
