@@ -1,7 +1,7 @@
 """Benchmarks of the geometry core: accuracy on real footage and real 3D, and speed.
 
     .venv/bin/python bench/bench_geometry.py                 # every section, print tables
-    .venv/bin/python bench/bench_geometry.py --write-readme  # and put them into README.md
+    .venv/bin/python bench/bench_geometry.py --write-readme  # and into docs/benchmarks.md
     .venv/bin/python bench/bench_geometry.py --section speed
 
 Sections:
@@ -426,13 +426,13 @@ SECTIONS = {
 
 
 def _write_readme(text: str) -> None:
-    readme = ROOT / "README.md"
+    readme = ROOT / "docs" / "benchmarks.md"
     content = readme.read_text()
     pattern = re.compile(
         r"(<!-- bench:geometry:start -->\n).*?(<!-- bench:geometry:end -->)", re.S
     )
     if not pattern.search(content):
-        raise SystemExit("README.md has no <!-- bench:geometry:start/end --> block")
+        raise SystemExit("docs/benchmarks.md has no <!-- bench:geometry:start/end --> block")
     readme.write_text(pattern.sub(lambda m: m.group(1) + text + "\n" + m.group(2), content))
 
 
@@ -452,7 +452,7 @@ def main() -> None:
         stamp = time.strftime("%Y-%m-%d")
         header = f"_Output of `bench/bench_geometry.py`, run {stamp} on this 2-core machine._\n"
         _write_readme(header + "\n" + "\n\n".join(blocks) + "\n")
-        print("README.md updated")
+        print("docs/benchmarks.md updated")
 
 
 if __name__ == "__main__":

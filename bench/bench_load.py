@@ -5,7 +5,7 @@ cameras at 30 Hz, and the detector's frames per second on 1080x1920 footage.
     .venv/bin/python bench/bench_load.py --section load --seconds 60
     .venv/bin/python bench/bench_load.py --section load --executor both  # + EventsExecutor
     .venv/bin/python bench/bench_load.py --section load --profile   # py-spy the node as well
-    .venv/bin/python bench/bench_load.py --write-readme        # and put the block into README.md
+    .venv/bin/python bench/bench_load.py --write-readme        # and into docs/benchmarks.md
 
 Sections:
   load      the calibration node in its own process (``python -m epipose_ros.calibration_node``)
@@ -28,8 +28,8 @@ Sections:
             over Fast DDS's default and LARGE_DATA transports, and JPEG.
 
 Every process gets ROS_DOMAIN_ID from this process's id and discovery on localhost; the nodes run
-in a namespace of their own, so that other runs on the machine are not heard. Needs no README
-edit unless ``--write-readme`` (the block between ``<!-- bench:load:start/end -->``).
+in a namespace of their own, so that other runs on the machine are not heard. Edits
+docs/benchmarks.md only with ``--write-readme`` (between ``<!-- bench:load:start/end -->``).
 """
 
 from __future__ import annotations
@@ -834,11 +834,11 @@ def bench_detector() -> tuple[list[str], list[dict]]:
 
 
 def _write_readme(text: str) -> None:
-    readme = ROOT / "README.md"
+    readme = ROOT / "docs" / "benchmarks.md"
     content = readme.read_text()
     pattern = re.compile(r"(<!-- bench:load:start -->\n).*?(<!-- bench:load:end -->)", re.S)
     if not pattern.search(content):
-        raise SystemExit("README.md has no <!-- bench:load:start/end --> block")
+        raise SystemExit("docs/benchmarks.md has no <!-- bench:load:start/end --> block")
     readme.write_text(pattern.sub(lambda m: m.group(1) + text + "\n" + m.group(2), content))
 
 
@@ -888,7 +888,7 @@ def main() -> None:
     print(json.dumps({"bench_load": figures, "loadavg": os.getloadavg()}))
     if arguments.write_readme:
         _write_readme(block)
-        print("README.md updated")
+        print("docs/benchmarks.md updated")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """End-to-end benchmarks of `epipose pipeline`, run through the command line as a user would.
 
     .venv/bin/python bench/bench_pipeline.py                 # both sections, print the tables
-    .venv/bin/python bench/bench_pipeline.py --write-readme  # and put them into README.md
+    .venv/bin/python bench/bench_pipeline.py --write-readme  # and into docs/benchmarks.md
     .venv/bin/python bench/bench_pipeline.py --section pose2sim
 
 Sections:
@@ -120,10 +120,10 @@ SECTIONS = {"pose2sim": bench_pose2sim, "demo": bench_demo}
 
 
 def _write_readme(lines: list[str]) -> None:
-    readme = ROOT / "README.md"
+    readme = ROOT / "docs" / "benchmarks.md"
     text = readme.read_text()
     if START not in text or END not in text:
-        raise SystemExit(f"README.md lacks the {START} / {END} markers")
+        raise SystemExit(f"docs/benchmarks.md lacks the {START} / {END} markers")
     head, rest = text.split(START, 1)
     _, tail = rest.split(END, 1)
     readme.write_text(head + START + "\n" + "\n".join(lines) + "\n" + END + tail)
