@@ -145,7 +145,7 @@ def _bag_from_videos(demo: Path, bag: Path) -> Path:
 
 def _against_qualisys(calibration: Path, qualisys: Path) -> dict:
     from epipose_core.calibration_io import load_calibration
-    from epipose_ros.offline import rotation_report
+    from epipose_core.evaluation import rotation_report
 
     estimated = {camera.name: camera for camera in load_calibration(calibration)}
     reference = {camera.name: camera for camera in load_calibration(qualisys)}

@@ -147,7 +147,8 @@ def _pipeline(arguments: argparse.Namespace) -> int:
 
 def _calibrate(arguments: argparse.Namespace) -> int:
     from epipose_core.calibration_io import save_calibration
-    from epipose_ros.offline import calibrate_bag, rotation_report
+    from epipose_core.evaluation import rotation_report
+    from epipose_ros.offline import calibrate_bag
 
     detector = arguments.detector
     result, rig = calibrate_bag(arguments.bag, detector, noise_px=arguments.noise)

@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from epipose_core import metrics, plots, strict_json
 from epipose_core.calibration_io import calibration_units, load_calibration
@@ -39,6 +38,7 @@ from epipose_core.camera import Camera
 from epipose_core.evaluation import (
     DEFAULT_PROTOCOLS,
     PROTOCOL_NAMES,
+    IdentitySwitches,
     PoseSet,
     PssReference,
     SetEvaluation,
@@ -47,12 +47,14 @@ from epipose_core.evaluation import (
     fit_pss_reference,
     format_table,
     load_pss_reference,
+    match_people,
     mean_pose_set,
     pose_set_from_file,
+    position_report,
+    rotation_report,
+    rows_by_identity,
 )
-from epipose_core.geometry import similarity_transform
 from epipose_core.geometry.rotations import apply_similarity
-from epipose_core.people.identities import PersonIdentities
 from epipose_core.skeleton import H36M_JOINTS
 from epipose_core.sync import ApproximateTimeSync
 from epipose_core.triangulated_reference import (
@@ -65,7 +67,7 @@ from epipose_core.triangulated_reference import (
 
 from . import conversions
 from .bag import BagReader
-from .offline import read_rig, rotation_report
+from .offline import read_rig
 from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TF_TOPIC, REFERENCE_TOPIC
 
 __all__ = [
@@ -168,37 +170,10 @@ def _people(message) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.where(valid[..., None], points, np.nan), valid, reading.ids
 
 
-# A pose and a true person whose joints' directions from the camera lie further apart than
-# this share of the true person's size (the diagonal of its box in normalised image
-# coordinates) are two people. In directions, not metres: labels and skeletons may have
-# another scale than the truth, and a pose scaled about the camera keeps its directions.
-_MAX_MATCH_SIZES = 0.5
-
-
-def _directions(points: np.ndarray) -> np.ndarray:
-    """(..., 17, 2) normalised image coordinates x/z, y/z of camera-frame joints, NaN behind
-    the camera."""
-    depth = points[..., 2:3]
-    with np.errstate(all="ignore"):
-        return np.where(depth > 0, points[..., :2] / depth, np.nan)
-
-
-def _matched(people: tuple, truth_world: np.ndarray, camera: Camera):
-    """Pairs of a message's people and the true people at its stamp: [(row, truth index)],
-    by least mean joint distance in the image (linear_sum_assignment), at most
-    ``_MAX_MATCH_SIZES`` of the true person's size apart."""
-    points, _, _ = people
-    truth = camera.to_camera_frame(truth_world)
-    if len(points) == 1 and len(truth) == 1:
-        return [(0, 0)]
-    seen, true = _directions(points), _directions(truth)
-    with np.errstate(all="ignore"):
-        size = np.linalg.norm(np.nanmax(true, axis=1) - np.nanmin(true, axis=1), axis=-1)
-        distance = np.nanmean(np.linalg.norm(seen[:, None] - true[None], axis=-1), axis=-1)
-        cost = distance / size[None]
-    cost = np.where(np.isfinite(cost), cost, 1e9)
-    rows, columns = linear_sum_assignment(cost)
-    return [(r, c) for r, c in zip(rows, columns, strict=True) if cost[r, c] <= _MAX_MATCH_SIZES]
+def _matched(people: tuple, truth_world: np.ndarray, camera: Camera) -> list[tuple[int, int]]:
+    """Pairs of a message's people and the true people at its stamp (``match_people`` in
+    ``camera``'s frame)."""
+    return match_people(people[0], camera.to_camera_frame(truth_world))
 
 
 def _camera_order(path: Path, names: list[str]) -> list[str]:
@@ -334,30 +309,6 @@ def _synchronised_people(run: RecordedRun, cameras: list[Camera]) -> tuple[list,
     return found, crowded
 
 
-def _rows_by_identity(sets: list, world: np.ndarray) -> list[np.ndarray]:
-    """Each set's triangulated people in rows by a person id that holds over time, so that a
-    pose matched to another row than before is a real identity switch.
-
-    Args:
-        sets: ``_synchronised_people``'s sets, in time order.
-        world: (N, 17, 3) the people of every set, one after another.
-
-    Returns:
-        per set, (I, 17, 3): row i is person i, NaN where absent from the set.
-    """
-    identities, rows, first = PersonIdentities(), [], 0
-    for members, found in sets:
-        people = world[first : first + len(found)]
-        first += len(found)
-        people = people[np.isfinite(people).all(axis=-1).any(axis=-1)]  # a joint at least
-        centres = np.array([np.nanmean(person, axis=0) for person in people]).reshape(-1, 3)
-        ids = identities.assign(min(members.values()), centres, [set() for _ in people])
-        by_id = np.full((max(ids, default=-1) + 1, *world.shape[1:]), np.nan)
-        by_id[ids] = people
-        rows.append(by_id)
-    return rows
-
-
 def truth_from_calibration(
     run: RecordedRun,
     calibration: str | Path,
@@ -397,7 +348,12 @@ def truth_from_calibration(
         threshold_px = threshold_for_images(list(sizes.values()))
     reference = triangulate_reference(points2d, cameras, confidence, method, threshold_px)
     ground_truth, by_camera = {}, {name: {} for name in run.cameras}
-    for (members, _), world in zip(sets, _rows_by_identity(sets, reference.world), strict=True):
+    people, first = [], 0
+    for _, found in sets:
+        people.append(reference.world[first : first + len(found)])
+        first += len(found)
+    stamps = [min(members.values()) for members, _ in sets]
+    for (members, _), world in zip(sets, rows_by_identity(people, stamps), strict=True):
         ground_truth[min(members.values())] = world
         for name, stamp in members.items():
             by_camera[name][stamp] = world
@@ -477,7 +433,7 @@ def _pose_set(
     poses: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]],
     truth: Truth,
     start_ns: int,
-) -> tuple[PoseSet | None, int]:
+) -> tuple[PoseSet | None, int, int]:
     """The poses of ``poses`` that have ground truth at their stamp, with that truth in their
     camera's frame, in mm; how many had none (a person no true person matched counts too); and
     the identity switches (most in one camera): a true person matched by another id than the
@@ -485,8 +441,7 @@ def _pose_set(
     pred, gt, valid, sequence, times, without_truth = [], [], [], [], [], 0
     switches = 0
     for camera, by_stamp in poses.items():
-        in_camera = 0
-        matched_id: dict[int, int] = {}  # true person -> the id it last matched
+        in_camera = IdentitySwitches()
         for stamp in sorted(by_stamp):
             people = truth.people_at(camera, stamp)
             if people is None:
@@ -501,10 +456,8 @@ def _pose_set(
                 gt.append(truth.cameras[camera].to_camera_frame(people[person]))
                 sequence.append(camera)
                 times.append((stamp - start_ns) / 1e9)
-                # CLEAR-MOT identity switch: a true person matched by another id than before
-                in_camera += int(matched_id.get(person, ids[row]) != ids[row])
-                matched_id[person] = int(ids[row])
-        switches = max(switches, in_camera)
+                in_camera.add(person, int(ids[row]))
+        switches = max(switches, in_camera.count)
     if not pred:
         return None, without_truth, switches
     gt = MILLIMETRES_PER_METRE * np.stack(gt)
@@ -549,19 +502,10 @@ def _extrinsics_numbers(run: RecordedRun, truth: Truth) -> tuple[dict, list[Came
     if not source:
         return numbers, [], None
     source, target = np.stack(source), np.stack(target)
-    scale, rotation, translation = similarity_transform(source, target)
-    aligned = [camera.transformed(scale, rotation, translation) for camera in estimated]
-    position_errors = {
-        camera.name: float(np.linalg.norm(camera.center - true.center))
-        for camera, true in zip(aligned, reference)
-    }
-    numbers.update(
-        position_error_m=position_errors,
-        position_error_mean_m=float(np.mean(list(position_errors.values()))),
-        position_error_max_m=float(np.max(list(position_errors.values()))),
-        similarity_scale=scale,
-        similarity_poses=len(source),
+    positions, aligned, (scale, rotation, translation) = position_report(
+        estimated, reference, source, target
     )
+    numbers.update(positions)
     # Every camera labels the same frames: draw three different instants, not one thrice.
     distinct, first = np.unique(stamps, return_index=True)
     chosen = first[np.linspace(0, len(distinct) - 1, min(3, len(distinct))).round().astype(int)]

@@ -27,13 +27,14 @@ import numpy as np
 from tqdm import tqdm
 
 from epipose_core import strict_json
+from epipose_core.evaluation import rotation_report
 from epipose_core.labeling import N_H36M, LabelingOptions, label_frame
 from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
 from epipose_core.training.targets import Crop, crop_image, targets_from_joints
 
 from . import conversions
 from .bag import BagReader
-from .offline import calibrate_frames, read_rig, rotation_report, synchronised_frames
+from .offline import calibrate_frames, read_rig, synchronised_frames
 
 __all__ = ["build_label_cache"]
 

@@ -15,7 +15,6 @@ from tqdm import tqdm
 
 from epipose_core.camera import Camera
 from epipose_core.detectors import DetectorSettings, backend_named, make_detector
-from epipose_core.geometry import relative_rotation_errors_deg
 from epipose_core.labeling import (
     CorrespondenceBuffer,
     LabelingOptions,
@@ -36,7 +35,6 @@ __all__ = [
     "calibrate_bag",
     "calibrate_frames",
     "read_rig",
-    "rotation_report",
     "synchronised_frames",
 ]
 
@@ -127,22 +125,6 @@ def read_rig(path: str | Path) -> BagRig:
         truth,
         topics[image_topics[0]].message_count,
     )
-
-
-def rotation_report(estimated: list[Camera], reference: list[Camera]) -> dict[str, object]:
-    """Relative rotation errors (degrees) over all camera pairs against a reference."""
-    errors = relative_rotation_errors_deg(
-        np.stack([camera.R for camera in estimated]), np.stack([camera.R for camera in reference])
-    )
-    values = np.array(list(errors.values()))
-    return {
-        "pairs": {
-            f"{estimated[i].name}-{estimated[j].name}": round(float(e), 3)
-            for (i, j), e in errors.items()
-        },
-        "median_deg": float(np.median(values)),
-        "max_deg": float(np.max(values)),
-    }
 
 
 def _detections(path, rig: BagRig, backend: str, noise_px: float, **detector_options):

@@ -73,8 +73,8 @@ def reject_unconfirmed_parts(
 
     A part of a view of a person seen by two more views is dropped when the median distance of
     its joints (``min_joints`` of them seen at least) to both the all-view triangulation and
-    the other views' triangulation, projected into the view, exceeds ``max_error_px``; a part
-    that only the view itself pulls onto itself is still off where the others put it.
+    the other views' triangulation, projected into the view, exceeds the gate; a part that
+    only the view itself pulls onto itself is still off where the others put it.
 
     Args:
         cameras: the C calibrated cameras.

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import metrics
-from .pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore
-from .skeleton import H36M_BONES, H36M_JOINTS
+from .. import metrics
+from ..pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore
+from ..skeleton import H36M_BONES, H36M_JOINTS
 
 __all__ = [
     "DEFAULT_PROTOCOLS",
