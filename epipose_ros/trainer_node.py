@@ -176,7 +176,9 @@ class TrainerNode(Node):
         # labelled people that gave no sample, by cause
         self.skipped = dict.fromkeys((*SKIP_REASONS, _NO_MATCH), 0)
         self.checkpoints = 0
-        self.received = {"image": 0, "pose": 0, "label": 0}
+        self.received = {"image": 0, "pose": 0, "label": 0, "camera_info": 0}
+        # times the worker looked and did not train (paused, or too few samples)
+        self.idle_passes = 0
         self._rejections = RejectionLog(self.get_logger())
         for camera in self.cameras:
             self.create_subscription(
@@ -251,6 +253,13 @@ class TrainerNode(Node):
         return True
 
     def _on_camera_info(self, camera: str, message: CameraInfo) -> None:
+        try:
+            self._take_camera_info(camera, message)
+        finally:
+            with self._lock:
+                self.received["camera_info"] += 1
+
+    def _take_camera_info(self, camera: str, message: CameraInfo) -> None:
         if self._rejections.camera_info(camera, message) is None:
             return
         self._info[camera] = message
@@ -444,6 +453,7 @@ class TrainerNode(Node):
             if not self.training_enabled or len(self.store) < max(
                 self.min_samples, self.trainer.min_samples
             ):
+                self.idle_passes += 1
                 self._stop.wait(0.5)
                 continue
             try:

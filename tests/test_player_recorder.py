@@ -141,7 +141,7 @@ def test_loop_and_stop(tmp_path: Path, ros: tuple[Context, MultiThreadedExecutor
     slow = BagPlayer(bag, rate=0.01, context=context)
     try:
         slow.start()
-        time.sleep(0.3)
+        wait_for(lambda: slow.published >= 1, 15.0, "the slow player's first message")
         slow.stop()
         assert slow.wait(timeout=2.0)
         assert slow.finished.done() and slow.finished.result() < total
@@ -249,6 +249,14 @@ def _recorder_process(out: Path, *arguments: str, **options) -> subprocess.Popen
     )
 
 
+def _messages_on_disk(out: Path) -> int:
+    """Complete messages a reader finds in the recorder's file while it is being written."""
+    try:
+        return sum(1 for _ in BagReader(out).messages(strict=False, raw=True))
+    except Exception:  # not created yet, or its header not yet flushed
+        return 0
+
+
 def _record_in_a_process(out: Path, signal_number: int) -> tuple[int, str]:
     """Run the recorder process, publish 1 latched + 20 messages, send it ``signal_number``."""
     process = _recorder_process(out, "/chatter", "/latched")
@@ -267,8 +275,7 @@ def _record_in_a_process(out: Path, signal_number: int) -> tuple[int, str]:
         for index in range(20):
             chatter.publish(String(data=f"message {index}"))
             time.sleep(0.005)
-        # Delivery over localhost takes milliseconds; the wait also spans two flush periods.
-        time.sleep(0.6)
+        wait_for(lambda: _messages_on_disk(out) >= 21, 30.0, "21 messages flushed to the file")
         process.send_signal(signal_number)
         output, _ = process.communicate(timeout=10)
     finally:
@@ -341,11 +348,10 @@ def test_a_recorder_whose_writes_fail_reports_them_and_keeps_what_it_wrote(tmp_p
         frames = node.create_publisher(Image, "/frames", QoSProfile(depth=50))
         wait_for(lambda: frames.get_subscription_count() > 0, 15.0, "the recorder to subscribe")
         publish(3, 0)
-        time.sleep(0.6)  # flushed: 600 kB on disk
+        wait_for(lambda: _messages_on_disk(out) >= 3, 30.0, "the first 3 frames on disk")
         publish(20, 3)  # 4 MB more: past the limit
-        time.sleep(0.6)
-        publish(3, 23)  # after the failure: counted, not written
-        time.sleep(0.4)
+        wait_for(lambda: out.stat().st_size >= 3_000_000, 30.0, "a write to fail at the limit")
+        publish(3, 23)  # after the failure: never written (counted if they arrive in time)
         process.send_signal(signal.SIGINT)
         output, _ = process.communicate(timeout=20)
     finally:

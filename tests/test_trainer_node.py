@@ -160,7 +160,7 @@ def test_trainer_parameters_pause_and_budget_training_at_run_time(trained, tmp_p
                 parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()],
             )
         )
-        time.sleep(1.5)
+        assert wait_for(lambda: node.idle_passes >= 3, 30)  # the worker looked three times
         assert node.trainer.step_count == start_step  # paused: stores, does not train
         budget = start_step + 2
         results = node.set_parameters(
@@ -233,9 +233,12 @@ def test_trainer_pairs_messages_in_any_order(tmp_path, order):
             "camera_info_last": ["image", "pose", "info", "label"],
             "camera_info_after_all": ["image", "pose", "label", "info"],
         }[order]
-        for name in sequence:
+        kinds = {"image": "image", "pose": "pose", "label": "label", "info": "camera_info"}
+        for name in sequence:  # the order is the point: each handled before the next is sent
+            kind = kinds[name]
+            before = node.received[kind]
             publishers[name].publish(messages[name])
-            time.sleep(0.3)  # the order is the point: let each arrive before the next
+            assert wait_for(lambda k=kind, b=before: node.received[k] > b, 15), name
         assert wait_for(lambda: len(node.store) == 1, 10), node.errors
         assert node.errors == 0
         image, targets, _ = node.store.sample(0)
