@@ -772,10 +772,15 @@ def test_every_node_survives_malformed_input_and_keeps_working(ros, tmp_path):
     for node in STATUS:  # each node works before the first case (and the detector is built)
         rig.probe(node, 0)
     slots = Counter()  # per node, so that each node's stamps advance a frame at a time
+    failed = []  # every case that broke its node, not only the first
     for case in cases:
         slots[case.node] += 1
-        case.send(rig, slots[case.node])
-        rig.probe(case.node, slots[case.node])
+        try:
+            case.send(rig, slots[case.node])
+            rig.probe(case.node, slots[case.node])
+        except AssertionError as error:
+            failed.append(f"{case.node}: {case.what}: {error}")
+    assert not failed, f"{len(failed)} of {len(cases)} cases:\n" + "\n".join(failed)
     fuzzed_s = time.monotonic() - started
 
     # a burst at 30 Hz: 30 counts, not 30 warnings
