@@ -110,9 +110,15 @@ def test_source_joint_lists_have_their_published_sizes():
 
 
 def test_mappings_registry_holds_every_mapping_by_source():
-    assert MAPPINGS == {mapping.source: mapping for mapping in ALL_MAPPINGS}
-    for mapping in ALL_MAPPINGS:
-        assert mapping.source_joints is SOURCE_JOINTS[mapping.source]
+    assert MAPPINGS == {
+        "blazepose": FROM_BLAZEPOSE,
+        "coco": FROM_COCO,
+        "mpii": FROM_MPII,
+        "panoptic": FROM_PANOPTIC,
+    }
+    for name, joints in (("blazepose", BLAZEPOSE_JOINTS), ("coco", COCO_JOINTS),
+                         ("mpii", MPII_JOINTS), ("panoptic", PANOPTIC_JOINTS)):  # fmt: skip
+        assert MAPPINGS[name].source == name and MAPPINGS[name].source_joints == joints
 
 
 @pytest.mark.parametrize("mapping", ALL_MAPPINGS, ids=lambda m: m.source)
