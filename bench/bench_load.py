@@ -470,15 +470,15 @@ def _start_py_spy(pid: int, seconds: float, directory: Path) -> subprocess.Popen
 
 # Where the node's CPU goes: the innermost frame of a sample that matches names a category.
 _CATEGORIES = (
-    ("markers: build MarkerArray", "skeleton_markers", "conversions.py"),
+    ("markers: build MarkerArray", "skeleton_markers", "conversions/display.py"),
     ("publish (rclpy: to C, serialise, DDS write)", "publish", "rclpy/publisher.py"),
-    ("labels: build PointCloud2 + headers", "pose3d_to_cloud", "conversions.py"),
-    ("labels: build PointCloud2 + headers", "_cloud", "conversions.py"),
-    ("labels: build PointCloud2 + headers", "header", "conversions.py"),
+    ("labels: build PointCloud2 + headers", "pose3d_to_cloud", "conversions/poses.py"),
+    ("labels: build PointCloud2 + headers", "_cloud", "conversions/poses.py"),
+    ("labels: build PointCloud2 + headers", "header", "conversions/stamps.py"),
     ("labels: to camera frames", "in_camera", "labeling.py"),
     ("triangulation + gate (label_frame)", "label_frame", "labeling.py"),
-    ("pose2d: PointCloud2 -> numpy", "cloud_to_pose2d", "conversions.py"),
-    ("pose2d: PointCloud2 -> numpy", "_cloud_values", "conversions.py"),
+    ("pose2d: PointCloud2 -> numpy", "cloud_to_pose2d", "conversions/poses.py"),
+    ("pose2d: PointCloud2 -> numpy", "_cloud_values", "conversions/poses.py"),
     ("sync.add", "add", "epipose_core/sync.py"),
     ("set -> arrays (_frame)", "_frame", "calibration_node.py"),
     ("set -> arrays (_frame)", "single_person_frame", "labeling.py"),
