@@ -21,6 +21,7 @@ from .camera import Camera
 from .geometry import METHODS as TRIANGULATION_METHODS
 from .geometry import CalibrationError, CalibrationResult, calibrate, triangulate
 from .metrics import masked_median
+from .settings import setting
 from .skeleton import H36M_JOINTS, height_scale
 
 __all__ = [
@@ -43,7 +44,8 @@ logger = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class LabelingOptions:
-    """Settings of the calibration-triangulation node (its ROS parameters).
+    """Settings of the calibration-triangulation node (its ROS parameters, declared from these
+    fields by ``epipose_ros.parameters.declare_config``).
 
     Attributes:
         min_frames: varied frames collected before the first self-calibration.
@@ -65,15 +67,27 @@ class LabelingOptions:
             'polynomial' (the last two: the paper's, two or more views).
     """
 
-    min_frames: int = 100
-    max_frames: int = 2000
-    min_motion_px: float = 1.0
-    min_cameras: int = 2
-    max_reprojection_px: float = 15.0
-    person_height: float = 1.7
-    columns: str = "auto"
-    min_confidence: float = 0.3
-    triangulation: str = "robust"
+    min_frames: int = setting(100, "varied frames before self-calibration", minimum=1)
+    max_frames: int = setting(2000, "frames kept for calibration", minimum=1)
+    min_motion_px: float = setting(1.0, "motion that makes a frame new", minimum=0.0)
+    min_cameras: int = setting(2, "views a label needs", minimum=2)
+    max_reprojection_px: float = setting(15.0, "reprojection gate of a label", minimum=0.0)
+    person_height: float = setting(
+        1.7, "stature (m) that sets the metric scale; 0: none", minimum=0.0
+    )
+    columns: str = setting(
+        "auto",
+        "keypoints that calibrate: 'auto' (the detector's own after the H36M joints, when it "
+        "has them), 'h36m' or 'all'",
+        choices=CALIBRATION_COLUMNS,
+        parameter="calibration_keypoints",
+    )
+    min_confidence: float = setting(0.3, "keypoints below are ignored", minimum=0.0, maximum=1.0)
+    triangulation: str = setting(
+        "robust",
+        "labels: 'robust' (drops disagreeing views), 'dlt', 'median' or 'polynomial'",
+        choices=TRIANGULATION_METHODS,
+    )
 
     def __post_init__(self):
         if self.triangulation not in TRIANGULATION_METHODS:

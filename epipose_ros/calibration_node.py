@@ -33,7 +33,6 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseArray
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -45,14 +44,14 @@ from epipose_core.calibration_io import (
     save_calibration,
 )
 from epipose_core.camera import Camera
-from epipose_core.labeling import CALIBRATION_COLUMNS, TRIANGULATION_METHODS, LabelingOptions
+from epipose_core.labeling import LabelingOptions
 from epipose_core.people import TrackHistory
 from epipose_core.people.labels import PeopleLabeler, calibrate_people
-from epipose_core.people.multiview import DEFAULT_ASSOCIATION_PX
+from epipose_core.people.settings import RigSettings
 from epipose_core.sync import ApproximateTimeSync
 
 from . import conversions
-from .parameters import declare, declare_choice, declare_diagnostics_period
+from .parameters import declare_config, declare_diagnostics_period
 from .qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
 from .rejections import RejectionLog
 from .spin import spin_node
@@ -84,143 +83,19 @@ def _same_intrinsics(first: CameraInfo, second: CameraInfo) -> bool:
 
 
 class CalibrationNode(Node):
-    DEFAULT_BACKLOG = 3000
-
     def __init__(self, **node_options):
         super().__init__("calibration", **node_options)
-        self.cameras = declare(self, "cameras", [], "camera names, camera 0 defines the frame")
-        if len(self.cameras) < 2:
-            raise ValueError(f"parameter 'cameras' needs at least 2 cameras, got {self.cameras}")
-        self.rig_frame = declare(
-            self,
-            "rig_frame",
-            "epipose_rig",
-            "the TF frame of the rig on /tf_static: camera 0's optical frame under this name, the "
-            "parent of every camera's optical frame",
-        )
-        if not self.rig_frame:
-            raise ValueError("parameter 'rig_frame' is empty: name the rig's TF frame")
-        defaults = LabelingOptions()
-        self.options = LabelingOptions(
-            min_frames=declare(
-                self,
-                "min_frames",
-                defaults.min_frames,
-                "varied frames before self-calibration",
-                minimum=1,
-            ),
-            max_frames=declare(
-                self, "max_frames", defaults.max_frames, "frames kept for calibration", minimum=1
-            ),
-            min_motion_px=declare(
-                self,
-                "min_motion_px",
-                defaults.min_motion_px,
-                "motion that makes a frame new",
-                minimum=0.0,
-            ),
-            min_cameras=declare(
-                self, "min_cameras", defaults.min_cameras, "views a label needs", minimum=2
-            ),
-            max_reprojection_px=declare(
-                self,
-                "max_reprojection_px",
-                defaults.max_reprojection_px,
-                "reprojection gate of a label",
-                minimum=0.0,
-            ),
-            person_height=declare(
-                self,
-                "person_height",
-                defaults.person_height,
-                "stature (m) that sets the metric scale; 0: none",
-                minimum=0.0,
-            ),
-            columns=declare_choice(
-                self,
-                "calibration_keypoints",
-                defaults.columns,
-                CALIBRATION_COLUMNS,
-                "keypoints that calibrate: 'auto' (the detector's own after the H36M joints, when "
-                "it has them), 'h36m' or 'all'",
-            ),
-            min_confidence=declare(
-                self,
-                "min_confidence",
-                defaults.min_confidence,
-                "keypoints below are ignored",
-                minimum=0.0,
-                maximum=1.0,
-            ),
-            triangulation=declare_choice(
-                self,
-                "triangulation",
-                defaults.triangulation,
-                TRIANGULATION_METHODS,
-                "labels: 'robust' (drops disagreeing views), 'dlt', 'median' or 'polynomial'",
-            ),
-        )
-        slop_ms = declare(self, "slop_ms", 15.0, "stamps within this are one frame", minimum=0.1)
-        timeout_ms = declare(
-            self, "partial_timeout_ms", 100.0, "wait before a set without all cameras", minimum=0.0
-        )
-        stopped_ms = declare(
-            self,
-            "camera_stopped_ms",
-            100.0,
-            "a camera silent this long (stamp time) is not waited for",
-            minimum=1.0,
-        )
-        self.calibration_file = declare(self, "calibration_file", "", "write the result here")
-        extrinsics_file = declare(self, "extrinsics_file", "", "known calibration: no self-cal")
-        self.publish_markers = declare(self, "publish_markers", True, "epipose/skeleton markers")
-        backlog = declare(
-            self,
-            "backlog",
-            self.DEFAULT_BACKLOG,
-            "sets kept for labelling after calibration",
-            minimum=0,
-        )
-        lead_ms = declare(
-            self,
-            "max_stamp_lead_ms",
-            5000.0,
-            "a pose2d stamped this far ahead of the other cameras is refused as implausible; "
-            "0: any stamp",
-            minimum=0.0,
-        )
-        offsets_ms = declare(
-            self,
-            "time_offsets_ms",
-            [],
-            "each camera's clock offset against camera 0 in ms (its stamp minus camera 0's for "
-            "one instant), one float per camera: known, not estimated; []: estimate them from "
-            "the people's motion",
-            empty_type=Parameter.Type.DOUBLE_ARRAY,
-        )
-        self.max_offset_s = 1e-3 * declare(
-            self,
-            "max_time_offset_ms",
-            200.0,
-            "clock offsets are searched within +-this",
-            minimum=0.0,
-        )
-        self.association_px = declare(
-            self,
-            "association_px",
-            DEFAULT_ASSOCIATION_PX,
-            "detections of one person in two cameras lie within this (median Sampson distance, "
-            "pixels) of each other's epipolar lines",
-            minimum=0.1,
-        )
+        self.options = declare_config(self, LabelingOptions)
+        rig = declare_config(self, RigSettings)
+        self.cameras, self.rig_frame = list(rig.cameras), rig.rig_frame
+        self.calibration_file, self.publish_markers = rig.calibration_file, rig.publish_markers
+        self.max_offset_s, self.association_px = 1e-3 * rig.max_time_offset_ms, rig.association_px
+        slop_ms, timeout_ms, lead_ms = rig.slop_ms, rig.partial_timeout_ms, rig.max_stamp_lead_ms
+        stopped_ms, backlog = rig.camera_stopped_ms, rig.backlog
+        extrinsics_file = rig.extrinsics_file
         diagnostics_period = declare_diagnostics_period(self)
-
         n = len(self.cameras)
-        if len(offsets_ms) not in (0, n):
-            raise ValueError(
-                f"parameter 'time_offsets_ms' needs one value per camera ({n}), or none to "
-                f"estimate them; got {list(offsets_ms)}"
-            )
+        offsets_ms = rig.time_offsets_ms
         self._known_offsets = np.asarray(offsets_ms, dtype=float) * 1e-3 if offsets_ms else None
         self._sync_settings = dict(
             slop_ns=int(slop_ms * 1e6),

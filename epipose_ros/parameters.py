@@ -11,6 +11,7 @@ read-only parameter, and a writable one with choices is refused with a
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 
 from epipose_core.devices import DEVICE_CHOICES, check_device
+from epipose_core.settings import parameter_spec
 
 from .conversions import IMAGE_TRANSPORTS, image_topic
 from .qos import DEFAULT_IMAGE_QUEUE_DEPTH, image_qos
@@ -36,6 +38,7 @@ __all__ = [
     "ImageInput",
     "declare",
     "declare_choice",
+    "declare_config",
     "declare_device",
     "declare_diagnostics_period",
     "declare_image_input",
@@ -115,6 +118,32 @@ def declare_choice(
 
         node.add_on_set_parameters_callback(refuse_others)
     return value
+
+
+_ARRAY_TYPES = {"string": Parameter.Type.STRING_ARRAY, "double": Parameter.Type.DOUBLE_ARRAY}
+
+
+def declare_config(node: Node, config_class: type):
+    """Declare every field of a settings dataclass (``epipose_core.settings.setting``) as a
+    parameter, with its description, range or choices, and build the dataclass from the
+    values; the dataclass's own checks then run on them."""
+    values = {}
+    for field in dataclasses.fields(config_class):
+        spec = parameter_spec(field)
+        if spec is None:
+            continue
+        default = (
+            field.default if field.default is not dataclasses.MISSING else field.default_factory()
+        )
+        if spec.choices is not None:
+            value = declare_choice(node, spec.name, default, spec.choices, spec.description,
+                                   read_only=not spec.writable)  # fmt: skip
+        else:
+            value = declare(node, spec.name, default, spec.description, spec.minimum,
+                            spec.maximum, read_only=not spec.writable,
+                            empty_type=_ARRAY_TYPES[spec.array_of])  # fmt: skip
+        values[field.name] = value
+    return config_class(**values)
 
 
 def declare_device(node: Node, description: str, check_now: bool = True) -> str:

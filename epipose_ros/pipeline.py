@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from epipose_core.detectors import backend_named
 from epipose_core.evaluation import DEFAULT_PROTOCOLS
+from epipose_core.people.settings import DEFAULT_BACKLOG
 
 from . import conversions
 from .calibration_node import CalibrationNode
@@ -463,7 +464,7 @@ def _train_steps(options: PipelineOptions) -> int:
 def _backlog(options: PipelineOptions) -> int:
     """The calibration node's backlog: the frames it labels once it has calibrated."""
     value = params_file_value(options.params_file, "calibration", "backlog")
-    return CalibrationNode.DEFAULT_BACKLOG if value is None else int(value)
+    return DEFAULT_BACKLOG if value is None else int(value)
 
 
 def _fresh(monitor: _Monitor, name: str, condition: Callable[[dict], bool]) -> Callable[[], bool]:

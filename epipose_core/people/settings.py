@@ -1,0 +1,70 @@
+"""The calibration-triangulation node's rig settings beside ``LabelingOptions``: the cameras,
+synchronisation, clock offsets, files and backlog (its ROS parameters, one field each)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..settings import setting
+from .multiview import DEFAULT_ASSOCIATION_PX
+
+__all__ = ["DEFAULT_BACKLOG", "RigSettings"]
+
+DEFAULT_BACKLOG = 3000  # sets kept until the calibration is done
+
+
+@dataclass(frozen=True)
+class RigSettings:
+    """What the calibration node is told about its rig (``config/epipose.yaml``, calibration)."""
+
+    cameras: list = setting([], "camera names, camera 0 defines the frame")
+    rig_frame: str = setting(
+        "epipose_rig",
+        "the TF frame of the rig on /tf_static: camera 0's optical frame under this name, the "
+        "parent of every camera's optical frame",
+    )
+    slop_ms: float = setting(15.0, "stamps within this are one frame", minimum=0.1)
+    partial_timeout_ms: float = setting(
+        100.0, "wait before a set without all cameras", minimum=0.0
+    )
+    camera_stopped_ms: float = setting(
+        100.0, "a camera silent this long (stamp time) is not waited for", minimum=1.0
+    )
+    calibration_file: str = setting("", "write the result here")
+    extrinsics_file: str = setting("", "known calibration: no self-cal")
+    publish_markers: bool = setting(True, "epipose/skeleton markers")
+    backlog: int = setting(DEFAULT_BACKLOG, "sets kept for labelling after calibration", minimum=0)
+    max_stamp_lead_ms: float = setting(
+        5000.0,
+        "a pose2d stamped this far ahead of the other cameras is refused as implausible; "
+        "0: any stamp",
+        minimum=0.0,
+    )
+    time_offsets_ms: list = setting(
+        [],
+        "each camera's clock offset against camera 0 in ms (its stamp minus camera 0's for "
+        "one instant), one float per camera: known, not estimated; []: estimate them from "
+        "the people's motion",
+        array_of="double",
+    )
+    max_time_offset_ms: float = setting(
+        200.0, "clock offsets are searched within +-this", minimum=0.0
+    )
+    association_px: float = setting(
+        DEFAULT_ASSOCIATION_PX,
+        "detections of one person in two cameras lie within this (median Sampson distance, "
+        "pixels) of each other's epipolar lines",
+        minimum=0.1,
+    )
+
+    def __post_init__(self):
+        if len(self.cameras) < 2:
+            raise ValueError(f"parameter 'cameras' needs at least 2 cameras, got {self.cameras}")
+        if not self.rig_frame:
+            raise ValueError("parameter 'rig_frame' is empty: name the rig's TF frame")
+        if len(self.time_offsets_ms) not in (0, len(self.cameras)):
+            raise ValueError(
+                f"parameter 'time_offsets_ms' needs one value per camera "
+                f"({len(self.cameras)}), or none to estimate them; got "
+                f"{list(self.time_offsets_ms)}"
+            )

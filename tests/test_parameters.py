@@ -1,0 +1,77 @@
+"""A node's settings declared from one dataclass (epipose_ros.parameters.declare_config): each
+field a parameter with its description, range or choices, read back into the dataclass."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pytest
+import rclpy
+from rcl_interfaces.msg import ParameterType
+from rclpy.context import Context
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from epipose_core.settings import setting
+from epipose_ros.parameters import declare_config
+
+
+@dataclass(frozen=True)
+class Toy:
+    count: int = setting(3, "how many", minimum=1)
+    mode: str = setting("a", "which one", choices=("a", "b"), parameter="toy_mode")
+    offsets: list = setting([], "one per camera", array_of="double")
+    internal: int = 0  # not a parameter
+
+
+@pytest.fixture
+def context():
+    context = Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.try_shutdown(context=context)
+
+
+def _node(context, **values) -> Node:
+    overrides = [Parameter(name, value=value) for name, value in values.items()]
+    return Node("toy", context=context, parameter_overrides=overrides)
+
+
+def test_every_field_is_a_parameter_read_back_into_the_dataclass(context):
+    node = _node(context, count=5, offsets=[1.5, -2.0])
+    try:
+        assert declare_config(node, Toy) == Toy(count=5, mode="a", offsets=[1.5, -2.0])
+        count = node.describe_parameter("count")
+        assert count.description == "how many" and count.read_only
+        assert count.integer_range[0].from_value == 1
+        assert node.describe_parameter("toy_mode").additional_constraints == "one of: a, b"
+        assert not node.has_parameter("internal") and not node.has_parameter("mode")
+    finally:
+        node.destroy_node()
+
+
+def test_an_empty_list_default_is_an_array_of_its_type(context):
+    node = _node(context)
+    try:
+        assert declare_config(node, Toy).offsets == []
+        # declared with its type, left unset: a params file may give it doubles later
+        assert node.describe_parameter("offsets").type == ParameterType.PARAMETER_DOUBLE_ARRAY
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize(
+    ("values", "error", "words"),
+    [
+        ({"count": 0}, InvalidParameterValueException, "count"),
+        ({"toy_mode": "c"}, ValueError, "choose one of: a, b"),
+    ],
+)
+def test_a_value_out_of_range_or_choices_stops_the_node(context, values, error, words):
+    node = _node(context, **values)
+    try:
+        with pytest.raises(error, match=words):
+            declare_config(node, Toy)
+    finally:
+        node.destroy_node()
