@@ -19,7 +19,7 @@ from ..geometry import triangulate
 from ..metrics import masked_median
 from ..skeleton import H36M_FLIP_PERMUTATION, H36M_JOINTS, H36M_LEFT_RIGHT_PAIRS, flip_permutation
 
-__all__ = ["SWAPS", "LeftRightRepair", "observed", "repair_left_right"]
+__all__ = ["SWAPS", "LeftRightRepair", "observed", "people_views", "repair_left_right"]
 
 _LEGS = tuple(pair for pair in H36M_LEFT_RIGHT_PAIRS if pair[0] < 7)  # hips, knees, ankles
 _ARMS = tuple(pair for pair in H36M_LEFT_RIGHT_PAIRS if pair[0] >= 7)  # shoulders to wrists
@@ -77,14 +77,8 @@ def repair_left_right(
         points2d: (C, P, J, 2) pixels of the H36M joints, NaN where missing.
         confidence: (C, P, J) confidences; below ``min_confidence`` a joint is unseen.
     """
-    points2d = np.array(points2d, dtype=float)
-    confidence = np.array(confidence, dtype=float)
-    n_cameras, n_people, n_joints = points2d.shape[:3]
-    if n_joints != len(H36M_JOINTS) or confidence.shape != points2d.shape[:3]:
-        raise ValueError(
-            f"(C, P, {len(H36M_JOINTS)}, 2) points and (C, P, {len(H36M_JOINTS)}) confidences "
-            f"expected, got {points2d.shape} and {confidence.shape}"
-        )
+    points2d, confidence = people_views(points2d, confidence)
+    n_cameras, n_people = points2d.shape[:2]
     swaps = np.full((n_cameras, n_people), "", dtype=object)
     if n_cameras < 3 or n_people == 0:
         return LeftRightRepair(points2d, confidence, swaps)
@@ -131,6 +125,26 @@ def repair_left_right(
         masked, _, weights = observed(points2d, confidence, min_confidence)
         from_all = triangulate(masked, cameras, weights, method="robust")
     return LeftRightRepair(points2d, confidence, swaps, from_all)
+
+
+def people_views(points2d, confidence) -> tuple[np.ndarray, np.ndarray]:
+    """(C, P, J, 2) float copies of the detections and (C, P, J) of their confidences.
+
+    Raises:
+        ValueError: other shapes than the H36M joints' of every person in every view.
+    """
+    points2d = np.array(points2d, dtype=float)
+    confidence = np.array(confidence, dtype=float)
+    if (
+        points2d.ndim != 4
+        or points2d.shape[2:] != (len(H36M_JOINTS), 2)
+        or confidence.shape != points2d.shape[:3]
+    ):
+        raise ValueError(
+            f"(C, P, {len(H36M_JOINTS)}, 2) points and (C, P, {len(H36M_JOINTS)}) confidences "
+            f"expected, got {points2d.shape} and {confidence.shape}"
+        )
+    return points2d, confidence
 
 
 def observed(points2d: np.ndarray, confidence: np.ndarray, min_confidence: float):

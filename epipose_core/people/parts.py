@@ -18,8 +18,7 @@ import numpy as np
 from ..camera import Camera
 from ..geometry import triangulate
 from ..metrics import masked_median
-from ..skeleton import H36M_JOINTS
-from .left_right import observed
+from .left_right import observed, people_views
 
 __all__ = ["BODY_PARTS", "GATE_SHARE", "PartRejection", "parts_off", "reject_unconfirmed_parts"]
 
@@ -85,14 +84,8 @@ def reject_unconfirmed_parts(
         triangulated: (P, J, 3) the robust all-view triangulation of these very detections,
             when the caller has it (``LeftRightRepair.triangulated``).
     """
-    points2d = np.asarray(points2d, dtype=float)
-    confidence = np.array(confidence, dtype=float)
-    n_cameras, n_people, n_joints = points2d.shape[:3]
-    if n_joints != len(H36M_JOINTS) or confidence.shape != points2d.shape[:3]:
-        raise ValueError(
-            f"(C, P, {len(H36M_JOINTS)}, 2) points and (C, P, {len(H36M_JOINTS)}) confidences "
-            f"expected, got {points2d.shape} and {confidence.shape}"
-        )
+    points2d, confidence = people_views(points2d, confidence)
+    n_cameras, n_people = points2d.shape[:2]
     dropped = np.zeros((n_cameras, n_people), dtype=np.int64)
     if n_cameras < 3 or n_people == 0:
         return PartRejection(confidence, dropped)
