@@ -13,6 +13,8 @@ from rclpy.exceptions import InvalidParameterValueException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from epipose_core.people.multiview import DEFAULT_ASSOCIATION_PX
+from epipose_core.people.settings import DEFAULT_BACKLOG, RigSettings
 from epipose_core.settings import setting
 from epipose_ros.parameters import declare_config
 
@@ -75,3 +77,22 @@ def test_a_value_out_of_range_or_choices_stops_the_node(context, values, error, 
             declare_config(node, Toy)
     finally:
         node.destroy_node()
+
+
+@pytest.mark.parametrize(
+    ("values", "words"),
+    [
+        ({"cameras": ["cam0"]}, "'cameras' needs at least 2 cameras"),
+        ({"cameras": ["cam0", "cam1"], "rig_frame": ""}, "'rig_frame' is empty"),
+        ({"cameras": ["cam0", "cam1"], "time_offsets_ms": [1.0]}, r"one value per camera \(2\)"),
+    ],
+)
+def test_the_calibration_nodes_rig_settings_refuse_what_it_cannot_run(values, words):
+    with pytest.raises(ValueError, match=words):
+        RigSettings(**values)
+
+
+def test_the_rig_settings_defaults_are_the_ones_written_once():
+    settings = RigSettings(cameras=["cam0", "cam1"])
+    assert settings.backlog == DEFAULT_BACKLOG and settings.time_offsets_ms == []
+    assert settings.association_px == DEFAULT_ASSOCIATION_PX
