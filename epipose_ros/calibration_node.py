@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import deque
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -47,8 +46,8 @@ from epipose_core.camera import Camera
 from epipose_core.labeling import LabelingOptions
 from epipose_core.people import TrackHistory
 from epipose_core.people.labels import PeopleLabeler, calibrate_people
+from epipose_core.people.session import STAMP_REJECTIONS, RigSession
 from epipose_core.people.settings import RigSettings
-from epipose_core.sync import ApproximateTimeSync
 
 from . import conversions
 from .parameters import declare_config, declare_diagnostics_period
@@ -60,13 +59,6 @@ __all__ = ["CalibrationNode", "main"]
 
 # Spreads a backlog's labels out a little, so that subscribers' queues are not overrun.
 _BACKLOG_PAUSE_S = 0.002
-
-
-_STAMP_REJECTIONS = {
-    "implausible": "is far ahead of the other cameras' newest stamps (max_stamp_lead_ms): "
-    "refused, not taken as the rig's time",
-    "out_of_order": "is not newer than this camera's previous pose2d",
-}
 
 
 def _same_intrinsics(first: CameraInfo, second: CameraInfo) -> bool:
@@ -94,7 +86,6 @@ class CalibrationNode(Node):
         stopped_ms, backlog = rig.camera_stopped_ms, rig.backlog
         extrinsics_file = rig.extrinsics_file
         diagnostics_period = declare_diagnostics_period(self)
-        n = len(self.cameras)
         offsets_ms = rig.time_offsets_ms
         self._known_offsets = np.asarray(offsets_ms, dtype=float) * 1e-3 if offsets_ms else None
         self._sync_settings = dict(
@@ -105,15 +96,9 @@ class CalibrationNode(Node):
             stopped_after_ns=int(stopped_ms * 1e6),
             max_lead_ns=int(max(lead_ms, timeout_ms, slop_ms) * 1e6) if lead_ms > 0 else None,
         )
-        self._sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
-        # What the synchroniser subtracts from each camera's stamps (camera 0's clock).
-        self._offsets_ns = np.zeros(n, dtype=np.int64)
-        if self._known_offsets is not None:
-            self._offsets_ns = np.round(self._known_offsets * 1e9).astype(np.int64)
-        self._history = TrackHistory(n, self.options.max_frames)
-        self._min_frames = self.options.min_frames
+        self.session = RigSession(self.cameras, self.options, self._sync_settings, backlog,
+                                   self._known_offsets)  # fmt: skip
         self._labeler: PeopleLabeler | None = None
-        self._backlog: deque = deque(maxlen=max(backlog, 1))
         self._lock = threading.RLock()
         self._camera_info: dict[str, CameraInfo] = {}
         self._rejections = RejectionLog(self.get_logger())
@@ -179,21 +164,14 @@ class CalibrationNode(Node):
             return
         stamp_ns, reading = read
         self.counts["poses"] += 1
-        index = self.cameras.index(camera)
         item = (stamp_ns, reading.points, reading.confidence, reading.ids, message.header.frame_id)
         try:
             with self._lock:  # the calibration worker swaps the synchroniser when it is done
-                corrected = stamp_ns - int(self._offsets_ns[index])
-                sets = self._sync.add(camera, corrected, item)
-                rejection = self._sync.last_rejection
-                last = self._history.last_stamp(index)
-                if rejection not in _STAMP_REJECTIONS and (last is None or stamp_ns > last):
-                    self._history.add(index, stamp_ns, reading.points, reading.confidence,
-                                      reading.ids)  # fmt: skip
-                if rejection in _STAMP_REJECTIONS:
+                sets, rejection = self.session.add_pose(camera, item)
+                if rejection is not None:
                     self._rejections.reject(
                         f"{rejection}_stamp",
-                        f"{camera}/pose2d stamped {stamp_ns} ns {_STAMP_REJECTIONS[rejection]}",
+                        f"{camera}/pose2d stamped {stamp_ns} ns {STAMP_REJECTIONS[rejection]}",
                     )
                 for synced in sets:
                     self._on_set(synced)
@@ -238,34 +216,30 @@ class CalibrationNode(Node):
             if self._calibrated is None and self._auto_calibrate and not self._calibrating:
                 if self._ready():
                     self._start_calibration()
-            if self._calibrated is None or (self._calibrating and self._backlog):
-                if len(self._backlog) == self._backlog.maxlen:
+            if self._calibrated is None or (self._calibrating and self.session.backlog):
+                if self.session.hold(synced):
                     self.counts["backlog_dropped"] += 1
                     self.get_logger().warning(
-                        f"the backlog is full ({self._backlog.maxlen} sets): its oldest set is "
-                        f"dropped unlabelled ({self.counts['backlog_dropped']} so far); raise "
-                        "'backlog' to keep more until the calibration is done",
+                        f"the backlog is full ({self.session.backlog.maxlen} sets): its oldest "
+                        f"set is dropped unlabelled ({self.counts['backlog_dropped']} so far); "
+                        "raise 'backlog' to keep more until the calibration is done",
                         throttle_duration_sec=10,
                     )
-                self._backlog.append(synced)
                 return
             labeler = self._labeler
         self._publish_labels(labeler, synced)
 
     def _ready(self) -> bool:
-        """Whether ``min_cameras`` cameras have each seen people in ``min_frames`` frames."""
-        return self._frames_collected() >= self._min_frames
+        return self.session.ready()
 
     def _frames_collected(self) -> int:
-        """Frames with people of the camera ranked ``min_cameras`` by that count."""
-        seen = sorted(self._history.frames_with_people(c) for c in range(len(self.cameras)))
-        return seen[-self.options.min_cameras]
+        return self.session.frames_collected()
 
     # ------------------------------------------------------------ calibration
 
     def _on_flush(self, request, response):
         """The input has ended (a bag played to its end): emit the sets still held back."""
-        flushed = list(self._sync.flush())
+        flushed = self.session.flush()
         for synced in flushed:
             self._on_set(synced)
         response.success = True
@@ -305,7 +279,7 @@ class CalibrationNode(Node):
         if intrinsics is None:
             return
         self._calibrating = True
-        history = self._history.snapshot()
+        history = self.session.history.snapshot()
         self._worker = threading.Thread(
             target=self._calibrate, args=(intrinsics, history), name="calibration", daemon=True
         )
@@ -332,7 +306,7 @@ class CalibrationNode(Node):
                 # past that only epipose/recalibrate retries.
                 retry_at = 2 * max(frames, 1)
                 if retry_at <= self.options.max_frames:
-                    self._min_frames = retry_at
+                    self.session.min_frames = retry_at
                 else:
                     self._auto_calibrate = False
                     self.get_logger().error(
@@ -433,33 +407,16 @@ class CalibrationNode(Node):
                 small = np.abs(offsets_ns) < self._sync_settings["slop_ns"]
                 offsets_ns[small & (self._known_offsets is None)] = 0
                 self.quality["sync_offsets_ms"] = [round(v / 1e6, 2) for v in offsets_ns]
-                self._resynchronise(offsets_ns)
+                self.session.resynchronise(offsets_ns)
         while True:
             with self._lock:
-                if not self._backlog:
+                synced = self.session.next_held()
+                if synced is None:
                     self._calibrated, self._calibrating = cameras, False
                     return
-                synced = self._backlog.popleft()
                 self._calibrated = cameras
             self._publish_labels(labeler, synced)
             time.sleep(_BACKLOG_PAUSE_S)
-
-    def _resynchronise(self, offsets_ns: np.ndarray) -> None:
-        """Use new clock offsets from now on: the backlog's sets, and what the synchroniser
-        still holds, are synchronised again with them (called with the lock held)."""
-        if np.abs(offsets_ns - self._offsets_ns).max() < 1_000_000:
-            return  # within 1 ms of what the sets were made with
-        held = list(self._backlog) + self._sync.flush()
-        messages = sorted(
-            (item[0] - int(offsets_ns[self.cameras.index(camera)]), camera, item)
-            for synced in held
-            for camera, (_, item) in synced.members.items()
-        )
-        self._offsets_ns = offsets_ns
-        self._sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
-        self._backlog.clear()
-        for corrected, camera, item in messages:
-            self._backlog.extend(self._sync.add(camera, corrected, item))
 
     # ------------------------------------------------------------ labels
 
@@ -507,10 +464,10 @@ class CalibrationNode(Node):
             return "calibrating"
         if self._calibrated is not None:
             return "calibrated"
-        return f"collecting {self._frames_collected()}/{self._min_frames} frames"
+        return f"collecting {self._frames_collected()}/{self.session.min_frames} frames"
 
     def _publish_diagnostics(self) -> None:
-        statistics = self._sync.statistics
+        statistics = self.session.sync.statistics
         level = DiagnosticStatus.OK if self._calibrated is not None else DiagnosticStatus.WARN
         values = {
             "state": self._state(),
@@ -547,7 +504,7 @@ class CalibrationNode(Node):
 
     def finish(self, timeout_s: float = 120.0) -> None:
         """Emit what the synchroniser still holds and wait for a running calibration."""
-        for synced in self._sync.flush():
+        for synced in self.session.flush():
             self._on_set(synced)
         if self._worker is not None:
             self._worker.join(timeout=timeout_s)
@@ -560,7 +517,7 @@ class CalibrationNode(Node):
     def busy(self) -> bool:
         """Calibrating, or labels of the backlog still to publish."""
         with self._lock:
-            return self._calibrating or bool(self._backlog) and self._calibrated is not None
+            return self._calibrating or bool(self.session.backlog) and self._calibrated is not None
 
 
 def main(args: list[str] | None = None) -> None:

@@ -160,7 +160,8 @@ def test_bad_pose_messages_are_counted_and_the_node_keeps_labelling(ros, scene, 
         source.publish(scene, frame)
     assert wait_for(lambda: len(source.labels["cam1"]) >= 7)
     assert node.counts["bad_messages"] == 1
-    assert node._sync.statistics.rejected_out_of_order + node._sync.statistics.rejected_late >= 1
+    statistics = node.session.sync.statistics
+    assert statistics.rejected_out_of_order + statistics.rejected_late >= 1
     first = conversions.cloud_to_pose3d(source.labels["cam1"][0])
     assert np.isfinite(first[0]).all()  # the NaN view was ignored, the other two triangulate
 
@@ -562,7 +563,7 @@ def test_a_full_backlog_counts_the_sets_it_drops(ros, scene):
     for frame in range(8):
         source.publish(scene, frame)
     assert wait_for(lambda: node.counts["sets"] == 8)
-    assert node.counts["backlog_dropped"] == 5 and len(node._backlog) == 3
+    assert node.counts["backlog_dropped"] == 5 and len(node.session.backlog) == 3
 
 
 def test_a_shutdown_that_lands_while_the_executor_builds_its_wait_set_ends_quietly():
