@@ -45,8 +45,8 @@ from epipose_core.calibration_io import (
 from epipose_core.camera import Camera
 from epipose_core.labeling import LabelingOptions
 from epipose_core.people import TrackHistory
-from epipose_core.people.labels import PeopleLabeler, calibrate_people
-from epipose_core.people.session import STAMP_REJECTIONS, RigSession
+from epipose_core.people.labels import PeopleLabeler
+from epipose_core.people.session import STAMP_REJECTIONS, RigSession, calibration_quality
 from epipose_core.people.settings import RigSettings
 
 from . import conversions
@@ -97,7 +97,7 @@ class CalibrationNode(Node):
             max_lead_ns=int(max(lead_ms, timeout_ms, slop_ms) * 1e6) if lead_ms > 0 else None,
         )
         self.session = RigSession(self.cameras, self.options, self._sync_settings, backlog,
-                                   self._known_offsets)  # fmt: skip
+                                  self._known_offsets, self.max_offset_s)  # fmt: skip
         self._labeler: PeopleLabeler | None = None
         self._lock = threading.RLock()
         self._camera_info: dict[str, CameraInfo] = {}
@@ -105,7 +105,6 @@ class CalibrationNode(Node):
         self._keypoints: tuple[int, str] | None = None  # (per person, first camera) of the rig
         self._calibrated: list[Camera] | None = None
         self._calibrating = False
-        self._auto_calibrate = True
         self._worker: threading.Thread | None = None
         self.counts = dict.fromkeys(
             (
@@ -213,7 +212,7 @@ class CalibrationNode(Node):
         if any(len(item[1]) > 1 for _, item in synced.members.values()):
             self.counts["multi_person"] += 1
         with self._lock:
-            if self._calibrated is None and self._auto_calibrate and not self._calibrating:
+            if self._calibrated is None and self.session.auto_calibrate and not self._calibrating:
                 if self._ready():
                     self._start_calibration()
             if self._calibrated is None or (self._calibrating and self.session.backlog):
@@ -290,60 +289,32 @@ class CalibrationNode(Node):
         frames = self._frames_collected()
         self.get_logger().info(f"self-calibrating {len(intrinsics)} cameras from {frames} frames")
         try:
-            found = calibrate_people(
-                history,
-                intrinsics,
-                self.options,
-                self._known_offsets,
-                self.max_offset_s,
-            )
+            found = self.session.calibrate(intrinsics, history)
         except Exception as error:  # the node keeps collecting and may try again
             self.counts["failed_calibrations"] += 1
             self.get_logger().error(f"self-calibration failed: {error}")
             with self._lock:
                 self._calibrating = False
-                # Try again with twice the data. The history holds at most max_frames, so
-                # past that only epipose/recalibrate retries.
-                retry_at = 2 * max(frames, 1)
-                if retry_at <= self.options.max_frames:
-                    self.session.min_frames = retry_at
-                else:
-                    self._auto_calibrate = False
+                # past max_frames only epipose/recalibrate retries
+                if not self.session.failed(frames):
                     self.get_logger().error(
                         "no more automatic retries: call epipose/recalibrate to try again"
                     )
             return
         self.counts["calibrations"] += 1
-        result, offsets = found.result, found.offsets.offsets_s
-        self.quality = {
-            "frames": found.frames,
-            "people": len(found.people.tracks),
-            "seconds": round(time.perf_counter() - started, 2),
-            "reprojection_px": [round(float(v), 2) for v in result.reprojection_error_px],
-            "inlier_fraction": [round(float(v), 3) for v in result.inlier_fraction],
-            "scale": result.scale,
-            "time_offsets_ms": [round(1e3 * float(v), 2) for v in offsets],
-            "time_offsets": "known" if self._known_offsets is not None else "estimated",
-        }
+        offsets = found.offsets.offsets_s
+        known = self._known_offsets is not None
+        self.quality = calibration_quality(found, time.perf_counter() - started, known)
         if found.ignored_offsets_s is not None:
-            ignored = [round(1e3 * float(v), 2) for v in found.ignored_offsets_s]
-            self.quality["time_offsets_ignored_ms"] = ignored
-            self.quality["time_offsets"] = (
-                f"estimated; {ignored} ms lie below half a frame "
-                f"({1e3 * found.min_offset_s:.1f} ms) and were counted as none"
-            )
             self.get_logger().info(f"clock offsets: {self.quality['time_offsets']}")
         if found.rejected_offsets_s is not None:
-            rejected = [round(1e3 * float(v), 2) for v in found.rejected_offsets_s]
-            self.quality["time_offsets"] = (
-                f"estimated {rejected} ms, not used: the rig did not calibrate with them"
-            )
             self.get_logger().warning(
-                f"the estimated clock offsets {rejected} ms left the rig uncalibrated; "
-                "calibrated with none (set time_offsets_ms if the clocks are known to differ)"
+                f"the estimated clock offsets {self.quality['time_offsets_rejected_ms']} ms left "
+                "the rig uncalibrated; calibrated with none (set time_offsets_ms if the clocks "
+                "are known to differ)"
             )
         self.get_logger().info(f"calibrated: {self.quality}")
-        self._install(result.cameras, offsets)
+        self._install(found.result.cameras, offsets)
 
     def _use_known(self, path: str) -> None:
         by_name = {camera.name: camera for camera in load_calibration(path)}

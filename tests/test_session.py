@@ -81,3 +81,10 @@ def test_offsets_found_later_pair_each_frame_with_its_own():
     # held in no set: their partners came too early or too late)
     assert len(paired) == 2 and all(len(s.members) == 2 for s in paired)
     assert [frames(synced) for synced in paired] == [{1}, {2}]
+
+
+def test_a_failed_calibration_asks_for_twice_the_frames_until_the_history_is_full():
+    session = _session()  # min_frames 3, max_frames 10
+    assert session.failed(3) and session.min_frames == 6
+    assert session.failed(5) and session.min_frames == 10
+    assert not session.failed(10) and not session.auto_calibrate

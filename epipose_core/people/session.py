@@ -1,9 +1,10 @@
 """The rig's stream of poses without ROS: synchronisation by corrected stamps, every camera's
-tracks for self-calibration, and the backlog of sets that wait for a calibration.
+tracks for self-calibration, the calibration with its retry policy and quality report, and the
+backlog of sets that wait for it.
 
 The calibration node feeds it each pose2d and publishes what comes out; it holds the node's
-lock around every call (the calibration worker resynchronises from another thread). The
-self-calibration itself and the labels are ``people.labels``'.
+lock around every call but ``calibrate`` (which its worker thread runs on a snapshot of the
+tracks). The self-calibration itself and the labels are ``people.labels``'.
 """
 
 from __future__ import annotations
@@ -12,11 +13,13 @@ from collections import deque
 
 import numpy as np
 
+from ..camera import Camera
 from ..labeling import LabelingOptions
 from ..sync import ApproximateTimeSync, SyncedSet
+from .labels import PeopleCalibration, calibrate_people
 from .tracks import TrackHistory
 
-__all__ = ["STAMP_REJECTIONS", "RigSession"]
+__all__ = ["STAMP_REJECTIONS", "RigSession", "calibration_quality"]
 
 # What the synchroniser's refusals of a stamp mean, for the node's warning.
 STAMP_REJECTIONS = {
@@ -37,6 +40,7 @@ class RigSession:
         sync_settings: ``ApproximateTimeSync``'s keyword arguments.
         backlog: sets kept until the calibration is done.
         known_offsets_s: (C,) the cameras' clock offsets when they are known, else None.
+        max_offset_s: estimated offsets are searched within +-this.
     """
 
     def __init__(
@@ -46,8 +50,12 @@ class RigSession:
         sync_settings: dict,
         backlog: int,
         known_offsets_s: np.ndarray | None = None,
+        max_offset_s: float = 0.2,
     ):
         self.cameras = list(cameras)
+        self.known_offsets_s = known_offsets_s
+        self.max_offset_s = max_offset_s
+        self.auto_calibrate = True  # False once the retries are spent
         self.options = options
         self._sync_settings = dict(sync_settings)
         self.sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
@@ -117,3 +125,50 @@ class RigSession:
         self.backlog.clear()
         for corrected, camera, item in messages:
             self.backlog.extend(self.sync.add(camera, corrected, item))
+
+    def calibrate(self, intrinsics: list[Camera], history: TrackHistory) -> PeopleCalibration:
+        """Self-calibrate from a snapshot of the tracks (``calibrate_people``; raises what it
+        raises)."""
+        return calibrate_people(
+            history, intrinsics, self.options, self.known_offsets_s, self.max_offset_s
+        )
+
+    def failed(self, frames: int) -> bool:
+        """After a failed calibration from ``frames``: try again with twice the data, as long
+        as the history can hold it; False when no automatic retry is left."""
+        retry_at = 2 * max(frames, 1)
+        if retry_at <= self.options.max_frames:
+            self.min_frames = retry_at
+            return True
+        self.auto_calibrate = False
+        return False
+
+
+def calibration_quality(found: PeopleCalibration, seconds: float, known_offsets: bool) -> dict:
+    """The figures a calibration is judged by, plain values: frames, people, seconds,
+    reprojection and inliers per camera, scale, the clock offsets and what became of them."""
+    result, offsets = found.result, found.offsets.offsets_s
+    quality = {
+        "frames": found.frames,
+        "people": len(found.people.tracks),
+        "seconds": round(seconds, 2),
+        "reprojection_px": [round(float(v), 2) for v in result.reprojection_error_px],
+        "inlier_fraction": [round(float(v), 3) for v in result.inlier_fraction],
+        "scale": result.scale,
+        "time_offsets_ms": [round(1e3 * float(v), 2) for v in offsets],
+        "time_offsets": "known" if known_offsets else "estimated",
+    }
+    if found.ignored_offsets_s is not None:
+        ignored = [round(1e3 * float(v), 2) for v in found.ignored_offsets_s]
+        quality["time_offsets_ignored_ms"] = ignored
+        quality["time_offsets"] = (
+            f"estimated; {ignored} ms lie below half a frame "
+            f"({1e3 * found.min_offset_s:.1f} ms) and were counted as none"
+        )
+    if found.rejected_offsets_s is not None:
+        rejected = [round(1e3 * float(v), 2) for v in found.rejected_offsets_s]
+        quality["time_offsets_rejected_ms"] = rejected
+        quality["time_offsets"] = (
+            f"estimated {rejected} ms, not used: the rig did not calibrate with them"
+        )
+    return quality
