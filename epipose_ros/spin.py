@@ -21,6 +21,8 @@ __all__ = ["ended_by_shutdown", "spin_node"]
 # ended. The nodes' own cleanup comes first (a trainer waits up to 30 s for its last
 # checkpoint); past this limit the process exits anyway.
 SHUTDOWN_LIMIT_S = 60.0
+# The longest the process waits in one executor wait before it looks at the context again.
+_WAKE_S = 0.5
 
 
 def spin_node(
@@ -35,12 +37,28 @@ def spin_node(
     try:
         with ended_by_shutdown():
             node = make_node()
-            rclpy.spin(node)
+            _spin_until_shutdown(node)
     finally:
         _exit_if_still_here_after(shutdown_limit_s)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _spin_until_shutdown(node: Node) -> None:
+    """``rclpy.spin``, but waking at least every ``_WAKE_S`` to look at the context.
+
+    tests/test_nodes.py's stuck-teardown test hung past 20 s after SIGTERM in 2 of about 40
+    runs (2026-12-20), before the exit timer was armed, so in the spin: a signal that shuts the
+    context down while the executor is between its check and its wait can leave an unbounded
+    wait with nothing to end it (not caught in a dump; this bounds that wait either way)."""
+    executor = rclpy.get_global_executor()
+    executor.add_node(node)
+    try:
+        while executor.context.ok():
+            executor.spin_once(timeout_sec=_WAKE_S)
+    finally:
+        executor.remove_node(node)
 
 
 @contextmanager
