@@ -19,7 +19,14 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["PoseTracker", "TrackerSettings", "box_diagonal", "distinct_people", "match_cost"]
+__all__ = [
+    "PoseTracker",
+    "TrackerSettings",
+    "box_diagonal",
+    "box_diagonals",
+    "distinct_people",
+    "match_cost",
+]
 
 
 @dataclass(frozen=True)
@@ -112,12 +119,18 @@ def distinct_people(
     return np.array(sorted(kept), dtype=np.int64)
 
 
+def box_diagonals(points: np.ndarray) -> np.ndarray:
+    """(...,) diagonal of the bounding box of the finite ones of (..., K, 2) keypoints; 0 where
+    none is finite."""
+    finite = np.isfinite(points).all(-1)
+    high = np.where(finite[..., None], points, -np.inf).max(axis=-2, initial=-np.inf)
+    low = np.where(finite[..., None], points, np.inf).min(axis=-2, initial=np.inf)
+    return np.where(finite.any(-1), np.linalg.norm(high - low, axis=-1), 0.0)
+
+
 def box_diagonal(points: np.ndarray) -> float:
     """Diagonal of the bounding box of (K, 2) keypoints' finite ones, at least one pixel."""
-    seen = points[np.isfinite(points).all(-1)]
-    if len(seen) == 0:
-        return 1.0
-    return max(float(np.linalg.norm(seen.max(0) - seen.min(0))), 1.0)
+    return max(float(box_diagonals(points)), 1.0)
 
 
 class PoseTracker:

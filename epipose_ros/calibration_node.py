@@ -81,7 +81,7 @@ class CalibrationNode(Node):
         rig = declare_config(self, RigSettings)
         self.cameras, self.rig_frame = list(rig.cameras), rig.rig_frame
         self.calibration_file, self.publish_markers = rig.calibration_file, rig.publish_markers
-        self.max_offset_s, self.association_px = 1e-3 * rig.max_time_offset_ms, rig.association_px
+        self.association_px = rig.association_px
         slop_ms, timeout_ms, lead_ms = rig.slop_ms, rig.partial_timeout_ms, rig.max_stamp_lead_ms
         stopped_ms, backlog = rig.camera_stopped_ms, rig.backlog
         extrinsics_file = rig.extrinsics_file
@@ -97,7 +97,7 @@ class CalibrationNode(Node):
             max_lead_ns=int(max(lead_ms, timeout_ms, slop_ms) * 1e6) if lead_ms > 0 else None,
         )
         self.session = RigSession(self.cameras, self.options, self._sync_settings, backlog,
-                                  self._known_offsets, self.max_offset_s)  # fmt: skip
+                                  self._known_offsets, 1e-3 * rig.max_time_offset_ms)  # fmt: skip
         self._labeler: PeopleLabeler | None = None
         self._lock = threading.RLock()
         self._camera_info: dict[str, CameraInfo] = {}

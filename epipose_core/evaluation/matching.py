@@ -15,6 +15,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..people.identities import PersonIdentities
+from ..tracking import box_diagonals
 
 __all__ = [
     "MAX_MATCH_SIZES",
@@ -53,9 +54,8 @@ def match_people(
         return [(0, 0)]
     seen, true = directions(poses), directions(truth)
     with np.errstate(all="ignore"):
-        size = np.linalg.norm(np.nanmax(true, axis=1) - np.nanmin(true, axis=1), axis=-1)
         distance = np.nanmean(np.linalg.norm(seen[:, None] - true[None], axis=-1), axis=-1)
-        cost = distance / size[None]  # (P, T)
+        cost = distance / box_diagonals(true)[None]  # (P, T); a person without joints: inf
     cost = np.where(np.isfinite(cost), cost, _UNMATCHABLE)
     rows, columns = linear_sum_assignment(cost)
     return [

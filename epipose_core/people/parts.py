@@ -18,6 +18,7 @@ import numpy as np
 from ..camera import Camera
 from ..geometry import triangulate
 from ..metrics import masked_median
+from ..tracking import box_diagonals
 from .left_right import observed, people_views
 
 __all__ = ["BODY_PARTS", "GATE_SHARE", "PartRejection", "parts_off", "reject_unconfirmed_parts"]
@@ -95,9 +96,7 @@ def reject_unconfirmed_parts(
     if triangulated is None:
         triangulated = triangulate(masked, cameras, weights, method="robust")  # (P, J, 3)
     # the gate grows with the person's size in the view (its box diagonal; 0 where unseen)
-    high = np.where(seen[..., None], masked, -np.inf).max(axis=2)  # (C, P, 2)
-    low = np.where(seen[..., None], masked, np.inf).min(axis=2)
-    size = np.where(views, np.linalg.norm(high - low, axis=-1), 0.0)  # (C, P)
+    size = box_diagonals(masked)  # (C, P)
     gate = np.maximum(max_error_px, max_error_share * size)[..., None]  # (C, P, 1)
     off = parts_off(cameras, masked, seen, triangulated, gate, min_joints)  # (C, P, parts)
     for camera in np.flatnonzero((off & judged[..., None]).any(axis=(1, 2))):
