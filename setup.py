@@ -48,12 +48,12 @@ setup(
         "console_scripts": [
             "epipose = epipose_ros.cli:main",
             # `ros2 run epipose_ros <name>` finds these in lib/epipose_ros (setup.cfg)
-            "detector_node = epipose_ros.detector_node:main",
-            "calibration_node = epipose_ros.calibration_node:main",
-            "inference_node = epipose_ros.inference_node:main",
-            "trainer_node = epipose_ros.trainer_node:main",
-            "bag_player = epipose_ros.player:main",
-            "bag_recorder = epipose_ros.recorder:main",
+            "detector_node = epipose_ros.nodes.detector:main",
+            "calibration_node = epipose_ros.nodes.calibration:main",
+            "inference_node = epipose_ros.nodes.inference:main",
+            "trainer_node = epipose_ros.nodes.trainer:main",
+            "bag_player = epipose_ros.nodes.bag_player:main",
+            "bag_recorder = epipose_ros.nodes.bag_recorder:main",
         ]
     },
     zip_safe=True,

@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from pose2sim_demo import DEMO_NAMES, POSE2SIM_VERSION, pose2sim_demo  # noqa: E402
 
-from epipose_ros.recordings import bag_from_videos  # noqa: E402
+from epipose_ros.commands.make_bags import bag_from_videos  # noqa: E402
 
 # 1080x1920 -> 270x480 keeps BlazePose finding the person in every frame of every camera and
 # the self-calibration within a degree of Qualisys; quality 75 keeps 400 images near 7 MB.

@@ -122,7 +122,7 @@ def main() -> None:
     if arguments.worker:
         worker(arguments)
         return
-    from epipose_ros.label_cache import build_label_cache
+    from epipose_ros.commands.label import build_label_cache
 
     if arguments.backend == "auto":
         backends = ["nccl", "gloo"] if arguments.device.startswith("cuda") else ["gloo"]

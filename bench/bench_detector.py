@@ -28,8 +28,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from pose2sim_demo import CACHE, DEMO_NAMES, pose2sim_demo  # noqa: E402
 
-from epipose_core.blazepose import BlazePoseSettings, MultiPersonBlazePose  # noqa: E402
-from epipose_core.detectors import MediapipeDetector  # noqa: E402
+from epipose_core.detectors.backends import MediapipeDetector  # noqa: E402
+from epipose_core.detectors.blazepose import BlazePoseSettings, MultiPersonBlazePose  # noqa: E402
 
 _FRAME_NS = 1_000_000_000 // 60
 _COLOURS = ((0, 200, 0), (0, 140, 255), (255, 80, 0), (200, 0, 200))
@@ -112,9 +112,9 @@ def left_right_through_qualisys(
     :func:`repair_left_right` judged with the Qualisys rig (and with ``calibration``, a
     self-calibration, when given), in frames 40-69 (where BlazePose swaps sides) and the rest.
     """
-    from epipose_core.calibration_io import load_calibration
+    from epipose_core.cameras.calibration_files import load_calibration
+    from epipose_core.evaluation.reference import triangulate_reference
     from epipose_core.people.left_right import repair_left_right
-    from epipose_core.triangulated_reference import triangulate_reference
 
     by_name = {camera.name: camera for camera in load_calibration(qualisys)}
     reference = [by_name[name] for name in DEMO_NAMES]

@@ -38,8 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from naive_calibration import naive_calibrate, naive_extrinsics  # noqa: E402
 from pose2sim_demo import CACHE, POSE2SIM_VERSION, pose2sim_demo  # noqa: E402
 
-from epipose_core.calibration_io import load_calibration  # noqa: E402
-from epipose_core.camera import Camera  # noqa: E402
+from epipose_core.cameras.calibration_files import load_calibration  # noqa: E402
+from epipose_core.cameras.camera import Camera  # noqa: E402
 from epipose_core.geometry import (  # noqa: E402
     calibrate,
     relative_rotation_errors_deg,
@@ -292,7 +292,7 @@ def _triangulation_speed(group_of, lenses: str, scene) -> list[str]:
     """One rig's rows: aniposelib, epipose and the parts of epipose's time."""
     import cv2
 
-    from epipose_core.camera import undistort_views
+    from epipose_core.cameras.camera import undistort_views
     from epipose_core.geometry import triangulate_dlt
 
     cameras, points2d, truth = scene.cameras, scene.points2d, scene.points3d

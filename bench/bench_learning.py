@@ -42,8 +42,8 @@ from epipose_core.skeleton import H36M_JOINTS  # noqa: E402
 from epipose_core.training.dataset import LabelCache  # noqa: E402
 from epipose_core.training.predict import poses_from_targets, predict_targets  # noqa: E402
 from epipose_core.training.trainer import TrainingOptions, train  # noqa: E402
-from epipose_ros.label_cache import build_label_cache  # noqa: E402
-from epipose_ros.recordings import SynthOptions, synthesize_bag  # noqa: E402
+from epipose_ros.commands.label import build_label_cache  # noqa: E402
+from epipose_ros.commands.make_bags import SynthOptions, synthesize_bag  # noqa: E402
 
 CAMERAS = 5
 TEST_CAMERA = 4

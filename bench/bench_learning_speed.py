@@ -43,7 +43,7 @@ from epipose_core.models import IntegralPoseNet, ModelConfig, load_checkpoint  #
 from epipose_core.models.frozen import freeze_for_inference  # noqa: E402
 from epipose_core.training.dataset import CropDataset, LabelCache  # noqa: E402
 from epipose_core.training.trainer import TrainingOptions, train, weighted_smooth_l1  # noqa: E402
-from epipose_ros.label_cache import build_label_cache  # noqa: E402
+from epipose_ros.commands.label import build_label_cache  # noqa: E402
 
 QUIET = not os.environ.get("BENCH_VERBOSE")
 
@@ -106,7 +106,7 @@ def node_inference(
     bag: Path, checkpoint: Path, frames: int, device: str = "cpu"
 ) -> tuple[float, list[float]]:
     """The inference node as users run it, a process of its own (``python -m
-    epipose_ros.inference_node``), fed by this process over DDS."""
+    epipose_ros.nodes.inference``), fed by this process over DDS."""
     import subprocess
 
     import rclpy
@@ -117,8 +117,8 @@ def node_inference(
 
     from epipose_ros import conversions
     from epipose_ros.bag import BagReader
-    from epipose_ros.offline import read_rig
-    from epipose_ros.qos import RESULT_QOS
+    from epipose_ros.commands.offline import read_rig
+    from epipose_ros.topic_qos import RESULT_QOS
 
     rig = read_rig(bag)
     camera = rig.cameras[0]
@@ -128,7 +128,7 @@ def node_inference(
         [
             sys.executable,
             "-m",
-            "epipose_ros.inference_node",
+            "epipose_ros.nodes.inference",
             "--ros-args",
             *("-p", f"camera:={camera.name}", "-p", f"checkpoint:={checkpoint}"),
             *("-p", "image_transport:=compressed", "-p", "reliable_images:=true"),

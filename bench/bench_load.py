@@ -8,7 +8,7 @@ cameras at 30 Hz, and the detector's frames per second on 1080x1920 footage.
     .venv/bin/python bench/bench_load.py --write-readme        # and into docs/benchmarks.md
 
 Sections:
-  load      the calibration node in its own process (``python -m epipose_ros.calibration_node``)
+  load      the calibration node in its own process (``python -m epipose_ros.nodes.calibration``)
             with known extrinsics of a synthetic ring of 16, then 4, cameras. This process
             publishes every camera's ``pose2d`` at 30 Hz: stamp = wall clock at the frame
             instant +-2 ms of per-camera jitter; *spread* arrival publishes each pose at its
@@ -63,11 +63,11 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage, PointCloud2  # noqa: E402
 
-from epipose_core.calibration_io import save_calibration  # noqa: E402
+from epipose_core.cameras.calibration_files import save_calibration  # noqa: E402
 from epipose_core.synthetic import make_scene, observe  # noqa: E402
 from epipose_core.synthetic.crowd import walking_people  # noqa: E402
 from epipose_ros import conversions  # noqa: E402
-from epipose_ros.qos import RESULT_QOS  # noqa: E402
+from epipose_ros.topic_qos import RESULT_QOS  # noqa: E402
 
 VIDEOS = ROOT / "bench" / ".cache" / "Pose2Sim" / "Demo_SinglePerson" / "videos"
 RATE_HZ = 30.0
@@ -289,8 +289,8 @@ finally:
 def _node_command(namespace: str, cameras: list[str], parameters: dict[str, str],
                   module: str, executor: str = "default") -> list[str]:  # fmt: skip
     if executor == "events":
-        class_name = {"epipose_ros.calibration_node": "CalibrationNode",
-                      "epipose_ros.detector_node": "DetectorNode"}[module]  # fmt: skip
+        class_name = {"epipose_ros.nodes.calibration": "CalibrationNode",
+                      "epipose_ros.nodes.detector": "DetectorNode"}[module]  # fmt: skip
         command = [sys.executable, "-c", _EVENTS_MAIN, module, class_name]
     else:
         command = [sys.executable, "-m", module]
@@ -328,7 +328,7 @@ def run_load(
         node_log = open(directory / "node.log", "w")  # noqa: SIM115
         node = subprocess.Popen(
             _node_command(namespace, cameras, {"extrinsics_file": str(calibration)},
-                          "epipose_ros.calibration_node", executor),
+                          "epipose_ros.nodes.calibration", executor),
             env=_child_environment(), stdout=node_log, stderr=subprocess.STDOUT,
         )  # fmt: skip
         out, stop, ready = directory / "labels.json", directory / "stop", directory / "ready"
@@ -475,14 +475,14 @@ _CATEGORIES = (
     ("labels: build PointCloud2 + headers", "pose3d_to_cloud", "conversions/poses.py"),
     ("labels: build PointCloud2 + headers", "_cloud", "conversions/poses.py"),
     ("labels: build PointCloud2 + headers", "header", "conversions/stamps.py"),
-    ("labels: to camera frames", "in_camera", "labeling.py"),
-    ("triangulation + gate (label_frame)", "label_frame", "labeling.py"),
+    ("labels: to camera frames", "in_camera", "one_person.py"),
+    ("triangulation + gate (label_frame)", "label_frame", "one_person.py"),
     ("pose2d: PointCloud2 -> numpy", "cloud_to_pose2d", "conversions/poses.py"),
     ("pose2d: PointCloud2 -> numpy", "_cloud_values", "conversions/poses.py"),
-    ("sync.add", "add", "epipose_core/sync.py"),
-    ("set -> arrays (_frame)", "_frame", "calibration_node.py"),
-    ("set -> arrays (_frame)", "single_person_frame", "labeling.py"),
-    ("diagnostics", "_publish_diagnostics", "calibration_node.py"),
+    ("sync.add", "add", "epipose_core/people/sync.py"),
+    ("set -> arrays (_frame)", "_frame", "nodes/calibration.py"),
+    ("set -> arrays (_frame)", "single_person_frame", "one_person.py"),
+    ("diagnostics", "_publish_diagnostics", "nodes/calibration.py"),
     ("take + deserialise (rclpy)", "_take_subscription", "rclpy/executors.py"),
     ("take + deserialise (rclpy)", "take", "rclpy/subscription.py"),
     ("executor: wait set, dispatch (rclpy)", "", "rclpy/"),
@@ -503,7 +503,7 @@ def _marker_publish_lines() -> set[int]:
     """Source lines of ``self._markers.publish(...)`` in the node's ``_publish_label``."""
     import ast
 
-    import epipose_ros.calibration_node as module
+    import epipose_ros.nodes.calibration as module
 
     lines: set[int] = set()
     for node in ast.walk(ast.parse(Path(module.__file__).read_text())):
@@ -629,7 +629,7 @@ def _read_video(path: Path) -> list[np.ndarray]:
 
 
 def _bare_detect(streams: dict[str, list[np.ndarray]]) -> dict[str, dict[str, float]]:
-    from epipose_core.detectors import MediapipeDetector
+    from epipose_core.detectors.backends import MediapipeDetector
 
     result = {}
     for camera, frames in streams.items():
@@ -683,7 +683,7 @@ def _feed_detector_with(streams, transport: str, dds: str) -> dict[str, object]:
                         for f in frames] for c, frames in streams.items()}  # fmt: skip
     log = tempfile.NamedTemporaryFile("w+", prefix="epipose_bench_detector_", suffix=".log")
     node = subprocess.Popen(
-        _node_command(namespace, cameras, parameters, "epipose_ros.detector_node"),
+        _node_command(namespace, cameras, parameters, "epipose_ros.nodes.detector"),
         env=_child_environment(), stdout=log, stderr=subprocess.STDOUT,
     )  # fmt: skip
     rclpy.init()

@@ -51,7 +51,7 @@ from epipose_core.models.integral import soft_argmax  # noqa: E402
 from epipose_core.training.targets import crop_around, crop_image  # noqa: E402
 from epipose_ros import conversions  # noqa: E402
 from epipose_ros.bag.reader import BagReader  # noqa: E402
-from epipose_ros.offline import read_rig  # noqa: E402
+from epipose_ros.commands.offline import read_rig  # noqa: E402
 
 
 def bag_inputs(bag: Path, kind: str, size: int) -> tuple[np.ndarray, ...]:

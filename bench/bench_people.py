@@ -70,7 +70,7 @@ def _pipeline(bag: Path, out: Path, detector: str, learn: bool = False, **extra:
 
 
 def _scored(out: Path) -> dict:
-    from epipose_ros.evaluation import evaluate_recording
+    from epipose_ros.commands.evaluate import evaluate_recording
 
     report = evaluate_recording(out, out_dir=out.with_name(out.stem + "_eval"),
                                 require_skeletons=False)  # fmt: skip
@@ -100,7 +100,7 @@ def crowd(folder: Path) -> dict:
 
 
 def offsets(folder: Path) -> dict:
-    from epipose_ros.recordings import reference_time_offsets
+    from epipose_ros.commands.make_bags import reference_time_offsets
 
     results = {}
     for name, given in (("synchronised", None), ("offset", OFFSETS_MS)):
@@ -144,7 +144,7 @@ def _bag_from_videos(demo: Path, bag: Path) -> Path:
 
 
 def _against_qualisys(calibration: Path, qualisys: Path) -> dict:
-    from epipose_core.calibration_io import load_calibration
+    from epipose_core.cameras.calibration_files import load_calibration
     from epipose_core.evaluation import rotation_report
 
     estimated = {camera.name: camera for camera in load_calibration(calibration)}
@@ -192,7 +192,7 @@ def multi(folder: Path) -> dict | None:
 def _people_scored(out: Path, qualisys: Path) -> dict:
     """Labels and held-out skeletons of every person against the detections triangulated
     through Qualisys (``epipose eval --reference-calibration``, the 12 limb joints)."""
-    from epipose_ros.evaluation import evaluate_recording
+    from epipose_ros.commands.evaluate import evaluate_recording
 
     report = evaluate_recording(out, out_dir=out.with_name(out.stem + "_eval"),
                                 reference_calibration=qualisys, protocols=["limbs12"])  # fmt: skip

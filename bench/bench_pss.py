@@ -34,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from epipose_core.metrics import DEFAULT_CLUSTER_COUNTS, cluster_stability  # noqa: E402
+from epipose_core.evaluation.metrics import DEFAULT_CLUSTER_COUNTS, cluster_stability  # noqa: E402
 from epipose_core.skeleton import FROM_PANOPTIC, H36M_JOINTS  # noqa: E402
 
 SHARED_DATA = ROOT.parent / "shared" / "data"

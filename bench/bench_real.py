@@ -13,7 +13,7 @@ self-calibrates, cam01-03 label and train, cam04 (held out) gets the monocular s
 Each run is scored by the pipeline itself with ``epipose eval``'s code
 (``--reference-calibration Calib.qca.txt --joints limbs12``): the reference is the same
 mediapipe detections of all four cameras triangulated (robust) through the Qualisys calibration,
-in each scored camera's frame (``epipose_ros.evaluation.truth_from_calibration``). Scores:
+in each scored camera's frame (``epipose_ros.commands.evaluate.truth_from_calibration``). Scores:
 PMPJPE on the 12 limb joints BlazePose and H36M share, for the model and for the oracle mean
 pose (the mean of the reference poses themselves, centred, aligned to each frame by the same
 Procrustes). Labels of both triangulation methods are scored against the same reference.

@@ -26,9 +26,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from epipose_core.metrics import pmpjpe  # noqa: E402
+from epipose_core.evaluation.metrics import pmpjpe  # noqa: E402
 from epipose_core.models import load_checkpoint  # noqa: E402
-from epipose_core.refinement import refine  # noqa: E402
+from epipose_core.models.refinement import refine  # noqa: E402
 from epipose_core.training.dataset import LabelCache  # noqa: E402
 from epipose_core.training.predict import poses_from_targets, predict_targets  # noqa: E402
 from epipose_core.training.refine_cache import fit_refinement, predict_cache  # noqa: E402

@@ -7,7 +7,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from epipose_core.sync import ApproximateTimeSync  # noqa: E402
+from epipose_core.people.sync import ApproximateTimeSync  # noqa: E402
 
 
 def messages(n_sources, rate_hz, seconds, jitter_ns, seed=0):

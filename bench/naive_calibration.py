@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 
 
 def naive_calibrate(

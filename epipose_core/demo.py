@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .calibration_io import write_epipose_json
+from .cameras.calibration_files import write_epipose_json
+from .evaluation.plots import plot_rig
 from .geometry import calibrate, relative_rotation_errors_deg, rotation_angle_deg
 from .geometry.rotations import apply_similarity, similarity_transform
-from .plots import plot_rig
 from .synthetic import make_scene
 
 __all__ = ["run_geometry_demo"]

@@ -6,8 +6,8 @@ import argparse
 import logging
 import sys
 
-from .evaluation_cli import add_evaluation_commands
-from .live import add_live_command
+from .commands.evaluate_cli import add_evaluation_commands
+from .commands.live import add_live_command
 
 
 def _demo(arguments: argparse.Namespace) -> int:
@@ -20,7 +20,7 @@ def _demo(arguments: argparse.Namespace) -> int:
 
 
 def _convert_calibration(arguments: argparse.Namespace) -> int:
-    from epipose_core.calibration_io import load_calibration, save_calibration
+    from epipose_core.cameras.calibration_files import load_calibration, save_calibration
 
     cameras = load_calibration(arguments.source)
     if arguments.target.lower().endswith((".yaml", ".yml")) and len(cameras) > 1:
@@ -56,7 +56,7 @@ def _milliseconds(text: str) -> tuple[float, ...]:
 
 
 def _bag_synth(arguments: argparse.Namespace) -> int:
-    from epipose_ros.recordings import SynthOptions, synthesize_bag
+    from epipose_ros.commands.make_bags import SynthOptions, synthesize_bag
 
     options = SynthOptions(
         cameras=arguments.cameras,
@@ -76,7 +76,7 @@ def _bag_synth(arguments: argparse.Namespace) -> int:
 
 
 def _bag_from_videos(arguments: argparse.Namespace) -> int:
-    from epipose_ros.recordings import bag_from_videos
+    from epipose_ros.commands.make_bags import bag_from_videos
 
     path = bag_from_videos(
         arguments.videos,
@@ -92,21 +92,21 @@ def _bag_from_videos(arguments: argparse.Namespace) -> int:
 
 
 def _bag_play(arguments: argparse.Namespace) -> int:
-    from epipose_ros.player import main as play
+    from epipose_ros.nodes.bag_player import main as play
 
     play(["epipose bag play", *arguments.rest])
     return 0
 
 
 def _bag_record(arguments: argparse.Namespace) -> int:
-    from epipose_ros.recorder import main as record
+    from epipose_ros.nodes.bag_recorder import main as record
 
     record(["epipose bag record", *arguments.rest])
     return 0
 
 
 def _pipeline(arguments: argparse.Namespace) -> int:
-    from epipose_ros.pipeline import PipelineOptions, run_pipeline
+    from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline
 
     options = PipelineOptions(
         detector=arguments.detector,
@@ -146,9 +146,9 @@ def _pipeline(arguments: argparse.Namespace) -> int:
 
 
 def _calibrate(arguments: argparse.Namespace) -> int:
-    from epipose_core.calibration_io import save_calibration
+    from epipose_core.cameras.calibration_files import save_calibration
     from epipose_core.evaluation import rotation_report
-    from epipose_ros.offline import calibrate_bag
+    from epipose_ros.commands.offline import calibrate_bag
 
     detector = arguments.detector
     result, rig = calibrate_bag(arguments.bag, detector, noise_px=arguments.noise)
@@ -165,7 +165,7 @@ def _calibrate(arguments: argparse.Namespace) -> int:
 
 
 def _label(arguments: argparse.Namespace) -> int:
-    from epipose_ros.label_cache import build_label_cache
+    from epipose_ros.commands.label import build_label_cache
 
     options = {"checkpoint": arguments.checkpoint} if arguments.checkpoint else {}
     meta = build_label_cache(
@@ -231,7 +231,7 @@ def _refine(arguments: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from epipose_core.refinement import save_refinement
+    from epipose_core.models.refinement import save_refinement
     from epipose_core.training.dataset import LabelCache
     from epipose_core.training.refine_cache import fit_refinement, predict_cache
 
@@ -341,7 +341,7 @@ def _add_bag_commands(commands) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from epipose_core.detectors import BACKENDS  # numpy: imported when a command runs
+    from epipose_core.detectors.backends import BACKENDS  # numpy: imported when a command runs
 
     parser = argparse.ArgumentParser(
         prog="epipose", description="3D human pose from uncalibrated cameras (EpipolarPose)"

@@ -27,11 +27,11 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 
-from epipose_core.devices import DEVICE_CHOICES, check_device
+from epipose_core.models.devices import DEVICE_CHOICES, check_device
 from epipose_core.settings import parameter_spec
 
 from .conversions import IMAGE_TRANSPORTS, image_topic
-from .qos import DEFAULT_IMAGE_QUEUE_DEPTH, image_qos
+from .topic_qos import DEFAULT_IMAGE_QUEUE_DEPTH, image_qos
 
 __all__ = [
     "DEFAULT_MAX_IMAGE_PIXELS",

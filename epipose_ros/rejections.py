@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 
 from . import conversions
 

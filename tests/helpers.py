@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 from epipose_core.geometry import rotation_angle_deg
 from epipose_core.synthetic import cameras_at
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 from epipose_core.synthetic import render_person_view, render_room, ring_of_cameras, walking_person
 
 OFFSETS = (-1.5, -0.75, 0.0, 0.75, 1.5)  # metres along the camera's x: about 36 px apart

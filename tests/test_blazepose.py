@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from epipose_core.detectors import BLAZEPOSE_BODY, DetectorSettings, make_detector
+from epipose_core.detectors.backends import BLAZEPOSE_BODY, DetectorSettings, make_detector
 
 ROOT = Path(__file__).resolve().parents[1]
 POSE2SIM = ROOT / "bench" / ".cache" / "Pose2Sim"
@@ -103,7 +103,8 @@ def _agreement(frames: list[np.ndarray], backend: str) -> tuple[np.ndarray, np.n
 
 def test_the_bundle_is_built_on_first_use_not_at_import():
     probe = (
-        "import sys; import epipose_core.detectors; from epipose_core import blazepose_task as b; "
+        "import sys; import epipose_core.detectors.backends; "
+        "from epipose_core.detectors.blazepose import task as b; "
         "assert 'mediapipe' not in sys.modules, 'mediapipe imported'; "
         "assert b.pose_landmarker_bundle.cache_info().currsize == 0, 'bundle built'"
     )
@@ -115,7 +116,7 @@ def test_the_bundle_holds_both_models_with_their_metadata():
     pytest.importorskip("mediapipe")
     from mediapipe.tasks.python.metadata import metadata
 
-    from epipose_core.blazepose_task import pose_landmarker_bundle
+    from epipose_core.detectors.blazepose.task import pose_landmarker_bundle
 
     with zipfile.ZipFile(BytesIO(pose_landmarker_bundle())) as bundle:
         assert sorted(bundle.namelist()) == [

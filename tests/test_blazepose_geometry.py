@@ -1,12 +1,12 @@
-"""BlazePose's image geometry (epipose_core.blazepose.geometry): anchors, decoding, weighted
-non-maximum suppression and rotated regions, against hand-computed values."""
+"""BlazePose's image geometry (epipose_core.detectors.blazepose.geometry): anchors, decoding,
+weighted non-maximum suppression and rotated regions, against hand-computed values."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from epipose_core.blazepose.geometry import (
+from epipose_core.detectors.blazepose.geometry import (
     Region,
     Window,
     decode_detections,

@@ -11,7 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from epipose_core import strict_json
-from epipose_core.calibration_io import (
+from epipose_core.cameras.calibration_files import (
     SCALE_UNITS,
     CalibrationFileError,
     calibration_units,
@@ -26,7 +26,7 @@ from epipose_core.calibration_io import (
     write_epipose_json,
     write_pose2sim_toml,
 )
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 
 
 def _camera(index: int, dist_size: int = 5) -> Camera:

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from epipose_core.camera import Camera, as_cameras
+from epipose_core.cameras.camera import Camera, as_cameras
 from epipose_core.geometry import CalibrationResult
 
 K = np.array([[500.0, 0.0, 320.0], [0.0, 520.0, 240.0], [0.0, 0.0, 1.0]])
@@ -283,7 +283,7 @@ def test_as_cameras_accepts_a_calibration_result():
 
 
 def test_check_distortion_accepts_real_lenses_and_refuses_absurd_coefficients():
-    from epipose_core.camera import check_distortion
+    from epipose_core.cameras.camera import check_distortion
 
     K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
     for real in ([-0.4, 0.2, 0, 0, 0], [-0.05, 0.14, 0.001, 0.001, 0.0], [0.1, 0.01, 0, 0] * 2):

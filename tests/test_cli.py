@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from helpers import SMALL_TRAINER_PARAMS
 
-from epipose_core.calibration_io import load_calibration, write_epipose_json
+from epipose_core.cameras.calibration_files import load_calibration, write_epipose_json
 from epipose_core.synthetic import ring_of_cameras
 from epipose_ros.bag import BagReader
 from epipose_ros.cli import build_parser, main

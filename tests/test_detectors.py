@@ -8,9 +8,14 @@ import pytest
 from rclpy.parameter import Parameter
 from ros_fixtures import RosHarness, wait_for
 
-from epipose_core.detectors import BACKENDS, DetectorSettings, backend_named, make_detector
+from epipose_core.detectors.backends import (
+    BACKENDS,
+    DetectorSettings,
+    backend_named,
+    make_detector,
+)
 from epipose_ros.cli import build_parser
-from epipose_ros.detector_node import DetectorNode
+from epipose_ros.nodes.detector import DetectorNode
 
 
 def _detector_choices(command: str) -> list[str]:
@@ -60,9 +65,9 @@ def test_the_ground_truth_detector_finds_each_camera_of_the_reference_rig_by_nam
     from sensor_msgs.msg import PointCloud2
 
     from epipose_ros import conversions
-    from epipose_ros.offline import read_rig
-    from epipose_ros.player import BagPlayer
-    from epipose_ros.qos import RESULT_QOS
+    from epipose_ros.commands.offline import read_rig
+    from epipose_ros.nodes.bag_player import BagPlayer
+    from epipose_ros.topic_qos import RESULT_QOS
 
     tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
     rig = read_rig(tiny)
@@ -119,7 +124,7 @@ def test_the_ground_truth_detector_publishes_every_person_with_the_truth_ids():
 
     from epipose_core.synthetic import ring_of_cameras, walking_person
     from epipose_ros import conversions
-    from epipose_ros.qos import LATCHED_QOS, RESULT_QOS
+    from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS
 
     camera = ring_of_cameras(2, image_size=(320, 240), focal_px=300.0)[0]
     ros = RosHarness(single_threaded=True)

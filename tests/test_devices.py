@@ -6,7 +6,6 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from epipose_core.devices import check_device  # noqa: E402
 from epipose_core.models import (  # noqa: E402
     CheckpointError,
     KeypointLifter,
@@ -14,6 +13,7 @@ from epipose_core.models import (  # noqa: E402
     load_checkpoint,
     save_checkpoint,
 )
+from epipose_core.models.devices import check_device  # noqa: E402
 
 
 def test_names_are_checked_without_a_gpu():

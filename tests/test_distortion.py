@@ -8,8 +8,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from epipose_core.camera import Camera, undistort_views
-from epipose_core.distortion import undistort_newton
+from epipose_core.cameras.camera import Camera, undistort_views
+from epipose_core.cameras.distortion import undistort_newton
 
 # A skew entry, which OpenCV's projection and undistortion both ignore: so must Newton.
 K = np.array([[1100.0, 0.8, 540.0], [0.0, 1095.0, 960.0], [0.0, 0.0, 1.0]])

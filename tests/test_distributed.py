@@ -28,7 +28,7 @@ from epipose_core.training.distributed import (  # noqa: E402
     training_device,
 )
 from epipose_core.training.trainer import TrainingOptions, train  # noqa: E402
-from epipose_ros.label_cache import build_label_cache  # noqa: E402
+from epipose_ros.commands.label import build_label_cache  # noqa: E402
 
 TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 EPIPOSE = Path(sys.executable).with_name("epipose")

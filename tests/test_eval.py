@@ -1,7 +1,7 @@
 """`epipose eval` and `epipose pss` through the console script, on a real pipeline output.
 
 The pipeline runs once on the committed tiny bag with a small model; the evaluation's numbers
-are checked against epipose_core.metrics applied to arrays read back here with the mcap
+are checked against epipose_core.evaluation.metrics applied to arrays read back here with the mcap
 library (not the project's bag reader), and every bad input must end in one line, no traceback.
 """
 
@@ -23,12 +23,13 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from scipy.spatial.transform import Rotation
 
-from epipose_core import metrics, strict_json
-from epipose_core.calibration_io import load_calibration, write_epipose_json
-from epipose_core.pss import PoseStructureScore
+from epipose_core import strict_json
+from epipose_core.cameras.calibration_files import load_calibration, write_epipose_json
+from epipose_core.evaluation import metrics
+from epipose_core.evaluation.pss import PoseStructureScore
 from epipose_ros.bag import BagReader, BagWriter
-from epipose_ros.evaluation import read_recorded_run, truth_from_run
-from epipose_ros.pipeline_report import PipelineSummary
+from epipose_ros.commands.evaluate import read_recorded_run, truth_from_run
+from epipose_ros.commands.pipeline_report import PipelineSummary
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"

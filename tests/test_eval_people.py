@@ -14,12 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from epipose_core.calibration_io import write_epipose_json
+from epipose_core.cameras.calibration_files import write_epipose_json
 from epipose_core.synthetic import ring_of_cameras
 from epipose_core.synthetic.crowd import walking_people
 from epipose_ros import conversions
 from epipose_ros.bag import BagWriter
-from epipose_ros.evaluation import evaluate_recording, read_recorded_run, truth_from_calibration
+from epipose_ros.commands.evaluate import (
+    evaluate_recording,
+    read_recorded_run,
+    truth_from_calibration,
+)
 
 FRAMES = 30
 PERIOD_NS = 33_333_333

@@ -38,9 +38,9 @@ from epipose_core.training.targets import crop_around, crop_image  # noqa: E402
 from epipose_ros import conversions  # noqa: E402
 from epipose_ros.bag.reader import BagReader  # noqa: E402
 from epipose_ros.cli import main as cli  # noqa: E402
-from epipose_ros.inference_node import InferenceNode  # noqa: E402
-from epipose_ros.offline import read_rig  # noqa: E402
-from epipose_ros.qos import RESULT_QOS  # noqa: E402
+from epipose_ros.commands.offline import read_rig  # noqa: E402
+from epipose_ros.nodes.inference import InferenceNode  # noqa: E402
+from epipose_ros.topic_qos import RESULT_QOS  # noqa: E402
 
 BAG = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 IMAGE_CONFIG = ModelConfig(backbone=18, n_joints=17, depth_bins=8, input_size=64)
@@ -273,7 +273,7 @@ def test_the_onnxruntime_node_keeps_its_model_when_the_file_turns_corrupt(
 def test_the_pipeline_serves_its_trained_model_on_onnxruntime_and_eval_scores_it(tmp_path):
     from helpers import SMALL_TRAINER_PARAMS
 
-    from epipose_ros.pipeline import PipelineOptions, run_pipeline
+    from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline
 
     params = tmp_path / "params.yaml"
     params.write_text(SMALL_TRAINER_PARAMS)  # the image network, 64 px

@@ -38,7 +38,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from ros_fixtures import RosHarness, wait_for  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField  # noqa: E402
 
-from epipose_core.calibration_io import save_calibration  # noqa: E402
+from epipose_core.cameras.calibration_files import save_calibration  # noqa: E402
 from epipose_core.models import KeypointLifter, LifterConfig, save_checkpoint  # noqa: E402
 from epipose_core.synthetic import (  # noqa: E402
     make_scene,
@@ -47,11 +47,11 @@ from epipose_core.synthetic import (  # noqa: E402
     walking_person,
 )
 from epipose_ros import conversions  # noqa: E402
-from epipose_ros.calibration_node import CalibrationNode  # noqa: E402
-from epipose_ros.detector_node import DetectorNode  # noqa: E402
-from epipose_ros.inference_node import InferenceNode  # noqa: E402
-from epipose_ros.qos import LATCHED_QOS, RESULT_QOS  # noqa: E402
-from epipose_ros.trainer_node import TrainerNode  # noqa: E402
+from epipose_ros.nodes.calibration import CalibrationNode  # noqa: E402
+from epipose_ros.nodes.detector import DetectorNode  # noqa: E402
+from epipose_ros.nodes.inference import InferenceNode  # noqa: E402
+from epipose_ros.nodes.trainer import TrainerNode  # noqa: E402
+from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS  # noqa: E402
 
 STAMP0 = 1_800_000_000_000_000_000
 PERIOD = 33_333_333

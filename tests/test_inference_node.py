@@ -21,8 +21,8 @@ from epipose_core.synthetic import (  # noqa: E402
     walking_person,
 )
 from epipose_ros import conversions  # noqa: E402
-from epipose_ros.inference_node import InferenceNode  # noqa: E402
-from epipose_ros.qos import RESULT_QOS  # noqa: E402
+from epipose_ros.nodes.inference import InferenceNode  # noqa: E402
+from epipose_ros.topic_qos import RESULT_QOS  # noqa: E402
 
 CONFIG = ModelConfig(backbone=18, n_joints=17, depth_bins=8, input_size=64)
 
@@ -151,7 +151,12 @@ def _one_skeleton(ros, checkpoint, refinement: str = "") -> np.ndarray:
 
 
 def test_inference_applies_the_refinement_unit_when_given_one(ros, tmp_path):
-    from epipose_core.refinement import RefinementConfig, RefinementNet, refine, save_refinement
+    from epipose_core.models.refinement import (
+        RefinementConfig,
+        RefinementNet,
+        refine,
+        save_refinement,
+    )
 
     checkpoint = save_checkpoint(tmp_path / "model.pt", _model(0))
     torch.manual_seed(3)

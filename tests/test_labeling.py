@@ -7,9 +7,9 @@ import threading
 import numpy as np
 import pytest
 
-from epipose_core.detectors import DetectorSettings, GroundTruthDetector, make_detector
+from epipose_core.detectors.backends import DetectorSettings, GroundTruthDetector, make_detector
 from epipose_core.geometry import relative_rotation_errors_deg
-from epipose_core.labeling import (
+from epipose_core.people.one_person import (
     CorrespondenceBuffer,
     LabelingOptions,
     calibrate_from_buffer,
@@ -146,7 +146,7 @@ def test_the_labels_triangulation_is_an_option_and_robust_by_default():
 
 def test_a_calibration_whose_reprojection_error_is_not_finite_is_an_error():
     """camera_info with k1 = 1e6 used to calibrate 'fine' with a NaN reprojection error."""
-    from epipose_core.camera import Camera
+    from epipose_core.cameras.camera import Camera
     from epipose_core.geometry import CalibrationError
 
     scene = make_scene(n_cameras=3, n_frames=120, noise_px=1.0)

@@ -8,8 +8,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from epipose_core.camera import Camera  # noqa: E402
-from epipose_core.metrics import pmpjpe  # noqa: E402
+from epipose_core.cameras.camera import Camera  # noqa: E402
+from epipose_core.evaluation.metrics import pmpjpe  # noqa: E402
 from epipose_core.models import (  # noqa: E402
     CheckpointError,
     KeypointLifter,

@@ -19,8 +19,8 @@ from sensor_msgs.msg import PointCloud2
 from epipose_core.geometry import relative_rotation_errors_deg
 from epipose_ros import conversions
 from epipose_ros.bag import BagReader
-from epipose_ros.pipeline import PipelineOptions, run_pipeline
-from epipose_ros.qos import LATCHED_QOS, RESULT_QOS
+from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline
+from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS
 
 pytest.importorskip("torch", reason="the trainer and inference nodes need torch")
 

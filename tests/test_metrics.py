@@ -1,4 +1,5 @@
-"""Pose metrics (epipose_core.metrics) and the Pose Structure Score (epipose_core.pss).
+"""Pose metrics (epipose_core.evaluation.metrics) and the Pose Structure Score
+(epipose_core.evaluation.pss).
 
 Sections: hand-computed values, independent formulations, joint protocols and reductions,
 exceptions, and the Pose Structure Score.
@@ -11,7 +12,7 @@ import pytest
 from scipy.optimize import least_squares, minimize_scalar
 from scipy.spatial.transform import Rotation
 
-from epipose_core.metrics import (
+from epipose_core.evaluation.metrics import (
     AUC_THRESHOLDS_MM,
     DEFAULT_CLUSTER_COUNTS,
     H36M_14_JOINTS,
@@ -29,7 +30,7 @@ from epipose_core.metrics import (
     pmpjpe,
     procrustes_align,
 )
-from epipose_core.pss import matched_cluster_iou, normalise_poses
+from epipose_core.evaluation.pss import matched_cluster_iou, normalise_poses
 from epipose_core.skeleton import H36M_JOINTS
 from epipose_core.synthetic import walking_person
 

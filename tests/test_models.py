@@ -211,7 +211,7 @@ def test_letterbox_round_trip():
 def test_torch_backend_runs_an_mpii_2d_checkpoint(tmp_path):
     import numpy as np
 
-    from epipose_core.detectors import DetectorSettings, make_detector
+    from epipose_core.detectors.backends import DetectorSettings, make_detector
 
     mpii = IntegralPoseNet(
         ModelConfig(backbone=18, n_joints=16, depth_bins=1, input_size=64, joint_order="mpii")

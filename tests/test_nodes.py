@@ -15,13 +15,13 @@ from ros_fixtures import RosHarness, wait_for
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
 
-from epipose_core.calibration_io import save_calibration
+from epipose_core.cameras.calibration_files import save_calibration
 from epipose_core.geometry import relative_rotation_errors_deg
 from epipose_core.synthetic import make_scene, ring_of_cameras, walking_person
 from epipose_ros import conversions
-from epipose_ros.calibration_node import CalibrationNode
-from epipose_ros.detector_node import DetectorNode
-from epipose_ros.qos import LATCHED_QOS, RESULT_QOS
+from epipose_ros.nodes.calibration import CalibrationNode
+from epipose_ros.nodes.detector import DetectorNode
+from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS
 
 NAMES = ["cam0", "cam1", "cam2"]
 STAMP0 = 1_800_000_000_000_000_000
@@ -354,7 +354,7 @@ def test_nodes_read_a_params_file_and_exit_cleanly_on_a_signal(tmp_path, signal_
         [
             sys.executable,
             "-m",
-            "epipose_ros.calibration_node",
+            "epipose_ros.nodes.calibration",
             "--ros-args",
             "--params-file",
             str(params),
@@ -438,7 +438,7 @@ def test_a_params_file_that_breaks_a_range_is_refused(tmp_path):
         [
             sys.executable,
             "-m",
-            "epipose_ros.calibration_node",
+            "epipose_ros.nodes.calibration",
             "--ros-args",
             "--params-file",
             str(params),
@@ -475,10 +475,10 @@ def test_config_file_sets_only_parameters_the_nodes_declare_with_their_defaults(
     from rclpy.context import Context
 
     from epipose_core.models import IntegralPoseNet, ModelConfig, save_checkpoint
-    from epipose_ros.calibration_node import CalibrationNode
-    from epipose_ros.detector_node import DetectorNode
-    from epipose_ros.inference_node import InferenceNode
-    from epipose_ros.trainer_node import TrainerNode
+    from epipose_ros.nodes.calibration import CalibrationNode
+    from epipose_ros.nodes.detector import DetectorNode
+    from epipose_ros.nodes.inference import InferenceNode
+    from epipose_ros.nodes.trainer import TrainerNode
 
     config = yaml.safe_load((Path(__file__).parents[1] / "config" / "epipose.yaml").read_text())
     context = Context()
@@ -532,7 +532,7 @@ def test_a_bad_choice_in_a_params_file_stops_the_node_listing_the_choices(tmp_pa
         "calibration:\n  ros__parameters:\n    cameras: [a, b]\n    triangulation: robuts\n"
     )
     run = subprocess.run(
-        [sys.executable, "-m", "epipose_ros.calibration_node", "--ros-args", "--params-file"]
+        [sys.executable, "-m", "epipose_ros.nodes.calibration", "--ros-args", "--params-file"]
         + [str(params)],
         capture_output=True,
         text=True,

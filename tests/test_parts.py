@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from epipose_core.labeling import LabelingOptions, label_frames
 from epipose_core.people.left_right import repair_left_right
+from epipose_core.people.one_person import LabelingOptions, label_frames
 from epipose_core.people.parts import BODY_PARTS, reject_unconfirmed_parts
 from epipose_core.synthetic import ring_of_cameras, walking_person
 

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from epipose_core.geometry import CalibrationError
-from epipose_core.labeling import LabelingOptions
 from epipose_core.people import (
     TrackHistory,
     associate_tracks,
@@ -14,9 +13,10 @@ from epipose_core.people import (
     normalized_track,
     person_frames,
 )
+from epipose_core.people.everyone import PeopleLabeler, calibrate_people
 from epipose_core.people.identities import PersonIdentities
-from epipose_core.people.labels import PeopleLabeler, calibrate_people
 from epipose_core.people.multiview import associate_views
+from epipose_core.people.one_person import LabelingOptions
 from epipose_core.synthetic import ring_of_cameras
 from epipose_core.synthetic.motion import walking_person
 from epipose_core.synthetic.scene import observe
@@ -137,7 +137,7 @@ def test_offsets_the_rig_does_not_calibrate_with_are_dropped(monkeypatch):
     wrong offset significant and the calibration then failed. Here the wrong estimate is put in
     the estimator's place (a real one is wrong only on such footage): 100 s moves camera 2's
     tracks off every other camera's, so that it shares no joint with them."""
-    from epipose_core.people import labels
+    from epipose_core.people import everyone as labels
 
     cameras = ring_of_cameras(4, seed=0)
     history = _history(cameras, _people(150), np.zeros(4), 150)

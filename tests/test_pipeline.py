@@ -14,16 +14,16 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
-from epipose_core.calibration_io import save_calibration
+from epipose_core.cameras.calibration_files import save_calibration
 from epipose_core.geometry import relative_rotation_errors_deg
 from epipose_core.models import load_checkpoint
 from epipose_core.synthetic import render_person_view, ring_of_cameras, walking_person
 from epipose_ros import conversions
 from epipose_ros.bag import BagError, BagReader
-from epipose_ros.evaluation import evaluate_recording
-from epipose_ros.offline import calibrate_bag, read_rig
-from epipose_ros.pipeline import PipelineOptions, run_pipeline
-from epipose_ros.recordings import SynthOptions, bag_from_videos, synthesize_bag
+from epipose_ros.commands.evaluate import evaluate_recording
+from epipose_ros.commands.make_bags import SynthOptions, bag_from_videos, synthesize_bag
+from epipose_ros.commands.offline import calibrate_bag, read_rig
+from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
 TINY = BAGS / "tiny.mcap"
@@ -230,7 +230,7 @@ def test_from_videos_names_cameras_after_the_files_and_uses_the_calibration(tmp_
 
 
 def test_label_cache_of_the_tiny_bag(tmp_path):
-    from epipose_ros.label_cache import build_label_cache
+    from epipose_ros.commands.label import build_label_cache
 
     meta = build_label_cache(TINY, tmp_path / "cache", "ground_truth", size=64)
     arrays = np.load(tmp_path / "cache" / "labels.npz")
@@ -246,7 +246,7 @@ def test_label_cache_of_the_tiny_bag(tmp_path):
 def test_a_wait_that_times_out_is_an_error_naming_what_did_not_come():
     from ros_fixtures import RosHarness
 
-    from epipose_ros.pipeline import PipelineError, _Monitor
+    from epipose_ros.commands.pipeline import PipelineError, _Monitor
 
     ros = RosHarness()
     try:

@@ -24,8 +24,8 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
 from epipose_ros.bag import BagReader, BagWriter
-from epipose_ros.player import BagPlayer, playback_qos
-from epipose_ros.recorder import BagRecorder, subscription_qos
+from epipose_ros.nodes.bag_player import BagPlayer, playback_qos
+from epipose_ros.nodes.bag_recorder import BagRecorder, subscription_qos
 
 ROOT = Path(__file__).resolve().parents[1]
 LATCHED = QoSProfile(
@@ -238,7 +238,7 @@ def test_play_into_recorder_round_trip(tmp_path: Path, ros: tuple[Context, Multi
 
 def _recorder_process(out: Path, *arguments: str, **options) -> subprocess.Popen:
     return subprocess.Popen(
-        [sys.executable, "-m", "epipose_ros.recorder", "-o", str(out), *arguments]
+        [sys.executable, "-m", "epipose_ros.nodes.bag_recorder", "-o", str(out), *arguments]
         + ["--flush-period", "0.2"],
         cwd=ROOT,
         env=os.environ.copy(),

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 from helpers import SMALL_TRAINER_PARAMS
 
-from epipose_core.calibration_io import save_calibration
+from epipose_core.cameras.calibration_files import save_calibration
 from epipose_core.synthetic import render_person_view, ring_of_cameras, walking_person
 from epipose_ros import conversions
 from epipose_ros.bag import BagReader
 from epipose_ros.cli import main
-from epipose_ros.offline import read_rig
-from epipose_ros.pipeline import PipelineOptions, run_pipeline
+from epipose_ros.commands.offline import read_rig
+from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline
 
 REAL = Path(__file__).resolve().parents[1] / "bags" / "real.mcap"
 QUALISYS = REAL.with_name("real_Calib.qca.txt")
@@ -164,7 +164,7 @@ def test_from_videos_scale_shrinks_images_and_scales_the_intrinsics(tmp_path, ca
 
 @pytest.mark.parametrize("scale", [0.0, 1.5])
 def test_from_videos_refuses_a_scale_outside_zero_to_one(tmp_path, scale):
-    from epipose_ros.recordings import bag_from_videos
+    from epipose_ros.commands.make_bags import bag_from_videos
 
     with pytest.raises(ValueError, match="scale must be in"):
         bag_from_videos([tmp_path / "a.avi", tmp_path / "b.avi"], tmp_path / "x.mcap", scale=scale)

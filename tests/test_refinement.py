@@ -8,9 +8,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from epipose_core.metrics import pmpjpe  # noqa: E402
+from epipose_core.evaluation.metrics import pmpjpe  # noqa: E402
 from epipose_core.models import IntegralPoseNet, ModelConfig, save_checkpoint  # noqa: E402
-from epipose_core.refinement import (  # noqa: E402
+from epipose_core.models.refinement import (  # noqa: E402
     NoiseModel,
     RefinementConfig,
     RefinementNet,

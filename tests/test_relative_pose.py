@@ -13,7 +13,7 @@ from helpers import (
     rotation_error_deg,
 )
 
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 from epipose_core.geometry import (
     DegenerateGeometryError,
     InsufficientDataError,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 from epipose_core.synthetic import (
     BODY_PART_COLOURS,
     Room,

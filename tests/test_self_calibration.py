@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from helpers import rotation_error_deg
 
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 from epipose_core.geometry import (
     CalibrationResult,
     DegenerateGeometryError,

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from epipose_core.labeling import LabelingOptions
+from epipose_core.people.one_person import LabelingOptions
 from epipose_core.people.session import STAMP_REJECTIONS, RigSession
 
 MS = 1_000_000

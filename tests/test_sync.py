@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from epipose_core.sync import ApproximateTimeSync, SyncedSet
+from epipose_core.people.sync import ApproximateTimeSync, SyncedSet
 
 MS = 1_000_000  # nanoseconds per millisecond
 PERIOD_30HZ = 33_333_333

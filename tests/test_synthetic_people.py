@@ -20,7 +20,7 @@ from epipose_core.synthetic import (
 from epipose_ros import conversions
 from epipose_ros.bag import BagReader
 from epipose_ros.cli import main
-from epipose_ros.recordings import (
+from epipose_ros.commands.make_bags import (
     GROUND_TRUTH_TOPIC,
     START_NS,
     TIME_OFFSETS_TOPIC,

@@ -1,11 +1,11 @@
-"""Track ids of one camera's people (epipose_core.tracking), on synthetic keypoints."""
+"""Track ids of one camera's people (epipose_core.people.pose_tracker), on synthetic keypoints."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from epipose_core.tracking import PoseTracker, TrackerSettings, match_cost
+from epipose_core.people.pose_tracker import PoseTracker, TrackerSettings, match_cost
 
 # A standing person's 17 keypoints, about 200 px tall, centred on the origin.
 _PERSON = np.array(

@@ -21,9 +21,9 @@ from ros_fixtures import RosHarness, wait_for  # noqa: E402
 
 from epipose_core.models import read_checkpoint  # noqa: E402
 from epipose_core.training.online import SampleStore  # noqa: E402
-from epipose_ros.pipeline import PipelineOptions, run_pipeline  # noqa: E402
-from epipose_ros.player import BagPlayer  # noqa: E402
-from epipose_ros.trainer_node import TrainerNode  # noqa: E402
+from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline  # noqa: E402
+from epipose_ros.nodes.bag_player import BagPlayer  # noqa: E402
+from epipose_ros.nodes.trainer import TrainerNode  # noqa: E402
 
 TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 CAMERAS = ["cam0", "cam1", "cam2"]
@@ -111,7 +111,7 @@ def _start(folder: Path) -> subprocess.Popen:
         )
         arguments += ["-p", f"{name}:={text}"]
     return subprocess.Popen(
-        [sys.executable, "-m", "epipose_ros.trainer_node", "--ros-args", *arguments],
+        [sys.executable, "-m", "epipose_ros.nodes.trainer", "--ros-args", *arguments],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -182,7 +182,7 @@ def _cam0_publishers(ros) -> dict:
     """What a rig publishes for cam0, matched by the trainer node's subscriptions."""
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-    from epipose_ros.qos import RESULT_QOS
+    from epipose_ros.topic_qos import RESULT_QOS
 
     source = ros.node("source")
     publishers = {

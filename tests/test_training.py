@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 from epipose_core.models import load_checkpoint  # noqa: E402
 from epipose_core.training.dataset import Augmentation, CropDataset, LabelCache  # noqa: E402
 from epipose_core.training.trainer import TrainingOptions, train  # noqa: E402
-from epipose_ros.label_cache import build_label_cache  # noqa: E402
+from epipose_ros.commands.label import build_label_cache  # noqa: E402
 
 TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 FAST = TrainingOptions(epochs=2, batch_size=16, backbone=18, depth_bins=8)
@@ -74,7 +74,7 @@ def test_refine_command_fits_a_unit_the_inference_node_can_load(cache, tmp_path)
     import subprocess
     import sys
 
-    from epipose_core.refinement import load_refinement
+    from epipose_core.models.refinement import load_refinement
 
     train(
         cache,

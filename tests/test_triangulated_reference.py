@@ -1,4 +1,4 @@
-"""epipose_core.triangulated_reference: detections triangulated through a given calibration.
+"""epipose_core.evaluation.reference: detections triangulated through a given calibration.
 
 Sections: accuracy (exact and corrupted detections), shapes and exceptions, cameras matched to a
 recording (names, order, image sizes).
@@ -12,15 +12,15 @@ import numpy as np
 import pytest
 from helpers import rig
 
-from epipose_core.geometry import InputShapeError
-from epipose_core.metrics import H36M_LIMB_JOINTS
-from epipose_core.synthetic import walking_person
-from epipose_core.triangulated_reference import (
+from epipose_core.evaluation.metrics import H36M_LIMB_JOINTS
+from epipose_core.evaluation.reference import (
     LIMB_JOINTS,
     camera_at_image_size,
     match_reference_cameras,
     triangulate_reference,
 )
+from epipose_core.geometry import InputShapeError
+from epipose_core.synthetic import walking_person
 
 DISTORTION = (-0.12, 0.03, 0.001, -0.0008, 0.0)
 
@@ -138,7 +138,7 @@ def test_a_camera_calibrated_at_full_size_is_resized_to_the_recordings_images(sc
 
 
 def test_the_robust_threshold_grows_with_the_images_not_below_its_default():
-    from epipose_core.triangulated_reference import DEFAULT_THRESHOLD_PX, threshold_for_images
+    from epipose_core.evaluation.reference import DEFAULT_THRESHOLD_PX, threshold_for_images
 
     assert threshold_for_images([(160, 120), (320, 240)]) == DEFAULT_THRESHOLD_PX
     assert threshold_for_images([(270, 480), (272, 480)]) == DEFAULT_THRESHOLD_PX

@@ -15,7 +15,7 @@ from helpers import (
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 from epipose_core.geometry import InputShapeError, triangulate
 from epipose_core.geometry.triangulation import (
     project_normalized,

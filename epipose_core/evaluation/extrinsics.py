@@ -7,7 +7,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from ..geometry import relative_rotation_errors_deg, similarity_transform
 
 __all__ = ["position_report", "rotation_report"]

@@ -15,7 +15,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..people.identities import PersonIdentities
-from ..tracking import box_diagonals
+from ..people.pose_tracker import box_diagonals
 
 __all__ = [
     "MAX_MATCH_SIZES",

@@ -2,7 +2,7 @@
 
 A :class:`PoseSet` is one source of predictions (the monocular model, the triangulated
 pseudo-labels, a user's file) with its ground truth in the same camera frame, in millimetres.
-:func:`evaluate_pose_set` applies :mod:`epipose_core.metrics` under the H36M 17- and 14-joint
+:func:`evaluate_pose_set` applies :mod:`.metrics` under the H36M 17- and 14-joint
 protocols and the Pose Structure Score of a :class:`PssReference`; :func:`format_table` prints
 the results; :func:`pose_set_from_file` reads a user's own predictions. Nothing here draws.
 
@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import metrics
-from ..pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore
 from ..skeleton import H36M_BONES, H36M_JOINTS
+from . import metrics
+from .pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore
 
 __all__ = [
     "DEFAULT_PROTOCOLS",
@@ -402,7 +402,7 @@ def evaluate_pose_set(
 
     MPJPE, PCK@150 mm and AUC (0..150 mm) are pelvis-centred, NMPJPE scales each centred
     prediction to its truth, PMPJPE aligns each by a similarity; all under each protocol of
-    ``protocols`` (names of :data:`epipose_core.metrics.PROTOCOLS`). mPSS@k uses the 17-joint
+    ``protocols`` (names of :data:`.metrics.PROTOCOLS`). mPSS@k uses the 17-joint
     skeleton (the Pose Structure Score compares whole poses); None for ``reference`` skips it.
 
     Returns:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import Camera, as_cameras, undistort_views
+from ..cameras.camera import Camera, as_cameras, undistort_views
 from .errors import (
     CalibrationError,
     DegenerateGeometryError,

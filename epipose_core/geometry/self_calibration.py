@@ -16,7 +16,7 @@ from dataclasses import dataclass, field, fields, replace
 import cv2
 import numpy as np
 
-from ..camera import Camera, as_cameras, undistort_views
+from ..cameras.camera import Camera, as_cameras, undistort_views
 from ..skeleton import H36M_BONES, height_scale
 from ..skeleton import bone_lengths as measure_bone_lengths
 from .bundle_adjustment import bundle_adjust

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from .errors import DegenerateGeometryError, InputShapeError, InsufficientDataError
 
 __all__ = ["check_calibration_input", "check_motion", "connected_components"]

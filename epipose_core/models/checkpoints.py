@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..devices import check_device
+from .devices import check_device
 from .integral import IntegralPoseNet, ModelConfig
 from .lifter import KeypointLifter, LifterConfig
 

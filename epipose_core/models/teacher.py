@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..detectors import Detections
+from ..detectors.backends import Detections
 from ..skeleton import FROM_MPII, H36M_JOINTS
 from .checkpoints import load_checkpoint
 from .integral import expected_coordinates, joint_probability, normalise_image

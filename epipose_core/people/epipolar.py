@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from .tracks import Track
 
 __all__ = [

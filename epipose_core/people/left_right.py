@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
+from ..evaluation.metrics import masked_median
 from ..geometry import triangulate
-from ..metrics import masked_median
 from ..skeleton import H36M_FLIP_PERMUTATION, H36M_JOINTS, H36M_LEFT_RIGHT_PAIRS, flip_permutation
 
 __all__ = ["SWAPS", "LeftRightRepair", "observed", "people_views", "repair_left_right"]

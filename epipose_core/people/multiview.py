@@ -14,9 +14,9 @@ from itertools import combinations
 
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
+from ..evaluation.metrics import masked_median
 from ..geometry.triangulation import essential_between
-from ..metrics import masked_median
 
 __all__ = ["DEFAULT_ASSOCIATION_PX", "associate_views", "essential_table"]
 

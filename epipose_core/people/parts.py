@@ -15,11 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
+from ..evaluation.metrics import masked_median
 from ..geometry import triangulate
-from ..metrics import masked_median
-from ..tracking import box_diagonals
 from .left_right import observed, people_views
+from .pose_tracker import box_diagonals
 
 __all__ = ["BODY_PARTS", "GATE_SHARE", "PartRejection", "parts_off", "reject_unconfirmed_parts"]
 

@@ -13,10 +13,10 @@ from collections import deque
 
 import numpy as np
 
-from ..camera import Camera
-from ..labeling import LabelingOptions
-from ..sync import ApproximateTimeSync, SyncedSet
-from .labels import PeopleCalibration, calibrate_people
+from ..cameras.camera import Camera
+from .everyone import PeopleCalibration, calibrate_people
+from .one_person import LabelingOptions
+from .sync import ApproximateTimeSync, SyncedSet
 from .tracks import TrackHistory
 
 __all__ = ["STAMP_REJECTIONS", "RigSession", "calibration_quality"]

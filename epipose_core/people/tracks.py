@@ -1,7 +1,7 @@
 """Every camera's 2D tracks over time, kept for calibration, association and clock offsets.
 
 Each camera's detector gives every person it sees a track id that it keeps from frame to frame
-(``epipose_core.tracking``). :class:`TrackHistory` keeps the last frames of every camera as
+(:mod:`.pose_tracker`). :class:`TrackHistory` keeps the last frames of every camera as
 they came, stamped by that camera's own clock, so that the rig's geometry and the cameras'
 clock offsets can be estimated from the people's motion before anything is synchronised.
 """

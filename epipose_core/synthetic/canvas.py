@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from .room import Plane, Room
 
 __all__ = [
@@ -29,7 +29,9 @@ NEAR = 0.05  # metres: geometry closer to the camera than this is not drawn
 
 def validate_camera(camera: Camera) -> None:
     if not isinstance(camera, Camera):
-        raise TypeError(f"camera must be an epipose_core.camera.Camera, got {type(camera)}")
+        raise TypeError(
+            f"camera must be an epipose_core.cameras.camera.Camera, got {type(camera)}"
+        )
     if camera.width <= 0 or camera.height <= 0:
         raise ValueError(
             f"camera {camera.name!r} has no image size ({camera.width}x{camera.height}); "

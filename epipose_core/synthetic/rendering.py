@@ -32,7 +32,7 @@ from dataclasses import fields
 import cv2
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from ..skeleton import H36M_JOINTS
 from .body import BACK_COLOURS, FRONT_COLOURS, Spheres, body_spheres, unit
 from .canvas import (

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 
 __all__ = ["cameras_at", "look_at", "ring_of_cameras"]
 

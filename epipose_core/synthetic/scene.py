@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from .motion import walking_person
 from .rig import ring_of_cameras
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 
 __all__ = ["MATCH_GATE", "match_labels_to_poses", "pose_distances"]
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from .dataset import CropDataset, LabelCache
 from .targets import Crop, joints_from_targets
 

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..metrics import pmpjpe
+from ..evaluation.metrics import pmpjpe
 from ..models import load_checkpoint
-from ..refinement import (
+from ..models.refinement import (
     NoiseModel,
     RefinementConfig,
     RefinementNet,

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from .targets import ROOT_JOINT, Crop, crop_around, targets_from_joints
 
 __all__ = ["SKIP_REASONS", "Sample", "SampleSkippedError", "build_sample"]

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from ..skeleton import height_scale
 
 __all__ = [

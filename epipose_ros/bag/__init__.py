@@ -30,7 +30,7 @@ as YAML), :mod:`.schemas` (type names, classes, definitions), :mod:`.writer`, :m
 """
 
 from .info import describe_bag
-from .qos import OfferedQoS, qos_profiles_from_yaml, qos_profiles_to_yaml
+from .offered_qos import OfferedQoS, qos_profiles_from_yaml, qos_profiles_to_yaml
 from .reader import BagReader
 from .records import DEFAULT_CHUNK_SIZE, BagError, BagMessage, TopicInfo
 from .schemas import message_class, message_definition, message_type_name, normalize_type_name

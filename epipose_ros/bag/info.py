@@ -6,7 +6,7 @@ import os
 from collections.abc import Sequence
 from datetime import UTC, datetime
 
-from .qos import OfferedQoS
+from .offered_qos import OfferedQoS
 from .reader import BagReader, topic_infos
 from .records import NS_PER_S
 

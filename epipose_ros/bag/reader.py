@@ -17,7 +17,7 @@ from mcap.records import Channel, Chunk, Footer, Header, Message, Schema, Statis
 from mcap.stream_reader import breakup_chunk
 from rclpy.serialization import deserialize_message
 
-from .qos import qos_profiles_from_yaml
+from .offered_qos import qos_profiles_from_yaml
 from .records import MCAP_MAGIC, BagError, BagMessage, TopicInfo
 from .schemas import message_class
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 if TYPE_CHECKING:
-    from .qos import OfferedQoS
+    from .offered_qos import OfferedQoS
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"

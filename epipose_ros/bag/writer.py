@@ -17,7 +17,7 @@ from mcap.writer import Writer as McapWriter
 from rclpy.qos import QoSProfile
 from rclpy.serialization import serialize_message
 
-from .qos import OfferedQoS, offered_profiles, qos_profiles_to_yaml
+from .offered_qos import OfferedQoS, offered_profiles, qos_profiles_to_yaml
 from .records import DEFAULT_CHUNK_SIZE, ROSBAG2_METADATA_VERSION
 from .schemas import message_definition, message_type_name, normalize_type_name
 

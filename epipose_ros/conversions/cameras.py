@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Header
 
-from epipose_core.camera import Camera, check_distortion
+from epipose_core.cameras.camera import Camera, check_distortion
 
 from .errors import MessageError
 

@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import numpy as np
 from geometry_msgs.msg import TransformStamped
 
-from epipose_core.camera import Camera
+from epipose_core.cameras.camera import Camera
 
 from .cameras import poses_in_reference, world_to_camera
 from .stamps import header

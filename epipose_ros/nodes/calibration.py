@@ -1,6 +1,7 @@
 """Calibration-triangulation node: synchronised 2D poses in, extrinsics and 3D pseudo-labels out.
 
-1. Synchronises the cameras' ``<cam>/pose2d`` by stamp (``epipose_core.sync``); a camera that
+1. Synchronises the cameras' ``<cam>/pose2d`` by stamp (:mod:`epipose_core.people.sync`); a
+   camera that
    stops only shrinks the sets.
 2. Until it is calibrated, keeps every camera's tracks (the pose2d rows' ``id``); once two
    cameras have seen people in ``min_frames`` frames it self-calibrates in a worker thread
@@ -36,24 +37,24 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from epipose_core.calibration_io import (
+from epipose_core.cameras.calibration_files import (
     calibration_time_offsets,
     calibration_units,
     load_calibration,
     save_calibration,
 )
-from epipose_core.camera import Camera
-from epipose_core.labeling import LabelingOptions
+from epipose_core.cameras.camera import Camera
 from epipose_core.people import TrackHistory
-from epipose_core.people.labels import PeopleLabeler
+from epipose_core.people.everyone import PeopleLabeler
+from epipose_core.people.one_person import LabelingOptions
 from epipose_core.people.session import STAMP_REJECTIONS, RigSession, calibration_quality
 from epipose_core.people.settings import RigSettings
 
-from . import conversions
-from .parameters import declare_config, declare_diagnostics_period
-from .qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
-from .rejections import RejectionLog
-from .spin import spin_node
+from .. import conversions
+from ..parameters import declare_config, declare_diagnostics_period
+from ..rejections import RejectionLog
+from ..spin import spin_node
+from ..topic_qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
 
 __all__ = ["CalibrationNode", "main"]
 

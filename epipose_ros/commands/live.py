@@ -21,10 +21,10 @@ __all__ = ["NODES", "add_live_command", "run_live"]
 
 # Each node's module is imported only when it runs: the trainer and inference nodes need torch.
 NODES: dict[str, str] = {
-    "detector": "epipose_ros.detector_node:DetectorNode",
-    "calibration": "epipose_ros.calibration_node:CalibrationNode",
-    "trainer": "epipose_ros.trainer_node:TrainerNode",
-    "inference": "epipose_ros.inference_node:InferenceNode",
+    "detector": "epipose_ros.nodes.detector:DetectorNode",
+    "calibration": "epipose_ros.nodes.calibration:CalibrationNode",
+    "trainer": "epipose_ros.nodes.trainer:TrainerNode",
+    "inference": "epipose_ros.nodes.inference:InferenceNode",
 }
 
 
@@ -47,7 +47,7 @@ def _awaited_checkpoint(nodes: Sequence[str], params_file: str | None) -> Path |
     yet (the inference node needs a model to start), else None."""
     if "inference" not in nodes or "trainer" not in nodes:
         return None
-    from .parameters import params_file_value  # rclpy: only once the nodes run
+    from ..parameters import params_file_value  # rclpy: only once the nodes run
 
     checkpoint = params_file_value(params_file, "inference", "checkpoint")
     if not checkpoint or Path(checkpoint).exists():
@@ -82,7 +82,7 @@ def run_live(
     import rclpy  # the CLI imports this module; rclpy only when the nodes run
     from rclpy.executors import SingleThreadedExecutor
 
-    from .spin import ended_by_shutdown
+    from ..spin import ended_by_shutdown
 
     arguments = [*(["--params-file", params_file] if params_file else []), *ros_arguments]
     rclpy.init(args=["epipose_live", *(["--ros-args", *arguments] if arguments else [])])

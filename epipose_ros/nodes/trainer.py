@@ -38,26 +38,26 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 
-from epipose_core.camera import Camera
-from epipose_core.labeling import N_H36M
+from epipose_core.cameras.camera import Camera
 from epipose_core.models import KINDS, CheckpointError, ModelConfig
+from epipose_core.people.one_person import N_H36M
 from epipose_core.training.lifting import LifterTrainer, StoreSamples
 from epipose_core.training.matching import match_labels_to_poses
 from epipose_core.training.online import OnlineTrainer, SampleStore
 from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
 from epipose_core.training.targets import crop_around, crop_image
 
-from . import conversions
-from .parameters import (
+from .. import conversions
+from ..parameters import (
     declare,
     declare_choice,
     declare_device,
     declare_diagnostics_period,
     declare_image_input,
 )
-from .qos import RESULT_QOS, SENSOR_QOS
-from .rejections import RejectionLog
-from .spin import spin_node
+from ..rejections import RejectionLog
+from ..spin import spin_node
+from ..topic_qos import RESULT_QOS, SENSOR_QOS
 
 __all__ = ["TrainerNode", "main"]
 

@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 import yaml
 
-from . import strict_json
+from .. import strict_json
 from .camera import Camera
 
 __all__ = [

@@ -16,8 +16,8 @@ keywords:
 
 Root centring happens on the full skeleton before joints are selected, so the 14-joint protocol,
 which has no pelvis, still measures pelvis-relative poses. :func:`pmpjpe` needs no root: its
-alignment removes any translation. The Pose Structure Score lives in :mod:`epipose_core.pss` and
-is re-exported here.
+alignment removes any translation. The Pose Structure Score lives in :mod:`.pss` and is
+ re-exported here.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from typing import Literal
 
 import numpy as np
 
+from ..skeleton import H36M_JOINTS
 from .pose_arrays import as_poses
 from .pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore, cluster_stability, fit_default_scores
-from .skeleton import H36M_JOINTS
 
 __all__ = [
     "masked_median",

@@ -17,7 +17,7 @@ _PAPER_MEAN_IOU = 0.78
 
 
 def _eval(arguments: argparse.Namespace) -> int:
-    from .evaluation import evaluate_prediction_file, evaluate_recording
+    from .evaluate import evaluate_prediction_file, evaluate_recording
 
     protocols = {"protocols": arguments.joints} if arguments.joints else {}
     source = Path(arguments.source)
@@ -77,7 +77,7 @@ def _load_poses(path: str):
 
 def _pss_fit(arguments: argparse.Namespace) -> int:
     from epipose_core.evaluation import MIN_POSES_PER_CLUSTER
-    from epipose_core.pss import PoseStructureScore
+    from epipose_core.evaluation.pss import PoseStructureScore
 
     poses, names = _load_poses(arguments.poses)
     out = Path(arguments.out)
@@ -98,7 +98,7 @@ def _pss_fit(arguments: argparse.Namespace) -> int:
 
 
 def _pss_stability(arguments: argparse.Namespace) -> int:
-    from epipose_core.pss import cluster_stability
+    from epipose_core.evaluation.pss import cluster_stability
 
     if arguments.seeds < 2:
         raise ValueError("a stability check compares runs: --seeds must be 2 or more")

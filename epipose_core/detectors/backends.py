@@ -7,12 +7,13 @@ follow the people from frame to frame; a person keeps their id in that camera wh
 
 - ``mediapipe``: BlazePose (pose_detection and pose_landmark_full, bundled in mediapipe==0.10.14)
   run with LiteRT for every person in the frame: the detector on the whole frame and on tiles,
-  each person then followed by the landmark model (:mod:`epipose_core.blazepose`); ids are the
-  tracks'. K = 17 + 22 (BlazePose landmarks 11-32, shoulders to toes, hands included; the face
-  landmarks are left out because BlazePose places them even on a person seen from behind).
+  each person then followed by the landmark model (:mod:`.blazepose`); ids are the tracks'.
+  K = 17 + 22 (BlazePose landmarks 11-32, shoulders to toes, hands included; the face landmarks
+  are left out because BlazePose places them even on a person seen from behind).
 - ``mediapipe_tasks``: the same models through mediapipe's Tasks PoseLandmarker (one look at the
-  letterboxed frame; ``epipose_core.blazepose_task`` adds the metadata that API needs), ids from
-  :class:`~epipose_core.tracking.PoseTracker`. It misses people who are small in the frame.
+  letterboxed frame; :mod:`.blazepose.task` adds the metadata that API needs), ids from
+  :class:`~epipose_core.people.pose_tracker.PoseTracker`. It misses people who are small in the
+  frame.
 - ``ground_truth``: projects known 3D joints of every person through the true camera, with
   optional noise (synthetic bags carry both); K = 17; ids are the ground truth's person ids.
 - ``torch``: a 2D pose checkpoint, ours or the authors' MPII model (``epipose_core.models.
@@ -28,10 +29,10 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
+from ..cameras.camera import Camera
+from ..people.pose_tracker import PoseTracker, distinct_people
+from ..skeleton import FROM_BLAZEPOSE, H36M_JOINTS
 from .blazepose.people import BlazePoseSettings
-from .camera import Camera
-from .skeleton import FROM_BLAZEPOSE, H36M_JOINTS
-from .tracking import PoseTracker, distinct_people
 
 __all__ = [
     "BACKENDS",
@@ -91,7 +92,7 @@ class MediapipeDetector:
     def __init__(self, max_people: int = 4, min_detection_confidence: float = 0.5):
         if max_people < 1:
             raise ValueError(f"max_people must be 1 or more, got {max_people}")
-        from .blazepose_task import pose_landmarker_bundle  # RuntimeError without mediapipe
+        from .blazepose.task import pose_landmarker_bundle  # RuntimeError without mediapipe
 
         bundle = pose_landmarker_bundle()
         import mediapipe
@@ -250,7 +251,7 @@ def _ground_truth(settings: DetectorSettings) -> PoseDetector:
 
 
 def _torch(settings: DetectorSettings) -> PoseDetector:
-    from .models.teacher import TorchDetector  # torch is an optional extra
+    from ..models.teacher import TorchDetector  # torch is an optional extra
 
     return TorchDetector(settings.checkpoint, device=settings.device)
 

@@ -20,11 +20,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .camera import Camera
-from .geometry import triangulate
-from .geometry.errors import InputShapeError
+from ..cameras.camera import Camera
+from ..geometry import triangulate
+from ..geometry.errors import InputShapeError
+from ..people.multiview import DEFAULT_ASSOCIATION_PX, associate_views
 from .metrics import H36M_LIMB_JOINTS
-from .people.multiview import DEFAULT_ASSOCIATION_PX, associate_views
 
 __all__ = [
     "DEFAULT_METHOD",

@@ -13,21 +13,21 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from epipose_core.camera import Camera
-from epipose_core.detectors import DetectorSettings, backend_named, make_detector
-from epipose_core.labeling import (
+from epipose_core.cameras.camera import Camera
+from epipose_core.detectors.backends import DetectorSettings, backend_named, make_detector
+from epipose_core.people import TrackHistory
+from epipose_core.people.everyone import calibrate_people
+from epipose_core.people.one_person import (
     CorrespondenceBuffer,
     LabelingOptions,
     calibrate_from_buffer,
     single_person_frame,
 )
-from epipose_core.people import TrackHistory
-from epipose_core.people.labels import calibrate_people
-from epipose_core.sync import ApproximateTimeSync
+from epipose_core.people.sync import ApproximateTimeSync
 
-from . import conversions
-from .bag import BagReader
-from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TF_TOPIC, REFERENCE_TOPIC
+from .. import conversions
+from ..bag import BagReader
+from .make_bags import GROUND_TRUTH_TOPIC, REFERENCE_TF_TOPIC, REFERENCE_TOPIC
 
 __all__ = [
     "BagRig",

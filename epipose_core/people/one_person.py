@@ -1,8 +1,10 @@
-"""From synchronised 2D poses to calibrated cameras and 3D pseudo-labels, without ROS.
+"""One person's synchronised 2D poses to calibrated cameras and 3D pseudo-labels.
 
-The calibration-triangulation node is a thin shell around this module: it collects the frames
-:class:`CorrespondenceBuffer` keeps, hands them to :func:`calibrate_from_buffer` in a worker
-thread, and turns each later synchronised set into a :class:`PseudoLabel`.
+:class:`CorrespondenceBuffer` keeps the frames worth calibrating from,
+:func:`calibrate_from_buffer` calibrates the rig from them, and :func:`label_frames` turns each
+later synchronised set into a :class:`PseudoLabel`. :mod:`.everyone` builds on these for a rig
+with several people, and :class:`~.session.RigSession` drives both for the calibration node and
+the offline commands.
 
 2D poses carry the 17 H36M joints first and, optionally, a detector's own keypoints after them
 (``epipose_ros.conversions``). Calibration prefers those extra keypoints: BlazePose's heels, toes
@@ -17,12 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Camera
-from .geometry import METHODS as TRIANGULATION_METHODS
-from .geometry import CalibrationError, CalibrationResult, calibrate, triangulate
-from .metrics import masked_median
-from .settings import setting
-from .skeleton import H36M_JOINTS, height_scale
+from ..cameras.camera import Camera
+from ..evaluation.metrics import masked_median
+from ..geometry import METHODS as TRIANGULATION_METHODS
+from ..geometry import CalibrationError, CalibrationResult, calibrate, triangulate
+from ..settings import setting
+from ..skeleton import H36M_JOINTS, height_scale
 
 __all__ = [
     "CALIBRATION_COLUMNS",

@@ -23,8 +23,8 @@ from typing import Literal
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from ..skeleton import H36M_JOINTS
 from .pose_arrays import as_poses
-from .skeleton import H36M_JOINTS
 
 __all__ = [
     "DEFAULT_CLUSTER_COUNTS",

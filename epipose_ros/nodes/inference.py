@@ -45,12 +45,12 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
-from epipose_core.camera import Camera
-from epipose_core.labeling import N_H36M
+from epipose_core.cameras.camera import Camera
 from epipose_core.models import CheckpointError, lifter_inputs, load_checkpoint, normalise_image
 from epipose_core.models.export import OnnxPredictor, load_onnx
 from epipose_core.models.frozen import FrozenModel, freeze_for_inference
-from epipose_core.refinement import load_refinement, refine
+from epipose_core.models.refinement import load_refinement, refine
+from epipose_core.people.one_person import N_H36M
 from epipose_core.training.targets import (
     Crop,
     crop_around,
@@ -59,18 +59,18 @@ from epipose_core.training.targets import (
     metric_root_depth,
 )
 
-from . import conversions
-from .parameters import (
+from .. import conversions
+from ..parameters import (
     declare,
     declare_choice,
     declare_device,
     declare_diagnostics_period,
     declare_image_input,
 )
-from .qos import RESULT_QOS, SENSOR_QOS
-from .rejections import RejectionLog
-from .spin import spin_node
-from .work_queue import DropOldestQueue
+from ..rejections import RejectionLog
+from ..spin import spin_node
+from ..topic_qos import RESULT_QOS, SENSOR_QOS
+from ..work_queue import DropOldestQueue
 
 __all__ = ["InferenceNode", "main"]
 

@@ -15,7 +15,7 @@ The pipeline drives the nodes the way a user's own code would drive those a laun
 started: it hears their topics and /diagnostics, calls their services (``epipose/flush``,
 ``epipose/recalibrate``) and sets their parameters over ROS (the trainer's
 ``training_enabled``); it never reads their attributes. A wait that times out is an error that
-says what did not come. Its figures are :func:`epipose_ros.evaluation.evaluate_recording` on
+says what did not come. Its figures are :func:`epipose_ros.commands.evaluate.evaluate_recording` on
 OUT, the numbers ``epipose eval OUT`` prints.
 """
 
@@ -41,28 +41,28 @@ from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from tqdm import tqdm
 
-from epipose_core.detectors import backend_named
+from epipose_core.detectors.backends import backend_named
 from epipose_core.evaluation import DEFAULT_PROTOCOLS
 from epipose_core.people.settings import DEFAULT_BACKLOG
 
-from . import conversions
-from .calibration_node import CalibrationNode
-from .detector_node import DetectorNode
-from .evaluation import evaluate_recording
-from .inference_node import InferenceNode
-from .offline import BagRig, read_rig
-from .parameters import params_file_value
-from .pipeline_report import PipelineSummary
-from .player import BagPlayer
-from .qos import LATCHED_QOS, RESULT_QOS
-from .recorder import BagRecorder
-from .recordings import (
+from .. import conversions
+from ..nodes.bag_player import BagPlayer
+from ..nodes.bag_recorder import BagRecorder
+from ..nodes.calibration import CalibrationNode
+from ..nodes.detector import DetectorNode
+from ..nodes.inference import InferenceNode
+from ..nodes.trainer import TrainerNode
+from ..parameters import params_file_value
+from ..topic_qos import LATCHED_QOS, RESULT_QOS
+from .evaluate import evaluate_recording
+from .make_bags import (
     GROUND_TRUTH_TOPIC,
     REFERENCE_TF_TOPIC,
     REFERENCE_TOPIC,
     TIME_OFFSETS_TOPIC,
 )
-from .trainer_node import TrainerNode
+from .offline import BagRig, read_rig
+from .pipeline_report import PipelineSummary
 
 __all__ = ["PipelineError", "PipelineOptions", "PipelineSummary", "run_pipeline"]
 
@@ -85,7 +85,7 @@ class PipelineOptions:
 
     Attributes:
         detector: 'auto' (ground_truth when the bag has ground truth, else mediapipe) or a
-            backend of :data:`epipose_core.detectors.BACKENDS`.
+            backend of :data:`epipose_core.detectors.backends.BACKENDS`.
         rate: 0 for lockstep with the detector, else the replay speed factor.
         params_file: a ROS params YAML (config/epipose.yaml) for the nodes.
         calibration_file: where the calibration node writes its result.

@@ -4,7 +4,7 @@ Subscribes to ``<cam>/image_raw`` (or ``<cam>/image_raw/compressed``) and ``<cam
 for every camera in the ``cameras`` parameter, images with sensor-data QoS and a small depth
 (``image_queue_depth``). Each camera's images go into a bounded drop-oldest queue of its own
 (``queue_size``) that one worker thread serves round robin through the chosen backend
-(``epipose_core.detectors``), so a slow model drops stale frames instead of backing up DDS and
+(:mod:`epipose_core.detectors`), so a slow model drops stale frames instead of backing up DDS and
 a fast camera cannot evict the others' frames; drops are counted per camera on /diagnostics.
 Every processed image gives one pose2d message with the image's header, also when nobody is
 seen (then with height 0), so that downstream nodes can tell "no person" from "no data"; each
@@ -27,15 +27,20 @@ from geometry_msgs.msg import PoseArray
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
-from epipose_core.camera import Camera
-from epipose_core.detectors import BACKENDS, DetectorSettings, backend_named, make_detector
+from epipose_core.cameras.camera import Camera
+from epipose_core.detectors.backends import (
+    BACKENDS,
+    DetectorSettings,
+    backend_named,
+    make_detector,
+)
 
-from . import conversions
-from .parameters import declare, declare_device, declare_diagnostics_period, declare_image_input
-from .qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
-from .rejections import RejectionLog
-from .spin import spin_node
-from .work_queue import FairQueues
+from .. import conversions
+from ..parameters import declare, declare_device, declare_diagnostics_period, declare_image_input
+from ..rejections import RejectionLog
+from ..spin import spin_node
+from ..topic_qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
+from ..work_queue import FairQueues
 
 __all__ = ["DetectorNode", "main"]
 

@@ -10,8 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .camera import Camera  # noqa: E402
-from .skeleton import H36M_BONES, H36M_JOINTS, H36M_LEFT_RIGHT_PAIRS  # noqa: E402
+from ..cameras.camera import Camera  # noqa: E402
+from ..skeleton import H36M_BONES, H36M_JOINTS, H36M_LEFT_RIGHT_PAIRS  # noqa: E402
 
 __all__ = [
     "SKELETON_VIEWS",

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..skeleton import FROM_BLAZEPOSE, H36M_JOINTS
-from ..tracking import box_diagonal, match_cost
+from ...people.pose_tracker import box_diagonal, match_cost
+from ...skeleton import FROM_BLAZEPOSE, H36M_JOINTS
 from .geometry import (
     DETECTOR_INPUT,
     Region,
@@ -117,7 +117,7 @@ class _Counts:
 class MultiPersonBlazePose:
     """BlazePose for several people in one camera's frames, each with a track id that lasts
     while they are followed (see the module's text). ``detect`` returns
-    :class:`~epipose_core.detectors.Detections` with K = 17 H36M joints + 22 body landmarks."""
+    :class:`~..backends.Detections` with K = 17 H36M joints + 22 body landmarks."""
 
     n_keypoints = len(H36M_JOINTS) + len(BODY_LANDMARKS)
 
@@ -133,7 +133,7 @@ class MultiPersonBlazePose:
         self.counts = _Counts()
 
     def detect(self, image_bgr, stamp_ns, truth3d=None, truth_ids=None):
-        from ..detectors import Detections  # detectors imports this module
+        from ..backends import Detections  # detectors imports this module
 
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise ValueError(f"a (H, W, 3) uint8 BGR image expected, got {image_bgr.shape}")

@@ -1,6 +1,6 @@
 """``epipose label BAG --out DIR``: the paper's "run the 2D branch once", cached for training.
 
-Detects, synchronises and self-calibrates the bag (``epipose_ros.offline``), triangulates a
+Detects, synchronises and self-calibrates the bag (:mod:`.offline`), triangulates a
 pseudo-label per frame, and writes for every camera that saw the person:
 
 - ``DIR/images/000123.jpg``: the square person crop (``--size`` pixels) around its 2D pose;
@@ -28,12 +28,12 @@ from tqdm import tqdm
 
 from epipose_core import strict_json
 from epipose_core.evaluation import rotation_report
-from epipose_core.labeling import N_H36M, LabelingOptions, label_frame
+from epipose_core.people.one_person import N_H36M, LabelingOptions, label_frame
 from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
 from epipose_core.training.targets import Crop, crop_image, targets_from_joints
 
-from . import conversions
-from .bag import BagReader
+from .. import conversions
+from ..bag import BagReader
 from .offline import calibrate_frames, read_rig, synchronised_frames
 
 __all__ = ["build_label_cache"]

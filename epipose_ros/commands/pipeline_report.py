@@ -1,6 +1,6 @@
 """What ``epipose pipeline`` prints and writes: the run's summary. Its figures against the
 bag's ground truth or a reference calibration are ``epipose eval``'s, from
-:func:`epipose_ros.evaluation.evaluate_recording` on the run's OUT (``evaluation``)."""
+:func:`epipose_ros.commands.evaluate.evaluate_recording` on the run's OUT (``evaluation``)."""
 
 from __future__ import annotations
 

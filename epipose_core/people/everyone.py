@@ -4,7 +4,7 @@ The calibration-triangulation node's two halves for a rig with several people an
 clock offsets:
 
 - :func:`calibrate_people`: tracks -> people across cameras -> clock offsets -> every person's
-  frames at common instants -> ``labeling.calibrate_from_buffer``.
+  frames at common instants -> ``one_person.calibrate_from_buffer``.
 - :class:`PeopleLabeler`: one synchronised set of the calibrated rig -> its people
   (``multiview.associate_views``) -> one ``PseudoLabel`` each, with a rig-wide id.
 """
@@ -16,9 +16,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
+from ..cameras.camera import Camera
 from ..geometry import CalibrationError, CalibrationResult
-from ..labeling import (
+from .association import AssociationOptions, People, associate_tracks
+from .epipolar import normalized_track
+from .frames import person_frames
+from .identities import PersonIdentities
+from .left_right import observed, repair_left_right
+from .multiview import associate_views, essential_table
+from .one_person import (
     N_H36M,
     CorrespondenceBuffer,
     LabelingOptions,
@@ -27,12 +33,6 @@ from ..labeling import (
     calibration_columns,
     label_frames,
 )
-from .association import AssociationOptions, People, associate_tracks
-from .epipolar import normalized_track
-from .frames import person_frames
-from .identities import PersonIdentities
-from .left_right import observed, repair_left_right
-from .multiview import associate_views, essential_table
 from .parts import parts_off, reject_unconfirmed_parts
 from .time_offsets import OffsetOptions, TimeOffsets, estimate_time_offsets
 from .tracks import TrackHistory

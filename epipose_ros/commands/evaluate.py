@@ -13,12 +13,13 @@ after one similarity, by camera position.
 Without ground truth (real footage), a reference calibration (a mocap system's) serves instead
 (``reference_calibration``): the recorded 2D detections ``/<cam>/pose2d`` of all cameras,
 synchronised, matched into people and triangulated through it
-(:mod:`epipose_core.triangulated_reference`), are the reference joints, and its cameras the
+(:mod:`epipose_core.evaluation.reference`), are the reference joints, and its cameras the
 reference extrinsics. That reference is in the calibration's units (metres for a mocap
 system) while labels and skeletons may have another scale, so PMPJPE and NMPJPE are what it
 measures best.
 
-The scoring is :mod:`epipose_core.evaluation`, the figures :mod:`epipose_core.plots`; this
+The scoring is :mod:`epipose_core.evaluation`, the figures
+:mod:`epipose_core.evaluation.plots`; this
 module reads the bag, pairs poses with their truth and writes ``eval.json`` and the PNGs.
 """
 
@@ -32,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from epipose_core import metrics, plots, strict_json
-from epipose_core.calibration_io import calibration_units, load_calibration
-from epipose_core.camera import Camera
+from epipose_core import strict_json
+from epipose_core.cameras.calibration_files import calibration_units, load_calibration
+from epipose_core.cameras.camera import Camera
 from epipose_core.evaluation import (
     DEFAULT_PROTOCOLS,
     PROTOCOL_NAMES,
@@ -49,26 +50,28 @@ from epipose_core.evaluation import (
     load_pss_reference,
     match_people,
     mean_pose_set,
+    metrics,
+    plots,
     pose_set_from_file,
     position_report,
     rotation_report,
     rows_by_identity,
 )
-from epipose_core.geometry.rotations import apply_similarity
-from epipose_core.skeleton import H36M_JOINTS
-from epipose_core.sync import ApproximateTimeSync
-from epipose_core.triangulated_reference import (
+from epipose_core.evaluation.reference import (
     DEFAULT_METHOD,
     match_reference_cameras,
     reference_people,
     threshold_for_images,
     triangulate_reference,
 )
+from epipose_core.geometry.rotations import apply_similarity
+from epipose_core.people.sync import ApproximateTimeSync
+from epipose_core.skeleton import H36M_JOINTS
 
-from . import conversions
-from .bag import BagReader
+from .. import conversions
+from ..bag import BagReader
+from .make_bags import GROUND_TRUTH_TOPIC, REFERENCE_TF_TOPIC, REFERENCE_TOPIC
 from .offline import read_rig
-from .recordings import GROUND_TRUTH_TOPIC, REFERENCE_TF_TOPIC, REFERENCE_TOPIC
 
 __all__ = [
     "EvaluationReport",

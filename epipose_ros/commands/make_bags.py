@@ -32,13 +32,13 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import TimeReference
 from tqdm import tqdm
 
-from epipose_core.calibration_io import load_calibration
-from epipose_core.camera import Camera
+from epipose_core.cameras.calibration_files import load_calibration
+from epipose_core.cameras.camera import Camera
 from epipose_core.synthetic import Room, render_people_view, ring_of_cameras, walking_people
 
-from . import conversions
-from .bag import BagReader, BagWriter
-from .qos import LATCHED_QOS
+from .. import conversions
+from ..bag import BagReader, BagWriter
+from ..topic_qos import LATCHED_QOS
 
 __all__ = [
     "GROUND_TRUTH_TOPIC",

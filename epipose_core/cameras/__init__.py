@@ -1,0 +1,1 @@
+"""Cameras: the pinhole model, lens distortion, calibration files."""

@@ -1,0 +1,1 @@
+"""The `epipose` subcommands that are more than a few lines."""

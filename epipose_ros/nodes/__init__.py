@@ -1,0 +1,1 @@
+"""The rclpy nodes, one module per `ros2 run` executable."""
