@@ -480,7 +480,7 @@ _CATEGORIES = (
     ("pose2d: PointCloud2 -> numpy", "cloud_to_pose2d", "conversions/poses.py"),
     ("pose2d: PointCloud2 -> numpy", "_cloud_values", "conversions/poses.py"),
     ("sync.add", "add", "epipose_core/people/sync.py"),
-    ("set -> arrays (_frame)", "_frame", "nodes/calibration.py"),
+    ("set -> arrays (RigSession.label)", "label", "people/session.py"),
     ("set -> arrays (_frame)", "single_person_frame", "one_person.py"),
     ("diagnostics", "_publish_diagnostics", "nodes/calibration.py"),
     ("take + deserialise (rclpy)", "_take_subscription", "rclpy/executors.py"),

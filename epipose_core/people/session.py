@@ -1,25 +1,42 @@
 """The rig's stream of poses without ROS: synchronisation by corrected stamps, every camera's
-tracks for self-calibration, the calibration with its retry policy and quality report, and the
-backlog of sets that wait for it.
+tracks for self-calibration, the calibration with its retry policy and quality report, the
+backlog of sets that wait for it, and the labels of every set once it is calibrated.
 
 The calibration node feeds it each pose2d and publishes what comes out; it holds the node's
 lock around every call but ``calibrate`` (which its worker thread runs on a snapshot of the
-tracks). The self-calibration itself and the labels are ``people.labels``'.
+tracks). ``epipose calibrate`` drives the same session over a bag's detections. The
+self-calibration itself and the labels are :mod:`.everyone`'s.
 """
 
 from __future__ import annotations
 
+import time
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
+from ..cameras.calibration_files import (
+    calibration_time_offsets,
+    calibration_units,
+    load_calibration,
+    save_calibration,
+)
 from ..cameras.camera import Camera
-from .everyone import PeopleCalibration, calibrate_people
+from .everyone import PeopleCalibration, PeopleLabeler, PersonLabel, calibrate_people
 from .one_person import LabelingOptions
+from .settings import RigSettings
 from .sync import ApproximateTimeSync, SyncedSet
 from .tracks import TrackHistory
 
-__all__ = ["STAMP_REJECTIONS", "RigSession", "calibration_quality"]
+__all__ = [
+    "STAMP_REJECTIONS",
+    "RigSession",
+    "SetLabels",
+    "calibration_quality",
+    "known_calibration",
+    "sync_settings",
+]
 
 # What the synchroniser's refusals of a stamp mean, for the node's warning.
 STAMP_REJECTIONS = {
@@ -29,6 +46,36 @@ STAMP_REJECTIONS = {
 }
 # Offsets this close to those the sets were made with leave every frame in its set.
 _RESYNC_NS = 1_000_000
+# Sets the synchroniser keeps open per camera while it waits for the others.
+_SYNC_BUFFER = 32
+
+
+def sync_settings(rig: RigSettings, min_cameras: int) -> dict:
+    """``ApproximateTimeSync``'s keyword arguments from the rig's settings: the partial
+    timeout never below the slop, the stamp lead never below either (0: any lead)."""
+    slop_ms, timeout_ms, lead_ms = rig.slop_ms, rig.partial_timeout_ms, rig.max_stamp_lead_ms
+    return dict(
+        slop_ns=int(slop_ms * 1e6),
+        min_sources=min_cameras,
+        max_buffer=_SYNC_BUFFER,
+        timeout_ns=int(max(timeout_ms, slop_ms) * 1e6),
+        stopped_after_ns=int(rig.camera_stopped_ms * 1e6),
+        max_lead_ns=int(max(lead_ms, timeout_ms, slop_ms) * 1e6) if lead_ms > 0 else None,
+    )
+
+
+@dataclass(frozen=True)
+class SetLabels:
+    """The labelled people of one synchronised set, and where each camera's copy goes.
+
+    ``people`` are in id order; ``stamps`` and ``frame_ids`` map each camera index of the set
+    to its pose2d's stamp (its own clock) and frame id (None: the camera's default frame).
+    """
+
+    people: list[PersonLabel]
+    rejected: int
+    stamps: dict[int, int]
+    frame_ids: dict[int, str | None]
 
 
 class RigSession:
@@ -51,21 +98,51 @@ class RigSession:
         backlog: int,
         known_offsets_s: np.ndarray | None = None,
         max_offset_s: float = 0.2,
+        association_px: float | None = None,
+        history_frames: int | None = None,
     ):
         self.cameras = list(cameras)
         self.known_offsets_s = known_offsets_s
         self.max_offset_s = max_offset_s
+        self.association_px = association_px or RigSettings.association_px
         self.auto_calibrate = True  # False once the retries are spent
         self.options = options
+        self.labeler: PeopleLabeler | None = None
+        self.calibrated: list[Camera] | None = None  # set once the backlog is being labelled
+        self.calibrating = False
+        self.quality: dict[str, object] = {}
+        self._keypoints: tuple[int, str] | None = None  # (per person, first camera) of the rig
         self._sync_settings = dict(sync_settings)
         self.sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
         # what the synchroniser subtracts from each camera's stamps (camera 0's clock)
         self.offsets_ns = np.zeros(len(self.cameras), dtype=np.int64)
         if known_offsets_s is not None:
             self.offsets_ns = np.round(np.asarray(known_offsets_s) * 1e9).astype(np.int64)
-        self.history = TrackHistory(len(self.cameras), options.max_frames)
+        self.history = TrackHistory(len(self.cameras), history_frames or options.max_frames)
         self.min_frames = options.min_frames
         self.backlog: deque = deque(maxlen=max(backlog, 1))
+
+    @classmethod
+    def from_settings(cls, rig: RigSettings, options: LabelingOptions) -> RigSession:
+        """The session of the calibration node's settings."""
+        offsets_ms = rig.time_offsets_ms
+        known = np.asarray(offsets_ms, dtype=float) * 1e-3 if offsets_ms else None
+        settings = sync_settings(rig, options.min_cameras)
+        return cls(rig.cameras, options, settings, rig.backlog, known,
+                   1e-3 * rig.max_time_offset_ms, rig.association_px)  # fmt: skip
+
+    def check_keypoints(self, camera: str, keypoints: int) -> str | None:
+        """Why a detection of ``keypoints`` per person does not fit this rig, or None: every
+        camera's detections must have the count of the first, so that a set's views stack."""
+        if self._keypoints is None:
+            self._keypoints = (keypoints, camera)
+        elif keypoints != self._keypoints[0]:
+            return (
+                f"{keypoints} keypoints per person, but this rig's detections have "
+                f"{self._keypoints[0]} (first from {self._keypoints[1]}): run one detector "
+                "backend for every camera, and restart this node to change it"
+            )
+        return None
 
     def add_pose(self, camera: str, item: tuple) -> tuple[list[SyncedSet], str | None]:
         """One camera's pose2d: the sets it completes, and the synchroniser's refusal of its
@@ -94,6 +171,21 @@ class RigSession:
     def ready(self) -> bool:
         """Whether ``min_cameras`` cameras have each seen people in ``min_frames`` frames."""
         return self.frames_collected() >= self.min_frames
+
+    def should_calibrate(self) -> bool:
+        """Whether to start a self-calibration now: none done or running, retries left, and
+        enough frames collected."""
+        return (
+            self.calibrated is None
+            and self.auto_calibrate
+            and not self.calibrating
+            and self.ready()
+        )
+
+    def must_hold(self) -> bool:
+        """Whether a new set waits in the backlog: the rig is not calibrated yet, or a
+        recalibration runs while older sets still wait (so that they keep their order)."""
+        return self.calibrated is None or (self.calibrating and bool(self.backlog))
 
     def hold(self, synced: SyncedSet) -> bool:
         """Keep a set until the calibration is done; True when the oldest had to go for it."""
@@ -126,12 +218,80 @@ class RigSession:
         for corrected, camera, item in messages:
             self.backlog.extend(self.sync.add(camera, corrected, item))
 
-    def calibrate(self, intrinsics: list[Camera], history: TrackHistory) -> PeopleCalibration:
-        """Self-calibrate from a snapshot of the tracks (``calibrate_people``; raises what it
-        raises)."""
-        return calibrate_people(
-            history, intrinsics, self.options, self.known_offsets_s, self.max_offset_s
+    def calibrate(
+        self, intrinsics: list[Camera], history: TrackHistory | None = None
+    ) -> PeopleCalibration:
+        """Self-calibrate from a snapshot of the tracks (the session's own when None) and
+        record its :func:`calibration_quality` (``calibrate_people``; raises what it raises)."""
+        started = time.perf_counter()
+        found = calibrate_people(
+            history or self.history,
+            intrinsics,
+            self.options,
+            self.known_offsets_s,
+            self.max_offset_s,
         )
+        known = self.known_offsets_s is not None
+        self.quality = calibration_quality(found, time.perf_counter() - started, known)
+        return found
+
+    def install(self, cameras: list[Camera], offsets_s: np.ndarray | None) -> PeopleLabeler:
+        """Label with ``cameras`` from now on, synchronising by ``offsets_s`` (C,) when given;
+        the caller then labels the backlog (:meth:`next_held`) and sets :attr:`calibrated`."""
+        self.labeler = PeopleLabeler(cameras, self.options, self.association_px)
+        if offsets_s is not None:
+            offsets_ns = np.round(np.asarray(offsets_s) * 1e9).astype(np.int64)
+            # An offset within the slop leaves every frame in its set; applied, two small ones
+            # of opposite signs could spread a frame over more than the slop.
+            small = np.abs(offsets_ns) < self._sync_settings["slop_ns"]
+            offsets_ns[small & (self.known_offsets_s is None)] = 0
+            self.quality["sync_offsets_ms"] = [round(int(v) / 1e6, 2) for v in offsets_ns]
+            self.resynchronise(offsets_ns)
+        return self.labeler
+
+    def label(self, labeler: PeopleLabeler, synced: SyncedSet) -> SetLabels:
+        """Every person of one set (items as :meth:`add_pose` took them), by ``labeler``."""
+        views, stamps, frame_ids = {}, {}, {}
+        for camera, (_, (stamp_ns, points, confidence, ids, frame_id)) in synced.members.items():
+            index = self.cameras.index(camera)
+            views[index], stamps[index] = (points, confidence, ids), stamp_ns
+            frame_ids[index] = frame_id or None
+        people, rejected = labeler.label(synced.stamp_ns, views)
+        return SetLabels(people, rejected, stamps, frame_ids)
+
+    def save(self, path: str, cameras: list[Camera], offsets_s: np.ndarray | None) -> None:
+        """Write the calibration with what :attr:`quality` says of its units and scale."""
+        units, scale = self.quality.get("units"), self.quality.get("scale")
+        note = self.quality.get("time_offsets")
+        save_calibration(
+            path,
+            cameras,
+            units=None if units is None else str(units),
+            scale=None if scale is None else str(scale),
+            time_offsets_s=None if offsets_s is None else [float(v) for v in offsets_s],
+            time_offsets_note=None if note is None else str(note),
+        )
+
+    def state(self) -> str:
+        """'calibrating', 'calibrated' or how far the collection has come."""
+        if self.calibrating:
+            return "calibrating"
+        if self.calibrated is not None:
+            return "calibrated"
+        return f"collecting {self.frames_collected()}/{self.min_frames} frames"
+
+    def view_repairs(self) -> dict[str, int]:
+        """Per camera, the labelled people whose left and right the other views swapped, and
+        the body parts no other view confirmed (dropped before triangulating)."""
+        if self.labeler is None:
+            return {}
+        counts = {"left_right_repairs": self.labeler.left_right_repairs,
+                  "unconfirmed_parts": self.labeler.unconfirmed_parts}  # fmt: skip
+        return {
+            f"{name}/{camera}": int(count)
+            for name, per_camera in counts.items()
+            for camera, count in zip(self.cameras, per_camera, strict=True)
+        }
 
     def failed(self, frames: int) -> bool:
         """After a failed calibration from ``frames``: try again with twice the data, as long
@@ -172,3 +332,30 @@ def calibration_quality(found: PeopleCalibration, seconds: float, known_offsets:
             f"estimated {rejected} ms, not used: the rig did not calibrate with them"
         )
     return quality
+
+
+def known_calibration(
+    path: str, cameras: list[str], known_offsets_s: np.ndarray | None = None
+) -> tuple[list[Camera], np.ndarray | None, dict]:
+    """A calibration file's cameras in the order of ``cameras``, their clock offsets (the
+    given ones, else the file's, against camera 0, else None) and its quality entry.
+
+    Raises:
+        ValueError: the file lacks one of ``cameras`` (naming those it has).
+    """
+    found = load_calibration(path)
+    by_name = {camera.name: camera for camera in found}
+    missing = [camera for camera in cameras if camera not in by_name]
+    if missing:
+        raise ValueError(f"{path} has no camera(s) {missing}; it has {sorted(by_name)}")
+    offsets = known_offsets_s
+    file_offsets = calibration_time_offsets(path)
+    if offsets is None and file_offsets is not None:
+        # the file's offsets are in its camera order; ours follow 'cameras'
+        by_camera = dict(zip([camera.name for camera in found], file_offsets, strict=True))
+        offsets = np.array([by_camera[camera] for camera in cameras])
+        offsets -= offsets[0]
+    quality: dict = {"source": path, "scale": "known_extrinsics", "units": calibration_units(path)}
+    if offsets is not None:
+        quality["time_offsets_ms"] = [round(1e3 * float(v), 2) for v in offsets]
+    return [by_name[camera] for camera in cameras], offsets, quality

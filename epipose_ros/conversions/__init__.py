@@ -21,6 +21,7 @@ from .cameras import (
     camera_to_camera_info,
     extrinsics_to_pose_array,
     pose_array_to_extrinsics,
+    same_camera_info,
 )
 from .display import diagnostic_array, diagnostic_values, skeleton_markers
 from .errors import MessageError
@@ -84,6 +85,7 @@ __all__ = [
     "pose2d_to_cloud",
     "pose3d_to_cloud",
     "pose_array_to_extrinsics",
+    "same_camera_info",
     "tf_message_class",
     "tf_to_extrinsics",
     "read_pose2d",

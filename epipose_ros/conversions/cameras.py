@@ -36,6 +36,19 @@ def camera_info_fields(message: CameraInfo) -> tuple:
     )
 
 
+def same_camera_info(first: CameraInfo, second: CameraInfo) -> bool:
+    """Whether ``second`` says what the accepted ``first`` said (a camera repeats its
+    camera_info with every frame: a node checks it again only when it changes)."""
+    return (
+        first.width == second.width
+        and first.height == second.height
+        and first.distortion_model == second.distortion_model
+        and list(first.k) == list(second.k)
+        and list(first.d) == list(second.d)
+        and second.header.stamp.nanosec < 1_000_000_000
+    )
+
+
 def camera_info_to_camera(message: CameraInfo, name: str) -> Camera:
     """The camera of a camera_info (intrinsics only; the pose is what calibration finds)."""
     model = message.distortion_model
