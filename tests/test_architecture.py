@@ -11,8 +11,8 @@ import xml.etree.ElementTree as ElementTree
 from pathlib import Path
 
 import pytest
+from repo_paths import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 CORE = ROOT / "epipose_core"
 RUFF = Path(sys.executable).parent / "ruff"
 

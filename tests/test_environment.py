@@ -8,9 +8,9 @@ import re
 import subprocess
 import sys
 from importlib import metadata
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from repo_paths import ROOT
+
 LOCK = ROOT / "constraints.txt"
 
 

@@ -8,14 +8,13 @@ import os
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from repo_paths import ROOT
 
 pytest.importorskip("torch")
 pytest.importorskip("rclpy")
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "bench" / "gpu.sh"
 NUMBER = r"[0-9]+\.[0-9]+"
 

@@ -12,14 +12,13 @@ import subprocess
 import sys
 import zipfile
 from io import BytesIO
-from pathlib import Path
 
 import numpy as np
 import pytest
+from repo_paths import BAGS, ROOT
 
 from epipose_core.detectors.backends import BLAZEPOSE_BODY, DetectorSettings, make_detector
 
-ROOT = Path(__file__).resolve().parents[1]
 POSE2SIM = ROOT / "bench" / ".cache" / "Pose2Sim"
 _FETCH = (
     "`pip download --no-deps pose2sim==0.10.49 -d bench/.cache` and unzip the wheel's "
@@ -51,7 +50,7 @@ def _real_bag_frames(camera: str, count: int) -> list[np.ndarray]:
     from epipose_ros.bag import BagReader
 
     frames = []
-    for message in BagReader(ROOT / "bags" / "real.mcap").messages(
+    for message in BagReader(BAGS / "real.mcap").messages(
         topics=[f"/{camera}/image_raw/compressed"]
     ):
         frames.append(conversions.image_message_to_array(message.message))

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 from rclpy.parameter import Parameter
+from repo_paths import TINY
 from ros_fixtures import RosHarness, wait_for
 
 from epipose_core.detectors.backends import (
@@ -69,7 +68,7 @@ def test_the_ground_truth_detector_finds_each_camera_of_the_reference_rig_by_nam
     from epipose_ros.nodes.bag_player import BagPlayer
     from epipose_ros.topic_qos import RESULT_QOS
 
-    tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
+    tiny = TINY
     rig = read_rig(tiny)
     reordered = [rig.names[2], rig.names[0], rig.names[1]]
     ros = RosHarness(single_threaded=True)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from repo_paths import TINY
 
 torch = pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
@@ -42,7 +43,6 @@ from epipose_ros.commands.offline import read_rig  # noqa: E402
 from epipose_ros.nodes.inference import InferenceNode  # noqa: E402
 from epipose_ros.topic_qos import RESULT_QOS  # noqa: E402
 
-BAG = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 IMAGE_CONFIG = ModelConfig(backbone=18, n_joints=17, depth_bins=8, input_size=64)
 FRAMES = 3
 TOLERANCE = 1e-4
@@ -59,9 +59,9 @@ class _Frame:
 
 @pytest.fixture(scope="module")
 def frames() -> list[_Frame]:
-    rig = read_rig(BAG)
+    rig = read_rig(TINY)
     camera = rig.reference[0]
-    reader = BagReader(BAG)
+    reader = BagReader(TINY)
     info = next(reader.messages(topics=["/cam0/camera_info"])).message
     images = reader.messages(topics=[rig.image_topics[0]])
     found = []
@@ -283,11 +283,11 @@ def test_the_pipeline_serves_its_trained_model_on_onnxruntime_and_eval_scores_it
         train_steps=3,
         inference_backend="onnxruntime",
     )
-    summary = run_pipeline(BAG, tmp_path / "out.mcap", options)
+    summary = run_pipeline(TINY, tmp_path / "out.mcap", options)
     exported = Path(summary.training["checkpoint"]).with_suffix(".onnx")
     assert load_onnx(exported).kind == "image"
     assert summary.monocular["backend"] == "onnxruntime"
-    assert summary.monocular["skeletons"] == read_rig(BAG).frames
+    assert summary.monocular["skeletons"] == read_rig(TINY).frames
     poses = [m.message for m in BagReader(tmp_path / "out.mcap").messages(topics=["/cam2/pose3d"])]
     assert all(np.isfinite(conversions.cloud_to_pose3d(pose)[0]).all() for pose in poses)
     scored = summary.scored("monocular")  # epipose eval's figures of the recording

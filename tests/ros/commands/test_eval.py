@@ -21,6 +21,7 @@ import pytest
 from helpers import SMALL_TRAINER_PARAMS
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from repo_paths import TINY
 from scipy.spatial.transform import Rotation
 
 from epipose_core import strict_json
@@ -32,7 +33,6 @@ from epipose_ros.commands.evaluate import read_recorded_run, truth_from_run
 from epipose_ros.commands.pipeline_report import PipelineSummary
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
-TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 SETS = ("monocular", "labels")
 FIGURES = (
     "errors_per_joint.png",

@@ -12,6 +12,7 @@ import pytest
 from helpers import SMALL_TRAINER_PARAMS
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from repo_paths import BAGS, TINY
 from rosbags.highlevel import AnyReader
 
 from epipose_core.cameras.calibration_files import save_calibration
@@ -24,9 +25,6 @@ from epipose_ros.commands.evaluate import evaluate_recording
 from epipose_ros.commands.make_bags import SynthOptions, bag_from_videos, synthesize_bag
 from epipose_ros.commands.offline import calibrate_bag, read_rig
 from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline
-
-BAGS = Path(__file__).resolve().parents[1] / "bags"
-TINY = BAGS / "tiny.mcap"
 
 
 @pytest.fixture(scope="module")

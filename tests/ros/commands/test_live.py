@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
+from repo_paths import TINY
 from ros_fixtures import RosHarness, wait_for
 from sensor_msgs.msg import PointCloud2
 
@@ -24,7 +25,6 @@ from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS
 
 pytest.importorskip("torch", reason="the trainer and inference nodes need torch")
 
-TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 CAMERAS = ["cam0", "cam1", "cam2"]
 EPIPOSE = Path(sys.executable).parent / "epipose"
 FRAMES = 60

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from repo_paths import TINY
 
 torch = pytest.importorskip("torch")
 
@@ -30,7 +31,6 @@ from epipose_core.training.distributed import (  # noqa: E402
 from epipose_core.training.trainer import TrainingOptions, train  # noqa: E402
 from epipose_ros.commands.label import build_label_cache  # noqa: E402
 
-TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 EPIPOSE = Path(sys.executable).with_name("epipose")
 SAMPLES = 8  # 4 per process: two steps of 2 each, enough to need gradient averaging
 # The same network as the command line below builds, so either resumes the other's run.

@@ -11,6 +11,7 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rclpy.parameter import Parameter
+from repo_paths import ROOT
 from ros_fixtures import RosHarness, wait_for
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -480,7 +481,7 @@ def test_config_file_sets_only_parameters_the_nodes_declare_with_their_defaults(
     from epipose_ros.nodes.inference import InferenceNode
     from epipose_ros.nodes.trainer import TrainerNode
 
-    config = yaml.safe_load((Path(__file__).parents[1] / "config" / "epipose.yaml").read_text())
+    config = yaml.safe_load((ROOT / "config" / "epipose.yaml").read_text())
     context = Context()
     rclpy.init(context=context)
     folder = Path(tempfile.mkdtemp())

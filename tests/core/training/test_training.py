@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from repo_paths import TINY
 
 torch = pytest.importorskip("torch")
 
@@ -14,7 +15,6 @@ from epipose_core.training.dataset import Augmentation, CropDataset, LabelCache 
 from epipose_core.training.trainer import TrainingOptions, train  # noqa: E402
 from epipose_ros.commands.label import build_label_cache  # noqa: E402
 
-TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 FAST = TrainingOptions(epochs=2, batch_size=16, backbone=18, depth_bins=8)
 
 

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 from helpers import SMALL_TRAINER_PARAMS
+from repo_paths import BAGS
 
 from epipose_core.cameras.calibration_files import save_calibration
 from epipose_core.synthetic import render_person_view, ring_of_cameras, walking_person
@@ -21,7 +22,7 @@ from epipose_ros.cli import main
 from epipose_ros.commands.offline import read_rig
 from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline
 
-REAL = Path(__file__).resolve().parents[1] / "bags" / "real.mcap"
+REAL = BAGS / "real.mcap"
 QUALISYS = REAL.with_name("real_Calib.qca.txt")
 CAMERAS = ["cam01", "cam02", "cam03", "cam04"]
 FRAMES = 100

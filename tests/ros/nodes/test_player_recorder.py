@@ -20,6 +20,7 @@ from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from repo_paths import ROOT
 from sensor_msgs.msg import Image
 from std_msgs.msg import String
 
@@ -27,7 +28,6 @@ from epipose_ros.bag import BagReader, BagWriter
 from epipose_ros.nodes.bag_player import BagPlayer, playback_qos
 from epipose_ros.nodes.bag_recorder import BagRecorder, subscription_qos
 
-ROOT = Path(__file__).resolve().parents[1]
 LATCHED = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )

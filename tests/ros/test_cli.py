@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers import SMALL_TRAINER_PARAMS
+from repo_paths import TINY
 
 from epipose_core.cameras.calibration_files import load_calibration, write_epipose_json
 from epipose_core.synthetic import ring_of_cameras
@@ -201,7 +202,7 @@ def test_bag_synth_then_info(tmp_path):
 )
 def test_bag_info_on_a_damaged_file_fails_with_one_line(tmp_path, content, reason):
     bag = tmp_path / "bad.mcap"
-    demo = (Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap").read_bytes()
+    demo = TINY.read_bytes()
     bag.write_bytes(demo[: len(demo) // 2] if content is None else content)
     info = _run("bag", "info", str(bag))
     assert info.returncode != 0
@@ -211,7 +212,7 @@ def test_bag_info_on_a_damaged_file_fails_with_one_line(tmp_path, content, reaso
 
 def test_pipeline_command_on_the_tiny_bag(tmp_path):
     out = tmp_path / "out.mcap"
-    tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
+    tiny = TINY
     params = tmp_path / "params.yaml"
     params.write_text(SMALL_TRAINER_PARAMS)
     run = _run(
@@ -234,7 +235,7 @@ def test_pipeline_command_on_the_tiny_bag(tmp_path):
 def test_pipeline_refuses_a_training_dir_it_did_not_make(tmp_path):
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "thesis.tex").write_text("precious")
-    tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
+    tiny = TINY
     run = _run(
         "pipeline", str(tiny), "--out", str(tmp_path / "o.mcap"),
         "--training-dir", str(tmp_path / "mine"),
@@ -253,7 +254,7 @@ def test_bag_record_and_play_from_the_command_line(tmp_path):
     import signal
 
     recorded = tmp_path / "recorded.mcap"
-    tiny = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
+    tiny = TINY
     recorder = subprocess.Popen(
         [str(EPIPOSE), "bag", "record", "-o", str(recorded)],
         stdout=subprocess.PIPE,

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from repo_paths import TINY
 
 torch = pytest.importorskip("torch")
 
@@ -25,7 +26,6 @@ from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline  # noqa:
 from epipose_ros.nodes.bag_player import BagPlayer  # noqa: E402
 from epipose_ros.nodes.trainer import TrainerNode  # noqa: E402
 
-TINY = Path(__file__).resolve().parents[1] / "bags" / "tiny.mcap"
 CAMERAS = ["cam0", "cam1", "cam2"]
 SMALL = {
     "model_kind": "image",
