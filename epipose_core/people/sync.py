@@ -54,7 +54,7 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
-__all__ = ["SyncedSet", "SyncStatistics", "ApproximateTimeSync"]
+__all__ = ["SyncedSet", "SyncStatistics", "ApproximateTimeSync", "synchronise_recording"]
 
 
 @dataclass(frozen=True)
@@ -238,7 +238,7 @@ class ApproximateTimeSync:
             statistics.rejected_out_of_order += 1
             self.last_rejection = "out_of_order"
             return []
-        if self.max_lead_ns is not None and self._implausible_lead(index, stamp):
+        if self.max_lead_ns is not None and self._implausible_lead(index, stamp, self.max_lead_ns):
             statistics.rejected_implausible += 1
             self.last_rejection = "implausible"
             return []
@@ -264,7 +264,7 @@ class ApproximateTimeSync:
             self._first_accepted = stamp
         return self._decide(force=False)
 
-    def _implausible_lead(self, index: int, stamp: int) -> bool:
+    def _implausible_lead(self, index: int, stamp: int, max_lead_ns: int) -> bool:
         """Whether ``stamp`` leads every other source by more than ``max_lead_ns`` with no
         other source to confirm it; remembers it for the confirmation of a real jump."""
         others = [
@@ -272,10 +272,10 @@ class ApproximateTimeSync:
             for position, newest in enumerate(self._newest)
             if position != index and newest is not None
         ]
-        if not others or stamp <= max(others) + self.max_lead_ns:
+        if not others or stamp <= max(others) + max_lead_ns:
             return False
         confirmed = any(
-            rejected is not None and abs(stamp - rejected) <= self.max_lead_ns
+            rejected is not None and abs(stamp - rejected) <= max_lead_ns
             for position, rejected in enumerate(self._implausible)
             if position != index
         )
@@ -318,6 +318,9 @@ class ApproximateTimeSync:
                     anchor = buffer[0][0]
             if anchor is None:
                 return emitted
+            # add() set both when it buffered the message at the anchor
+            first_accepted, newest_accepted = self._first_accepted, self._newest_accepted
+            assert first_accepted is not None and newest_accepted is not None
             window_end = anchor + slop
             if self.stopped_after_ns is None:
                 quiet_before = None
@@ -334,12 +337,12 @@ class ApproximateTimeSync:
                 if last is not None and last > window_end:
                     continue  # it has moved past this window
                 if quiet_before is not None:
-                    heard = self._first_accepted if last is None else last
+                    heard = first_accepted if last is None else last
                     if heard < quiet_before:
                         continue  # presumed stopped
                 waiting = True
 
-            if waiting and not force and self._newest_accepted <= anchor + self.timeout_ns:
+            if waiting and not force and newest_accepted <= anchor + self.timeout_ns:
                 return emitted
             emitted_set = self._take(anchor, present)
             if emitted_set is not None:
@@ -365,3 +368,26 @@ class ApproximateTimeSync:
                 if name not in members:
                     statistics.missing_by_source[name] += 1
         return SyncedSet(anchor, members, complete)
+
+
+def synchronise_recording(
+    recording: dict[str, dict[int, object]], slop_ns: int, min_sources: int = 2
+) -> list[SyncedSet]:
+    """A finished recording's messages in the sets a live synchroniser makes of them.
+
+    Args:
+        recording: per source name (in the synchroniser's order), {stamp_ns: item}.
+        slop_ns, min_sources: as :class:`ApproximateTimeSync` takes them.
+
+    Returns:
+        The sets, in stamp order, the last ones decided by :meth:`ApproximateTimeSync.flush`.
+    """
+    names = list(recording)
+    sync = ApproximateTimeSync(names, slop_ns, min_sources=min_sources)
+    events = sorted(
+        (stamp, index, name) for index, name in enumerate(names) for stamp in recording[name]
+    )
+    sets = []
+    for stamp, _, name in events:
+        sets += sync.add(name, stamp, recording[name][stamp])
+    return sets + sync.flush()

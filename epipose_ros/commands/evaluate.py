@@ -65,7 +65,7 @@ from epipose_core.evaluation.reference import (
     triangulate_reference,
 )
 from epipose_core.geometry.rotations import apply_similarity
-from epipose_core.people.sync import ApproximateTimeSync
+from epipose_core.people.sync import synchronise_recording
 from epipose_core.skeleton import H36M_JOINTS
 
 from .. import conversions
@@ -292,16 +292,8 @@ def _synchronised_people(run: RecordedRun, cameras: list[Camera]) -> tuple[list,
         ([({camera: stamp}, [((C, 17, 2) pixels NaN where unseen, (C, 17) confidences) per
         person])] for the sets with anybody in them, how many of those sets had several people).
     """
-    sync = ApproximateTimeSync(run.cameras, int(_SLOP_MS * 1e6), min_sources=2)
-    events = sorted(
-        (stamp, index, name)
-        for index, name in enumerate(run.cameras)
-        for stamp in run.detections[name]
-    )
-    sets = []
-    for stamp, _, name in events:
-        sets += sync.add(name, stamp, run.detections[name][stamp])
-    sets += sync.flush()
+    recording = {name: run.detections[name] for name in run.cameras}
+    sets = synchronise_recording(recording, int(_SLOP_MS * 1e6), min_sources=2)
     found, crowded = [], 0
     for synced in sets:
         views = {run.cameras.index(name): item for name, (_, item) in synced.members.items()}

@@ -15,15 +15,14 @@ from tqdm import tqdm
 
 from epipose_core.cameras.camera import Camera
 from epipose_core.detectors.backends import DetectorSettings, backend_named, make_detector
-from epipose_core.people import TrackHistory
-from epipose_core.people.everyone import calibrate_people
 from epipose_core.people.one_person import (
     CorrespondenceBuffer,
     LabelingOptions,
     calibrate_from_buffer,
     single_person_frame,
 )
-from epipose_core.people.sync import ApproximateTimeSync
+from epipose_core.people.session import RigSession
+from epipose_core.people.sync import synchronise_recording
 
 from .. import conversions
 from ..bag import BagReader
@@ -180,12 +179,11 @@ def synchronised_frames(
     if backend_named(backend).needs_truth and (rig.reference is None or not rig.ground_truth):
         raise ValueError(f"{path} has no ground truth for the {backend} detector: use mediapipe")
     detections = _detections(path, rig, backend, noise_px, **detector_options)
-    sync = ApproximateTimeSync(rig.names, int(slop_ms * 1e6), min_sources=min_cameras)
-    sets = []
-    for stamp in sorted(detections):
-        for index, (points, confidence, _) in sorted(detections[stamp].items()):
-            sets += sync.add(rig.names[index], stamp, (points, confidence))
-    sets += sync.flush()
+    recording: dict[str, dict[int, object]] = {name: {} for name in rig.names}
+    for stamp, views in detections.items():
+        for index, (points, confidence, _) in views.items():
+            recording[rig.names[index]][stamp] = (points, confidence)
+    sets = synchronise_recording(recording, int(slop_ms * 1e6), min_sources=min_cameras)
     frames = []
     for synced in sets:
         views = {rig.names.index(name): item for name, (_, item) in synced.members.items()}
@@ -221,11 +219,14 @@ def calibrate_bag(
     if backend_named(backend).needs_truth and (rig.reference is None or not rig.ground_truth):
         raise ValueError(f"{path} has no ground truth for the {backend} detector: use mediapipe")
     detections = _detections(path, rig, backend, noise_px, **detector_options)
-    history = TrackHistory(len(rig.cameras), max(len(detections), 2))
+    # the calibration node's session, fed the whole bag: every frame kept for calibration
+    sync = {"slop_ns": int(slop_ms * 1e6), "min_sources": options.min_cameras}
+    session = RigSession(rig.names, options, sync, backlog=1,
+                         history_frames=max(len(detections), 2))  # fmt: skip
     for stamp in sorted(detections):
-        for index, (points, confidence, ids) in detections[stamp].items():
-            history.add(index, stamp, points, confidence, ids)
+        for index, (points, confidence, ids) in sorted(detections[stamp].items()):
+            session.add_pose(rig.names[index], (stamp, points, confidence, ids, ""))
     try:
-        return calibrate_people(history, rig.cameras, options).result, rig
+        return session.calibrate(rig.cameras).result, rig
     except ValueError as error:
         raise ValueError(f"{path}: {error}") from error

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from epipose_core.people.sync import ApproximateTimeSync, SyncedSet
+from epipose_core.people.sync import ApproximateTimeSync, SyncedSet, synchronise_recording
 
 MS = 1_000_000  # nanoseconds per millisecond
 PERIOD_30HZ = 33_333_333
@@ -419,3 +419,12 @@ def test_frames_within_the_slop_are_never_split_or_delayed(n_frames, jitter, see
         (n_sources * frame + n_sources - 1, frame) for frame in range(n_frames)
     ]
     assert all(synced.complete for _, synced in emitted)
+
+
+def test_a_recording_synchronises_as_the_live_synchroniser_would():
+    # b's 110 and a's 100 are one frame; c's 205 joins a's 200; b's 500 has no partner
+    recording = {"a": {200: "a2", 100: "a1"}, "b": {110: "b1", 500: "b5"}, "c": {205: "c2"}}
+    sets = synchronise_recording(recording, slop_ns=20, min_sources=2)
+    assert [s.stamp_ns for s in sets] == [100, 200]
+    assert {name: item for name, (_, item) in sets[0].members.items()} == {"a": "a1", "b": "b1"}
+    assert {name: item for name, (_, item) in sets[1].members.items()} == {"a": "a2", "c": "c2"}
