@@ -40,6 +40,7 @@ import stat
 import tomllib
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
+from typing import NoReturn
 
 import cv2
 import numpy as np
@@ -87,7 +88,7 @@ class CalibrationFileError(ValueError):
     """A calibration file that cannot be read, with the file and the reason."""
 
 
-def _fail(path, reason: str):
+def _fail(path, reason: str) -> NoReturn:
     raise CalibrationFileError(f"{path}: {reason}")
 
 
@@ -191,7 +192,7 @@ def describe_scale(scale: str | None, units: str | None = None) -> tuple[str, st
     Raises:
         ValueError: ``units`` that contradict ``scale`` ('m' for 'unit_baseline', ...).
     """
-    implied = SCALE_UNITS.get(scale)
+    implied = SCALE_UNITS.get(scale) if scale is not None else None
     if units is not None and implied is not None and units != implied:
         raise ValueError(
             f"a calibration scaled by {scale!r} is in {implied!r}, not in units {units!r}"
@@ -465,6 +466,22 @@ def write_pose2sim_toml(path, cameras: list[Camera]) -> None:
     _atomic_write(path, "\n".join(blocks))
 
 
+def _number_attribute(
+    element: ElementTree.Element, key: str, default: float | None = None
+) -> float:
+    """The number in an XML element's attribute ``key``; ``default`` where it has none.
+
+    Raises:
+        ValueError: the attribute is missing (and there is no default) or not a number.
+    """
+    text = element.get(key)
+    if text is None:
+        if default is None:
+            raise ValueError(f"<{element.tag}> has no {key!r}")
+        return default
+    return float(text)
+
+
 def read_qualisys(path) -> list[Camera]:
     """Qualisys .qca.txt: intrinsics in 1/64 pixel, camera position in mm and a rotation
     matrix M read row-wise; OpenCV's pose is R = diag(1, -1, -1) M, t = diag(1, -1, -1)(-M p)
@@ -474,7 +491,7 @@ def read_qualisys(path) -> list[Camera]:
     except ElementTree.ParseError as error:
         _fail(path, f"not valid XML ({error})")
     flip = np.diag([1.0, -1.0, -1.0])
-    cameras = []
+    cameras: list[Camera] = []
     for element in root.iter("camera"):
         if element.get("active", "1") != "1":
             continue
@@ -484,28 +501,32 @@ def read_qualisys(path) -> list[Camera]:
             _fail(path, f"camera {element.get('serial')} lacks transform or intrinsic")
         try:
             matrix = np.array(
-                [[float(transform.get(f"r{row}{col}")) for col in (1, 2, 3)] for row in (1, 2, 3)]
+                [
+                    [_number_attribute(transform, f"r{row}{col}") for col in (1, 2, 3)]
+                    for row in (1, 2, 3)
+                ]
             )
-            position = np.array([float(transform.get(axis)) for axis in "xyz"]) / 1000.0
-            value = {key: float(intrinsic.get(key)) for key in (
+            position = np.array([_number_attribute(transform, axis) for axis in "xyz"]) / 1000.0
+            value = {key: _number_attribute(intrinsic, key) for key in (
                 "focalLengthU", "focalLengthV", "centerPointU", "centerPointV",
                 "radialDistortion1", "radialDistortion2", "radialDistortion3",
                 "tangentalDistortion1", "tangentalDistortion2",
             )}  # fmt: skip
-        except (TypeError, ValueError) as error:
+            left = _number_attribute(video, "left", 0.0) if video is not None else 0.0
+            top = _number_attribute(video, "top", 0.0) if video is not None else 0.0
+            # a fov_video without right/bottom is as bad as a missing number above
+            width = int(_number_attribute(video, "right") - left + 1) if video is not None else 0
+            height = int(_number_attribute(video, "bottom") - top + 1) if video is not None else 0
+        except ValueError as error:
             _fail(path, f"camera {element.get('serial')}: missing or bad number ({error})")
-        left = float(video.get("left", 0)) if video is not None else 0.0
-        top = float(video.get("top", 0)) if video is not None else 0.0
         intrinsics = np.array([
             [value["focalLengthU"] / 64, 0.0, value["centerPointU"] / 64 - left],
             [0.0, value["focalLengthV"] / 64, value["centerPointV"] / 64 - top],
             [0.0, 0.0, 1.0],
         ])  # fmt: skip
-        dist = [value["radialDistortion1"], value["radialDistortion2"],
-                value["tangentalDistortion1"], value["tangentalDistortion2"],
-                value["radialDistortion3"]]  # fmt: skip
-        width = int(float(video.get("right")) - left + 1) if video is not None else 0
-        height = int(float(video.get("bottom")) - top + 1) if video is not None else 0
+        dist = np.array([value["radialDistortion1"], value["radialDistortion2"],
+                         value["tangentalDistortion1"], value["tangentalDistortion2"],
+                         value["radialDistortion3"]])  # fmt: skip
         rotation = flip @ matrix
         # Qualisys rotations are orthonormal only to the digits printed; re-orthonormalise.
         u, _, vt = np.linalg.svd(rotation)

@@ -164,11 +164,11 @@ def undistort_newton(
     if not sizes <= set(NEWTON_COEFFICIENTS):
         raise ValueError(f"undistort_newton takes {NEWTON_COEFFICIENTS} coefficients, got {sizes}")
     k = _coefficients(dist)
-    intrinsics = np.asarray(intrinsics, dtype=float)
+    matrices = np.asarray(intrinsics, dtype=float)
     # OpenCV's projectPoints and undistortPoints ignore K's skew entry; so does this, to stay
     # the inverse of the projection the cameras use.
-    fx, cx = intrinsics[:, 0, 0, None], intrinsics[:, 0, 2, None]
-    fy, cy = intrinsics[:, 1, 1, None], intrinsics[:, 1, 2, None]
+    fx, cx = matrices[:, 0, 0, None], matrices[:, 0, 2, None]
+    fy, cy = matrices[:, 1, 1, None], matrices[:, 1, 2, None]
     n_cameras, n_points = pixels.shape[:2]
     normalized = np.empty((n_cameras, n_points, 2))
     unsolved = np.zeros((n_cameras, n_points), dtype=bool)
@@ -220,7 +220,7 @@ def _solve_block(u, v, k, tolerance, max_steps, exact: bool):
     if not tangential:
         # a radial lens moves a point along its ray from the axis: Newton's method on the
         # undistorted radius alone, one unknown instead of two; two float32 steps reach 1e-7
-        def step(r, radius, k):
+        def radial_step(r, radius, k):
             return (_radial_step(r, radius, k, rational),)
 
         r32 = radius32 / start
@@ -228,15 +228,15 @@ def _solve_block(u, v, k, tolerance, max_steps, exact: bool):
         if exact:
             r32 -= _radial_step(r32, radius32, k32, rational)
             r = r32.astype(float)
-            unsolved = _polish(step, [r], [radius], k, tolerance, max_steps)
+            unsolved = _polish(radial_step, [r], [radius], k, tolerance, max_steps)
         else:
             r, radius = r32, radius32
-            unsolved = _polish(step, [r], [radius], k32, _FLOAT32_TOLERANCE, max_steps)
+            unsolved = _polish(radial_step, [r], [radius], k32, _FLOAT32_TOLERANCE, max_steps)
         scale = np.divide(r, radius, out=np.ones_like(r), where=radius > 0)
         x, y = u * scale, v * scale
     else:
         # tangential terms move points off their ray: both coordinates, one float32 step
-        def step(x, y, u, v, k):
+        def newton_step(x, y, u, v, k):
             return _newton_step(x, y, u, v, k, rational, tangential)
 
         u32, v32 = u.astype(np.float32), v.astype(np.float32)
@@ -246,9 +246,9 @@ def _solve_block(u, v, k, tolerance, max_steps, exact: bool):
         y -= dy
         if exact:
             x, y = x.astype(float), y.astype(float)
-            unsolved = _polish(step, [x, y], [u, v], k, tolerance, max_steps)
+            unsolved = _polish(newton_step, [x, y], [u, v], k, tolerance, max_steps)
         else:
-            unsolved = _polish(step, [x, y], [u32, v32], k32, _FLOAT32_TOLERANCE, max_steps)
+            unsolved = _polish(newton_step, [x, y], [u32, v32], k32, _FLOAT32_TOLERANCE, max_steps)
             x, y = x.astype(float), y.astype(float)
     return x, y, unsolved | (~np.isfinite(x + y) & np.isfinite(u))
 
@@ -265,7 +265,8 @@ def _polish(step, unknowns, knowns, k, tolerance, max_steps):
         at = np.nonzero(moving)
         few = [values[at] for values in unknowns]
         few_knowns = [values[at] for values in knowns]
-        few_k = np.broadcast_to(k, k.shape[:1] + moving.shape)[(slice(None), *at)]
+        every_coefficient: tuple[slice | np.ndarray, ...] = (slice(None), *at)
+        few_k = np.broadcast_to(k, k.shape[:1] + moving.shape)[every_coefficient]
         still = np.ones(len(at[0]), dtype=bool)
         for _ in range(max_steps - 1):
             still = _step_in_place(step, few, few_knowns, few_k, tolerance)
