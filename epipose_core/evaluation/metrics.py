@@ -403,13 +403,13 @@ def auc(
     Returns:
         percentage in 0..100 as ``reduce`` asks.
     """
-    thresholds = np.asarray(thresholds, dtype=float).reshape(-1)
-    if thresholds.size == 0:
+    distances = np.asarray(thresholds, dtype=float).reshape(-1)
+    if distances.size == 0:
         raise ValueError("auc needs at least one threshold")
     pred, gt, weights = _prepare(pred, gt, valid, joints, root_joint)
     errors = _joint_errors(pred, gt)
     # The mean over thresholds commutes with the weighted reduction, so reduce once.
-    values = np.mean([_pck_values(errors, threshold) for threshold in thresholds], axis=0)
+    values = np.mean([_pck_values(errors, threshold) for threshold in distances], axis=0)
     return _reduce(values, weights, reduce)
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -344,8 +345,10 @@ def load_pss_reference(paths: Sequence[str]) -> PssReference:
     description = f"cluster centres from {', '.join(map(str, paths))}, k = " + ", ".join(
         str(k) for k in sorted(scores)
     )
-    settings = {"source": [str(path) for path in paths]}
-    settings["files"] = {str(k): scores[k].settings() for k in sorted(scores)}
+    settings = {
+        "source": [str(path) for path in paths],
+        "files": {str(k): scores[k].settings() for k in sorted(scores)},
+    }
     return PssReference(scores, description, settings)
 
 
@@ -375,10 +378,10 @@ def _per_joint(values: np.ndarray, joints: Sequence[int]) -> dict[str, float]:
 
 
 def _protocol_numbers(pred, gt, valid, protocol: str) -> dict:
-    options = {"valid": valid, "joints": protocol}
+    options: dict[str, Any] = {"valid": valid, "joints": protocol}
     centred = {**options, "root_joint": ROOT_JOINT}
     joints = metrics.PROTOCOLS[protocol]
-    per_joint = {"reduce": "per_joint"}
+    per_joint: dict[str, Any] = {"reduce": "per_joint"}
     return {
         "mpjpe_mm": metrics.mpjpe(pred, gt, **centred),
         "nmpjpe_mm": metrics.nmpjpe(pred, gt, **centred),
@@ -419,7 +422,7 @@ def evaluate_pose_set(
             f"{', '.join(protocols)} to score"
         )
     pred, gt, valid = pose_set.pred[kept], pose_set.gt[kept], pose_set.scored[kept]
-    protocols = {name: _protocol_numbers(pred, gt, valid, name) for name in protocols}
+    by_protocol = {name: _protocol_numbers(pred, gt, valid, name) for name in protocols}
     complete = valid.all(axis=1)
     mpss = {}
     if reference is not None and complete.any():
@@ -428,7 +431,7 @@ def evaluate_pose_set(
                 pred[complete], gt[complete], joint_names=H36M_JOINTS
             )
     # Per sequence and per pose on the first protocol's joints (the figures' time series).
-    primary = next(iter(protocols))
+    primary = protocols[0]
     sequences = pose_set.sequence[kept]
     per_sequence = {
         name: {
@@ -446,7 +449,7 @@ def evaluate_pose_set(
         "poses": len(pose_set),
         "scored_poses": int(kept.sum()),
         "dropped_poses": int((~kept).sum()),
-        "protocols": protocols,
+        "protocols": by_protocol,
         "mpss_percent": mpss,
         "mpss_poses": int(complete.sum()) if mpss else 0,
         "per_sequence_protocol": primary,

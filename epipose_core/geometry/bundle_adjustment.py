@@ -110,7 +110,7 @@ def bundle_adjust(
             translations[free_cameras] = camera_params[:, 3:]
         return rotations, translations
 
-    observed_slot = np.array([camera_slot.get(c, -1) for c in observed_camera], dtype=int)
+    observed_slot = np.array([camera_slot.get(c, -1) for c in observed_camera.tolist()], dtype=int)
     jacobian_rows, jacobian_columns = _jacobian_layout(
         observed_slot, observed_point, len(free_cameras), len(point_index), scale_camera,
         camera_slot,

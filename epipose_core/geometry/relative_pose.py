@@ -73,12 +73,13 @@ def choose_by_cheirality(
     """
     rotation_a, rotation_b, translation = cv2.decomposeEssentialMat(essential)
     translation = translation.reshape(3)
-    best = (None, None, -1.0)
+    best: tuple[np.ndarray, np.ndarray, float] | None = None
     for rotation in (rotation_a, rotation_b):
         for sign in (1.0, -1.0):
             fraction = _front_fraction(rotation, sign * translation, points1, points2, weights)
-            if fraction > best[2]:
+            if best is None or fraction > best[2]:
                 best = (rotation, sign * translation, fraction)
+    assert best is not None  # the loops above try all four
     return best
 
 
@@ -159,6 +160,7 @@ def estimate_relative_pose(
     first, second, usable_weights = points1[usable], points2[usable], weights[usable]
     flag = ROBUST_METHODS[robust_method]
 
+    essential: np.ndarray | None
     if method == "essential":
         essential, mask = cv2.findEssentialMat(
             first, second, np.eye(3), method=flag, prob=ransac_confidence, threshold=threshold
@@ -180,7 +182,7 @@ def estimate_relative_pose(
 
     inliers_usable = mask.reshape(-1).astype(bool)
     # findEssentialMat may stack several 3x3 solutions; keep the one with the most support.
-    best = None
+    best: tuple[np.ndarray, np.ndarray, float] | None = None
     for candidate in essential.reshape(-1, 3, 3):
         rotation, translation, fraction = choose_by_cheirality(
             candidate,
@@ -190,6 +192,8 @@ def estimate_relative_pose(
         )
         if best is None or fraction > best[2]:
             best = (rotation, translation, fraction)
+    if best is None:  # an empty stack of solutions
+        raise InsufficientDataError("the robust estimator found no epipolar model in the data")
     rotation, translation, fraction = best
     if fraction < 0.6:
         raise DegenerateGeometryError(

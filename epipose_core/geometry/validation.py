@@ -103,7 +103,7 @@ def connected_components(adjacency: np.ndarray) -> list[list[int]]:
         while stack:
             node = stack.pop()
             group.append(node)
-            for neighbour in np.flatnonzero(adjacency[node]):
+            for neighbour in np.flatnonzero(adjacency[node]).tolist():
                 if neighbour in unvisited and neighbour != node:
                     unvisited.discard(neighbour)
                     stack.append(neighbour)
