@@ -132,7 +132,7 @@ def associate_tracks(
         found = _pair_candidates(tracks[a], tracks[b], focal, periods_ns, columns, options)
         pair_costs[a, b] = [round(cost, 2) for _, _, cost, _ in found]
         edges += [(cost, -support, (a, i), (b, j)) for i, j, cost, support in found]
-    group_of = {}  # (camera, index) -> group key
+    group_of: dict[tuple[int, int], tuple[int, int]] = {}  # (camera, index) -> group key
     members: dict[tuple[int, int], set] = {}
     for _, _, first, second in sorted(edges):
         groups = {group_of.get(first, first), group_of.get(second, second)}

@@ -109,7 +109,7 @@ def reject_unconfirmed_parts(
         unconfirmed &= judged[camera][:, None]
         for index, joints in enumerate(BODY_PARTS.values()):
             rows = np.flatnonzero(unconfirmed[:, index])
-            confidence[camera][np.ix_(rows, joints)] = 0.0
+            confidence[camera][np.ix_(rows, np.asarray(joints))] = 0.0
         dropped[camera] = unconfirmed.sum(axis=1)
     return PartRejection(confidence, dropped)
 

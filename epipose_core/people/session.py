@@ -252,7 +252,9 @@ class RigSession:
     def label(self, labeler: PeopleLabeler, synced: SyncedSet) -> SetLabels:
         """Every person of one set (items as :meth:`add_pose` took them), by ``labeler``."""
         views, stamps, frame_ids = {}, {}, {}
-        for camera, (_, (stamp_ns, points, confidence, ids, frame_id)) in synced.members.items():
+        for camera, (_, item) in synced.members.items():
+            assert isinstance(item, tuple)  # the sets carry add_pose's items as they are
+            stamp_ns, points, confidence, ids, frame_id = item
             index = self.cameras.index(camera)
             views[index], stamps[index] = (points, confidence, ids), stamp_ns
             frame_ids[index] = frame_id or None
