@@ -35,6 +35,8 @@ import numpy as np
 import torch
 
 from .checkpoints import KINDS, CheckpointError, MonocularModel
+from .integral import IntegralPoseNet, ModelConfig
+from .lifter import LifterConfig
 
 __all__ = [
     "INPUT_NAMES",
@@ -60,12 +62,14 @@ VERSION = 1
 _DEVICE = re.compile(r"cpu|cuda(?::(\d+))?")
 
 
-def example_inputs(model: MonocularModel, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor]:
+def example_inputs(
+    model: MonocularModel, batch: int = 2, seed: int = 0
+) -> tuple[torch.Tensor, ...]:
     """Random float32 inputs of the model's shapes on CPU: (batch, 3, S, S) images for the image
     network; (batch, J, 2) keypoints in [-0.5, 0.5) and (batch, J) confidences in (0.3, 1] for
     the lifter."""
     generator = torch.Generator().manual_seed(seed)
-    if model.kind == "image":
+    if isinstance(model, IntegralPoseNet):
         size = model.config.input_size
         return (torch.randn(batch, 3, size, size, generator=generator),)
     joints = model.config.n_joints
@@ -112,6 +116,7 @@ def export_onnx(model: MonocularModel, path: str | Path, opset: int = OPSET) -> 
         raise CheckpointError(
             f"{path}: not written: torch.onnx.export failed: {type(error).__name__}: {error}"
         ) from error
+    assert program is not None  # torch.onnx.export returns None only when dynamo=False
     written = program.model.opset_imports.get("")
     if written != opset:
         raise CheckpointError(
@@ -165,7 +170,7 @@ def onnx_providers(device: str) -> list[str | tuple[str, dict]]:
 @dataclass(frozen=True)
 class _Metadata:
     kind: str
-    config: object  # ModelConfig or LifterConfig
+    config: ModelConfig | LifterConfig
 
 
 def _read_metadata(path: Path, metadata: dict[str, str]) -> _Metadata:
@@ -200,7 +205,7 @@ class OnnxPredictor:
 
     def input_shapes(self, batch: int) -> tuple[tuple[int, ...], ...]:
         """The shape of each input for ``batch`` samples."""
-        if self.kind == "image":
+        if isinstance(self.config, ModelConfig):  # kind "image"
             return ((batch, 3, self.config.input_size, self.config.input_size),)
         return (batch, self.config.n_joints, 2), (batch, self.config.n_joints)
 

@@ -178,6 +178,7 @@ class IntegralPoseNet(nn.Module):
                 nn.init.ones_(module.weight)
                 nn.init.zeros_(module.bias)
         nn.init.normal_(self.final_layer.weight, std=0.001)
+        assert self.final_layer.bias is not None  # a Conv2d made with its default bias=True
         nn.init.zeros_(self.final_layer.bias)
 
     def volume(self, images: torch.Tensor) -> torch.Tensor:

@@ -168,11 +168,11 @@ def _crop_of(points: torch.Tensor, seen: torch.Tensor) -> tuple[torch.Tensor, to
 
 
 def lifter_inputs(
-    keypoints: np.ndarray, confidence: np.ndarray, crop_size: float
+    keypoints: np.ndarray, confidence: np.ndarray, crop_size: float | np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """(*, J, 2) keypoints in crop pixels and (*, J) confidences -> the lifter's float32
     inputs: crop pixel / size - 0.5 and the confidence, both 0 where a keypoint is missing
-    (NaN or below ``MIN_CONFIDENCE``)."""
+    (NaN or below ``MIN_CONFIDENCE``). ``crop_size``: one size or one per pose, (*, 1, 1)."""
     keypoints = np.asarray(keypoints, dtype=float)
     confidence = np.nan_to_num(np.asarray(confidence, dtype=float))
     seen = np.isfinite(keypoints).all(-1) & (confidence >= MIN_CONFIDENCE)

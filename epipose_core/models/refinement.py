@@ -50,6 +50,11 @@ class RefinementConfig:
     blocks: int = 2
     dropout: float = 0.5
 
+    def __post_init__(self):
+        # the last block's output is the answer: without a block there is none to train or use
+        if self.blocks < 1:
+            raise ValueError(f"a refinement unit needs at least one block, got {self.blocks}")
+
 
 class _ResidualBlock(nn.Module):
     def __init__(self, width: int, dropout: float):
@@ -85,10 +90,11 @@ class RefinementNet(nn.Module):
         self.blocks = nn.ModuleList(
             _ResidualBlock(config.width, config.dropout) for _ in range(config.blocks)
         )
-        self.heads = nn.ModuleList(nn.Linear(config.width, size) for _ in range(config.blocks))
-        for head in self.heads:  # start as the identity: an untrained unit changes nothing
+        heads = [nn.Linear(config.width, size) for _ in range(config.blocks)]
+        for head in heads:  # start as the identity: an untrained unit changes nothing
             nn.init.zeros_(head.weight)
             nn.init.zeros_(head.bias)
+        self.heads = nn.ModuleList(heads)
 
     def forward(self, poses: torch.Tensor) -> list[torch.Tensor]:
         features = self.stem(poses)
@@ -191,7 +197,10 @@ def train_refinement(
         for start in range(0, len(order) - batch_size + 1, batch_size):
             batch = order[start : start + batch_size]
             outputs = model(inputs[batch])
-            loss = sum(torch.nn.functional.l1_loss(out, targets[batch]) for out in outputs)
+            loss = sum(
+                (torch.nn.functional.l1_loss(out, targets[batch]) for out in outputs),
+                start=torch.zeros(()),
+            )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

@@ -19,7 +19,7 @@ import torch
 from ..detectors.backends import Detections
 from ..skeleton import FROM_MPII, H36M_JOINTS
 from .checkpoints import load_checkpoint
-from .integral import expected_coordinates, joint_probability, normalise_image
+from .integral import IntegralPoseNet, expected_coordinates, joint_probability, normalise_image
 
 __all__ = ["TorchDetector", "letterbox", "unletterbox"]
 
@@ -50,8 +50,13 @@ class TorchDetector:
 
     def __init__(self, checkpoint: str | Path, device: str = "cpu"):
         self.device = torch.device(device)
-        self.model = load_checkpoint(checkpoint, map_location=self.device)
-        config = self.model.config
+        model = load_checkpoint(checkpoint, map_location=self.device)
+        if not isinstance(model, IntegralPoseNet):
+            raise ValueError(
+                f"{checkpoint}: a {model.kind} model; the torch backend needs an image model"
+            )
+        self.model = model
+        config = model.config
         self.mpii = config.joint_order == "mpii"
         if not self.mpii and config.n_joints != len(H36M_JOINTS):
             raise ValueError(
