@@ -93,12 +93,29 @@ class Spheres:
         bounds: (N, 2, 3) how the normal's component along each is bent (see _FLAT).
     """
 
-    centres: list | np.ndarray = field(default_factory=list)
-    radii: list | np.ndarray = field(default_factory=list)
-    parts: list | np.ndarray = field(default_factory=list)
-    forward: list | np.ndarray = field(default_factory=list)
-    axes: list | np.ndarray = field(default_factory=list)
-    bounds: list | np.ndarray = field(default_factory=list)
+    centres: np.ndarray
+    radii: np.ndarray
+    parts: np.ndarray
+    forward: np.ndarray
+    axes: np.ndarray
+    bounds: np.ndarray
+
+    @classmethod
+    def empty(cls) -> Spheres:
+        """No spheres: the arrays above with N = 0."""
+        return _SphereBuilder().stacked()
+
+
+@dataclass
+class _SphereBuilder:
+    """Spheres added piece by piece: per field of :class:`Spheres`, one array per piece."""
+
+    centres: list[np.ndarray] = field(default_factory=list)
+    radii: list[np.ndarray] = field(default_factory=list)
+    parts: list[np.ndarray] = field(default_factory=list)
+    forward: list[np.ndarray] = field(default_factory=list)
+    axes: list[np.ndarray] = field(default_factory=list)
+    bounds: list[np.ndarray] = field(default_factory=list)
 
     def add(self, centres, radii, part: str, forward=None, axes=None, bounds=None) -> None:
         count = len(radii)
@@ -148,7 +165,9 @@ def _skeleton_scale(joints: np.ndarray) -> float:
     return float(np.clip(sum(lengths) / sum(fractions) / _REFERENCE_STATURE, 0.3, 3.0))
 
 
-def _add_torso(spheres: Spheres, joints: np.ndarray, forward: np.ndarray, scale: float) -> None:
+def _add_torso(
+    spheres: _SphereBuilder, joints: np.ndarray, forward: np.ndarray, scale: float
+) -> None:
     """A slab of spheres spanning hips to shoulders, bent along pelvis - spine - thorax, shaded
     as one smooth body: curved across, straight along the spine, round at the top and bottom."""
     finite = np.isfinite(joints).all(axis=1)
@@ -195,7 +214,7 @@ def body_spheres(joints: np.ndarray) -> Spheres:
     """The figure on (17, 3) world joints (NaN for missing) as spheres."""
     scale = _skeleton_scale(joints)
     finite = np.isfinite(joints).all(axis=1)
-    spheres = Spheres()
+    spheres = _SphereBuilder()
     body_forward = None
     if finite[[0, 1, 4, 8, 11, 14]].all():
         across = (joints[4] - joints[1]) + (joints[11] - joints[14])  # right to left

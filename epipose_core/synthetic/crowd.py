@@ -116,6 +116,7 @@ def crossing_paths(
             return paths
         if closest < best_pass:
             best, best_pass = paths, closest
+    assert best is not None  # every draw's closest pass is a finite distance
     return best
 
 
@@ -153,11 +154,11 @@ def walking_people(
     rng = np.random.default_rng(seed)
     gait_seeds = rng.integers(0, 2**31, n_people)
     drawn = rng.uniform(1.60, 1.90, n_people)
-    statures = drawn if statures is None else np.asarray(statures, dtype=float)
+    heights = drawn if statures is None else np.asarray(statures, dtype=float)
     paths = crossing_paths(n_people, n_frames, fps, area_radius, seed=int(rng.integers(2**31)))
     return np.stack(
         [
             walking_person(n_frames, stature, fps=fps, seed=int(gait_seed), path=path)
-            for stature, gait_seed, path in zip(statures, gait_seeds, paths, strict=True)
+            for stature, gait_seed, path in zip(heights, gait_seeds, paths, strict=True)
         ]
     )

@@ -212,7 +212,7 @@ def _people_spheres(people: np.ndarray) -> Spheres:
     """Every person's spheres in one set, so that one z-buffer orders them all."""
     pieces = [body_spheres(joints) for joints in people]
     if not pieces:
-        return Spheres().stacked()
+        return Spheres.empty()
     names = [field.name for field in fields(Spheres)]
     return Spheres(*(np.concatenate([getattr(piece, name) for piece in pieces]) for name in names))
 
@@ -259,10 +259,12 @@ def render_people_view(
     """
     validate_camera(camera)
     people = _validate_people(people3d)
-    light = np.asarray(light_direction, dtype=float)
-    if light.shape != (3,) or unit(light) is None:
-        raise ValueError(f"light_direction must be a non-zero (3,) vector, got {light.tolist()}")
-    light = unit(light)
+    direction = np.asarray(light_direction, dtype=float)
+    light = unit(direction) if direction.shape == (3,) else None
+    if light is None:
+        raise ValueError(
+            f"light_direction must be a non-zero (3,) vector, got {direction.tolist()}"
+        )
     room = default_room() if room is None else room
     setup = canvas_for(camera)
     canvas = background_for(camera, room, setup).copy()

@@ -89,7 +89,7 @@ def _wall_texture(
 ) -> np.ndarray:
     base = _muted_colour(rng)
     other = _muted_colour(rng)
-    image = np.empty((height, width, 3), dtype=np.float32)
+    image: np.ndarray = np.empty((height, width, 3), dtype=np.float32)
     image[:] = base
     pattern = rng.choice(["stripes", "blotches", "bricks", "panels"])
     if pattern == "stripes":
@@ -229,8 +229,8 @@ class Room:
         )
         planes = [floor]
         door_wall = int(rng.integers(4))
-        for index, outward in enumerate(([0.0, 1, 0], [1.0, 0, 0], [0.0, -1, 0], [-1.0, 0, 0])):
-            outward = np.array(outward)
+        for index, direction in enumerate(([0.0, 1, 0], [1.0, 0, 0], [0.0, -1, 0], [-1.0, 0, 0])):
+            outward = np.array(direction)
             # Seen from inside, u runs to the viewer's right and v down, so nothing is mirrored.
             right = np.cross(outward, up)
             texture = _wall_texture(rng, side_px, height_px, ppm, with_door=index == door_wall)
