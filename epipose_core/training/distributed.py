@@ -124,13 +124,13 @@ def wrap_model(model: torch.nn.Module, device: torch.device, launch: Launch) -> 
 
 def epoch_sampler(
     dataset: Dataset, launch: Launch, seed: int, epoch: int
-) -> DistributedSampler | None:
+) -> DistributedSampler[int] | None:
     """This process's share of one epoch: every process shuffles with the same ``seed`` and
     ``epoch``, so the shares are disjoint; the tail that does not divide evenly is dropped so
     every process runs the same number of steps. None in one process (the loader shuffles)."""
     if not launch.distributed:
         return None
-    sampler = DistributedSampler(
+    sampler: DistributedSampler[int] = DistributedSampler(
         dataset,
         num_replicas=launch.world_size,
         rank=launch.rank,

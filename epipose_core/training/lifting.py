@@ -304,14 +304,15 @@ class LifterTrainer(StepwiseTrainer):
 
     def step(self) -> float:
         """One step; returns its loss. A non-finite loss or gradient skips (and counts) it."""
-        if self.samples is None or len(self.samples) == 0:
+        samples, up = self.samples, self._up  # set_samples sets both
+        if samples is None or up is None or len(samples) == 0:
             raise ValueError("no samples to train the lifter on")
         started = time.perf_counter()
-        indices = self.rng.integers(len(self.samples), size=self.batch_size)
+        indices = self.rng.integers(len(samples), size=self.batch_size)
         real = self.rng.random(self.batch_size) < self.augmentation.real_fraction
         parts = [
-            real_pairs(self.samples, indices[real], self.augmentation, self.rng),
-            virtual_pairs(self.samples, indices[~real], self.augmentation, self.rng, self._up),
+            real_pairs(samples, indices[real], self.augmentation, self.rng),
+            virtual_pairs(samples, indices[~real], self.augmentation, self.rng, up),
         ]
         inputs, confidence, targets, weights = (
             torch.from_numpy(np.concatenate([part[k] for part in parts])).to(self.device)
@@ -328,8 +329,8 @@ class LifterTrainer(StepwiseTrainer):
         loss = weighted_smooth_l1(self.model(inputs, confidence), targets, weights, beta=0.0)
         return self._finish_step(loss, started)
 
-    def save(self) -> Path:
-        return super().save(augmentation=asdict(self.augmentation))
+    def save(self, **training) -> Path:
+        return super().save(augmentation=asdict(self.augmentation), **training)
 
 
 def train_lifter(

@@ -15,7 +15,7 @@ pairs instead, which :class:`~.dataset.CropDataset` takes as an index.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sized
 
 import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
@@ -23,6 +23,13 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from .distributed import Launch, epoch_sampler
 
 __all__ = ["EpochSampler", "training_loader"]
+
+
+def _size(dataset: Dataset) -> int:
+    """The number of samples of a map-style dataset (torch's Dataset does not declare one)."""
+    if not isinstance(dataset, Sized):
+        raise TypeError(f"a {type(dataset).__name__} has no length, which the sampler needs")
+    return len(dataset)
 
 
 class EpochSampler(Sampler):
@@ -38,7 +45,7 @@ class EpochSampler(Sampler):
         self.epoch = 0
 
     def __len__(self) -> int:
-        size = len(self.dataset)
+        size = _size(self.dataset)
         return size // self.launch.world_size if self.launch.distributed else size
 
     def __iter__(self) -> Iterator[tuple[int, int]]:
@@ -46,7 +53,7 @@ class EpochSampler(Sampler):
         share = epoch_sampler(self.dataset, self.launch, self.seed, epoch)
         if share is None:
             order = torch.Generator().manual_seed(self.seed + epoch)
-            positions = torch.randperm(len(self.dataset), generator=order).tolist()
+            positions = torch.randperm(_size(self.dataset), generator=order).tolist()
         else:
             positions = list(share)
         return iter([(epoch, position) for position in positions])

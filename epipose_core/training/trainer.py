@@ -191,14 +191,16 @@ def _train_in_group(
             total, count = total + value * len(images), count + len(images)
             bar.set_postfix(loss=f"{value:.4f}")
         scheduler.step()
-        total, count, skipped = sum_over_processes([total, count, skipped], device, launch)
+        # over every process: the loss sum, the images and the skipped steps (as floats)
+        summed = sum_over_processes([total, count, skipped], device, launch)
+        total_loss, images, skipped_steps = summed
         seconds = time.perf_counter() - started
         rows.append(
             {
                 "epoch": epoch + 1,
-                "loss": total / count if count else float("nan"),
-                "images_per_s": count / seconds,
-                "skipped_steps": int(skipped),
+                "loss": total_loss / images if images else float("nan"),
+                "images_per_s": images / seconds,
+                "skipped_steps": int(skipped_steps),
                 "lr": optimizer.param_groups[0]["lr"],
             }
         )
