@@ -16,6 +16,9 @@ from epipose_core.training.trainer import TrainingOptions, train  # noqa: E402
 from epipose_ros.commands.label import build_label_cache  # noqa: E402
 
 FAST = TrainingOptions(epochs=2, batch_size=16, backbone=18, depth_bins=8)
+# Three batches an epoch of the tiny bag's 180 crops: enough for the shuffle and augmentation
+# state that a resume must restore, at a quarter of the full cache's time.
+SUBSET = np.arange(48)
 
 
 @pytest.fixture(scope="module")
@@ -48,13 +51,13 @@ def test_augmentation_moves_keypoints_with_the_image():
 
 
 def test_training_writes_curves_and_checkpoints_and_resumes_exactly(cache, tmp_path):
-    whole = train(cache, tmp_path / "whole", FAST)
+    whole = train(cache, tmp_path / "whole", FAST, SUBSET)
     assert (tmp_path / "whole" / "loss.png").stat().st_size > 0
     rows = (tmp_path / "whole" / "loss.csv").read_text().splitlines()
     assert rows[0].startswith("epoch,loss") and len(rows) == 3
-    # one epoch, then the same run resumed for the second
-    train(cache, tmp_path / "split", FAST, stop_after_epoch=1)  # as if killed after epoch 1
-    resumed = train(cache, tmp_path / "split", FAST)
+    # one epoch (as if killed after it), then the same run resumed for the second
+    train(cache, tmp_path / "split", FAST, SUBSET, stop_after_epoch=1)
+    resumed = train(cache, tmp_path / "split", FAST, SUBSET)
     for (name, a), b in zip(
         whole.state_dict().items(), resumed.state_dict().values(), strict=True
     ):
@@ -80,6 +83,7 @@ def test_refine_command_fits_a_unit_the_inference_node_can_load(cache, tmp_path)
         cache,
         tmp_path / "run",
         TrainingOptions(epochs=1, batch_size=16, depth_bins=8, backbone=18),
+        SUBSET,
     )
     epipose = Path(sys.executable).with_name("epipose")
     command = [str(epipose), "refine", str(cache), "--model", str(tmp_path / "run" / "last.pt")]
