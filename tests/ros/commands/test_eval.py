@@ -29,8 +29,8 @@ from epipose_core.cameras.calibration_files import load_calibration, write_epipo
 from epipose_core.evaluation import metrics
 from epipose_core.evaluation.pss import PoseStructureScore
 from epipose_ros.bag import BagReader, BagWriter
-from epipose_ros.commands.evaluate import read_recorded_run, truth_from_run
 from epipose_ros.commands.pipeline_report import PipelineSummary
+from epipose_ros.commands.recorded_run import read_recorded_run, truth_from_run
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 SETS = ("monocular", "labels")

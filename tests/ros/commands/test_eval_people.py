@@ -19,11 +19,8 @@ from epipose_core.synthetic import ring_of_cameras
 from epipose_core.synthetic.crowd import walking_people
 from epipose_ros import conversions
 from epipose_ros.bag import BagWriter
-from epipose_ros.commands.evaluate import (
-    evaluate_recording,
-    read_recorded_run,
-    truth_from_calibration,
-)
+from epipose_ros.commands.evaluate import evaluate_recording
+from epipose_ros.commands.recorded_run import read_recorded_run, truth_from_calibration
 
 FRAMES = 30
 PERIOD_NS = 33_333_333
