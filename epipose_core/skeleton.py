@@ -278,6 +278,7 @@ def bone_lengths(points3d: np.ndarray, bones=H36M_BONES) -> np.ndarray:
 
     Args:
         points3d: (*, J, 3).
+        bones: B (parent, child) joint index pairs.
 
     Returns:
         (*, B) lengths, NaN where an end is missing.
@@ -311,6 +312,7 @@ def height_scale(points3d: np.ndarray, height: float) -> float:
     Args:
         points3d: (*, 17, 3) joints in any unit, NaN where missing; each bone's length is the
             median over the poses.
+        height: the person's height, in the unit wanted.
 
     Returns:
         The median over :data:`LIMB_BONES` of ``height * HUMAN_PROPORTIONS[bone] / length``,

@@ -144,6 +144,7 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def read_epipose_json(path) -> list[Camera]:
+    """The cameras of an epipose JSON file (the format above, version FORMAT_VERSION or older)."""
     try:
         document = json.loads(Path(path).read_text())
     except json.JSONDecodeError as error:
@@ -600,6 +601,8 @@ def save_calibration(
     """Write by extension: .json (epipose), .toml (Pose2Sim) or .yaml (one camera_info).
 
     Args:
+        path: the file to write; its extension picks the format.
+        cameras: the cameras, world-to-camera poses (a .yaml takes exactly one).
         units: what one unit of t is ('m', 'baseline', ...); None: what ``scale`` implies.
         scale: how the scale was set (:attr:`CalibrationResult.scale`, or words); only the
             epipose JSON records these, but a Pose2Sim TOML, which is metric by definition,

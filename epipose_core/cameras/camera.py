@@ -89,6 +89,8 @@ class Camera:
         return self.K @ self.extrinsic_matrix
 
     def with_pose(self, R: np.ndarray, t: np.ndarray) -> Camera:
+        """The same camera (intrinsics, distortion, size, name) at another world-to-camera
+        pose: R (3, 3), t (3,)."""
         return replace(self, R=R, t=t)
 
     def transformed(self, scale: float, rotation: np.ndarray, translation) -> Camera:

@@ -126,7 +126,7 @@ def _tangential(xy, squared, r2, along, across):
 
 
 def _sum_of_products(a, b, c, d):
-    """a b + c d."""
+    """The sum of products a b + c d."""
     total = a * b
     total += c * d
     return total
@@ -188,8 +188,8 @@ def undistort_newton(
 
 
 def _radial_step(r, radius, k, rational: bool):
-    """dr that Newton's method subtracts from r to solve r g(r^2) = radius, the radial model
-    along one ray from the optical axis."""
+    """The dr that Newton's method subtracts from r to solve r g(r^2) = radius, the radial
+    model along one ray from the optical axis."""
     r2 = r * r
     g, slope = _radial_and_slope(r2, k, rational)
     # f(r) = r g - radius, f'(r) = g + 2 r^2 g'

@@ -67,6 +67,8 @@ class Detections(NamedTuple):
 
 
 class PoseDetector(Protocol):
+    """What every backend is: ``n_keypoints`` K per person, ``detect`` for one image, ``close``."""
+
     n_keypoints: int
 
     def detect(
@@ -110,6 +112,8 @@ class MediapipeDetector:
         self._last_ms: int | None = None
 
     def detect(self, image_bgr, stamp_ns, truth3d=None, truth_ids=None) -> Detections:
+        """The people in one (H, W, 3) uint8 BGR image: K = 17 H36M joints (from the landmarks)
+        + 22 body landmarks, with track ids; ``truth3d`` and ``truth_ids`` are not used."""
         height, width = image_bgr.shape[:2]
         # Video mode refuses a timestamp that does not increase: a repeated or earlier stamp
         # (a bag played again) is taken as one millisecond after the last.
@@ -139,6 +143,7 @@ class MediapipeDetector:
         return Detections(points, confidence, self._tracker.update(points, confidence))
 
     def close(self) -> None:
+        """Frees the landmarker."""
         self._landmarker.close()
 
 
@@ -156,6 +161,9 @@ class GroundTruthDetector:
         self._rng = np.random.default_rng(self.seed)
 
     def detect(self, image_bgr, stamp_ns, truth3d=None, truth_ids=None) -> Detections:
+        """``truth3d`` (P, 17, 3) world joints projected through the camera, with the noise; ids
+        ``truth_ids`` (P,) (0..P-1 when None). Joints outside the image are NaN, confidence 0,
+        the others confidence 1."""
         if truth3d is None:
             raise ValueError("the ground_truth backend needs the bag's ground-truth 3D joints")
         truth3d = np.asarray(truth3d, dtype=float).reshape(-1, len(H36M_JOINTS), 3)
@@ -174,7 +182,7 @@ class GroundTruthDetector:
         )
 
     def close(self) -> None:
-        pass
+        """Nothing to free."""
 
 
 @dataclass(frozen=True)

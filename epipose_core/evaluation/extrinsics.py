@@ -39,7 +39,8 @@ def position_report(
     """Camera positions after one similarity fitted on matched points.
 
     Args:
-        estimated, reference: the cameras, in one order.
+        estimated: the recovered cameras.
+        reference: the reference cameras, in the same order.
         source: (N, J, 3) points in the recovered frame (e.g. labels).
         target: (N, J, 3) the same points in the reference frame (NaN where missing).
 

@@ -49,6 +49,8 @@ def match_people(
     Args:
         poses: (P, J, 3) predicted joints in the camera's frame, NaN where missing.
         truth: (T, J, 3) true joints in the same frame (any scale), NaN where missing.
+        max_sizes: the farthest a pair may be apart, in sizes (box diagonals) of the true
+            person.
     """
     if len(poses) == 1 and len(truth) == 1:
         return [(0, 0)]

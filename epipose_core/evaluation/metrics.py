@@ -192,7 +192,8 @@ def optimal_scale(pred: np.ndarray, gt: np.ndarray, weights: np.ndarray) -> np.n
     """Per-pose least-squares scale s minimising sum_j w_j ||s p_j - q_j||^2.
 
     Args:
-        pred: (N, J, 3), gt: (N, J, 3), already centred as the caller wants.
+        pred: (N, J, 3), already centred as the caller wants.
+        gt: (N, J, 3), centred the same way.
         weights: (N, J) non-negative joint weights.
 
     Returns:
@@ -213,7 +214,8 @@ def procrustes_align(
     weighted sum of squared joint distances.
 
     Args:
-        pred: (N, J, 3), gt: (N, J, 3), finite.
+        pred: (N, J, 3), finite.
+        gt: (N, J, 3), finite.
         weights: (N, J) non-negative, or None for all ones. A pose with any weight needs at
             least 3 weighted joints.
 
@@ -263,7 +265,11 @@ def mpjpe(
     """Mean per-joint position error, in the unit of the input (mm).
 
     Args:
-        pred: (N, J, 3), gt: (N, J, 3).
+        pred: (N, J, 3) predicted joints.
+        gt: (N, J, 3) true joints.
+        valid: (N, J) bool, False for joints to leave out; None scores every joint.
+        joints: None (all), a protocol name of :data:`PROTOCOLS` or joint indices.
+        reduce: 'mean', 'per_pose', 'per_joint' or 'none' (see the module docstring).
         root_joint: None compares the poses as given (already root-relative, as the H36M
             protocol #1 poses are); an index (0, the H36M pelvis) subtracts that joint from
             each pose first, whose own error then counts as 0 in the mean.
@@ -294,7 +300,12 @@ def nmpjpe(
     unchanged by the centring; ``root_joint=None`` scales about the origin as given.
 
     Args:
-        pred: (N, J, 3), gt: (N, J, 3).
+        pred: (N, J, 3) predicted joints.
+        gt: (N, J, 3) true joints.
+        valid: (N, J) bool, False for joints to leave out; None scores every joint.
+        joints: None (all), a protocol name of :data:`PROTOCOLS` or joint indices.
+        reduce: 'mean', 'per_pose', 'per_joint' or 'none' (see the module docstring).
+        root_joint: the joint both poses are centred on; None: none.
 
     Returns:
         as :func:`mpjpe`.
@@ -319,7 +330,11 @@ def pmpjpe(
     no ``root_joint``: the translation removes any centring.
 
     Args:
-        pred: (N, J, 3), gt: (N, J, 3); at least 3 scored joints per pose.
+        pred: (N, J, 3) predicted joints; at least 3 scored joints per pose.
+        gt: (N, J, 3) true joints.
+        valid: (N, J) bool, False for joints to leave out; None scores every joint.
+        joints: None (all), a protocol name of :data:`PROTOCOLS` or joint indices.
+        reduce: 'mean', 'per_pose', 'per_joint' or 'none' (see the module docstring).
 
     Returns:
         as :func:`mpjpe`.
@@ -348,7 +363,12 @@ def pck(
     """3D percentage of correct keypoints: joints within ``threshold`` (<=, mm) of the truth.
 
     Args:
-        pred: (N, J, 3), gt: (N, J, 3).
+        pred: (N, J, 3) predicted joints.
+        gt: (N, J, 3) true joints.
+        threshold: the distance in mm, finite and >= 0.
+        valid: (N, J) bool, False for joints to leave out; None scores every joint.
+        joints: None (all), a protocol name of :data:`PROTOCOLS` or joint indices.
+        reduce: 'mean', 'per_pose', 'per_joint' or 'none' (see the module docstring).
         root_joint: as in :func:`mpjpe`.
 
     Returns:
@@ -371,7 +391,13 @@ def npck(
     """PCK after the root centring and per-pose scaling of :func:`nmpjpe` (Rhodin et al.).
 
     Args:
-        pred: (N, J, 3), gt: (N, J, 3).
+        pred: (N, J, 3) predicted joints.
+        gt: (N, J, 3) true joints.
+        threshold: as in :func:`pck`.
+        valid: (N, J) bool, False for joints to leave out; None scores every joint.
+        joints: None (all), a protocol name of :data:`PROTOCOLS` or joint indices.
+        reduce: 'mean', 'per_pose', 'per_joint' or 'none' (see the module docstring).
+        root_joint: as in :func:`nmpjpe`.
 
     Returns:
         as :func:`pck`.
@@ -397,8 +423,13 @@ def auc(
     counts at every threshold it lies within (<=), so a perfect prediction scores 100.
 
     Args:
-        pred: (N, J, 3), gt: (N, J, 3).
+        pred: (N, J, 3) predicted joints.
+        gt: (N, J, 3) true joints.
         thresholds: distances in mm, each finite and >= 0.
+        valid: (N, J) bool, False for joints to leave out; None scores every joint.
+        joints: None (all), a protocol name of :data:`PROTOCOLS` or joint indices.
+        reduce: 'mean', 'per_pose', 'per_joint' or 'none' (see the module docstring).
+        root_joint: as in :func:`mpjpe`.
 
     Returns:
         percentage in 0..100 as ``reduce`` asks.
@@ -426,7 +457,8 @@ def per_sequence(
 
     Args:
         metric: any metric of this module, or ``PoseStructureScore(...).score``.
-        pred: (N, J, 3), gt: (N, J, 3).
+        pred: (N, J, 3) predicted joints.
+        gt: (N, J, 3) true joints.
         sequence_ids: (N,) labels; poses with the same label form a sequence.
         valid: (N, J) as in the metrics, split with the poses.
         options: keywords for ``metric`` (``joints``, ``threshold``, ...), not ``reduce``.

@@ -59,7 +59,9 @@ def plot_rig(
         path: the PNG to write.
         cameras: recovered cameras (drawn in colour, labelled).
         skeletons: (S, 17, 3) H36M skeletons in the cameras' world frame.
-        reference_cameras, reference_skeletons: ground truth in the same frame, drawn grey.
+        reference_cameras: the true cameras in the same frame, drawn grey.
+        reference_skeletons: (S', 17, 3) true skeletons in the same frame, drawn grey.
+        title: the figure's title; empty: a default one.
 
     Returns:
         The path written.
@@ -140,6 +142,7 @@ def plot_joint_errors(
         path: the PNG to write.
         panels: {measure label: {set name: (J,) values}}; NaN bars are left empty.
         joint_names: the J joint names under the bars.
+        title: the figure's title; empty: a default one.
     """
     figure, axes_list = plt.subplots(len(panels), 1, figsize=(11, 3.2 * len(panels)),
                                      squeeze=False, sharex=True, layout="constrained")  # fmt: skip
@@ -169,6 +172,7 @@ def plot_errors_over_time(
         path: the PNG to write.
         series: {label: (times in s or frame indices, per-frame errors)}.
         ylabel: the errors' measure and unit.
+        title: the figure's title; empty: a default one.
     """
     figure, axes = plt.subplots(figsize=(10, 3.8))
     for label, (times, errors) in series.items():
@@ -192,9 +196,11 @@ def plot_skeleton_views(
 
     Args:
         path: the PNG to write.
-        pred: (F, 17, 3), gt: (F, 17, 3) H36M poses in a camera's optical frame, each pair
-            centred as the caller wants (the pelvis at the origin, say).
+        pred: (F, 17, 3) predicted H36M poses in a camera's optical frame, each centred as
+            the caller wants (the pelvis at the origin, say).
+        gt: (F, 17, 3) the true poses, centred the same way.
         frame_titles: F row labels.
+        title: the figure's title; empty: a default one.
     """
     pred, gt = np.asarray(pred, dtype=float), np.asarray(gt, dtype=float)
     if pred.shape != gt.shape or pred.ndim != 3 or len(frame_titles) != len(pred):
@@ -230,6 +236,7 @@ def plot_pss_centres(path, centres: np.ndarray, title: str = "", view: str = "fr
     Args:
         path: the PNG to write.
         centres: (k, 51) centres of root-centred, unit-norm H36M poses (``PoseStructureScore``).
+        title: the figure's title; empty: a default one.
         view: a key of :data:`SKELETON_VIEWS`; centres of camera-frame poses read best "front".
     """
     centres = np.asarray(centres, dtype=float)

@@ -99,10 +99,12 @@ class PoseStructureScore:
 
     @property
     def k(self) -> int:
+        """The number of cluster centres."""
         return len(self.centres)
 
     @property
     def n_joints(self) -> int:
+        """J, the joints of each pose."""
         return len(self.joint_names)
 
     @classmethod
@@ -196,8 +198,9 @@ class PoseStructureScore:
         """mPSS: percentage of predictions in the same cluster as their ground truth.
 
         Args:
-            pred: (N, J, 3), gt: (N, J, 3) complete poses of this skeleton, any unit (the
+            pred: (N, J, 3) complete predicted poses of this skeleton, any unit (the
                 normalisation removes scale).
+            gt: (N, J, 3) their true poses.
             joint_names: as in :meth:`assign`.
             reduce: ``"mean"`` for mPSS in percent, ``"per_pose"`` for (N,) PSS of 100 or 0.
 
@@ -289,7 +292,8 @@ def matched_cluster_iou(labels_a: np.ndarray, labels_b: np.ndarray, k: int) -> f
     """Mean IoU of the clusters of two labellings of the same poses, matched one to one.
 
     Args:
-        labels_a, labels_b: (N,) cluster indices in 0..k-1.
+        labels_a: (N,) cluster indices in 0..k-1.
+        labels_b: (N,) another labelling of the same poses.
         k: number of clusters in each labelling.
 
     Returns:

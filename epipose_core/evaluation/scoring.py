@@ -183,6 +183,7 @@ class PssReference:
 
     @property
     def ks(self) -> list[int]:
+        """The cluster counts k of ``scores``, ascending."""
         return sorted(self.scores)
 
 

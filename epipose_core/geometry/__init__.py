@@ -70,6 +70,8 @@ def triangulate(
             optimal, exactly two views), 'median' (vector median of the pairwise polynomial
             triangulations, the paper's choice for more views) or 'robust' (drops views whose
             reprojection error exceeds ``threshold_px``).
+        threshold_px: 'robust' only: the reprojection error in pixels above which a view
+            counts as disagreeing.
 
     Returns:
         (*, 3) points in the cameras' world frame, NaN where fewer than two views see a joint.

@@ -68,6 +68,8 @@ def bundle_adjust(
         loss: scipy robust loss ('linear', 'huber', 'soft_l1', 'cauchy', 'arctan'); the
             ones in ``GRADUATED_LOSSES`` are solved from soft_l1's solution.
         loss_scale_px: residual in pixels where the robust loss starts to flatten.
+        max_iterations: the most residual evaluations the solver may make (scipy's
+            ``max_nfev``).
         fixed_cameras: further cameras held at their initial pose (known extrinsics).
 
     Returns:

@@ -51,6 +51,7 @@ class RelativePose:
 
     @property
     def n_inliers(self) -> int:
+        """The number of correspondences in ``inliers``."""
         return int(self.inliers.sum())
 
     @property
@@ -66,7 +67,10 @@ def choose_by_cheirality(
     most (confidence-weighted) triangulated points in front of both cameras.
 
     Args:
-        essential: (3, 3); points1, points2: (N, 2) normalized; weights: (N,).
+        essential: (3, 3).
+        points1: (N, 2) normalized coordinates in view 1.
+        points2: (N, 2) the same points in view 2.
+        weights: (N,) each point's vote.
 
     Returns:
         (R (3, 3), t (3,), weighted fraction of points in front of both cameras).
@@ -126,14 +130,18 @@ def estimate_relative_pose(
     """Relative pose from correspondences pooled over many frames of a static rig.
 
     Args:
-        points1, points2: (N, 2) normalized (undistorted) coordinates, NaN for missing.
+        points1: (N, 2) normalized (undistorted) coordinates in view 1, NaN for missing.
+        points2: (N, 2) the same points in view 2.
         weights: (N,) detection confidences (e.g. the lower of the two views), or None.
         threshold: RANSAC inlier threshold in normalized units (pixels / focal length).
         method: 'essential' estimates E directly (five-point); 'fundamental' is the paper's
             route: F by RANSAC on undistorted pixels, then E = K2^T F K1.
         robust_method: one of 'usac_accurate', 'usac_magsac', 'usac_default', 'ransac', 'lmeds'.
-        intrinsics1, intrinsics2: (3, 3) K of each view, needed for method='fundamental'.
+        intrinsics1: (3, 3) K of view 1, needed for method='fundamental'.
+        intrinsics2: (3, 3) K of view 2, likewise.
         refine: refine R, t on the inliers by weighted Sampson distance.
+        ransac_confidence: the probability the robust estimator asks of its result.
+        min_points: the fewest usable correspondences to estimate from.
 
     Returns:
         The :class:`RelativePose`.

@@ -56,7 +56,8 @@ def similarity_transform(source: np.ndarray, target: np.ndarray, with_scale: boo
     """Least-squares similarity (Umeyama 1991) mapping source onto target.
 
     Args:
-        source: (N, 3), target: (N, 3); rows with NaN in either are ignored.
+        source: (N, 3); rows with NaN in either are ignored.
+        target: (N, 3) the same points where they should go.
         with_scale: False fits a rigid transform.
 
     Returns:

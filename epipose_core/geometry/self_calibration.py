@@ -109,6 +109,8 @@ class CalibrationResult:
         return np.stack([camera.t for camera in self.cameras])
 
     def summary(self) -> str:
+        """A table of each camera's position, median reprojection error (px) and inlier fraction,
+        then the scale."""
         lines = [f"{'camera':>10} {'position':>28} {'median reproj px':>17} {'inliers':>8}"]
         for camera, error, fraction in zip(
             self.cameras, self.reprojection_error_px, self.inlier_fraction

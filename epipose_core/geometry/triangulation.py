@@ -206,7 +206,7 @@ def _solve_normal(normal: np.ndarray, n_views: np.ndarray) -> np.ndarray:
 
 
 def _minor(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """a b - c d, with one temporary."""
+    """The difference of products a b - c d, with one temporary."""
     value = a * b
     value -= c * d
     return value
@@ -237,7 +237,8 @@ def _optimal_correction(
 
     Args:
         fundamental: (3, 3) with x2^T F x1 = 0.
-        points1, points2: (N, 2) in the coordinates F is expressed in.
+        points1: (N, 2) in the coordinates F is expressed in.
+        points2: (N, 2) likewise, in view 2.
 
     Returns:
         Corrected (N, 2) points for both views.
@@ -388,7 +389,9 @@ def triangulate_median(
     triangulations of every camera pair.
 
     Args:
-        extrinsics: (C, 3, 4); normalized: (C, N, 2); intrinsics: (C, 3, 3) or None.
+        extrinsics: (C, 3, 4).
+        normalized: (C, N, 2), NaN where a view misses a point.
+        intrinsics: (C, 3, 3) or None.
 
     Returns:
         (N, 3), NaN where fewer than two views see the point.
@@ -455,9 +458,12 @@ def triangulate_robust(
     DLT. One wrong detection therefore cannot drag the point, as long as two views agree.
 
     Args:
-        extrinsics: (C, 3, 4); normalized: (C, N, 2); weights: (C, N) or None.
+        extrinsics: (C, 3, 4).
+        normalized: (C, N, 2), NaN where a view misses a point.
+        weights: (C, N) or None.
         focal_lengths: (C,) pixels per normalized unit, to apply the threshold in pixels.
         threshold_px: the reprojection error above which a view counts as disagreeing.
+        chunk_size: points solved at a time, which bounds the memory used.
 
     Returns:
         points (N, 3) (NaN where no two views agree) and the inlier mask (C, N).

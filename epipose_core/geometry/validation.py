@@ -23,6 +23,8 @@ def check_calibration_input(
         points2d: (C, F, J, 2) pixels with NaN for missing.
         cameras: C cameras.
         confidence: (C, F, J) or None.
+        min_confidence: detections below it get weight 0.
+        names: C camera names for the messages, or None (the cameras' own names).
 
     Returns:
         points2d as float (C, F, J, 2) and weights (C, F, J), 0 where a detection is unusable.
@@ -71,6 +73,7 @@ def check_motion(points2d: np.ndarray, names: list[str], min_motion: float) -> N
 
     Args:
         points2d: (C, F, J, 2) pixels.
+        names: C camera names for the message.
         min_motion: least ratio of the joints' spread over time to the person's image size.
     """
     ratios = []

@@ -58,6 +58,7 @@ class CheckpointError(ValueError):
 
 
 def rng_state() -> dict:
+    """The torch, numpy and Python random generators' states, as a checkpoint keeps them."""
     return {
         "torch": torch.get_rng_state(),
         "numpy": np.random.get_state(),
@@ -66,6 +67,7 @@ def rng_state() -> dict:
 
 
 def restore_rng_state(state: dict) -> None:
+    """Sets the three generators back to a ``state`` of :func:`rng_state`."""
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])

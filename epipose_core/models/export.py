@@ -210,6 +210,8 @@ class OnnxPredictor:
         return (batch, self.config.n_joints, 2), (batch, self.config.n_joints)
 
     def __call__(self, *inputs: np.ndarray) -> np.ndarray:
+        """The (N, J, 3) float32 joints of (N, 3, S, S) images or of (N, J, 2) keypoints and
+        (N, J) confidences, as ``input_shapes`` says; ValueError for other shapes."""
         names = INPUT_NAMES[self.kind]
         if len(inputs) != len(names) or not inputs or np.ndim(inputs[0]) < 1:
             raise ValueError(f"a {self.kind} model takes {len(names)} arrays {names}")
@@ -228,6 +230,7 @@ def load_onnx(path: str | Path, device: str = "cpu", threads: int = 0) -> OnnxPr
     """An ``OnnxPredictor`` of a file ``export_onnx`` wrote.
 
     Args:
+        path: the .onnx file.
         device: 'cpu' or 'cuda[:N]' (see ``onnx_providers``).
         threads: ONNX Runtime's intra-op threads; 0: its default (one per physical core).
 

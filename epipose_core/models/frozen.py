@@ -36,6 +36,7 @@ class FrozenModel:
         self._graph = graph
 
     def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
+        """The traced model's output for ``inputs``, in inference mode."""
         with torch.inference_mode():
             return self._graph(*inputs)
 

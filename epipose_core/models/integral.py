@@ -72,6 +72,7 @@ class ModelConfig:
             raise ValueError(f"input_size must be a multiple of 32, got {self.input_size}")
 
     def to_dict(self) -> dict:
+        """The fields by name, as checkpoints and exported files store them."""
         return asdict(self)
 
 
@@ -87,6 +88,8 @@ def joint_probability(volume: torch.Tensor, n_joints: int, depth_bins: int) -> t
 
     Args:
         volume: (N, J * D, H, W) logits, channel j * D + d is joint j at depth bin d.
+        n_joints: J.
+        depth_bins: D.
 
     Returns:
         (N, J, D, H, W) probabilities, each joint's summing to 1.
@@ -118,6 +121,8 @@ def soft_argmax(volume: torch.Tensor, n_joints: int, depth_bins: int) -> torch.T
 
     Args:
         volume: (N, J * D, H, W) logits, channel j * D + d is joint j at depth bin d.
+        n_joints: J.
+        depth_bins: D.
 
     Returns:
         (N, J, 3) coordinates in [-0.5, 0.5): x / W, y / H and z / D, minus one half.

@@ -59,6 +59,7 @@ class LifterConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
     def to_dict(self) -> dict:
+        """The fields by name, as checkpoints and exported files store them."""
         return asdict(self)
 
 
@@ -98,6 +99,9 @@ class KeypointLifter(nn.Module):
         self.head = nn.Linear(width, joints * 3)
 
     def forward(self, keypoints: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
+        """(N, J, 2) keypoints and (N, J) confidences as :func:`lifter_inputs` makes them ->
+        (N, J, 3) targets (see the module's text); with ``upright`` each pose is turned upright
+        first and its x, y turned back after."""
         if not self.config.upright:
             return self._lift(keypoints, confidence)
         seen = confidence > 0

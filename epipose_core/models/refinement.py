@@ -97,6 +97,7 @@ class RefinementNet(nn.Module):
         self.heads = nn.ModuleList(heads)
 
     def forward(self, poses: torch.Tensor) -> list[torch.Tensor]:
+        """(N, J*3) poses -> one (N, J*3) refined pose per block; the last is the answer."""
         features = self.stem(poses)
         outputs = []
         for block, head in zip(self.blocks, self.heads, strict=True):

@@ -67,6 +67,9 @@ class TorchDetector:
 
     @torch.no_grad()
     def detect(self, image_bgr, stamp_ns, truth3d=None, truth_ids=None) -> Detections:
+        """The one person of a (H, W, 3) uint8 BGR image: 17 H36M joints in its pixels (an MPII
+        model's converted, then its 16 MPII joints), each joint's confidence the heatmap's mass
+        within one cell of it; ``stamp_ns``, ``truth3d`` and ``truth_ids`` are not used."""
         size = self.model.config.input_size
         pixels, scale, offset = letterbox(image_bgr, size)
         volume = self.model.volume(normalise_image(pixels)[None].to(self.device))
@@ -95,4 +98,4 @@ class TorchDetector:
         )
 
     def close(self) -> None:
-        pass
+        """Nothing to free: the model goes with the detector."""

@@ -66,6 +66,7 @@ class People:
     pair_costs: dict[tuple[int, int], list[float]]
 
     def in_camera(self, person: int, camera: int) -> list[Track]:
+        """The tracks of ``person`` that ``camera`` saw."""
         return [track for track in self.tracks[person] if track.camera == camera]
 
 
@@ -122,6 +123,7 @@ def associate_tracks(
         focal_px: per camera, its focal length, to express distances in pixels.
         periods_ns: per camera, its frame period (interpolation may bridge 1.5 of them).
         columns: the keypoint columns that score (e.g. the detector's measured keypoints).
+        options: the thresholds (:class:`AssociationOptions`).
 
     Returns:
         The :class:`People`; tracks no other camera's track matched stay out of it.

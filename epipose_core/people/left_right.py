@@ -76,6 +76,11 @@ def repair_left_right(
         cameras: the C calibrated cameras.
         points2d: (C, P, J, 2) pixels of the H36M joints, NaN where missing.
         confidence: (C, P, J) confidences; below ``min_confidence`` a joint is unseen.
+        min_confidence: the least confidence of a seen joint.
+        min_error_px: a swap is tried only where the detection lies more than this many
+            pixels from where the other views put it.
+        better_by: the swapped detection must lie less than this share of that distance off.
+        rounds: passes over the views.
     """
     points2d, confidence = people_views(points2d, confidence)
     n_cameras, n_people = points2d.shape[:2]

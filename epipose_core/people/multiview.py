@@ -42,9 +42,11 @@ def _pair_scores(cameras, essentials, normalized, seen, min_keypoints) -> np.nda
     NaN for two of one camera or fewer than ``min_keypoints`` keypoints seen by both.
 
     Args:
+        cameras: the C cameras, for their focal lengths.
         essentials: (C, C, 3, 3) ``essential_table``.
         normalized: (camera, row) -> (K, 2) every detection's keypoints, normalized.
         seen: (camera, row) -> (K,) which keypoints each detection saw.
+        min_keypoints: the fewest keypoints two detections must share to be scored.
     """
     camera_of = np.array([camera for camera, _ in normalized])
     points = np.stack(list(normalized.values()))

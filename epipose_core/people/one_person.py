@@ -153,6 +153,7 @@ class CorrespondenceBuffer:
 
     @property
     def ready(self) -> bool:
+        """Whether ``min_frames`` frames are kept, enough to calibrate from."""
         return len(self) >= self.options.min_frames
 
     def add(self, points2d: np.ndarray, confidence: np.ndarray, person: int = 0) -> bool:

@@ -80,8 +80,11 @@ def reject_unconfirmed_parts(
         cameras: the C calibrated cameras.
         points2d: (C, P, J, 2) pixels of the H36M joints, NaN where missing.
         confidence: (C, P, J) confidences; below ``min_confidence`` a joint is unseen.
-        max_error_px, max_error_share: the gate, in pixels and as a share of the person's
-            size in the view (the diagonal of its box), whichever is larger.
+        min_confidence: the least confidence of a seen joint.
+        max_error_px: the gate in pixels (or ``max_error_share``'s, whichever is larger).
+        max_error_share: the gate as a share of the person's size in the view (the
+            diagonal of its box).
+        min_joints: the fewest seen joints of a part for it to be judged.
         triangulated: (P, J, 3) the robust all-view triangulation of these very detections,
             when the caller has it (``LeftRightRepair.triangulated``).
     """
@@ -125,9 +128,12 @@ def parts_off(
     """(C, P, parts) which parts of which views lie off ``triangulated`` projected into them.
 
     Args:
-        masked: (C, P, J, 2) the detections, NaN where unseen; seen: (C, P, J).
+        cameras: the C calibrated cameras.
+        masked: (C, P, J, 2) the detections, NaN where unseen.
+        seen: (C, P, J) bool, the joints seen.
         triangulated: (P, J, 3) the people, NaN where not triangulated.
         gate_px: the largest median distance of a part's joints, or (C, P, 1) per view.
+        min_joints: the fewest seen joints of a part for it to be judged.
     """
     projected = np.stack([camera.project(triangulated) for camera in cameras])  # (C, P, J, 2)
     with np.errstate(invalid="ignore"):

@@ -81,6 +81,7 @@ def match_cost(
         predicted: (T, K, 2) tracks' keypoints, NaN where not known.
         sizes: (T,) the tracks' sizes in pixels.
         points: (P, K, 2) people's keypoints, NaN where not seen.
+        min_shared: the fewest keypoints finite in both for a finite cost.
     """
     if predicted.ndim != 3 or points.ndim != 3 or predicted.shape[1:] != points.shape[1:]:
         raise ValueError(
@@ -104,6 +105,7 @@ def distinct_people(
     Args:
         points: (P, K, 2) pixels, NaN where missing.
         confidence: (P, K) their confidences.
+        same_below: the distance, in box diagonals, below which two people are one.
     """
     points = np.asarray(points, dtype=float)
     confidence = np.nan_to_num(np.asarray(confidence, dtype=float))

@@ -149,6 +149,7 @@ class RigSession:
         stamp ('implausible' or 'out_of_order', see ``STAMP_REJECTIONS``) or None.
 
         Args:
+            camera: the camera's name, one of ``cameras``.
             item: (stamp_ns, (P, K, 2) points, (P, K) confidences, (P,) track ids, frame_id),
                 the stamp in that camera's clock; the sets carry the item as it is.
         """

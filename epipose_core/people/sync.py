@@ -377,7 +377,8 @@ def synchronise_recording(
 
     Args:
         recording: per source name (in the synchroniser's order), {stamp_ns: item}.
-        slop_ns, min_sources: as :class:`ApproximateTimeSync` takes them.
+        slop_ns: as :class:`ApproximateTimeSync` takes it.
+        min_sources: likewise.
 
     Returns:
         The sets, in stamp order, the last ones decided by :meth:`ApproximateTimeSync.flush`.

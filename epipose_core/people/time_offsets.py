@@ -197,6 +197,7 @@ def estimate_time_offsets(
         n_cameras: C.
         periods_ns: per camera, its frame period.
         focal_px: per camera, its focal length (distances in pixels).
+        options: the search's settings (:class:`OffsetOptions`).
     """
     offsets = np.full(n_cameras, np.nan)
     residuals = np.full(n_cameras, np.nan)

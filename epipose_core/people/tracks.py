@@ -169,6 +169,7 @@ class TrackHistory:
         return self._with_people[camera]
 
     def last_stamp(self, camera: int) -> int | None:
+        """The stamp of the newest frame kept from ``camera``; None before its first."""
         frames = self._frames[camera]
         return frames[-1][0] if frames else None
 

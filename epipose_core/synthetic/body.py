@@ -59,6 +59,7 @@ _SPHERE_SPACING = 0.45  # sphere spacing along a capsule as a fraction of its ra
 
 
 def unit(vector: np.ndarray) -> np.ndarray | None:
+    """``vector`` scaled to length 1; None where its length is not finite or below 1e-9."""
     norm = np.linalg.norm(vector)
     return vector / norm if np.isfinite(norm) and norm > 1e-9 else None
 

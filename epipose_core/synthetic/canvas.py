@@ -28,6 +28,7 @@ NEAR = 0.05  # metres: geometry closer to the camera than this is not drawn
 
 
 def validate_camera(camera: Camera) -> None:
+    """TypeError unless ``camera`` is a :class:`Camera`, ValueError unless it has an image size."""
     if not isinstance(camera, Camera):
         raise TypeError(
             f"camera must be an epipose_core.cameras.camera.Camera, got {type(camera)}"
@@ -90,11 +91,14 @@ def _make_canvas(camera: Camera) -> Canvas:
 
 
 def canvas_for(camera: Camera) -> Canvas:
+    """The camera's :class:`Canvas` (cached by intrinsics, distortion and image size)."""
     key = (camera.K.tobytes(), camera.dist.tobytes(), camera.width, camera.height)
     return _lru_get(_CANVAS_CACHE, key, lambda: _make_canvas(camera), 32)
 
 
 def to_image(canvas: np.ndarray, setup: Canvas) -> np.ndarray:
+    """A drawn canvas as the camera's (H, W, 3) image, through the lens distortion (the canvas
+    itself for a camera without distortion)."""
     if setup.map1 is None:
         return canvas
     return cv2.remap(
@@ -225,6 +229,8 @@ def _render_background(camera: Camera, room: Room, setup: Canvas) -> np.ndarray:
 
 
 def background_for(camera: Camera, room: Room, setup: Canvas) -> np.ndarray:
+    """The (canvas height, width, 3) uint8 canvas of ``room`` seen by ``camera``, cached by
+    camera and room: copy it before drawing on it."""
     key = (
         camera.K.tobytes(),
         camera.dist.tobytes(),

@@ -94,10 +94,12 @@ def crossing_paths(
     Args:
         n_people: N >= 2.
         n_frames: F >= 1.
+        fps: frames per second, which sets how far the people walk between frames.
         area_radius: the loops' long half-axes are 0.75-1 of it (metres, around the origin).
         clearance: every two pelvises stay at least this far apart at every frame (metres).
         near: a draw where some two come this close at some frame is preferred; when the clip
             is too short for one, the draw with the closest pass of a few is taken.
+        seed: seeds the paths.
 
     Returns:
         (N, F, 2) world xy in metres.
@@ -140,6 +142,8 @@ def walking_people(
         statures: N body heights in metres; default 1.75 for one person, else drawn from
             1.60-1.90 m so that people differ a little.
         area_radius: several people's loops stay within about this distance of the origin.
+        fps: frames per second.
+        seed: seeds the statures, gaits and paths.
 
     Returns:
         (N, F, 17, 3) H36M joints in metres, z up; person i is row i.

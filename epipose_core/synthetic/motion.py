@@ -53,6 +53,8 @@ def walking_person(
         n_frames: number of frames.
         stature: body height in metres.
         area_radius: the person stays within this distance of the origin (of its own path).
+        fps: frames per second.
+        seed: seeds the motion.
         path: (F, 2) the pelvis's world xy in metres, to walk a given path (several people's
             paths designed together); None walks a wandering loop of its own.
 

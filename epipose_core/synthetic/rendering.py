@@ -314,7 +314,8 @@ def render_views(
     Args:
         cameras: C cameras.
         joints3d: (17, 3) H36M joints in world metres.
-        room, options: as for :func:`render_person_view`.
+        room: as for :func:`render_person_view`.
+        **options: as for :func:`render_person_view`.
 
     Returns:
         C (H_c, W_c, 3) uint8 BGR images.

@@ -36,7 +36,11 @@ def cameras_at(
 
     Args:
         positions: (C, 3) camera centres in the world frame.
+        target: (3,) the world point every camera looks at.
         image_size: (width, height) in pixels.
+        focal_px: every camera's focal length in pixels (the principal point is the centre).
+        distortion: every camera's OpenCV distortion coefficients.
+        names: C names; None: cam0, cam1, ...
     """
     width, height = image_size
     intrinsics = np.array(

@@ -262,6 +262,7 @@ _DEFAULT_ROOM: Room | None = None
 
 
 def default_room() -> Room:
+    """The default :class:`Room`, built on first use and shared."""
     global _DEFAULT_ROOM
     if _DEFAULT_ROOM is None:
         _DEFAULT_ROOM = Room()

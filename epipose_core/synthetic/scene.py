@@ -29,6 +29,7 @@ def observe(
         noise_px: standard deviation of Gaussian pixel noise.
         outlier_ratio: fraction of detections replaced by a random point in the image.
         occlusion_ratio: fraction of detections dropped (NaN).
+        seed: seeds the noise, outliers, occlusions and confidences.
 
     Returns:
         points2d (C, *, J, 2) pixels with NaN outside the image or occluded, confidence
@@ -71,6 +72,7 @@ class SyntheticScene:
 
     @property
     def intrinsics(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(K (3, 3), dist) of each camera."""
         return [(camera.K, camera.dist) for camera in self.cameras]
 
 

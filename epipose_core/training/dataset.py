@@ -44,6 +44,7 @@ class LabelCache:
         return len(self.arrays["targets"])
 
     def image(self, index: int) -> np.ndarray:
+        """The (S, S, 3) uint8 BGR crop of sample ``index``."""
         path = self.folder / "images" / f"{index:06d}.jpg"
         pixels = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if pixels is None:
@@ -53,6 +54,16 @@ class LabelCache:
 
 @dataclass(frozen=True)
 class Augmentation:
+    """The paper's augmentation of a crop and its targets (see the module's text).
+
+    Attributes:
+        rotation_deg: rotation by up to this many degrees either way.
+        scale: the range of the scale factor.
+        colour: the range of each channel's factor.
+        occlusion_probability: how often a grey rectangle occludes part of the crop.
+        occlusion_max_area: its largest area, as a fraction of the crop.
+    """
+
     rotation_deg: float = 30.0
     scale: tuple[float, float] = (0.8, 1.2)
     colour: tuple[float, float] = (0.8, 1.2)

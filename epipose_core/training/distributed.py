@@ -51,6 +51,7 @@ class Launch:
 
     @property
     def distributed(self) -> bool:
+        """Whether several processes train together (WORLD_SIZE > 1)."""
         return self.world_size > 1
 
     @property
@@ -109,6 +110,7 @@ def join_process_group(launch: Launch, device: torch.device) -> bool:
 
 
 def leave_process_group(made_here: bool) -> None:
+    """Ends the process group if ``join_process_group`` made it (``made_here``)."""
     if made_here and dist.is_initialized():
         dist.destroy_process_group()
 
@@ -161,5 +163,6 @@ def same_on_every_process(value: int, device: torch.device, launch: Launch) -> b
 
 
 def wait_for_every_process(launch: Launch) -> None:
+    """Returns once every process has reached this call (at once in one process)."""
     if launch.distributed:
         dist.barrier()

@@ -300,6 +300,7 @@ class LifterTrainer(StepwiseTrainer):
     min_samples = 1  # batches are drawn with replacement, so any store size will do
 
     def set_samples(self, samples: LiftingSamples) -> None:
+        """The samples the next steps draw from (the store may have grown)."""
         self.samples, self._up = samples, samples.up_directions()
 
     def step(self) -> float:
@@ -330,6 +331,7 @@ class LifterTrainer(StepwiseTrainer):
         return self._finish_step(loss, started)
 
     def save(self, **training) -> Path:
+        """Writes ``last.pt`` as :meth:`StepwiseTrainer.save` does, with the augmentation."""
         return super().save(augmentation=asdict(self.augmentation), **training)
 
 

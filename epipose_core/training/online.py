@@ -40,6 +40,9 @@ logger = logging.getLogger(__name__)
 
 
 class SampleStore:
+    """The on-disk sample store in ``folder`` (see the module's text); it only grows, and its
+    length is the number of complete samples."""
+
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -52,6 +55,8 @@ class SampleStore:
     def append(
         self, crop_bgr: np.ndarray, sample: Sample, camera: int, stamp_ns: int, K: np.ndarray
     ) -> int:
+        """Writes one sample (the crop as JPEG, then its ``.npz`` atomically); returns its
+        number."""
         number = self._next
         self._next += 1
         stem = self.folder / f"{number:07d}"
@@ -137,6 +142,8 @@ class StepwiseTrainer:
         return self.last_loss
 
     def save(self, **training) -> Path:
+        """Writes the run folder's ``last.pt`` atomically: the model, the optimizer, the step
+        counts, the random states and ``training``; returns its path."""
         return save_checkpoint(
             self.checkpoint,
             self.model,

@@ -37,6 +37,15 @@ class CachePredictions:
 
 @dataclass(frozen=True)
 class RefinementReport:
+    """What :func:`fit_refinement` trained on and how it did.
+
+    Attributes:
+        pairs: the (noisy, clean) pose pairs the unit was trained on.
+        validation_pairs: the crops of the held-out frames it was scored on.
+        before_mm: PMPJPE of the model's poses against their labels on those crops, in mm.
+        after_mm: the same after the refinement.
+    """
+
     pairs: int
     validation_pairs: int
     before_mm: float  # PMPJPE against the labels on the validation frames

@@ -51,9 +51,11 @@ class Crop:
     size: int
 
     def to_crop(self, pixels: np.ndarray) -> np.ndarray:
+        """(*, 2) image pixels -> crop pixels."""
         return (np.asarray(pixels, dtype=float) - self.corner) * (self.size / self.side)
 
     def to_image(self, crop_pixels: np.ndarray) -> np.ndarray:
+        """(*, 2) crop pixels -> image pixels."""
         return np.asarray(crop_pixels, dtype=float) * (self.side / self.size) + self.corner
 
 

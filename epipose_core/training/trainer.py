@@ -48,6 +48,21 @@ MILESTONES = (90 / 140, 120 / 140)
 
 @dataclass(frozen=True)
 class TrainingOptions:
+    """How :func:`train` trains.
+
+    Attributes:
+        epochs: epochs of the whole schedule (the rate drops x0.1 at 90/140 and 120/140 of it).
+        batch_size: crops per step (per process under torchrun).
+        learning_rate: Adam's rate before the drops.
+        backbone: ResNet depth, 18, 34 or 50.
+        depth_bins: D, the volume's depth resolution.
+        targets: 'pseudo' (the triangulated labels) or 'truth' (the bag's ground truth).
+        augment: apply :class:`~.dataset.Augmentation`.
+        device: where to train ('cpu', 'cuda', 'cuda:N').
+        workers: data loader worker processes (0: load in this process).
+        seed: seeds the model's initialisation, the order of the crops and the augmentation.
+    """
+
     epochs: int = 140
     batch_size: int = 32
     learning_rate: float = 1e-3

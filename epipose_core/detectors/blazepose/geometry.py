@@ -97,6 +97,7 @@ class Window:
     side: float
 
     def crop(self, image: np.ndarray, size: int = DETECTOR_INPUT) -> np.ndarray:
+        """The window's part of ``image`` scaled to (size, size), zeros past the image's edges."""
         scale = size / self.side
         shift = -np.asarray(self.origin, float) * scale
         affine = np.array([[scale, 0, shift[0]], [0, scale, shift[1]]])
@@ -154,6 +155,8 @@ def decode_detections(
             (x, y), in input pixels relative to the anchor.
         logits: (N,) or (N, 1) scores before the sigmoid.
         anchors: (N, 2) from :func:`ssd_anchors`.
+        min_score: the least score (after the sigmoid) of an anchor that fires.
+        input_size: the detector's input side in pixels, the regressors' unit.
 
     Returns:
         boxes (M, 4) as x0, y0, x1, y1, keypoints (M, 4, 2), both in [0, 1] of the window, and
@@ -191,7 +194,10 @@ def weighted_nms(
     by more than ``iou`` merge into their score-weighted mean, with the best one's score.
 
     Args:
-        boxes: (M, 4) x0, y0, x1, y1 (any common unit); keypoints: (M, J, 2); scores: (M,).
+        boxes: (M, 4) x0, y0, x1, y1 (any common unit).
+        keypoints: (M, J, 2) in the boxes' unit.
+        scores: (M,).
+        iou: the overlap (intersection over union) above which a box merges into the best.
 
     Returns:
         The merged boxes (D, 4), keypoints (D, J, 2) and scores (D,), best first.

@@ -60,6 +60,7 @@ class TfliteModel:
         self._outputs = {d["name"]: d["index"] for d in self._interpreter.get_output_details()}
 
     def run(self, image: np.ndarray) -> dict[str, np.ndarray]:
+        """The outputs (batch axis removed) for one (S, S, 3) float32 image, S = ``input_size``."""
         expected = (self.input_size, self.input_size, 3)
         if image.shape != expected:
             raise ValueError(f"the model takes {expected} float32, got {image.shape}")
@@ -108,6 +109,10 @@ def refined_by_heatmap(
     Args:
         points: (J, 2) regressed landmarks in input pixels.
         heatmap: (H, W, J) logits.
+        input_size: the landmark model's input side in pixels.
+        kernel: the side of the neighbourhood, in heatmap cells.
+        min_confidence: a landmark moves only where its neighbourhood's highest confidence
+            (after the sigmoid) reaches this.
     """
     height, width, n_joints = heatmap.shape
     refined = points.copy()

@@ -133,6 +133,9 @@ class MultiPersonBlazePose:
         self.counts = _Counts()
 
     def detect(self, image_bgr, stamp_ns, truth3d=None, truth_ids=None):
+        """The people followed in one (H, W, 3) uint8 BGR image, by track id; the person
+        detector looks again every ``detect_every`` frames, or sooner when a track is lost or
+        nobody is followed. ``truth3d`` and ``truth_ids`` are not used."""
         from ..backends import Detections  # detectors imports this module
 
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
@@ -159,6 +162,7 @@ class MultiPersonBlazePose:
         return Detections(np.stack(points), np.stack(confidence), ids)
 
     def close(self) -> None:
+        """Forgets the people followed (the models are freed with the detector)."""
         self._tracks = []
 
     def _landmarks_in(self, rgb: np.ndarray, region: Region) -> tuple[LandmarkOutput, Region]:
