@@ -15,6 +15,7 @@ from repo_paths import ROOT
 
 CORE = ROOT / "epipose_core"
 RUFF = Path(sys.executable).parent / "ruff"
+MYPY = Path(sys.executable).parent / "mypy"
 
 _IMPORT_LINE = re.compile(r"^\s*(?:from\s+([\w.]+)\s+import\b|import\s+(.+))", re.MULTILINE)
 _ROS_PACKAGE = re.compile(r"^(?:rclpy|std_srvs|\w+_msgs)$")
@@ -102,6 +103,20 @@ def test_ruff_passes(command):
     assert RUFF.is_file(), f"ruff is not installed next to {sys.executable}"
     completed = subprocess.run(
         [str(RUFF), *command], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
+    assert completed.returncode == 0, completed.stdout + completed.stderr
+
+
+def test_mypy_passes():
+    # pyproject.toml's [tool.mypy] names the packages and the settings; a cold cache takes
+    # about a minute on two cores.
+    assert MYPY.is_file(), f"mypy is not installed next to {sys.executable}"
+    completed = subprocess.run(
+        [str(MYPY), "--config-file", str(ROOT / "pyproject.toml")],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
     )
     assert completed.returncode == 0, completed.stdout + completed.stderr
 
