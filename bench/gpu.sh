@@ -34,7 +34,8 @@ if [ "$DRY" = 1 ]; then
     TOTAL_S=240
     # every step's code path, at sizes a 2-core CPU does in seconds
     TRAINING=(--runs 1 --samples 16 --batch 8 --size 64 --workers 1)
-    INFERENCE=(--samples 32 --batch 8 --size 64 --frames 10)
+    # one bare + node run, not five: the node's start (rclpy, torch) is most of a run here
+    INFERENCE=(--samples 32 --batch 8 --size 64 --frames 10 --inference-runs 1)
     DDP=(--samples 16 --batch 4 --size 64 --workers 0 --timeout 120)
 else
     PY=.venv/bin/python
