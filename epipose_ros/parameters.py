@@ -28,7 +28,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 
 from epipose_core.models.devices import DEVICE_CHOICES, check_device
-from epipose_core.settings import parameter_spec
+from epipose_core.settings import parameter_spec, setting
 
 from .conversions import IMAGE_TRANSPORTS, image_topic
 from .topic_qos import DEFAULT_IMAGE_QUEUE_DEPTH, image_qos
@@ -36,12 +36,14 @@ from .topic_qos import DEFAULT_IMAGE_QUEUE_DEPTH, image_qos
 __all__ = [
     "DEFAULT_MAX_IMAGE_PIXELS",
     "ImageInput",
+    "ImageInputSettings",
     "declare",
     "declare_choice",
     "declare_config",
     "declare_device",
     "declare_diagnostics_period",
     "declare_image_input",
+    "overrides",
     "params_file_value",
 ]
 
@@ -176,39 +178,58 @@ class ImageInput:
     max_pixels: int
 
 
-def declare_image_input(node: Node) -> ImageInput:
-    """The image parameters shared by the detector, trainer and inference nodes:
-    ``image_transport``, ``reliable_images``, ``image_queue_depth`` and ``max_image_pixels``."""
-    transport = declare_choice(
-        node,
-        "image_transport",
+@dataclass(frozen=True)
+class ImageInputSettings:
+    """The image parameters shared by the detector, trainer and inference nodes."""
+
+    image_transport: str = setting(
         "raw",
-        IMAGE_TRANSPORTS,
         "'raw' (sensor_msgs/Image on <cam>/image_raw) or 'compressed' (CompressedImage on "
         "<cam>/image_raw/compressed)",
+        choices=IMAGE_TRANSPORTS,
     )
-    reliable = declare(
-        node,
-        "reliable_images",
+    reliable_images: bool = setting(
         False,
         "subscribe to images reliably (a bag replayed in lockstep); false: sensor-data QoS",
     )
-    depth = declare(
-        node,
-        "image_queue_depth",
+    image_queue_depth: int = setting(
         DEFAULT_IMAGE_QUEUE_DEPTH,
         "images kept per camera in the subscription (keep last); older ones are dropped",
         minimum=1,
     )
-    max_pixels = declare(
-        node,
-        "max_image_pixels",
+    max_image_pixels: int = setting(
         DEFAULT_MAX_IMAGE_PIXELS,
         "larger images are refused (a compressed one by its header, before it is decoded)",
         minimum=1,
     )
-    message_type, suffix = image_topic(transport)
-    return ImageInput(message_type, suffix, image_qos(depth, reliable), max_pixels)
+
+
+def declare_image_input(node: Node) -> ImageInput:
+    """Declare :class:`ImageInputSettings` and say how to subscribe with them."""
+    settings = declare_config(node, ImageInputSettings)
+    message_type, suffix = image_topic(settings.image_transport)
+    qos = image_qos(settings.image_queue_depth, settings.reliable_images)
+    return ImageInput(message_type, suffix, qos, settings.max_image_pixels)
+
+
+def overrides(*config_classes: type, **values) -> list[Parameter]:
+    """Parameter overrides for a node declared from ``config_classes``: one per keyword, each
+    a parameter of one of them (a misspelt name is an error here, where a node would declare
+    its default and ignore the override).
+
+    Raises:
+        ValueError: a keyword that none of the classes declares, listing those they do.
+    """
+    names = {
+        spec.name
+        for config_class in config_classes
+        for field in dataclasses.fields(config_class)
+        if (spec := parameter_spec(field)) is not None
+    }
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"no parameter(s) {unknown}; these settings have {sorted(names)}")
+    return [Parameter(name, value=value) for name, value in values.items()]
 
 
 def declare_diagnostics_period(node: Node) -> float:

@@ -28,18 +28,34 @@ NODES: dict[str, str] = {
 }
 
 
-def _node_class(name: str) -> Callable[..., Any]:
-    module, _, attribute = NODES[name].partition(":")
+# The settings class each node declares its parameters from (the rig's part of them).
+SETTINGS = {
+    "detector": "epipose_core.detectors.settings:DetectorNodeSettings",
+    "calibration": "epipose_core.people.settings:RigSettings",
+    "trainer": "epipose_core.training.settings:TrainerSettings",
+    "inference": "epipose_core.models.settings:InferenceSettings",
+}
+
+
+def _load(where: str) -> Any:
+    """``module:attribute``, imported when first needed (torch, for some)."""
+    module, _, attribute = where.partition(":")
     return getattr(__import__(module, fromlist=[attribute]), attribute)
 
 
-def _overrides(name: str, cameras: Sequence[str], inference_camera: str) -> list:
-    """The parameters the rig sets; the params file (or each node's default) sets the rest."""
-    from rclpy.parameter import Parameter
+def _node_class(name: str) -> Callable[..., Any]:
+    return _load(NODES[name])
 
+
+def _overrides(name: str, cameras: Sequence[str], inference_camera: str) -> list:
+    """The parameters the rig sets; the params file (or each node's default) sets the rest.
+    Each is checked against the node's settings class."""
+    from ..parameters import overrides
+
+    settings = _load(SETTINGS[name])
     if name == "inference":
-        return [Parameter("camera", value=inference_camera)]
-    return [Parameter("cameras", value=list(cameras))]
+        return overrides(settings, camera=inference_camera)
+    return overrides(settings, cameras=list(cameras))
 
 
 def _awaited_checkpoint(nodes: Sequence[str], params_file: str | None) -> Path | None:

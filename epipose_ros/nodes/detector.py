@@ -29,14 +29,18 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from epipose_core.cameras.camera import Camera
 from epipose_core.detectors.backends import (
-    BACKENDS,
-    DetectorSettings,
     backend_named,
     make_detector,
 )
+from epipose_core.detectors.settings import DetectorNodeSettings
 
 from .. import conversions
-from ..parameters import declare, declare_device, declare_diagnostics_period, declare_image_input
+from ..parameters import (
+    declare_config,
+    declare_device,
+    declare_diagnostics_period,
+    declare_image_input,
+)
 from ..rejections import RejectionLog
 from ..spin import spin_node
 from ..topic_qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
@@ -51,50 +55,17 @@ _TRUTH_KEPT = 600
 class DetectorNode(Node):
     def __init__(self, **node_options):
         super().__init__("detector", **node_options)
-        self.cameras = declare(self, "cameras", [], "camera names: topic namespaces <cam>/...")
-        if not self.cameras:
-            raise ValueError("parameter 'cameras' is empty: name the cameras, e.g. [cam0, cam1]")
-        self.backend = declare(self, "backend", "mediapipe", f"2D pose backend: {list(BACKENDS)}")
+        self.settings = declare_config(self, DetectorNodeSettings)
+        self.cameras, self.backend = list(self.settings.cameras), self.settings.backend
         self._backend = backend_named(self.backend)
         images = declare_image_input(self)
         self._max_pixels = images.max_pixels
-        capacity = declare(self, "queue_size", 2, "images waiting per camera", minimum=1)
-        self.noise_px = declare(self, "noise_px", 0.0, "ground_truth: pixel noise", minimum=0.0)
-        self.seed = declare(self, "seed", 0, "ground_truth: noise seed")
-        self.checkpoint = declare(self, "checkpoint", "", "torch: the 2D model's checkpoint")
-        defaults = DetectorSettings()
-        self.max_people = declare(
-            self, "max_people", defaults.max_people,
-            "mediapipe: the most people looked for in an image", minimum=1,
-        )  # fmt: skip
-        self._blazepose = {
-            "tiles": declare(
-                self, "tiles", defaults.tiles, "mediapipe: detector tiles along the long side",
-                minimum=0,
-            ),
-            "detect_every": declare(
-                self, "detect_every", defaults.detect_every, "mediapipe: frames between "
-                "detector runs while everybody is followed", minimum=1,
-            ),
-            "landmark_passes": declare(
-                self, "landmark_passes", defaults.landmark_passes,
-                "mediapipe: landmark passes for a new person", minimum=1, maximum=2,
-            ),
-            "tracking_horizon": declare(
-                self, "tracking_horizon", defaults.tracking_horizon,
-                "mediapipe: frames a lost person is looked for", minimum=0,
-            ),
-        }  # fmt: skip
         self.device = declare_device(
             self, "torch: 'cpu' or 'cuda[:N]'", check_now=self._backend.needs_checkpoint
         )
         diagnostics_period = declare_diagnostics_period(self)
-        if self._backend.needs_checkpoint and not self.checkpoint:
-            raise ValueError(
-                f"backend '{self.backend}' needs parameter 'checkpoint' (a 2D model file)"
-            )
 
-        self._queue: FairQueues = FairQueues(self.cameras, capacity)
+        self._queue: FairQueues = FairQueues(self.cameras, self.settings.queue_size)
         self._rejections = RejectionLog(self.get_logger())
         self._rejected_images = dict.fromkeys(self.cameras, 0)
         self._camera_info: dict[str, CameraInfo] = {}
@@ -253,15 +224,9 @@ class DetectorNode(Node):
 
     def _detector(self, camera: str, info: CameraInfo | None):
         if camera not in self._detectors:
-            settings = DetectorSettings(
-                camera=self._true_camera(camera) if self._backend.needs_truth else None,
-                noise_px=self.noise_px,
-                seed=self.seed + self.cameras.index(camera),
-                checkpoint=self.checkpoint,
-                device=self.device,
-                max_people=self.max_people,
-                **self._blazepose,
-            )
+            true_camera = self._true_camera(camera) if self._backend.needs_truth else None
+            index = self.cameras.index(camera)
+            settings = self.settings.for_camera(index, true_camera, self.device)
             self._detectors[camera] = make_detector(self.backend, settings)
         return self._detectors[camera]
 

@@ -50,6 +50,7 @@ from epipose_core.models import CheckpointError, lifter_inputs, load_checkpoint,
 from epipose_core.models.export import OnnxPredictor, load_onnx
 from epipose_core.models.frozen import FrozenModel, freeze_for_inference
 from epipose_core.models.refinement import load_refinement, refine
+from epipose_core.models.settings import InferenceSettings
 from epipose_core.people.one_person import N_H36M
 from epipose_core.training.targets import (
     Crop,
@@ -61,8 +62,7 @@ from epipose_core.training.targets import (
 
 from .. import conversions
 from ..parameters import (
-    declare,
-    declare_choice,
+    declare_config,
     declare_device,
     declare_diagnostics_period,
     declare_image_input,
@@ -74,7 +74,6 @@ from ..work_queue import DropOldestQueue
 
 __all__ = ["InferenceNode", "main"]
 
-BACKENDS = ("torch", "onnxruntime")
 _POSES_KEPT = 120
 _POSE_WAIT_S = 0.2
 _SKIP_CAUSES = {
@@ -106,35 +105,18 @@ class _SkippedFrameError(Exception):
 class InferenceNode(Node):
     def __init__(self, **node_options):
         super().__init__("inference", **node_options)
-        self.camera = declare(self, "camera", "cam0", "the camera's name (topic namespace)")
-        self.checkpoint = Path(
-            declare(
-                self,
-                "checkpoint",
-                "",
-                "the model's file: a checkpoint (backend torch) or an .onnx (onnxruntime)",
-            )
-        )
-        if not str(self.checkpoint) or not self.checkpoint.name:
-            raise ValueError("parameter 'checkpoint' is empty: give the model's file")
-        self.backend = declare_choice(
-            self, "backend", "torch", BACKENDS, "what runs the model: torch or onnxruntime"
-        )
+        self.settings = declare_config(self, InferenceSettings)
+        self.camera, self.backend = self.settings.camera, self.settings.backend
+        self.checkpoint = Path(self.settings.checkpoint)
+        self.person_height = self.settings.person_height
         # onnxruntime has providers of its own: it checks the device when it opens the file
         self.device = declare_device(
             self, "where the model runs: 'cpu' or 'cuda[:N]'", check_now=self.backend == "torch"
         )
-        self.person_height = declare(
-            self, "person_height", 1.7, "metres; sets the scale", minimum=0.5, maximum=2.5
-        )
         images = declare_image_input(self)
         self._max_pixels = images.max_pixels
-        refinement = declare(
-            self, "refinement", "", "a refinement unit file (epipose refine); empty: none"
-        )
-        period = declare(
-            self, "reload_period_s", 1.0, "how often to look for a newer model", minimum=0.05
-        )
+        refinement = self.settings.refinement
+        period = self.settings.reload_period_s
         diagnostics_period = declare_diagnostics_period(self)
         self._rejections = RejectionLog(self.get_logger())
         self._model_lock = threading.Lock()

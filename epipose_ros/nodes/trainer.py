@@ -39,18 +39,18 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 
 from epipose_core.cameras.camera import Camera
-from epipose_core.models import KINDS, CheckpointError, ModelConfig
+from epipose_core.models import CheckpointError
 from epipose_core.people.one_person import N_H36M
 from epipose_core.training.lifting import LifterTrainer, StoreSamples
 from epipose_core.training.matching import match_labels_to_poses
 from epipose_core.training.online import OnlineTrainer, SampleStore
 from epipose_core.training.samples import SKIP_REASONS, SampleSkippedError, build_sample
+from epipose_core.training.settings import RUNTIME_SETTINGS, TrainerSettings
 from epipose_core.training.targets import crop_around, crop_image
 
 from .. import conversions
 from ..parameters import (
-    declare,
-    declare_choice,
+    declare_config,
     declare_device,
     declare_diagnostics_period,
     declare_image_input,
@@ -61,7 +61,6 @@ from ..topic_qos import RESULT_QOS, SENSOR_QOS
 
 __all__ = ["TrainerNode", "main"]
 
-_RUNTIME = ("training_enabled", "max_steps", "min_samples")
 _TOPICS = {"image": "image", "pose": "pose2d", "label": "pose3d_label"}
 _NO_MATCH = "no_pose2d_match"  # a labelled person that no pose2d row of its stamp is
 
@@ -93,70 +92,21 @@ class _Cropped(NamedTuple):
 class TrainerNode(Node):
     def __init__(self, **node_options):
         super().__init__("trainer", **node_options)
-        self.cameras = declare(self, "cameras", [], "camera names (topic namespaces)")
-        if not self.cameras:
-            raise ValueError("parameter 'cameras' is empty: name the cameras to learn from")
-        dataset = declare(self, "dataset_dir", "epipose_dataset", "the on-disk sample store")
-        run = declare(self, "run_dir", "epipose_run", "checkpoints go here (last.pt)")
-        size = declare(self, "input_size", 128, "crop side in pixels", minimum=32)
-        config = ModelConfig(
-            backbone=declare_choice(self, "backbone", 18, (18, 34, 50), "ResNet depth"),
-            n_joints=N_H36M,
-            depth_bins=declare(self, "depth_bins", 64, "depth resolution", minimum=2),
-            input_size=size,
-        )
-        self.min_samples = declare(
-            self,
-            "min_samples",
-            64,
-            "samples before training starts",
-            minimum=1,
-            read_only=False,
-        )
-        self.period_s = declare(
-            self, "checkpoint_period_s", 60.0, "seconds between checkpoints", minimum=0.1
-        )
-        batch = declare(self, "batch_size", 32, "images per step (image model)", minimum=1)
-        self.model_kind = declare_choice(
-            self,
-            "model_kind",
-            "lifter",
-            tuple(KINDS),
-            "'lifter' (2D keypoints to 3D) or 'image' (crops)",
-        )
-        self.max_steps = declare(
-            self,
-            "max_steps",
-            0,
-            "stop training after this many steps (0: never)",
-            minimum=0,
-            read_only=False,
-        )
-        # Labels come after calibration, so a bag's early images wait for theirs this long.
-        self.pairing_window = declare(
-            self, "pairing_window", 90, "stamps kept per camera while waiting", minimum=1
-        )
+        self.settings = declare_config(self, TrainerSettings)
+        self.cameras = list(self.settings.cameras)
+        # the writable settings, as they stand now
+        self.min_samples = self.settings.min_samples
+        self.max_steps = self.settings.max_steps
+        self.training_enabled = self.settings.training_enabled
+        self.model_kind = self.settings.model_kind
+        self.pairing_window = self.settings.pairing_window
         images = declare_image_input(self)
         self._max_pixels = images.max_pixels
         device = declare_device(self, "where the model trains: 'cpu' or 'cuda[:N]'")
         diagnostics_period = declare_diagnostics_period(self)
-        self._init_checkpoint = declare(
-            self,
-            "init_checkpoint",
-            "",
-            "image model: weights to start from when run_dir has none (e.g. trained on "
-            "synthetic bags); empty: random",
-        )
-        self.training_enabled = declare(
-            self,
-            "training_enabled",
-            True,
-            "false collects samples without training",
-            read_only=False,
-        )
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.store = SampleStore(dataset)
-        self._config = config
+        self.store = SampleStore(self.settings.dataset_dir)
+        self._config = self.settings.model_config()
         self.trainer: OnlineTrainer | LifterTrainer | None = None  # made in _train's thread
         self._ready = threading.Event()
         self._start_error: Exception | None = None
@@ -209,7 +159,10 @@ class TrainerNode(Node):
         self.create_service(Trigger, "epipose/save_checkpoint", self._on_save)
         self.create_timer(diagnostics_period, self._publish_diagnostics)
         self._worker = threading.Thread(
-            target=self._train, args=(run, max(1, batch), device), name="trainer", daemon=True
+            target=self._train,
+            args=(self.settings.run_dir, self.settings.batch_size, device),
+            name="trainer",
+            daemon=True,
         )
         self._worker.start()
         self._ready.wait()
@@ -217,7 +170,8 @@ class TrainerNode(Node):
             super().destroy_node()
             raise self._start_error
         self.get_logger().info(
-            f"{len(self.store)} samples in {dataset}; training from step {self.trainer.step_count}"
+            f"{len(self.store)} samples in {self.settings.dataset_dir}; "
+            f"training from step {self.trainer.step_count}"
         )
 
     # ------------------------------------------------------------ pairing
@@ -389,7 +343,7 @@ class TrainerNode(Node):
         declared read-only, so rclpy refuses it before this is called)."""
         changes = {}
         for parameter in parameters:
-            if parameter.name not in _RUNTIME:
+            if parameter.name not in RUNTIME_SETTINGS:
                 continue
             value = parameter.value
             if not isinstance(value, type(getattr(self, parameter.name))) or (
@@ -432,7 +386,7 @@ class TrainerNode(Node):
                     self._config,
                     batch_size=batch_size,
                     device=device,
-                    init_checkpoint=self._init_checkpoint or None,
+                    init_checkpoint=self.settings.init_checkpoint or None,
                 )
                 lifting = None
         except Exception as error:  # reported by __init__: the node does not start
@@ -466,7 +420,10 @@ class TrainerNode(Node):
                 self.get_logger().error(f"training step failed: {error}", throttle_duration_sec=5)
                 self._stop.wait(1.0)
                 continue
-            if self._save_requested.is_set() or time.monotonic() - last_save > self.period_s:
+            if (
+                self._save_requested.is_set()
+                or time.monotonic() - last_save > self.settings.checkpoint_period_s
+            ):
                 self._save()
                 last_save = time.monotonic()
 

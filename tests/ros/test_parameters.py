@@ -96,3 +96,73 @@ def test_the_rig_settings_defaults_are_the_ones_written_once():
     settings = RigSettings(cameras=["cam0", "cam1"])
     assert settings.backlog == DEFAULT_BACKLOG and settings.time_offsets_ms == []
     assert settings.association_px == DEFAULT_ASSOCIATION_PX
+
+
+# --- every node's parameters come from its settings classes ----------------------------------
+
+SHARED = {"device", "diagnostics_period_s"}  # declared with their own checks (parameters.py)
+
+
+def _node_settings() -> dict[str, tuple[type, ...]]:
+    from epipose_core.detectors.settings import DetectorNodeSettings
+    from epipose_core.models.settings import InferenceSettings
+    from epipose_core.people.one_person import LabelingOptions
+    from epipose_core.training.settings import TrainerSettings
+    from epipose_ros.parameters import ImageInputSettings
+
+    return {
+        "detector": (DetectorNodeSettings, ImageInputSettings),
+        "calibration": (RigSettings, LabelingOptions),
+        "trainer": (TrainerSettings, ImageInputSettings),
+        "inference": (InferenceSettings, ImageInputSettings),
+    }
+
+
+def _parameter_names(*config_classes: type) -> set[str]:
+    import dataclasses
+
+    from epipose_core.settings import parameter_spec
+
+    return {
+        spec.name
+        for config_class in config_classes
+        for field in dataclasses.fields(config_class)
+        if (spec := parameter_spec(field)) is not None
+    }
+
+
+def test_the_params_file_sets_only_parameters_the_nodes_declare():
+    import yaml
+    from repo_paths import ROOT
+
+    content = yaml.safe_load((ROOT / "config" / "epipose.yaml").read_text())
+    for node, classes in _node_settings().items():
+        written = set(content[node]["ros__parameters"])
+        unknown = written - _parameter_names(*classes) - SHARED
+        assert not unknown, f"config/epipose.yaml sets {sorted(unknown)} that {node} ignores"
+
+
+def test_the_detector_node_declares_its_settings_and_nothing_else(context):
+    from epipose_ros.nodes.detector import DetectorNode
+
+    overrides = [Parameter("cameras", value=["a"]), Parameter("backend", value="ground_truth")]
+    node = DetectorNode(context=context, parameter_overrides=overrides)
+    try:
+        declared = set(node.get_parameters_by_prefix("")) - {
+            "use_sim_time",
+            "start_type_description_service",
+        }
+        assert declared == _parameter_names(*_node_settings()["detector"]) | SHARED
+        assert node.settings.cameras == ["a"] and node.settings.queue_size == 2
+    finally:
+        node.destroy_node()
+
+
+def test_overrides_refuse_a_name_the_node_does_not_declare():
+    from epipose_core.training.settings import TrainerSettings
+    from epipose_ros.parameters import ImageInputSettings, overrides
+
+    built = overrides(TrainerSettings, ImageInputSettings, max_steps=5, reliable_images=True)
+    assert [(p.name, p.value) for p in built] == [("max_steps", 5), ("reliable_images", True)]
+    with pytest.raises(ValueError, match=r"\['max_step'\]"):
+        overrides(TrainerSettings, max_step=5)

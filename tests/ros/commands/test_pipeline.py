@@ -244,11 +244,11 @@ def test_label_cache_of_the_tiny_bag(tmp_path):
 def test_a_wait_that_times_out_is_an_error_naming_what_did_not_come():
     from ros_fixtures import RosHarness
 
-    from epipose_ros.commands.pipeline import PipelineError, _Monitor
+    from epipose_ros.commands.node_session import Monitor, PipelineError
 
     ros = RosHarness()
     try:
-        monitor = ros.add(_Monitor(["cam0"], None, context=ros.context))
+        monitor = ros.add(Monitor(["cam0"], None, context=ros.context))
         with pytest.raises(PipelineError, match="/epipose/flush is not available after 1 s"):
             monitor.call("/epipose/flush", timeout_s=1)
         with pytest.raises(PipelineError, match="parameter services of trainer"):

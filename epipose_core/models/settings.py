@@ -1,0 +1,32 @@
+"""The inference node's settings (its ROS parameters, one field each)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import PurePath
+
+from ..settings import setting
+
+__all__ = ["INFERENCE_BACKENDS", "InferenceSettings"]
+
+INFERENCE_BACKENDS = ("torch", "onnxruntime")
+
+
+@dataclass(frozen=True)
+class InferenceSettings:
+    """What the inference node is told (``config/epipose.yaml``, inference)."""
+
+    camera: str = setting("cam0", "the camera's name (topic namespace)")
+    checkpoint: str = setting(
+        "", "the model's file: a checkpoint (backend torch) or an .onnx (onnxruntime)"
+    )
+    backend: str = setting(
+        "torch", "what runs the model: torch or onnxruntime", choices=INFERENCE_BACKENDS
+    )
+    person_height: float = setting(1.7, "metres; sets the scale", minimum=0.5, maximum=2.5)
+    refinement: str = setting("", "a refinement unit file (epipose refine); empty: none")
+    reload_period_s: float = setting(1.0, "how often to look for a newer model", minimum=0.05)
+
+    def __post_init__(self):
+        if not PurePath(self.checkpoint).name:
+            raise ValueError("parameter 'checkpoint' is empty: give the model's file")
