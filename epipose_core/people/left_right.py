@@ -10,6 +10,7 @@ the other views and projected into it, and the swap is kept where it agrees clea
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,14 @@ from ..evaluation.metrics import masked_median
 from ..geometry import triangulate
 from ..skeleton import H36M_FLIP_PERMUTATION, H36M_JOINTS, H36M_LEFT_RIGHT_PAIRS, flip_permutation
 
-__all__ = ["SWAPS", "LeftRightRepair", "observed", "people_views", "repair_left_right"]
+__all__ = [
+    "SWAPS",
+    "LeftRightRepair",
+    "median_distance_per_group",
+    "observed",
+    "people_views",
+    "repair_left_right",
+]
 
 _LEGS = tuple(pair for pair in H36M_LEFT_RIGHT_PAIRS if pair[0] < 7)  # hips, knees, ankles
 _ARMS = tuple(pair for pair in H36M_LEFT_RIGHT_PAIRS if pair[0] >= 7)  # shoulders to wrists
@@ -30,6 +38,12 @@ SWAPS: dict[str, np.ndarray] = {
     "legs": np.array(flip_permutation(len(H36M_JOINTS), _LEGS)),
     "arms": np.array(flip_permutation(len(H36M_JOINTS), _ARMS)),
 }
+# The joints the partial swaps move, on which each is judged: at least _MIN_SWAP_JOINTS of
+# them seen and triangulated.
+_MOVED_JOINTS = {
+    name: np.flatnonzero(SWAPS[name] != np.arange(len(SWAPS[name]))) for name in ("legs", "arms")
+}
+_MIN_SWAP_JOINTS = 3
 
 
 @dataclass(frozen=True)
@@ -174,10 +188,14 @@ def _best_swap(
     as_detected_by_limb = _limb_errors(detected, seen, expected)
     for name, as_detected in as_detected_by_limb.items():
         order = SWAPS[name]
-        moved = order != np.arange(len(order))
-        swapped = _median_distance(
-            detected[:, order][:, moved], seen[:, order][:, moved], expected[:, moved]
-        )
+        swapped = median_distance_per_group(
+            detected[:, order],
+            seen[:, order],
+            expected,
+            [_MOVED_JOINTS[name]],
+            min_joints=_MIN_SWAP_JOINTS,
+            too_few=np.inf,
+        )[:, 0]
         wins[name] = (
             np.isfinite(as_detected)
             & (as_detected > min_error_px)
@@ -194,19 +212,37 @@ def _limb_errors(
 ) -> dict[str, np.ndarray]:
     """{'legs': (*,), 'arms': (*,)}: the median distance over the joints each swap moves,
     between the (*, J, 2) detections as they are and the (*, J, 2) expected positions."""
-    errors = {}
-    for name in ("legs", "arms"):
-        moved = SWAPS[name] != np.arange(len(SWAPS[name]))
-        errors[name] = _median_distance(
-            detected[..., moved, :], seen[..., moved], expected[..., moved, :]
-        )
-    return errors
+    errors = median_distance_per_group(
+        detected,
+        seen,
+        expected,
+        list(_MOVED_JOINTS.values()),
+        min_joints=_MIN_SWAP_JOINTS,
+        too_few=np.inf,
+    )
+    return {name: errors[..., column] for column, name in enumerate(_MOVED_JOINTS)}
 
 
-def _median_distance(detected: np.ndarray, seen: np.ndarray, expected: np.ndarray) -> np.ndarray:
-    """(*,) median pixel distance over the joints seen and triangulated of (*, J, 2) points;
-    inf with fewer than 3 such joints (too few to judge)."""
+def median_distance_per_group(
+    detected: np.ndarray,
+    seen: np.ndarray,
+    expected: np.ndarray,
+    groups: Iterable[Sequence[int] | np.ndarray],
+    *,
+    min_joints: int,
+    too_few: float,
+) -> np.ndarray:
+    """(*, G) for each of the G joint ``groups`` (joint indices), the median pixel distance
+    between the (*, J, 2) detections and the (*, J, 2) expected positions over its joints both
+    seen (the (*, J) ``seen``) and expected (finite); ``too_few`` where fewer than
+    ``min_joints`` such joints (too few to judge)."""
     distance = np.linalg.norm(detected - expected, axis=-1)  # (*, J)
     usable = seen & np.isfinite(distance)
-    medians = masked_median(np.where(usable, distance, 0.0), usable)
-    return np.where(usable.sum(axis=-1) >= 3, medians, np.inf)
+    medians = []
+    for group in groups:
+        joints = list(group)
+        usable_in_group = usable[..., joints]
+        median = masked_median(np.where(usable_in_group, distance[..., joints], 0.0),
+                               usable_in_group)  # fmt: skip
+        medians.append(np.where(usable_in_group.sum(axis=-1) >= min_joints, median, too_few))
+    return np.stack(medians, axis=-1)

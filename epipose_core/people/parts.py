@@ -16,9 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..cameras.camera import Camera
-from ..evaluation.metrics import masked_median
 from ..geometry import triangulate
-from .left_right import observed, people_views
+from .left_right import median_distance_per_group, observed, people_views
 from .pose_tracker import box_diagonals
 
 __all__ = ["BODY_PARTS", "GATE_SHARE", "PartRejection", "parts_off", "reject_unconfirmed_parts"]
@@ -107,7 +106,14 @@ def reject_unconfirmed_parts(
         others[camera] = 0.0
         from_others = triangulate(masked, cameras, others, method="robust")  # (P, J, 3)
         expected = cameras[camera].project(from_others)  # (P, J, 2)
-        errors = _part_errors(masked[camera], seen[camera], expected, min_joints)
+        errors = median_distance_per_group(
+            masked[camera],
+            seen[camera],
+            expected,
+            BODY_PARTS.values(),
+            min_joints=min_joints,
+            too_few=np.nan,
+        )
         unconfirmed = off[camera] & (errors > gate[camera])
         unconfirmed &= judged[camera][:, None]
         for index, joints in enumerate(BODY_PARTS.values()):
@@ -140,21 +146,7 @@ def parts_off(
         distance = np.linalg.norm(masked - projected, axis=-1)  # (C, P, J)
         if not (distance > gate_px).any():  # no joint off: no part's median either
             return np.zeros((*masked.shape[:2], len(BODY_PARTS)), dtype=bool)
-        return _part_errors(masked, seen, projected, min_joints) > gate_px
-
-
-def _part_errors(
-    detected: np.ndarray, seen: np.ndarray, expected: np.ndarray, min_joints: int
-) -> np.ndarray:
-    """(*, parts) the median pixel distance over each part's joints seen and expected between
-    the (*, J, 2) detections and the (*, J, 2) expected positions; NaN where fewer than
-    ``min_joints`` such joints (too few to judge)."""
-    distance = np.linalg.norm(detected - expected, axis=-1)  # (*, J)
-    usable = seen & np.isfinite(distance)
-    errors = []
-    for joints in BODY_PARTS.values():
-        part = list(joints)
-        medians = masked_median(np.where(usable[..., part], distance[..., part], 0.0),
-                                usable[..., part])  # fmt: skip
-        errors.append(np.where(usable[..., part].sum(axis=-1) >= min_joints, medians, np.nan))
-    return np.stack(errors, axis=-1)
+        errors = median_distance_per_group(
+            masked, seen, projected, BODY_PARTS.values(), min_joints=min_joints, too_few=np.nan
+        )
+        return errors > gate_px
