@@ -171,27 +171,32 @@ class JointMapping:
         return mapped, mapped_confidence
 
 
+# The limb joints every source skeleton names as H36M does, H36M's feet being their ankles.
+_LIMBS: dict[str, tuple[str, ...]] = {
+    "right_hip": ("right_hip",),
+    "right_knee": ("right_knee",),
+    "right_foot": ("right_ankle",),
+    "left_hip": ("left_hip",),
+    "left_knee": ("left_knee",),
+    "left_foot": ("left_ankle",),
+    "left_shoulder": ("left_shoulder",),
+    "left_elbow": ("left_elbow",),
+    "left_wrist": ("left_wrist",),
+    "right_shoulder": ("right_shoulder",),
+    "right_elbow": ("right_elbow",),
+    "right_wrist": ("right_wrist",),
+}
+
 FROM_MPII = JointMapping.from_recipe(
     "mpii",
     MPII_JOINTS,
     {
+        **_LIMBS,
         "hip": ("pelvis",),
-        "right_hip": ("right_hip",),
-        "right_knee": ("right_knee",),
-        "right_foot": ("right_ankle",),
-        "left_hip": ("left_hip",),
-        "left_knee": ("left_knee",),
-        "left_foot": ("left_ankle",),
         "spine": ("pelvis", "thorax"),
         "thorax": ("thorax",),
         "neck_nose": ("upper_neck",),
         "head": ("head_top",),
-        "left_shoulder": ("left_shoulder",),
-        "left_elbow": ("left_elbow",),
-        "left_wrist": ("left_wrist",),
-        "right_shoulder": ("right_shoulder",),
-        "right_elbow": ("right_elbow",),
-        "right_wrist": ("right_wrist",),
     },
 )
 
@@ -199,24 +204,13 @@ FROM_COCO = JointMapping.from_recipe(
     "coco",
     COCO_JOINTS,
     {
+        **_LIMBS,
         "hip": ("left_hip", "right_hip"),
-        "right_hip": ("right_hip",),
-        "right_knee": ("right_knee",),
-        "right_foot": ("right_ankle",),
-        "left_hip": ("left_hip",),
-        "left_knee": ("left_knee",),
-        "left_foot": ("left_ankle",),
         "spine": ("left_hip", "right_hip", "left_shoulder", "right_shoulder"),
         "thorax": ("left_shoulder", "right_shoulder"),
         "neck_nose": ("nose",),
         # COCO has no head top: the centre of eyes and ears stands in for it.
         "head": ("left_eye", "right_eye", "left_ear", "right_ear"),
-        "left_shoulder": ("left_shoulder",),
-        "left_elbow": ("left_elbow",),
-        "left_wrist": ("left_wrist",),
-        "right_shoulder": ("right_shoulder",),
-        "right_elbow": ("right_elbow",),
-        "right_wrist": ("right_wrist",),
     },
 )
 
@@ -224,23 +218,12 @@ FROM_PANOPTIC = JointMapping.from_recipe(
     "panoptic",
     PANOPTIC_JOINTS,
     {
+        **_LIMBS,
         "hip": ("body_center",),
-        "right_hip": ("right_hip",),
-        "right_knee": ("right_knee",),
-        "right_foot": ("right_ankle",),
-        "left_hip": ("left_hip",),
-        "left_knee": ("left_knee",),
-        "left_foot": ("left_ankle",),
         "spine": ("body_center", "neck"),
         "thorax": ("neck",),
         "neck_nose": ("nose",),
         "head": ("left_eye", "right_eye", "left_ear", "right_ear"),
-        "left_shoulder": ("left_shoulder",),
-        "left_elbow": ("left_elbow",),
-        "left_wrist": ("left_wrist",),
-        "right_shoulder": ("right_shoulder",),
-        "right_elbow": ("right_elbow",),
-        "right_wrist": ("right_wrist",),
     },
 )
 
@@ -248,23 +231,12 @@ FROM_BLAZEPOSE = JointMapping.from_recipe(
     "blazepose",
     BLAZEPOSE_JOINTS,
     {
+        **_LIMBS,
         "hip": ("left_hip", "right_hip"),
-        "right_hip": ("right_hip",),
-        "right_knee": ("right_knee",),
-        "right_foot": ("right_ankle",),
-        "left_hip": ("left_hip",),
-        "left_knee": ("left_knee",),
-        "left_foot": ("left_ankle",),
         "spine": ("left_hip", "right_hip", "left_shoulder", "right_shoulder"),
         "thorax": ("left_shoulder", "right_shoulder"),
         "neck_nose": ("nose",),
         "head": ("left_ear", "right_ear"),
-        "left_shoulder": ("left_shoulder",),
-        "left_elbow": ("left_elbow",),
-        "left_wrist": ("left_wrist",),
-        "right_shoulder": ("right_shoulder",),
-        "right_elbow": ("right_elbow",),
-        "right_wrist": ("right_wrist",),
     },
 )
 
