@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 
 from ..skeleton import H36M_JOINTS
-from .pose_arrays import as_poses
+from .pose_arrays import as_poses, check_scored_finite
 from .pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore, cluster_stability, fit_default_scores
 
 __all__ = [
@@ -109,16 +109,6 @@ def _joint_indices(joints: Joints, n_joints: int) -> np.ndarray:
     return indices
 
 
-def _check_finite(poses: np.ndarray, valid: np.ndarray, name: str) -> None:
-    bad = valid & ~np.isfinite(poses).all(axis=-1)
-    if bad.any():
-        pose, joint = np.argwhere(bad)[0]
-        raise ValueError(
-            f"{name} holds NaN or inf at {int(bad.sum())} scored joints (first: pose {pose}, "
-            f"joint {joint}); mark missing joints with valid=False"
-        )
-
-
 def _prepare(
     pred: np.ndarray,
     gt: np.ndarray,
@@ -146,8 +136,8 @@ def _prepare(
                 f"valid must be a ({n_poses}, {n_joints}) bool mask, "
                 f"got {valid.dtype} {valid.shape}"
             )
-    _check_finite(pred, valid, "pred")
-    _check_finite(gt, valid, "gt")
+    for name, poses in (("pred", pred), ("gt", gt)):
+        check_scored_finite(poses, valid, name, "mark missing joints with valid=False")
     pred = np.where(valid[..., None], pred, 0.0)
     gt = np.where(valid[..., None], gt, 0.0)
     if root_joint is not None:

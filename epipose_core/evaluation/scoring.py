@@ -27,6 +27,7 @@ import numpy as np
 
 from ..skeleton import H36M_BONES, H36M_JOINTS
 from . import metrics
+from .pose_arrays import check_scored_finite
 from .pss import DEFAULT_CLUSTER_COUNTS, PoseStructureScore
 
 __all__ = [
@@ -113,14 +114,14 @@ class PoseSet:
                     f"{mask.dtype} {mask.shape}"
                 )
         for name, poses, where in (("pred", pred, valid), ("gt", gt, gt_valid)):
-            bad = where & ~np.isfinite(poses).all(axis=-1)
-            if bad.any():
-                pose, joint = np.argwhere(bad)[0]
-                raise ValueError(
-                    f"{self.name}: {name} holds NaN or inf at {int(bad.sum())} joints (first: "
-                    f"pose {pose}, {H36M_JOINTS[joint]}); ground truth must be complete, and "
-                    "missing predicted joints need valid=False (a 'valid' key in a file)"
-                )
+            check_scored_finite(
+                poses,
+                where,
+                f"{self.name}: {name}",
+                "ground truth must be complete, and missing predicted joints need valid=False "
+                "(a 'valid' key in a file)",
+                H36M_JOINTS,
+            )
         for name in ("sequence", "time_s"):
             values = np.asarray(getattr(self, name))
             if values.shape != (len(pred),):
