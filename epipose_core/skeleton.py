@@ -31,7 +31,11 @@ __all__ = [
     "height_scale",
     "HUMAN_PROPORTIONS",
     "LIMB_BONES",
+    "MIN_KEYPOINT_CONFIDENCE",
 ]
+
+# A 2D keypoint less sure than this is treated as missing (crops, lifting, labels, matching).
+MIN_KEYPOINT_CONFIDENCE = 0.3
 
 H36M_JOINTS: tuple[str, ...] = (
     "hip",

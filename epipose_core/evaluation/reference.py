@@ -24,6 +24,7 @@ from ..cameras.camera import Camera
 from ..geometry import triangulate
 from ..geometry.errors import InputShapeError
 from ..people.multiview import DEFAULT_ASSOCIATION_PX, associate_views
+from ..skeleton import MIN_KEYPOINT_CONFIDENCE
 from .metrics import H36M_LIMB_JOINTS
 
 __all__ = [
@@ -162,7 +163,7 @@ def reference_people(
     cameras: Sequence[Camera],
     views: Mapping[int, tuple[np.ndarray, np.ndarray]],
     association_px: float = DEFAULT_ASSOCIATION_PX,
-    min_confidence: float = 0.3,
+    min_confidence: float = MIN_KEYPOINT_CONFIDENCE,
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Every person two or more cameras saw in one synchronised set, ready to triangulate.
 

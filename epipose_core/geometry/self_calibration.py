@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from ..cameras.camera import Camera, as_cameras, undistort_views
-from ..skeleton import H36M_BONES, height_scale
+from ..skeleton import H36M_BONES, MIN_KEYPOINT_CONFIDENCE, height_scale
 from ..skeleton import bone_lengths as measure_bone_lengths
 from .bundle_adjustment import bundle_adjust
 from .errors import (
@@ -63,7 +63,7 @@ class CalibrationOptions:
     threshold_px: float = 4.0
     method: str = "essential"
     robust_method: str = "usac_accurate"
-    min_confidence: float = 0.3
+    min_confidence: float = MIN_KEYPOINT_CONFIDENCE
     min_shared: int = 50
     min_motion: float = 0.02
     loss: str = "soft_l1"

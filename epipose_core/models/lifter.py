@@ -22,11 +22,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..skeleton import MIN_KEYPOINT_CONFIDENCE
 from ..training.targets import CROP_MARGIN
 
 __all__ = ["KeypointLifter", "LifterConfig", "lifter_inputs"]
 
-MIN_CONFIDENCE = 0.3  # as crop_around: keypoints below it are treated as missing
+MIN_CONFIDENCE = MIN_KEYPOINT_CONFIDENCE  # as crop_around: below it a keypoint is missing
 
 
 @dataclass(frozen=True)

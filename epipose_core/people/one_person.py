@@ -24,7 +24,7 @@ from ..evaluation.metrics import masked_median
 from ..geometry import METHODS as TRIANGULATION_METHODS
 from ..geometry import CalibrationError, CalibrationResult, calibrate, triangulate
 from ..settings import setting
-from ..skeleton import H36M_JOINTS, height_scale
+from ..skeleton import H36M_JOINTS, MIN_KEYPOINT_CONFIDENCE, height_scale
 
 __all__ = [
     "CALIBRATION_COLUMNS",
@@ -84,7 +84,9 @@ class LabelingOptions:
         choices=CALIBRATION_COLUMNS,
         parameter="calibration_keypoints",
     )
-    min_confidence: float = setting(0.3, "keypoints below are ignored", minimum=0.0, maximum=1.0)
+    min_confidence: float = setting(
+        MIN_KEYPOINT_CONFIDENCE, "keypoints below are ignored", minimum=0.0, maximum=1.0
+    )
     triangulation: str = setting(
         "robust",
         "labels: 'robust' (drops disagreeing views), 'dlt', 'median' or 'polynomial'",

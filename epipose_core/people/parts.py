@@ -17,6 +17,7 @@ import numpy as np
 
 from ..cameras.camera import Camera
 from ..geometry import triangulate
+from ..skeleton import MIN_KEYPOINT_CONFIDENCE
 from .left_right import median_distance_per_group, observed, people_views
 from .pose_tracker import box_diagonals
 
@@ -62,7 +63,7 @@ def reject_unconfirmed_parts(
     points2d: np.ndarray,
     confidence: np.ndarray,
     *,
-    min_confidence: float = 0.3,
+    min_confidence: float = MIN_KEYPOINT_CONFIDENCE,
     max_error_px: float = 15.0,
     max_error_share: float = GATE_SHARE,
     min_joints: int = 2,

@@ -13,12 +13,12 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..cameras.camera import Camera
+from ..skeleton import MIN_KEYPOINT_CONFIDENCE
 
 __all__ = ["MATCH_GATE", "match_labels_to_poses", "pose_distances"]
 
 MATCH_GATE = 0.25  # of the person's 2D size: people side by side are about 0.3 apart
 _MIN_SHARED_JOINTS = 2
-_MIN_CONFIDENCE = 0.3  # keypoints below it are too unsure to pair by (crop_around's threshold)
 
 
 def pose_distances(
@@ -42,7 +42,9 @@ def pose_distances(
             f"poses must be (P, {projected.shape[1]}, 2) with (P, {projected.shape[1]}) "
             f"confidences, got {keypoints.shape} and {keypoint_confidence.shape}"
         )
-    seen = np.isfinite(keypoints).all(-1) & (np.nan_to_num(keypoint_confidence) >= _MIN_CONFIDENCE)
+    seen = np.isfinite(keypoints).all(-1) & (
+        np.nan_to_num(keypoint_confidence) >= MIN_KEYPOINT_CONFIDENCE
+    )
     labelled = np.isfinite(projected).all(-1)
     shared = labelled[:, None] & seen[None]  # (L, P, J)
     with np.errstate(invalid="ignore"):

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from ..cameras.camera import Camera
-from ..skeleton import height_scale
+from ..skeleton import MIN_KEYPOINT_CONFIDENCE, height_scale
 
 __all__ = [
     "Crop",
@@ -64,7 +64,7 @@ def crop_around(
     confidence: np.ndarray,
     size: int,
     margin: float = CROP_MARGIN,
-    min_confidence: float = 0.3,
+    min_confidence: float = MIN_KEYPOINT_CONFIDENCE,
 ) -> Crop | None:
     """The square crop around one person's (K, 2) keypoints, ``margin`` times their extent;
     None when fewer than 2 keypoints are usable."""
