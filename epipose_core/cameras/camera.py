@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from ..shapes import check_shape
 from .distortion import NEWTON_COEFFICIENTS, undistort_newton
 
 __all__ = ["Camera", "as_cameras", "check_distortion", "undistort_views"]
@@ -26,8 +27,7 @@ _NEWTON_MIN_POINTS = 2048
 
 def _as_matrix(value, shape: tuple[int, ...], name: str) -> np.ndarray:
     array = np.asarray(value, dtype=float)
-    if array.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+    check_shape(array, str(shape), name)
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} holds NaN or infinite values: {array.tolist()}")
     return array
@@ -112,8 +112,7 @@ class Camera:
             (*, 2) pixels; NaN for missing points and for points at or behind the camera.
         """
         points3d = np.asarray(points3d, dtype=float)
-        if points3d.shape[-1] != 3:
-            raise ValueError(f"project expects (*, 3) points, got {points3d.shape}")
+        check_shape(points3d, "(*, 3)", "points3d")
         flat = points3d.reshape(-1, 3)
         pixels = np.full((flat.shape[0], 2), np.nan)
         in_camera = self.to_camera_frame(flat)
@@ -138,8 +137,7 @@ class Camera:
             (*, 2) normalized coordinates, NaN where the input was missing.
         """
         pixels = np.asarray(pixels, dtype=float)
-        if pixels.shape[-1] != 2:
-            raise ValueError(f"undistort expects (*, 2) pixels, got {pixels.shape}")
+        check_shape(pixels, "(*, 2)", "pixels")
         return undistort_views([self], pixels[None])[0]
 
     def _undistort_opencv(self, pixels: np.ndarray) -> np.ndarray:

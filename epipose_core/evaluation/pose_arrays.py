@@ -7,6 +7,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..shapes import check_shape
+
 __all__ = ["as_poses", "check_scored_finite"]
 
 
@@ -14,8 +16,7 @@ def as_poses(poses: np.ndarray, name: str) -> np.ndarray:
     """``poses`` as an (N, J, 3) float array; ValueError naming ``name`` for another shape or
     an empty one."""
     poses = np.asarray(poses, dtype=float)
-    if poses.ndim != 3 or poses.shape[-1] != 3:
-        raise ValueError(f"{name} must be (N, J, 3) poses, got shape {poses.shape}")
+    check_shape(poses, "(N, J, 3)", name)
     if poses.shape[0] == 0 or poses.shape[1] == 0:
         raise ValueError(f"{name} is empty (shape {poses.shape}): there is nothing to score")
     return poses

@@ -24,6 +24,7 @@ from ..cameras.camera import Camera
 from ..geometry import triangulate
 from ..geometry.errors import InputShapeError
 from ..people.multiview import DEFAULT_ASSOCIATION_PX, associate_views
+from ..shapes import check_shape
 from ..skeleton import MIN_KEYPOINT_CONFIDENCE
 from .metrics import H36M_LIMB_JOINTS
 
@@ -126,20 +127,16 @@ def triangulate_reference(
         InputShapeError: shapes that disagree with each other or with the cameras.
     """
     points2d = np.asarray(points2d, dtype=float)
-    if points2d.ndim != 4 or points2d.shape[-1] != 2:
-        raise InputShapeError(f"points2d must be (C, F, J, 2) pixels, got {points2d.shape}")
+    sizes = check_shape(points2d, "(C, F, J, 2)", "points2d", error=InputShapeError)
     cameras = list(cameras)
-    if len(cameras) != points2d.shape[0] or len(cameras) < 2:
+    if len(cameras) != sizes["C"] or len(cameras) < 2:
         raise InputShapeError(
-            f"points2d holds {points2d.shape[0]} cameras and {len(cameras)} were given; a "
+            f"points2d holds {sizes['C']} cameras and {len(cameras)} were given; a "
             "triangulation needs the same two or more"
         )
     if confidence is not None:
         confidence = np.asarray(confidence, dtype=float)
-        if confidence.shape != points2d.shape[:-1]:
-            raise InputShapeError(
-                f"confidence must be {points2d.shape[:-1]} like points2d, got {confidence.shape}"
-            )
+        check_shape(confidence, "(C, F, J)", "confidence", sizes, InputShapeError)
     detected = np.isfinite(points2d).all(axis=-1)
     if confidence is not None:
         detected &= confidence > 0

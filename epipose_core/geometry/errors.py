@@ -1,5 +1,7 @@
 """Errors raised by the geometry core, each naming what is wrong with the input."""
 
+from ..shapes import ShapeError
+
 __all__ = [
     "CalibrationError",
     "InputShapeError",
@@ -13,7 +15,7 @@ class CalibrationError(ValueError):
     """Base class: the input cannot give a trustworthy calibration."""
 
 
-class InputShapeError(CalibrationError):
+class InputShapeError(CalibrationError, ShapeError):
     """Arrays or camera lists whose shapes or counts disagree."""
 
 

@@ -14,6 +14,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from ..shapes import check_shape
 from .errors import DegenerateGeometryError, InsufficientDataError
 from .rotations import skew_matrix
 from .triangulation import triangulate_dlt
@@ -152,8 +153,7 @@ def estimate_relative_pose(
     """
     points1 = np.asarray(points1, dtype=float)
     points2 = np.asarray(points2, dtype=float)
-    if points1.shape != points2.shape or points1.ndim != 2 or points1.shape[1] != 2:
-        raise ValueError(f"points must both be (N, 2), got {points1.shape} and {points2.shape}")
+    check_shape(points2, "(N, 2)", "points2", check_shape(points1, "(N, 2)", "points1"))
     if weights is None:
         weights = np.ones(len(points1))
     weights = np.asarray(weights, dtype=float)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..cameras.camera import Camera
+from ..shapes import check_shape
 from .errors import DegenerateGeometryError, InputShapeError, InsufficientDataError
 
 __all__ = ["check_calibration_input", "check_motion", "connected_components"]
@@ -30,10 +31,7 @@ def check_calibration_input(
         points2d as float (C, F, J, 2) and weights (C, F, J), 0 where a detection is unusable.
     """
     points2d = np.asarray(points2d, dtype=float)
-    if points2d.ndim != 4 or points2d.shape[-1] != 2:
-        raise InputShapeError(
-            f"points2d must be (cameras, frames, joints, 2) pixels, got shape {points2d.shape}"
-        )
+    check_shape(points2d, "(C, F, J, 2)", "points2d", error=InputShapeError)
     n_cameras = points2d.shape[0]
     if len(cameras) != n_cameras:
         raise InputShapeError(

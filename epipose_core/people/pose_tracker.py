@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from ..shapes import check_shape
+
 __all__ = [
     "PoseTracker",
     "TrackerSettings",
@@ -157,11 +159,8 @@ class PoseTracker:
         """
         points = np.asarray(points, dtype=float)
         confidence = np.asarray(confidence, dtype=float)
-        if points.ndim != 3 or points.shape[-1] != 2 or confidence.shape != points.shape[:2]:
-            raise ValueError(
-                f"points (P, K, 2) and confidence (P, K) expected, got {points.shape} and "
-                f"{confidence.shape}"
-            )
+        sizes = check_shape(points, "(P, K, 2)", "points")
+        check_shape(confidence, "(P, K)", "confidence", sizes)
         seen = np.isfinite(points).all(-1) & (confidence > self.settings.min_confidence)
         points = np.where(seen[..., None], points, np.nan)
         matches = self._match(points)

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from ..cameras.camera import Camera
+from ..shapes import check_shape
 from ..skeleton import MIN_KEYPOINT_CONFIDENCE
 
 __all__ = ["MATCH_GATE", "match_labels_to_poses", "pose_distances"]
@@ -32,8 +33,7 @@ def pose_distances(
         keypoints: (P, J, 2) detected keypoints in pixels, NaN where missing.
         keypoint_confidence: (P, J) their confidences.
     """
-    if projected.ndim != 3 or projected.shape[-1] != 2:
-        raise ValueError(f"projected labels must be (L, J, 2), got {projected.shape}")
+    check_shape(projected, "(L, J, 2)", "projected labels")
     if (
         keypoints.shape[1:] != projected.shape[1:]
         or keypoint_confidence.shape != keypoints.shape[:2]
@@ -81,8 +81,7 @@ def match_labels_to_poses(
         gate: the largest mean distance of a pair, over the labelled person's 2D size (the
             longer side of its projected joints' bounding box).
     """
-    if labels_camera.ndim != 3 or labels_camera.shape[-1] != 3:
-        raise ValueError(f"labels must be (L, J, 3), got {labels_camera.shape}")
+    check_shape(labels_camera, "(L, J, 3)", "labels")
     if label_confidence.shape != labels_camera.shape[:2]:
         raise ValueError(
             f"label confidences must be {labels_camera.shape[:2]}, got {label_confidence.shape}"

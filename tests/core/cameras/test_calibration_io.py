@@ -389,7 +389,7 @@ def test_qualisys_with_a_missing_number_raises(tmp_path):
         (
             "badk.json",
             '{"format": "epipose.calibration", "cameras": [{"K": [[1, 2], [3, 4]]}]}',
-            "camera 0: K must have shape",
+            r"camera 0: K must be \(3, 3\)",
         ),
         ("bad.toml", "[cam\nmatrix = ", "not valid TOML"),
         ("empty.toml", "[metadata]\nadjusted = false\n", "holds no camera tables"),

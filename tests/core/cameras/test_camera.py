@@ -85,12 +85,12 @@ def test_normalized_to_pixels_is_k_applied_to_normalized_coordinates():
 @pytest.mark.parametrize(
     ("arguments", "message"),
     [
-        ({"K": np.eye(2)}, "K must have shape"),
+        ({"K": np.eye(2)}, r"K must be \(3, 3\)"),
         ({"K": np.full((3, 3), np.nan)}, "K holds NaN"),
         ({"K": K, "dist": np.zeros(3)}, "dist must hold"),
         ({"K": K, "dist": [np.nan, 0, 0, 0]}, "dist holds NaN"),
         ({"K": K, "R": 2 * np.eye(3)}, "not a rotation"),
-        ({"K": K, "t": np.zeros(2)}, "t must have shape"),
+        ({"K": K, "t": np.zeros(2)}, r"t must be \(3,\)"),
     ],
 )
 def test_camera_rejects_bad_parameters(arguments, message):
@@ -99,12 +99,12 @@ def test_camera_rejects_bad_parameters(arguments, message):
 
 
 def test_project_rejects_points_without_three_coordinates():
-    with pytest.raises(ValueError, match=r"project expects \(\*, 3\)"):
+    with pytest.raises(ValueError, match=r"points3d must be \(\*, 3\)"):
         Camera(K).project(np.zeros((4, 2)))
 
 
 def test_undistort_rejects_pixels_without_two_coordinates():
-    with pytest.raises(ValueError, match=r"undistort expects \(\*, 2\)"):
+    with pytest.raises(ValueError, match=r"pixels must be \(\*, 2\)"):
         Camera(K).undistort(np.zeros((4, 3)))
 
 

@@ -85,7 +85,7 @@ def test_a_joint_one_camera_sees_is_missing_and_zero_confidence_is_no_detection(
         ((4, 30, 17), 4, None, r"\(C, F, J, 2\)"),
         ((4, 30, 17, 2), 3, None, "4 cameras and 3 were given"),
         ((1, 30, 17, 2), 1, None, "two or more"),
-        ((4, 30, 17, 2), 4, (4, 30), "confidence must be"),
+        ((4, 30, 17, 2), 4, (4, 30), r"confidence must be \(C, F, J\)"),
     ],
 )
 def test_shapes_that_disagree_are_refused(points_shape, n_cameras, confidence_shape, message):

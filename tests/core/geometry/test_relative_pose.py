@@ -21,6 +21,7 @@ from epipose_core.geometry import (
     estimate_relative_pose,
 )
 from epipose_core.geometry.relative_pose import choose_by_cheirality
+from epipose_core.shapes import ShapeError
 
 
 def _truth(first: Camera, second: Camera) -> tuple[np.ndarray, np.ndarray]:
@@ -86,9 +87,9 @@ def test_missing_and_zero_weight_points_do_not_count(rng):
 
 
 def test_mismatched_point_shapes_raise_value_error(rng):
-    with pytest.raises(ValueError, match=r"points must both be \(N, 2\)"):
+    with pytest.raises(ShapeError, match=r"points2 must be \(N, 2\) with N = 20"):
         estimate_relative_pose(np.zeros((20, 2)), np.zeros((21, 2)))
-    with pytest.raises(ValueError, match=r"points must both be \(N, 2\)"):
+    with pytest.raises(ShapeError, match=r"points1 must be \(N, 2\), got shape \(20, 3\)"):
         estimate_relative_pose(np.zeros((20, 3)), np.zeros((20, 3)))
 
 

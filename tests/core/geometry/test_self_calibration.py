@@ -232,7 +232,7 @@ def test_calibration_transfers_the_ground_truth_onto_the_result(result4, scene4)
 
 
 def test_points2d_that_are_not_four_dimensional_raise_input_shape_error(scene2):
-    with pytest.raises(InputShapeError, match=r"points2d must be \(cameras, frames, joints, 2\)"):
+    with pytest.raises(InputShapeError, match=r"points2d must be \(C, F, J, 2\)"):
         calibrate(scene2.points2d[0], scene2.intrinsics)
     with pytest.raises(InputShapeError, match="got shape"):
         calibrate(scene2.points2d[..., :1], scene2.intrinsics)

@@ -49,7 +49,7 @@ def test_match_cost_is_the_mean_distance_over_shared_keypoints_in_sizes():
 
 
 def test_bad_shapes_and_settings_are_refused():
-    with pytest.raises(ValueError, match=r"points \(P, K, 2\) and confidence \(P, K\)"):
+    with pytest.raises(ValueError, match=r"confidence must be \(P, K\) with K = 17"):
         PoseTracker().update(np.zeros((2, 17, 2)), np.zeros((2, 16)))
     with pytest.raises(ValueError, match="invalid tracker settings"):
         TrackerSettings(gate=0)
