@@ -43,6 +43,7 @@ calibration:
     publish_markers: true
     backlog: 3000               # sets kept until calibrated; beyond, the oldest are dropped (counted)
     max_stamp_lead_ms: 5000.0   # a pose2d stamped further ahead of the other cameras is refused
+    time_jump_back_ms: 1000.0   # a pose2d this far behind its camera's last: the bag looped, start over
     time_offsets_ms: []         # known clock offsets vs camera 0, one float per camera; []: estimated
     max_time_offset_ms: 200.0   # offsets are searched within +-this
     association_px: 20.0        # one person's detections lie this close to each other's epipolar lines

@@ -61,6 +61,7 @@ def sync_settings(rig: RigSettings, min_cameras: int) -> dict:
         timeout_ns=int(max(timeout_ms, slop_ms) * 1e6),
         stopped_after_ns=int(rig.camera_stopped_ms * 1e6),
         max_lead_ns=int(max(lead_ms, timeout_ms, slop_ms) * 1e6) if lead_ms > 0 else None,
+        jump_back_ns=int(rig.time_jump_back_ms * 1e6) if rig.time_jump_back_ms > 0 else None,
     )
 
 

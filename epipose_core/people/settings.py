@@ -47,6 +47,13 @@ class RigSettings:
         "the people's motion",
         array_of="double",
     )
+    time_jump_back_ms: float = setting(
+        1000.0,
+        "a pose2d stamped this far before its camera's previous one is a jump back in time (a "
+        "looped or replayed bag): the synchroniser starts over instead of refusing the rest as "
+        "out of order; 0: refuse",
+        minimum=0.0,
+    )
     max_time_offset_ms: float = setting(
         200.0, "clock offsets are searched within +-this", minimum=0.0
     )

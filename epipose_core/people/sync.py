@@ -34,6 +34,11 @@ Semantics (``slop`` is ``slop_ns``, ``timeout`` is ``timeout_ns``):
   real jump of the rig's clock is accepted as soon as messages from ``min(2, len(sources))``
   sources agree on it (each within ``max_lead_ns`` of the other's rejected stamp); before
   another source has been heard there is nothing to compare with, and every stamp is taken.
+- With ``jump_back_ns`` set, a message stamped more than that before its source's newest is a
+  jump back in time (a looped or replayed bag, a restarted simulation): the synchroniser
+  flushes, forgets every stamp (:meth:`ApproximateTimeSync.reset`), counts it in
+  ``time_jumps`` and takes the message, instead of refusing the rest of the recording as out
+  of order.
 
 Choosing the parameters: ``slop`` must cover the spread of one frame's stamps (about twice the
 jitter's amplitude) and stay below half the shortest frame period, so that neighbouring frames
@@ -92,6 +97,7 @@ class SyncStatistics:
         rejected_late: messages that could only have joined a set already decided.
         rejected_implausible: messages stamped more than ``max_lead_ns`` ahead of the other
             sources.
+        time_jumps: jumps back in time the synchroniser started over after (``jump_back_ns``).
         missing_by_source: source name -> number of emitted partial sets it was missing from.
     """
 
@@ -103,6 +109,7 @@ class SyncStatistics:
     rejected_out_of_order: int = 0
     rejected_late: int = 0
     rejected_implausible: int = 0
+    time_jumps: int = 0
     missing_by_source: dict[str, int] = field(default_factory=dict)
 
 
@@ -124,6 +131,9 @@ class ApproximateTimeSync:
             for it (until it sends again); > 0. None (the default) waits for ``timeout_ns``.
         max_lead_ns: when set, how far a stamp may lead the other sources' newest before it
             is rejected as implausible; >= timeout_ns. None (the default) takes any stamp.
+        jump_back_ns: when set, how far a stamp may fall behind its source's newest before it
+            is taken as a jump back in time and the synchroniser starts over; > 0. None (the
+            default) rejects every such stamp as out of order.
 
     Attributes:
         last_rejection: why the latest :meth:`add` rejected its message ('out_of_order',
@@ -142,6 +152,7 @@ class ApproximateTimeSync:
         timeout_ns: int | None = None,
         stopped_after_ns: int | None = None,
         max_lead_ns: int | None = None,
+        jump_back_ns: int | None = None,
     ):
         names = tuple(sources)
         if not names:
@@ -177,6 +188,11 @@ class ApproximateTimeSync:
                     f"got {max_lead_ns}"
                 )
 
+        if jump_back_ns is not None:
+            jump_back_ns = operator.index(jump_back_ns)
+            if jump_back_ns <= 0:
+                raise ValueError(f"jump_back_ns must be > 0 or None, got {jump_back_ns}")
+
         self.sources: tuple[str, ...] = names
         self.slop_ns: int = slop_ns
         self.min_sources: int = min_sources
@@ -184,6 +200,7 @@ class ApproximateTimeSync:
         self.timeout_ns: int = timeout_ns
         self.stopped_after_ns: int | None = stopped_after_ns
         self.max_lead_ns: int | None = max_lead_ns
+        self.jump_back_ns: int | None = jump_back_ns
         self.last_rejection: str | None = None
         self.statistics = SyncStatistics(missing_by_source=dict.fromkeys(names, 0))
 
@@ -235,6 +252,10 @@ class ApproximateTimeSync:
 
         newest = self._newest[index]
         if newest is not None and stamp <= newest:
+            if self.jump_back_ns is not None and newest - stamp > self.jump_back_ns:
+                statistics.time_jumps += 1
+                statistics.received -= 1  # counted again below, as the new time's first
+                return self.reset() + self.add(source, stamp, item)
             statistics.rejected_out_of_order += 1
             self.last_rejection = "out_of_order"
             return []

@@ -428,3 +428,32 @@ def test_a_recording_synchronises_as_the_live_synchroniser_would():
     assert [s.stamp_ns for s in sets] == [100, 200]
     assert {name: item for name, (_, item) in sets[0].members.items()} == {"a": "a1", "b": "b1"}
     assert {name: item for name, (_, item) in sets[1].members.items()} == {"a": "a2", "c": "c2"}
+
+
+def test_a_jump_back_in_time_starts_over_instead_of_refusing_the_rest():
+    # two cameras, a recording of stamps 0..4 s played twice (ros2 bag play --loop)
+    sync = ApproximateTimeSync(["a", "b"], slop_ns=10, min_sources=2, jump_back_ns=1_000)
+    refused = ApproximateTimeSync(["a", "b"], slop_ns=10, min_sources=2)
+    stamps = [0, 2_000, 4_000]
+    sets, old_sets = [], []
+    for _ in range(2):
+        for stamp in stamps:
+            for source in ("a", "b"):
+                sets += sync.add(source, stamp + (source == "b"), (source, stamp))
+                old_sets += refused.add(source, stamp + (source == "b"), (source, stamp))
+    sets += sync.flush()
+    old_sets += refused.flush()
+    assert [s.stamp_ns for s in sets] == stamps * 2
+    assert sync.statistics.time_jumps == 1 and sync.statistics.rejected_out_of_order == 0
+    # without it, the second pass is refused as out of order
+    assert [s.stamp_ns for s in old_sets] == stamps
+    assert refused.statistics.rejected_out_of_order == 6
+
+
+def test_a_small_step_back_is_still_out_of_order():
+    sync = ApproximateTimeSync(["a", "b"], slop_ns=10, min_sources=2, jump_back_ns=1_000)
+    sync.add("a", 5_000, "a")
+    assert sync.add("a", 4_500, "a") == [] and sync.last_rejection == "out_of_order"
+    assert sync.statistics.time_jumps == 0
+    with pytest.raises(ValueError, match="jump_back_ns"):
+        ApproximateTimeSync(["a", "b"], slop_ns=10, jump_back_ns=0)
