@@ -156,8 +156,13 @@ class RigSession:
         """
         index = self.cameras.index(camera)
         stamp_ns, points, confidence, ids = item[:4]
+        jumps = self.sync.statistics.time_jumps
         sets = self.sync.add(camera, stamp_ns - int(self.offsets_ns[index]), item)
         rejection = self.sync.last_rejection
+        if self.sync.statistics.time_jumps > jumps:
+            # Time went back (a looped bag): the tracks of the old time would hold every newer
+            # frame out, as tf2 clears its buffer. The calibration and the backlog stay.
+            self.history = TrackHistory(len(self.cameras), self.history.max_frames)
         if rejection in STAMP_REJECTIONS:
             return sets, rejection
         last = self.history.last_stamp(index)

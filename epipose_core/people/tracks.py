@@ -114,6 +114,7 @@ class TrackHistory:
                 f"need >= 2 cameras and max_frames >= 2, got {n_cameras}, {max_frames}"
             )
         self.n_cameras = n_cameras
+        self.max_frames = max_frames
         self._frames: list[deque] = [deque(maxlen=max_frames) for _ in range(n_cameras)]
         self._with_people = [0] * n_cameras  # kept up to date: the node asks at every set
         self.n_keypoints: int | None = None

@@ -45,6 +45,20 @@ def test_a_stamp_back_in_time_is_refused_and_kept_out_of_the_tracks():
     assert session.history.frames_with_people(0) == 1
 
 
+def test_a_stamp_far_in_the_future_does_not_hold_the_camera_out_for_good():
+    # the first pose2d is a bogus future stamp: nothing to compare it with, so it is taken
+    session = RigSession(["cam0", "cam1"], LabelingOptions(min_frames=3, max_frames=10),
+                         {**SYNC, "jump_back_ns": 1000 * MS}, 10)  # fmt: skip
+    session.add_pose("cam0", _item(10**15))
+    for frame in range(4):
+        for camera in ("cam0", "cam1"):
+            _, refused = session.add_pose(camera, _item(frame * PERIOD))
+            assert refused is None
+    # the valid stamps started the synchroniser and the tracks over, and count again
+    assert session.sync.statistics.time_jumps == 1
+    assert session.history.last_stamp(0) == 3 * PERIOD and session.ready()
+
+
 def test_the_backlog_says_when_it_drops_its_oldest_set():
     session = _session(backlog=2)
     sets = []
