@@ -24,6 +24,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -138,7 +139,7 @@ def _check_extrinsics_order(run: RecordedRun) -> None:
 
 def _pose_set(
     name: str,
-    poses: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]],
+    poses: dict[str, dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]],
     truth: Truth,
     start_ns: int,
 ) -> tuple[PoseSet | None, int, int]:
@@ -168,20 +169,22 @@ def _pose_set(
         switches = max(switches, in_camera.count)
     if not pred:
         return None, without_truth, switches
-    gt = MILLIMETRES_PER_METRE * np.stack(gt)
+    gt_mm = MILLIMETRES_PER_METRE * np.stack(gt)
     pose_set = PoseSet(
         name,
         MILLIMETRES_PER_METRE * np.stack(pred),
-        gt,
+        gt_mm,
         np.stack(valid),
         np.array(sequence),
         np.array(times),
-        None if truth.complete else np.isfinite(gt).all(axis=-1),
+        None if truth.complete else np.isfinite(gt_mm).all(axis=-1),
     )
     return pose_set, without_truth, switches
 
 
-def _extrinsics_numbers(run: RecordedRun, truth: Truth) -> tuple[dict, list[Camera], np.ndarray]:
+def _extrinsics_numbers(
+    run: RecordedRun, truth: Truth
+) -> tuple[dict[str, Any], list[Camera], tuple[np.ndarray, np.ndarray] | None]:
     """Rotation errors per camera pair, and camera positions after one similarity.
 
     The similarity maps the recovered frame (camera 0's, scaled by the person's height) onto
@@ -191,11 +194,12 @@ def _extrinsics_numbers(run: RecordedRun, truth: Truth) -> tuple[dict, list[Came
         (numbers, the recovered cameras in the world, ((S, 17, 3) a few labels in the world,
         (S, 17, 3) their true joints)); no cameras and no skeletons when no label has truth.
     """
+    assert run.extrinsics is not None  # the caller scores only a run that recovered them
     estimated = [
         run.intrinsics[name].with_pose(R, t) for name, (R, t) in zip(run.cameras, run.extrinsics)
     ]
     reference = [truth.cameras[name] for name in run.cameras]
-    numbers: dict = rotation_report(estimated, reference)
+    numbers: dict[str, Any] = rotation_report(estimated, reference)
     source, target, stamps = [], [], []
     for camera in estimated:
         for stamp, people in run.labels[camera.name].items():
@@ -209,16 +213,16 @@ def _extrinsics_numbers(run: RecordedRun, truth: Truth) -> tuple[dict, list[Came
                 stamps.append(stamp)
     if not source:
         return numbers, [], None
-    source, target = np.stack(source), np.stack(target)
+    source_points, target_points = np.stack(source), np.stack(target)
     positions, aligned, (scale, rotation, translation) = position_report(
-        estimated, reference, source, target
+        estimated, reference, source_points, target_points
     )
     numbers.update(positions)
     # Every camera labels the same frames: draw three different instants, not one thrice.
     distinct, first = np.unique(stamps, return_index=True)
     chosen = first[np.linspace(0, len(distinct) - 1, min(3, len(distinct))).round().astype(int)]
-    skeletons = apply_similarity(source[chosen], scale, rotation, translation)
-    return numbers, aligned, (skeletons, target[chosen])
+    skeletons = apply_similarity(source_points[chosen], scale, rotation, translation)
+    return numbers, aligned, (skeletons, target_points[chosen])
 
 
 def _reference_for(
@@ -235,6 +239,7 @@ def _reference_for(
     # Each true pose once: labels and skeletons of one camera share their stamps' truth.
     unique: dict[tuple, np.ndarray] = {}
     for pose_set in sets:
+        assert pose_set.gt_valid is not None  # PoseSet fills in an all-true mask for None
         complete = pose_set.gt_valid.all(axis=1)
         for sequence, time_s, gt in zip(
             pose_set.sequence[complete], pose_set.time_s[complete], pose_set.gt[complete]
@@ -312,14 +317,15 @@ def _figures(
                 "the camera's frame",
             )
         )
-    for k in reference.ks if reference else []:
-        figures.append(
-            plots.plot_pss_centres(
-                out_dir / f"pss_centres_k{k}.png",
-                reference.scores[k].centres,
-                f"PSS cluster centres, k={k} (front view)",
+    if reference is not None:
+        for k in reference.ks:
+            figures.append(
+                plots.plot_pss_centres(
+                    out_dir / f"pss_centres_k{k}.png",
+                    reference.scores[k].centres,
+                    f"PSS cluster centres, k={k} (front view)",
+                )
             )
-        )
     if rig_figure is not None:
         cameras, reference_cameras, skeletons, truth_skeletons = rig_figure
         figures.append(
@@ -352,7 +358,7 @@ def _finish(
     reference = _reference_for(sets, pss_files, protocols, kind)
     evaluations = [evaluate_pose_set(pose_set, reference, protocols) for pose_set in sets]
     lines = header + [format_table(evaluations, reference)]
-    numbers = {"settings": settings, "sets": {}}
+    numbers: dict[str, Any] = {"settings": settings, "sets": {}}
     for pose_set, evaluation in zip(sets, evaluations):
         numbers["sets"][pose_set.name] = {
             "note": notes.get(pose_set.name, ""),
@@ -460,6 +466,7 @@ def evaluate_recording(
             f"no monocular skeletons of {camera} in {out}; it has them for "
             f"{', '.join(with_skeletons)}"
         )
+    truth: Truth | None
     if reference_calibration is not None:
         truth = truth_from_calibration(run, reference_calibration)
     else:
@@ -504,7 +511,7 @@ def evaluate_recording(
     if run.extrinsics is not None and all(name in run.intrinsics for name in run.cameras):
         report, aligned, skeletons = _extrinsics_numbers(run, truth)
         rig_figure = None
-        if aligned:
+        if skeletons is not None:  # None (and no cameras) when no label has truth
             reference_cameras = [truth.cameras[name] for name in run.cameras]
             rig_figure = (aligned, reference_cameras, *skeletons)
         extrinsics = (report, rig_figure)

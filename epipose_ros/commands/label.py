@@ -131,7 +131,7 @@ def build_label_cache(
     arrays = {name: np.stack([samples[key][name] for key in order]) for name in samples[order[0]]}
     temporary = out / ".labels.npz.partial"
     with open(temporary, "wb") as stream:
-        np.savez(stream, **arrays)
+        np.savez(stream, allow_pickle=False, **arrays)  # numbers only; np.load refuses pickles
     os.replace(temporary, out / "labels.npz")
     meta = {
         "bag": str(bag),

@@ -119,11 +119,15 @@ def _true_stamps(options: SynthOptions) -> list[int]:
     return [START_NS + round(frame * 1e9 / options.fps) for frame in range(options.frames)]
 
 
+def _offsets_ms(options: SynthOptions) -> tuple[float, ...]:
+    """Each camera's clock offset, ms (all 0 when the options give none)."""
+    return options.time_offsets_ms or (0.0,) * options.cameras
+
+
 def _camera_stamps(options: SynthOptions) -> list[list[int]]:
     """(C, F) the stamps camera c puts on frame k, ns: true time + offset_c."""
-    offsets = options.time_offsets_ms or (0.0,) * options.cameras
     true = _true_stamps(options)
-    return [[stamp + round(offset * 1e6) for stamp in true] for offset in offsets]
+    return [[stamp + round(offset * 1e6) for stamp in true] for offset in _offsets_ms(options)]
 
 
 def _check_stamps(options: SynthOptions) -> None:
@@ -137,7 +141,7 @@ def _check_stamps(options: SynthOptions) -> None:
             other = frame_at.setdefault(stamp, (camera, frame))
             if other[1] != frame:
                 raise ValueError(
-                    f"time offsets {list(options.time_offsets_ms)} ms put camera {other[0]}'s "
+                    f"time offsets {list(_offsets_ms(options))} ms put camera {other[0]}'s "
                     f"frame {other[1]} and camera {camera}'s frame {frame} on one stamp; "
                     f"offsets that differ by a whole number of frame periods "
                     f"({1e3 / options.fps:g} ms) make the ground truth ambiguous"
@@ -288,7 +292,9 @@ def _camera_for_video(video: Path, index: int, calibration: list[Camera] | None,
         # No calibration: a guess a user can replace; self-calibration needs true intrinsics.
         focal = 1.2 * max(width, height)
         logger.warning("%s: no calibration given, camera_info guesses f = %.0f px", name, focal)
-        intrinsics = [[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]]
+        intrinsics = np.array(
+            [[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]], dtype=float
+        )
         return Camera(intrinsics, width=width, height=height, name=name)
     by_name = {camera.name: camera for camera in calibration}
     if name in by_name:
@@ -326,11 +332,13 @@ def _resized(camera: Camera, width: int, height: int) -> Camera:
     """
     scale_u, scale_v = width / camera.width, height / camera.height
     fx, fy, cx, cy = camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2]
-    intrinsics = [
-        [scale_u * fx, scale_u * camera.K[0, 1], scale_u * (cx + 0.5) - 0.5],
-        [0.0, scale_v * fy, scale_v * (cy + 0.5) - 0.5],
-        [0.0, 0.0, 1.0],
-    ]
+    intrinsics = np.array(
+        [
+            [scale_u * fx, scale_u * camera.K[0, 1], scale_u * (cx + 0.5) - 0.5],
+            [0.0, scale_v * fy, scale_v * (cy + 0.5) - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
+    )
     return Camera(intrinsics, camera.dist, camera.R, camera.t, width, height, camera.name)
 
 

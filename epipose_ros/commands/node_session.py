@@ -6,6 +6,8 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
+from typing import TypeVar
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
@@ -24,6 +26,7 @@ from ..topic_qos import LATCHED_QOS, RESULT_QOS
 __all__ = ["Lockstep", "Monitor", "NodeSession", "PipelineError", "await_or_fail", "wait_until"]
 
 _WAIT_S = 30.0
+_AnyNode = TypeVar("_AnyNode", bound=Node)
 
 
 class PipelineError(RuntimeError):
@@ -44,14 +47,14 @@ class Monitor(Node):
             topics.append(f"/{inference_camera}/pose3d")
         for topic in topics:
             self.create_subscription(
-                PointCloud2, topic, lambda message, topic=topic: self._count(topic), RESULT_QOS
+                PointCloud2, topic, partial(self._on_result, topic), RESULT_QOS
             )
         self.create_subscription(
             PoseArray, "/epipose/extrinsics", self._on_extrinsics, LATCHED_QOS
         )
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 100)
 
-    def _count(self, topic: str) -> None:
+    def _on_result(self, topic: str, message: PointCloud2) -> None:
         with self._lock:
             self.counts[topic] = self.counts.get(topic, 0) + 1
 
@@ -114,6 +117,8 @@ class Lockstep:
         self.sent = 0
 
     def __call__(self, log_time_ns: int, topic: str) -> None:
+        """The player's pace, called before each message: an image waits for the node (see
+        the class), then counts as sent."""
         if topic not in self.images:
             return
         if not wait_until(lambda: self.answered() >= self.sent - self.window, timeout_s=10):
@@ -122,7 +127,11 @@ class Lockstep:
         self.progress.update(1)
 
 
-def wait_until(condition: Callable[[], bool], timeout_s: float = _WAIT_S, period_s=0.05) -> bool:
+def wait_until(
+    condition: Callable[[], bool], timeout_s: float = _WAIT_S, period_s: float = 0.05
+) -> bool:
+    """Poll ``condition`` every ``period_s`` until it holds (True) or ``timeout_s`` passed
+    (False)."""
     deadline = time.monotonic() + timeout_s
     while not condition():
         if time.monotonic() > deadline:
@@ -146,7 +155,9 @@ class NodeSession:
         self.nodes: list[Node] = []
         self._spinner: threading.Thread | None = None
 
-    def add(self, node):
+    def add(self, node: _AnyNode) -> _AnyNode:
+        """Spin ``node`` with the others (the executor's thread starts with the first one);
+        returns it."""
         self.nodes.append(node)
         self.executor.add_node(node)
         if self._spinner is None:
@@ -161,6 +172,7 @@ class NodeSession:
         node.destroy_node()
 
     def close(self) -> None:
+        """Stop the executor and destroy the nodes, the last added first."""
         self.executor.shutdown(timeout_sec=5)
         for node in reversed(self.nodes):
             node.destroy_node()  # the recorder's closes OUT: nothing received is lost

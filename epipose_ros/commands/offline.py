@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -60,6 +61,7 @@ class BagRig:
 
     @property
     def names(self) -> list[str]:
+        """The camera names, bag order."""
         return [camera.name for camera in self.cameras]
 
 
@@ -90,7 +92,10 @@ def read_rig(path: str | Path) -> BagRig:
         for topic in (REFERENCE_TOPIC, REFERENCE_TF_TOPIC, GROUND_TRUTH_TOPIC)
         if topic in topics
     ]
-    infos, reference, named, truth = {}, None, None, {}
+    infos: dict[str, Any] = {}  # CameraInfo messages
+    reference: list[tuple[np.ndarray, np.ndarray]] | None = None
+    named: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+    truth: dict[int, np.ndarray] = {}
     for message in reader.messages(topics=wanted + extras, strict=False):
         if message.topic == REFERENCE_TOPIC:
             reference = conversions.pose_array_to_extrinsics(message.message)

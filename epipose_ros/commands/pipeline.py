@@ -138,6 +138,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
         )
         summary = _first_pass(session, bag, out, rig, backend, options, monitor, recorder)
         if trainer is not None:
+            assert inference_camera is not None  # chosen with the training folder (learn)
             summary.training = _train(monitor, training_cameras(rig, inference_camera), options)
             session.remove(calibration)
             session.remove(trainer)
@@ -289,7 +290,7 @@ def _first_pass(
         0.0,
         {key: _value(detector.get(key)) for key in ("published", "dropped_oldest", "errors")},
         _quality(status) if calibrated else {},
-        {key: int(_value(status.get(key, 0))) for key in _LABEL_COUNTS},
+        {key: int(_value(status.get(key, "0"))) for key in _LABEL_COUNTS},
     )
 
 

@@ -94,6 +94,9 @@ class PipelineOptions:
 
 
 def backend_for(bag: str | Path, rig: BagRig, options: PipelineOptions) -> str:
+    """The detector backend to run: ``options.detector``, or for 'auto' the bag's ground truth
+    where it has one and mediapipe otherwise; ValueError when the bag or the options lack
+    what it needs."""
     backend = options.detector
     if backend == "auto":
         backend = "ground_truth" if rig.ground_truth and rig.reference else "mediapipe"
@@ -106,6 +109,7 @@ def backend_for(bag: str | Path, rig: BagRig, options: PipelineOptions) -> str:
 
 
 def inference_camera_for(rig: BagRig, options: PipelineOptions) -> str:
+    """The camera the monocular model runs on: the one asked for, else the bag's last."""
     camera = options.inference_camera or rig.names[-1]
     if camera not in rig.names:
         raise ValueError(f"inference camera '{camera}' is not in the bag; it has {rig.names}")
@@ -119,6 +123,7 @@ def training_cameras(rig: BagRig, inference_camera: str | None) -> list[str]:
 
 
 def detector_overrides(rig: BagRig, backend: str, options: PipelineOptions) -> list[Parameter]:
+    """The detector node's parameters for this bag, backend and options."""
     return overrides(
         DetectorNodeSettings,
         ImageInputSettings,
@@ -143,6 +148,8 @@ def _lockstep_images(rig: BagRig) -> dict:
 
 
 def calibration_overrides(rig: BagRig, options: PipelineOptions) -> list[Parameter]:
+    """The calibration node's parameters: the bag's cameras, ``min_frames`` fitted to a short
+    bag (unless the params file sets it), and the calibration files given."""
     values: dict = {"cameras": rig.names}
     if params_file_value(options.params_file, "calibration", "min_frames") is None:
         # Calibrate once most of a short bag is in, not after a fixed count it never reaches.
@@ -159,6 +166,8 @@ def calibration_overrides(rig: BagRig, options: PipelineOptions) -> list[Paramet
 def trainer_overrides(
     rig: BagRig, inference_camera: str | None, folder: Path, options: PipelineOptions
 ) -> list[Parameter]:
+    """The trainer node's parameters: the training cameras, its store and run in ``folder``,
+    and collecting (not training) through the first pass."""
     init = {"init_checkpoint": str(options.init_checkpoint)} if options.init_checkpoint else {}
     return overrides(
         TrainerSettings,
@@ -179,6 +188,7 @@ def trainer_overrides(
 
 
 def model_kind(options: PipelineOptions) -> str:
+    """The monocular model kind to train: the options', the params file's, else 'lifter'."""
     return (
         options.model_kind
         or params_file_value(options.params_file, "trainer", "model_kind")
@@ -187,6 +197,7 @@ def model_kind(options: PipelineOptions) -> str:
 
 
 def train_steps(options: PipelineOptions) -> int:
+    """The trainer's steps before the inference pass (the model kind's default unless told)."""
     if options.train_steps is not None:
         return int(options.train_steps)
     return DEFAULT_TRAIN_STEPS[model_kind(options)]
@@ -201,6 +212,8 @@ def backlog(options: PipelineOptions) -> int:
 def inference_overrides(
     rig: BagRig, camera: str, model_file: str, model_backend: str
 ) -> list[Parameter]:
+    """The inference node's parameters: ``camera``'s images through ``model_file`` on
+    ``model_backend``, received reliably (the bag is replayed in lockstep)."""
     return overrides(
         InferenceSettings,
         ImageInputSettings,

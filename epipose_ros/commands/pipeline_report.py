@@ -20,6 +20,25 @@ _SCALE_TEXT = {
 
 @dataclass
 class PipelineSummary:
+    """One ``epipose pipeline`` run, as printed (:meth:`text`) and written beside OUT as
+    ``.summary.json`` (:meth:`to_json`).
+
+    Attributes:
+        bag: the input bag.
+        out: the OUT.mcap written.
+        detector: the 2D detector backend.
+        cameras: the camera names, camera 0 first (the pipeline's order).
+        frames: image messages of camera 0.
+        seconds: the run's wall time.
+        detector_stats: the detector's published, dropped_oldest and errors.
+        calibration: the calibration's quality figures ({}: it did not calibrate).
+        labels: the calibration node's set and label counts.
+        training: what the trainer did ({'error': ...}: it did not), None when not learning.
+        monocular: what the inference pass published, None without one.
+        evaluation: ``epipose eval``'s numbers and text ({'error': ...}: it failed), None
+            with nothing to score against.
+    """
+
     bag: str
     out: str
     detector: str
@@ -49,6 +68,7 @@ class PipelineSummary:
         return strict_json.dumps(asdict(self), indent=2)
 
     def text(self) -> str:
+        """The lines ``epipose pipeline`` prints: one per stage, then the evaluation's."""
         lines = [
             f"epipose pipeline: {self.bag} -> {self.out} in {self.seconds:.1f} s",
             f"  cameras: {', '.join(self.cameras)} ({self.frames} frames each), detector: "

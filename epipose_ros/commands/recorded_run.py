@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
@@ -62,7 +63,8 @@ class RecordedRun:
         path: the OUT bag.
         cameras: camera names, camera 0 first (the pipeline's order, see :func:`_camera_order`).
         intrinsics: {name: Camera with intrinsics only}.
-        skeletons: {name: {stamp_ns: ((17, 3) metres, (17,) bool valid)}} of ``<cam>/pose3d``.
+        skeletons: {name: {stamp_ns: ((P, 17, 3) metres NaN where invalid, (P, 17) bool valid,
+            (P,) person ids)}} of ``<cam>/pose3d``.
         labels: the same for ``<cam>/pose3d_label``.
         extrinsics: the last recovered world-to-camera (R, t) per camera, or None.
         ground_truth: {stamp_ns: (P, 17, 3) world metres} recorded into OUT.
@@ -74,8 +76,8 @@ class RecordedRun:
     path: Path
     cameras: list[str]
     intrinsics: dict[str, Camera]
-    skeletons: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]]
-    labels: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]]
+    skeletons: dict[str, dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]]
+    labels: dict[str, dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]]
     extrinsics: list[tuple[np.ndarray, np.ndarray]] | None = None
     ground_truth: dict[int, np.ndarray] = field(default_factory=dict)
     reference: list[tuple[np.ndarray, np.ndarray]] | None = None
@@ -156,7 +158,8 @@ def read_recorded_run(path: str | Path, with_detections: bool = False) -> Record
     run = RecordedRun(path, cameras, {}, {name: {} for name in cameras},
                       {name: {} for name in cameras})  # fmt: skip
     run.detections = {name: {} for name in cameras} if with_detections else {}
-    infos, named = {}, {}
+    infos: dict[str, Any] = {}  # CameraInfo messages
+    named: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
     for item in reader.messages(topics=[topic for topic in wanted if topic in topics]):
         message = item.message
         if item.topic in (TF_STATIC, REFERENCE_TF_TOPIC):
@@ -190,10 +193,10 @@ def read_recorded_run(path: str | Path, with_detections: bool = False) -> Record
         poses = named.get(topic)
         if poses is not None and all(frame in poses for frame in frames):
             setattr(run, attribute, [poses[frame] for frame in frames])
-    for poses in (run.extrinsics, run.reference):
-        if poses is not None and len(poses) != len(cameras):
+    for per_camera in (run.extrinsics, run.reference):
+        if per_camera is not None and len(per_camera) != len(cameras):
             raise ValueError(
-                f"{path}: a PoseArray holds {len(poses)} cameras but the bag has "
+                f"{path}: a PoseArray holds {len(per_camera)} cameras but the bag has "
                 f"{len(cameras)} ({', '.join(cameras)})"
             )
     return run
@@ -236,11 +239,17 @@ def _synchronised_people(run: RecordedRun, cameras: list[Camera]) -> tuple[list,
         ([({camera: stamp}, [((C, 17, 2) pixels NaN where unseen, (C, 17) confidences) per
         person])] for the sets with anybody in them, how many of those sets had several people).
     """
-    recording = {name: run.detections[name] for name in run.cameras}
+    recording: dict[str, dict[int, object]] = {
+        name: {stamp: item for stamp, item in run.detections[name].items()} for name in run.cameras
+    }
     sets = synchronise_recording(recording, int(_SLOP_MS * 1e6), min_sources=2)
     found, crowded = [], 0
     for synced in sets:
-        views = {run.cameras.index(name): item for name, (_, item) in synced.members.items()}
+        # The members' items are the detections put into the recording above.
+        views = {
+            run.cameras.index(name): cast(tuple[np.ndarray, np.ndarray], item)
+            for name, (_, item) in synced.members.items()
+        }
         people = reference_people(cameras, views)
         if people:
             found.append(({name: stamp for name, (stamp, _) in synced.members.items()}, people))
@@ -286,7 +295,8 @@ def truth_from_calibration(
     if threshold_px is None:
         threshold_px = threshold_for_images(list(sizes.values()))
     reference = triangulate_reference(points2d, cameras, confidence, method, threshold_px)
-    ground_truth, by_camera = {}, {name: {} for name in run.cameras}
+    ground_truth: dict[int, np.ndarray] = {}
+    by_camera: dict[str, dict[int, np.ndarray]] = {name: {} for name in run.cameras}
     people, first = [], 0
     for _, found in sets:
         people.append(reference.world[first : first + len(found)])
