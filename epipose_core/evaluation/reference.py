@@ -31,6 +31,9 @@ from .metrics import H36M_LIMB_JOINTS
 __all__ = [
     "DEFAULT_METHOD",
     "DEFAULT_THRESHOLD_PX",
+    "CONSISTENCY_PX",
+    "MIN_AGREEING_VIEWS",
+    "consistency_gate_for_images",
     "THRESHOLD_IMAGE_SIDE_PX",
     "threshold_for_images",
     "LIMB_JOINTS",
@@ -51,6 +54,12 @@ DEFAULT_THRESHOLD_PX = 8.0
 # person's size in pixels: 8 px on Pose2Sim's full 1920-row videos dropped good views and made
 # the reference disagree with every labelling in 20 of 100 frames; 32 px did not).
 THRESHOLD_IMAGE_SIDE_PX = 480
+# The consistent reference keeps a joint only where this many views reproject within the gate:
+# CONSISTENCY_PX per THRESHOLD_IMAGE_SIDE_PX of the image (20 px on Pose2Sim's 1920-row videos).
+# Two views always agree with the point triangulated from them; a third that agrees too makes
+# a joint that the detector did not contradict itself on, whichever views a labelling chose.
+CONSISTENCY_PX = 5.0
+MIN_AGREEING_VIEWS = 3
 # Image sizes this close are one image whose encoder added or cropped padding (Pose2Sim's demo:
 # a 1088-wide calibration, 1080-wide videos): the intrinsics hold as they are.
 _PADDING_FRACTION = 0.02
@@ -82,6 +91,24 @@ class TriangulatedReference:
     def valid(self) -> np.ndarray:
         """(F, J) bool: the joints that were triangulated."""
         return np.isfinite(self.world).all(axis=-1)
+
+    def agreeing_views(self, gate_px: float) -> np.ndarray:
+        """(F, J) how many cameras' detections reproject within ``gate_px`` of each joint."""
+        return (np.nan_to_num(self.reprojection_px, nan=np.inf) <= gate_px).sum(axis=0)
+
+    def consistent(self, gate_px: float, min_views: int = MIN_AGREEING_VIEWS) -> np.ndarray:
+        """(F, J) bool: the joints triangulated where at least ``min_views`` views agree within
+        ``gate_px`` (see :data:`CONSISTENCY_PX`)."""
+        return self.valid & (self.agreeing_views(gate_px) >= min_views)
+
+    def disagreement_px(self) -> np.ndarray:
+        """(F,) each frame's median reprojection error over its detections (NaN without any):
+        how far the detections disagree with the calibration, frame by frame."""
+        errors = self.reprojection_px.transpose(1, 0, 2).reshape(self.world.shape[0], -1)
+        seen = np.isfinite(errors).any(axis=1)
+        median = np.full(self.world.shape[0], np.nan)
+        median[seen] = np.nanmedian(errors[seen], axis=1)
+        return median
 
     def summary(self) -> dict:
         """Plain figures: frames, joints triangulated, reprojection median and 95th percentile
@@ -204,6 +231,13 @@ def threshold_for_images(sizes: list[tuple[int, int]]) -> float:
     DEFAULT_THRESHOLD_PX per THRESHOLD_IMAGE_SIDE_PX of the largest side, never less."""
     largest = max((max(size) for size in sizes), default=THRESHOLD_IMAGE_SIDE_PX)
     return DEFAULT_THRESHOLD_PX * max(1.0, largest / THRESHOLD_IMAGE_SIDE_PX)
+
+
+def consistency_gate_for_images(sizes: list[tuple[int, int]]) -> float:
+    """The consistency gate in pixels for cameras of (width, height) ``sizes``:
+    CONSISTENCY_PX per THRESHOLD_IMAGE_SIDE_PX of the largest side, never less."""
+    largest = max((max(size) for size in sizes), default=THRESHOLD_IMAGE_SIDE_PX)
+    return CONSISTENCY_PX * max(1.0, largest / THRESHOLD_IMAGE_SIDE_PX)
 
 
 def camera_at_image_size(camera: Camera, width: int, height: int) -> Camera:

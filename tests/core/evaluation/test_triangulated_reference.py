@@ -16,6 +16,7 @@ from epipose_core.evaluation.metrics import H36M_LIMB_JOINTS
 from epipose_core.evaluation.reference import (
     LIMB_JOINTS,
     camera_at_image_size,
+    consistency_gate_for_images,
     match_reference_cameras,
     triangulate_reference,
 )
@@ -60,6 +61,25 @@ def test_robust_drops_one_cameras_wrong_detection_that_dlt_averages_in(scene):
     assert robust_error.max() < 1e-4 < 0.02 < dlt_error.min()
     # The dropped view still reprojects badly: the reference says where it disagrees.
     assert robust.reprojection_px[2, :, 13].min() > 80.0
+
+
+def test_the_consistent_reference_keeps_joints_three_views_agree_on(scene):
+    cameras, joints, points2d = scene
+    contradicted = points2d.copy()
+    contradicted[2, :10, 13] += 60.0  # frames 0-9: camera 2's left wrist elsewhere
+    contradicted[[0, 1], :5, 14] += np.array([[40.0, 0.0], [0.0, 40.0]])[:, None]  # two views
+    reference = triangulate_reference(contradicted, cameras)
+    agreeing = reference.agreeing_views(5.0)
+    assert (agreeing[:10, 13] == 3).all() and (agreeing[10:, 13] == 4).all()
+    consistent = reference.consistent(5.0)
+    # one contradicting view of four leaves three that agree; two leave two
+    assert consistent[:, 13].all() and not consistent[:5, 14].any() and consistent[5:, 14].all()
+    assert reference.consistent(5.0, min_views=4)[:10, 13].sum() == 0
+    disagreement = reference.disagreement_px()
+    assert disagreement.shape == (30,) and np.nanmax(disagreement[10:]) < 1e-3
+    # the gate grows with the images: 20 px on 1920-row videos, 5 px up to 480
+    assert consistency_gate_for_images([(1088, 1920)]) == pytest.approx(20.0)
+    assert consistency_gate_for_images([(320, 240)]) == 5.0
 
 
 def test_a_joint_one_camera_sees_is_missing_and_zero_confidence_is_no_detection(scene):
