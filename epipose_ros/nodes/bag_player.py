@@ -135,6 +135,7 @@ class BagPlayer(Node):
 
     @property
     def is_playing(self) -> bool:
+        """Whether :meth:`play` is running (in this thread or the player's own)."""
         return self._playing.locked()
 
     def play(self) -> int:
@@ -178,6 +179,7 @@ class BagPlayer(Node):
         return not self._thread.is_alive()
 
     def destroy_node(self) -> None:
+        """Stop playing (waiting 2 s at most for the thread), then destroy the node."""
         self.stop()
         self.wait(2.0)
         super().destroy_node()
@@ -273,7 +275,7 @@ def main(args: Sequence[str] | None = None) -> None:
     ``args`` is a whole command line, program name first (``sys.argv`` when None).
     """
     arguments = _parser().parse_args(remove_ros_args(args)[1:])
-    rclpy.init(args=args)
+    rclpy.init(args=None if args is None else list(args))
     player = None
     failure = None
     try:

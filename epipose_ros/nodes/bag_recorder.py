@@ -118,6 +118,7 @@ class BagRecorder(Node):
 
     @property
     def path(self) -> str:
+        """The bag being written."""
         return str(self._writer.path)
 
     @property
@@ -128,6 +129,7 @@ class BagRecorder(Node):
 
     @property
     def message_counts(self) -> dict[str, int]:
+        """Messages written per topic so far."""
         return self._writer.topic_counts
 
     @property
@@ -268,6 +270,7 @@ class BagRecorder(Node):
         )
 
     def destroy_node(self) -> None:
+        """Finish the file (:meth:`close`), then destroy the node."""
         self.close()
         super().destroy_node()
 
@@ -294,7 +297,9 @@ def main(args: Sequence[str] | None = None) -> None:
     # Our own handlers, not rclpy's: rclpy's shut the context down from inside the signal, and
     # the final log lines would then fail to reach /rosout. Here the loop notices the request,
     # the file is finished and logged while the context is still up, and then ROS shuts down.
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(
+        args=None if args is None else list(args), signal_handler_options=SignalHandlerOptions.NO
+    )
     stop = threading.Event()
 
     def request_stop(signal_number: int, frame: FrameType | None) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import threading
 import time
+from functools import partial
 
 import numpy as np
 from rclpy.node import Node
@@ -46,6 +47,12 @@ _COUNTS = (
 )  # fmt: skip
 
 
+def _people_in(item: object) -> int:
+    """How many people one synchronised pose2d item (as ``_on_pose2d`` made it) holds."""
+    assert isinstance(item, tuple)  # the sets carry add_pose's items as they are
+    return len(item[1])
+
+
 class CalibrationNode(Node):
     """The rig's session over DDS: subscriptions, the calibration worker, publishing."""
 
@@ -62,10 +69,9 @@ class CalibrationNode(Node):
         self.counts = dict.fromkeys(_COUNTS, 0)
         for camera in self.cameras:
             self.create_subscription(PointCloud2, f"{camera}/pose2d",
-                                     lambda m, camera=camera: self._on_pose2d(camera, m),
-                                     RESULT_QOS)  # fmt: skip
+                                     partial(self._on_pose2d, camera), RESULT_QOS)  # fmt: skip
             self.create_subscription(CameraInfo, f"{camera}/camera_info",
-                                     lambda m, camera=camera: self._on_camera_info(camera, m),
+                                     partial(self._on_camera_info, camera),
                                      SENSOR_QOS)  # fmt: skip
         self.outputs = RigOutputs(self, self.cameras, self._camera_info, self.rig)
         self.create_service(Trigger, "epipose/recalibrate", self._on_recalibrate)
@@ -141,7 +147,7 @@ class CalibrationNode(Node):
     def _on_set(self, synced: SyncedSet) -> None:
         self.counts["sets"] += 1
         self.counts["partial_sets"] += 0 if synced.complete else 1
-        if any(len(item[1]) > 1 for _, item in synced.members.values()):
+        if any(_people_in(item) > 1 for _, item in synced.members.values()):
             self.counts["multi_person"] += 1
         with self._lock:
             if self.session.should_calibrate():

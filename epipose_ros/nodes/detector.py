@@ -20,6 +20,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
+from functools import partial
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -29,6 +30,7 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 
 from epipose_core.cameras.camera import Camera
 from epipose_core.detectors.backends import (
+    PoseDetector,
     backend_named,
     make_detector,
 )
@@ -53,6 +55,8 @@ _TRUTH_KEPT = 600
 
 
 class DetectorNode(Node):
+    """Detects every camera's people in its images and publishes their 2D poses."""
+
     def __init__(self, **node_options):
         super().__init__("detector", **node_options)
         self.settings = declare_config(self, DetectorNodeSettings)
@@ -69,7 +73,7 @@ class DetectorNode(Node):
         self._rejections = RejectionLog(self.get_logger())
         self._rejected_images = dict.fromkeys(self.cameras, 0)
         self._camera_info: dict[str, CameraInfo] = {}
-        self._detectors: dict[str, object] = {}
+        self._detectors: dict[str, PoseDetector] = {}
         self._truth: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._arrivals = threading.Condition()
         self._reference_poses: list[tuple[np.ndarray, np.ndarray]] | None = None
@@ -82,13 +86,13 @@ class DetectorNode(Node):
             self.create_subscription(
                 images.message_type,
                 f"{camera}/{images.topic_suffix}",
-                lambda message, camera=camera: self._on_image(camera, message),
+                partial(self._on_image, camera),
                 images.qos,
             )
             self.create_subscription(
                 CameraInfo,
                 f"{camera}/camera_info",
-                lambda message, camera=camera: self._on_camera_info(camera, message),
+                partial(self._on_camera_info, camera),
                 SENSOR_QOS,
             )
             self._pose_publishers[camera] = self.create_publisher(
@@ -222,7 +226,7 @@ class DetectorNode(Node):
         )
         self._published[camera] += 1
 
-    def _detector(self, camera: str, info: CameraInfo | None):
+    def _detector(self, camera: str, info: CameraInfo | None) -> PoseDetector:
         if camera not in self._detectors:
             true_camera = self._true_camera(camera) if self._backend.needs_truth else None
             index = self.cameras.index(camera)
@@ -240,25 +244,28 @@ class DetectorNode(Node):
                 lambda: camera in self._camera_info and self._reference_by_frame is not None,
                 _TRUTH_WAIT_S,
             )
-        info = self._camera_info.get(camera)
-        if info is None or (self._reference_by_frame is None and self._reference_poses is None):
+            info = self._camera_info.get(camera)
+            # Read under the lock: the callbacks replace them from another thread.
+            by_frame, poses = self._reference_by_frame, self._reference_poses
+        if info is None or (by_frame is None and poses is None):
             raise ValueError(
                 f"the {self.backend} backend needs camera_info and the reference rig "
                 "(epipose/reference_tf or epipose/reference_extrinsics)"
             )
         frame = conversions.camera_frame(camera, info)
-        if self._reference_by_frame is not None:
-            if frame not in self._reference_by_frame:
+        if by_frame is not None:
+            if frame not in by_frame:
                 raise ValueError(
                     f"epipose/reference_tf has no frame {frame!r} for {camera}; it has "
-                    f"{sorted(self._reference_by_frame)}"
+                    f"{sorted(by_frame)}"
                 )
-            R, t = self._reference_by_frame[frame]
+            R, t = by_frame[frame]
         else:
+            assert poses is not None  # checked with by_frame above
             index = self.cameras.index(camera)
-            if index >= len(self._reference_poses):
+            if index >= len(poses):
                 raise ValueError(
-                    f"epipose/reference_extrinsics has {len(self._reference_poses)} poses, "
+                    f"epipose/reference_extrinsics has {len(poses)} poses, "
                     f"none for camera {index} ({camera})"
                 )
             self.get_logger().warning(
@@ -266,7 +273,7 @@ class DetectorNode(Node):
                 "taken in the order of parameter 'cameras'",
                 once=True,
             )
-            R, t = self._reference_poses[index]
+            R, t = poses[index]
         intrinsics = conversions.camera_info_to_camera(info, camera)
         return Camera(intrinsics.K, intrinsics.dist, R, t, info.width, info.height)
 
@@ -331,6 +338,7 @@ class DetectorNode(Node):
         }
 
     def destroy_node(self) -> None:
+        """Stop the worker (5 s at most), free the detectors, then destroy the node."""
         self._queue.close()
         self._worker.join(timeout=5)
         for detector in self._detectors.values():
@@ -339,6 +347,7 @@ class DetectorNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
+    """``ros2 run epipose_ros detector_node``."""
     spin_node(DetectorNode, args)
 
 

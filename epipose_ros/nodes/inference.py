@@ -46,10 +46,17 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from epipose_core.cameras.camera import Camera
-from epipose_core.models import CheckpointError, lifter_inputs, load_checkpoint, normalise_image
+from epipose_core.models import (
+    CheckpointError,
+    ModelConfig,
+    MonocularModel,
+    lifter_inputs,
+    load_checkpoint,
+    normalise_image,
+)
 from epipose_core.models.export import OnnxPredictor, load_onnx
 from epipose_core.models.frozen import FrozenModel, freeze_for_inference
-from epipose_core.models.refinement import load_refinement, refine
+from epipose_core.models.refinement import RefinementNet, load_refinement, refine
 from epipose_core.models.settings import InferenceSettings
 from epipose_core.people.one_person import N_H36M
 from epipose_core.training.targets import (
@@ -84,6 +91,10 @@ _SKIP_CAUSES = {
 }
 
 
+# What the node serves: an ``epipose export`` file, or a torch checkpoint frozen or eager.
+_Model = OnnxPredictor | FrozenModel | MonocularModel
+
+
 class _Person(NamedTuple):
     """One person of a frame's pose2d, on the way to the model: keypoints (17, 2) in image
     pixels, their (17,) confidences and the crop around them."""
@@ -103,6 +114,8 @@ class _SkippedFrameError(Exception):
 
 
 class InferenceNode(Node):
+    """Runs the monocular model on one camera and publishes its people's 3D skeletons."""
+
     def __init__(self, **node_options):
         super().__init__("inference", **node_options)
         self.settings = declare_config(self, InferenceSettings)
@@ -120,7 +133,8 @@ class InferenceNode(Node):
         diagnostics_period = declare_diagnostics_period(self)
         self._rejections = RejectionLog(self.get_logger())
         self._model_lock = threading.Lock()
-        self._model, self._loaded_mtime = None, None
+        self._model: _Model | None = None
+        self._loaded_mtime: int | None = None
         self._load_error = f"{self.checkpoint}: not loaded yet"
         self.reloads, self.published, self.errors = 0, 0, 0
         self.people_published = 0  # pose3d rows, over the ``published`` frames
@@ -128,21 +142,16 @@ class InferenceNode(Node):
         self._forward_s = 0.0  # model time over the published frames, for diagnostics
         self._reload_period_s = period
         self._queue: DropOldestQueue = DropOldestQueue(2)
-        self._refinement = None
-        self._ready = threading.Event()
-        self._worker = threading.Thread(
-            target=self._work, args=(refinement,), name="inference", daemon=True
-        )
-        self._worker.start()
-        self._ready.wait()
-        if self._model is None:
+        self._refinement: RefinementNet | None = None
+        model = self._start_worker(refinement)
+        if model is None:
             raise ValueError(f"cannot start: {self._load_error}")
         # The last good camera_info and its Camera, replaced as one (the worker reads both).
         self._intrinsics: tuple[CameraInfo, Camera] | None = None
         # stamp -> (points (P, K, 2), confidence (P, K), track ids (P,)) of the pose2d
         self._poses: OrderedDict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
         self._poses_ready = threading.Condition()
-        self.kind = self._model.kind  # a reload of the other kind is refused
+        self.kind = model.kind  # a reload of the other kind is refused
         if self.kind == "image":
             self.create_subscription(
                 images.message_type,
@@ -161,6 +170,16 @@ class InferenceNode(Node):
 
     # ------------------------------------------------------------ model
 
+    def _start_worker(self, refinement: str) -> _Model | None:
+        """Start the worker and wait for its first load: the model, or None if it failed."""
+        self._ready = threading.Event()
+        self._worker = threading.Thread(
+            target=self._work, args=(refinement,), name="inference", daemon=True
+        )
+        self._worker.start()
+        self._ready.wait()
+        return self._model
+
     def _load_if_newer(self) -> None:
         try:
             mtime = self.checkpoint.stat().st_mtime_ns
@@ -169,6 +188,7 @@ class InferenceNode(Node):
             return
         if mtime == self._loaded_mtime:
             return
+        model: _Model
         try:
             if self.backend == "onnxruntime":
                 model = load_onnx(self.checkpoint, device=self.device)
@@ -313,6 +333,7 @@ class InferenceNode(Node):
         info, camera = self._intrinsics
         with self._model_lock:
             model = self._model
+        assert model is not None  # the worker runs only once a model loaded; none unloads it
         if model.kind == "image":
             message_header = message.header
             points, confidence, ids = self._pose_for(conversions.stamp_to_ns(message_header.stamp))
@@ -320,7 +341,8 @@ class InferenceNode(Node):
             message_header, points, confidence, ids = message
         if points.shape[0] == 0:
             raise _SkippedFrameError("nobody")
-        size = model.config.input_size if model.kind == "image" else 1.0
+        # The lifter reads its keypoints in crop units: a crop of one unit's side.
+        size = model.config.input_size if isinstance(model.config, ModelConfig) else 1
         people: list[_Person] = []  # in track-id order
         for row in np.argsort(ids, kind="stable"):
             keypoints, keypoint_confidence = points[row, :N_H36M], confidence[row, :N_H36M]
@@ -363,8 +385,11 @@ class InferenceNode(Node):
         self.published += 1
         self.people_published += len(joints)
 
-    def _forward(self, model, message, info: CameraInfo, people: list[_Person]) -> np.ndarray:
+    def _forward(
+        self, model: _Model, message, info: CameraInfo, people: list[_Person]
+    ) -> np.ndarray:
         """(P, 17, 3) the model's targets for the frame's P people in one batched forward."""
+        batch: tuple[np.ndarray, ...]
         if model.kind == "image":
             pixels = conversions.image_message_to_array(message, info, self._max_pixels)
             crops = [normalise_image(crop_image(pixels, person.crop)) for person in people]
@@ -409,12 +434,14 @@ class InferenceNode(Node):
         )
 
     def destroy_node(self) -> None:
+        """Stop the worker (5 s at most), then destroy the node."""
         self._queue.close()
         self._worker.join(timeout=5)
         super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> None:
+    """``ros2 run epipose_ros inference_node``."""
     spin_node(InferenceNode, args)
 
 

@@ -27,7 +27,8 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
-from typing import NamedTuple
+from functools import partial
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -90,6 +91,8 @@ class _Cropped(NamedTuple):
 
 
 class TrainerNode(Node):
+    """Pairs images, 2D poses and pseudo-labels into samples and trains the monocular model."""
+
     def __init__(self, **node_options):
         super().__init__("trainer", **node_options)
         self.settings = declare_config(self, TrainerSettings)
@@ -110,7 +113,7 @@ class TrainerNode(Node):
         self.trainer: OnlineTrainer | LifterTrainer | None = None  # made in _train's thread
         self._ready = threading.Event()
         self._start_error: Exception | None = None
-        self._pending = {
+        self._pending: dict[str, dict[str, OrderedDict[int, Any]]] = {
             # "uncropped": image, pose2d and label in, camera_info not yet
             camera: {
                 kind: OrderedDict() for kind in ("image", "pose", "label", "crop", "uncropped")
@@ -134,30 +137,42 @@ class TrainerNode(Node):
             self.create_subscription(
                 images.message_type,
                 f"{camera}/{images.topic_suffix}",
-                lambda m, c=camera: self._arrive(c, "image", m),
+                partial(self._arrive, camera, "image"),
                 images.qos,
             )
             self.create_subscription(
                 PointCloud2,
                 f"{camera}/pose2d",
-                lambda m, c=camera: self._arrive(c, "pose", m),
+                partial(self._arrive, camera, "pose"),
                 RESULT_QOS,
             )
             self.create_subscription(
                 PointCloud2,
                 f"{camera}/pose3d_label",
-                lambda m, c=camera: self._arrive(c, "label", m),
+                partial(self._arrive, camera, "label"),
                 RESULT_QOS,
             )
             self.create_subscription(
                 CameraInfo,
                 f"{camera}/camera_info",
-                lambda m, c=camera: self._on_camera_info(c, m),
+                partial(self._on_camera_info, camera),
                 SENSOR_QOS,
             )
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_service(Trigger, "epipose/save_checkpoint", self._on_save)
         self.create_timer(diagnostics_period, self._publish_diagnostics)
+        error = self._start_worker(device)
+        if error is not None:
+            super().destroy_node()
+            raise error
+        self.get_logger().info(
+            f"{len(self.store)} samples in {self.settings.dataset_dir}; "
+            f"training from step {self._made_trainer.step_count}"
+        )
+
+    def _start_worker(self, device: str) -> Exception | None:
+        """Start the training thread and wait until it has made its trainer: None, or why it
+        could not."""
         self._worker = threading.Thread(
             target=self._train,
             args=(self.settings.run_dir, self.settings.batch_size, device),
@@ -166,13 +181,7 @@ class TrainerNode(Node):
         )
         self._worker.start()
         self._ready.wait()
-        if self._start_error is not None:
-            super().destroy_node()
-            raise self._start_error
-        self.get_logger().info(
-            f"{len(self.store)} samples in {self.settings.dataset_dir}; "
-            f"training from step {self.trainer.step_count}"
-        )
+        return self._start_error
 
     # ------------------------------------------------------------ pairing
 
@@ -284,11 +293,12 @@ class TrainerNode(Node):
         keypoints, confidence = points2d[:, :N_H36M], confidence2d[:, :N_H36M]
         size = self._config.input_size
         crops = [crop_around(*person, size) for person in zip(keypoints, confidence)]
-        pixels = None
+        crop_pixels: list[np.ndarray | None] = [None] * len(crops)
         if any(crop is not None for crop in crops):  # nobody to crop: the image is not decoded
             pixels = conversions.image_message_to_array(image, info, self._max_pixels)
+            crop_pixels = [None if crop is None else crop_image(pixels, crop) for crop in crops]
         return _Cropped(
-            [None if crop is None else crop_image(pixels, crop) for crop in crops],
+            crop_pixels,
             keypoints,
             confidence,
             conversions.camera_info_to_camera(info, camera),
@@ -362,6 +372,12 @@ class TrainerNode(Node):
         return SetParametersResult(successful=True)
 
     @property
+    def _made_trainer(self) -> OnlineTrainer | LifterTrainer:
+        """The worker's trainer: __init__ returns only once the worker has made it."""
+        assert self.trainer is not None
+        return self.trainer
+
+    @property
     def done(self) -> bool:
         """Whether ``max_steps`` are trained and their checkpoint written."""
         return self._done.is_set()
@@ -369,6 +385,8 @@ class TrainerNode(Node):
     def _train(self, run: str, batch_size: int, device: str) -> None:
         # The model is made (and resumed) in this thread: once another thread had run a torch
         # op, torch ran this thread's work on one core of two (measured for the inference node).
+        trainer: OnlineTrainer | LifterTrainer
+        lifting: StoreSamples | None
         try:
             if self.model_kind == "lifter":
                 # The lifter's matrices are small: one thread does a step as fast as two on a
@@ -377,10 +395,10 @@ class TrainerNode(Node):
                 torch.set_num_threads(1)
                 # with a step budget the rate decays over it (cosine), else it stays constant
                 budget = self.max_steps or None
-                self.trainer = LifterTrainer(run, device=device, total_steps=budget)
+                trainer = LifterTrainer(run, device=device, total_steps=budget)
                 lifting = StoreSamples(self.store, self._config.input_size)
             else:
-                self.trainer = OnlineTrainer(
+                trainer = OnlineTrainer(
                     self.store,
                     run,
                     self._config,
@@ -389,6 +407,7 @@ class TrainerNode(Node):
                     init_checkpoint=self.settings.init_checkpoint or None,
                 )
                 lifting = None
+            self.trainer = trainer
         except Exception as error:  # reported by __init__: the node does not start
             self._start_error = error
             return
@@ -396,7 +415,7 @@ class TrainerNode(Node):
             self._ready.set()
         last_save = time.monotonic()
         while not self._stop.is_set():
-            if self.max_steps and self.trainer.step_count >= self.max_steps:
+            if self.max_steps and trainer.step_count >= self.max_steps:
                 if not self._done.is_set() or self._save_requested.is_set():
                     self._save()
                 if not self._done.is_set():
@@ -405,7 +424,7 @@ class TrainerNode(Node):
                 self._stop.wait(0.5)
                 continue
             if not self.training_enabled or len(self.store) < max(
-                self.min_samples, self.trainer.min_samples
+                self.min_samples, trainer.min_samples
             ):
                 self.idle_passes += 1
                 self._stop.wait(0.5)
@@ -413,8 +432,9 @@ class TrainerNode(Node):
             try:
                 grown = lifting.refresh() if lifting is not None else None
                 if grown is not None:
-                    self.trainer.set_samples(grown)
-                self.trainer.step()
+                    assert isinstance(trainer, LifterTrainer)  # made with the lifting samples
+                    trainer.set_samples(grown)
+                trainer.step()
             except Exception as error:
                 self.errors += 1
                 self.get_logger().error(f"training step failed: {error}", throttle_duration_sec=5)
@@ -429,19 +449,21 @@ class TrainerNode(Node):
 
     def _save(self) -> None:
         self._save_requested.clear()
+        trainer = self._made_trainer
         try:
-            self.trainer.save()
+            trainer.save()
         except (CheckpointError, OSError) as error:  # the last good checkpoint stays
             self.errors += 1
             self.get_logger().error(f"checkpoint not written: {error}")
             return
         self.checkpoints += 1
-        self.get_logger().info(f"checkpoint at step {self.trainer.step_count}")
+        self.get_logger().info(f"checkpoint at step {trainer.step_count}")
 
     def _on_save(self, request, response):
         self._save_requested.set()
         response.success = True
-        response.message = f"a checkpoint will be written after step {self.trainer.step_count}"
+        step = self._made_trainer.step_count
+        response.message = f"a checkpoint will be written after step {step}"
         return response
 
     def _training_state(self) -> str:
@@ -450,7 +472,7 @@ class TrainerNode(Node):
         return "training" if self.training_enabled else "collecting"
 
     def _publish_diagnostics(self) -> None:
-        trainer = self.trainer
+        trainer = self._made_trainer
         level = DiagnosticStatus.OK if self.errors == 0 else DiagnosticStatus.WARN
         values = {
             "state": self._training_state(),
@@ -483,12 +505,15 @@ class TrainerNode(Node):
         )
 
     def destroy_node(self) -> None:
+        """Stop training (waiting 30 s at most for the step under way), then destroy the
+        node."""
         self._stop.set()
         self._worker.join(timeout=30)
         super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> None:
+    """``ros2 run epipose_ros trainer_node``."""
     spin_node(TrainerNode, args)
 
 
