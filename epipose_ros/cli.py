@@ -155,9 +155,11 @@ def _calibrate(arguments: argparse.Namespace) -> int:
     print(result.summary())
     if rig.reference is not None:
         report = rotation_report(result.cameras, rig.reference)
+        pairs = report["pairs"]
+        assert isinstance(pairs, dict)  # rotation_report's {'<name>-<name>': error}
         print(
             f"against the bag's reference: median {report['median_deg']:.2f} deg, "
-            f"max {report['max_deg']:.2f} deg over {len(report['pairs'])} pairs"
+            f"max {report['max_deg']:.2f} deg over {len(pairs)} pairs"
         )
     save_calibration(arguments.out, result.cameras, scale=result.scale)  # the file says its units
     print(f"wrote {arguments.out}")
@@ -341,6 +343,7 @@ def _add_bag_commands(commands) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``epipose`` command line: one subcommand per verb, each with its handler."""
     from epipose_core.detectors.backends import BACKENDS  # numpy: imported when a command runs
 
     parser = argparse.ArgumentParser(
@@ -539,6 +542,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one ``epipose`` command (``sys.argv`` when ``argv`` is None); its exit status, 2
+    for an error it reports."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:2] in (["bag", "play"], ["bag", "record"]):
         # These hand their whole command line (options first, ROS arguments included) to the

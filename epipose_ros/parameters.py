@@ -15,6 +15,7 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import yaml
 from rcl_interfaces.msg import (
@@ -46,6 +47,11 @@ __all__ = [
     "overrides",
     "params_file_value",
 ]
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+_Settings = TypeVar("_Settings", bound="DataclassInstance")
 
 # 8K UHD is 33 MP; a compressed image that declares more is refused before it is decoded.
 DEFAULT_MAX_IMAGE_PIXELS = 40_000_000
@@ -125,18 +131,21 @@ def declare_choice(
 _ARRAY_TYPES = {"string": Parameter.Type.STRING_ARRAY, "double": Parameter.Type.DOUBLE_ARRAY}
 
 
-def declare_config(node: Node, config_class: type):
+def declare_config(node: Node, config_class: type[_Settings]) -> _Settings:
     """Declare every field of a settings dataclass (``epipose_core.settings.setting``) as a
     parameter, with its description, range or choices, and build the dataclass from the
     values; the dataclass's own checks then run on them."""
-    values = {}
+    values: dict[str, Any] = {}
     for field in dataclasses.fields(config_class):
         spec = parameter_spec(field)
         if spec is None:
             continue
-        default = (
-            field.default if field.default is not dataclasses.MISSING else field.default_factory()
-        )
+        if field.default is not dataclasses.MISSING:
+            default = field.default
+        else:
+            # setting() gives every field a default or, for a list, a default factory.
+            assert field.default_factory is not dataclasses.MISSING, field.name
+            default = field.default_factory()
         if spec.choices is not None:
             value = declare_choice(node, spec.name, default, spec.choices, spec.description,
                                    read_only=not spec.writable)  # fmt: skip

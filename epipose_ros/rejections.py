@@ -103,6 +103,7 @@ class RejectionLog:
 
     @property
     def total(self) -> int:
+        """Messages rejected, all causes."""
         with self._lock:
             return sum(self._counts.values())
 

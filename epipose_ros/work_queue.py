@@ -87,16 +87,20 @@ class FairQueues(Generic[Key, Item]):
         return self._closed or any(self._queues.values())
 
     def close(self) -> None:
+        """Wake every waiting :meth:`get`: from now on it returns None once the queues are
+        empty."""
         with self._condition:
             self._closed = True
             self._condition.notify_all()
 
     @property
     def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
         return self._closed
 
     @property
     def total_dropped(self) -> int:
+        """Items dropped for newer ones, all keys."""
         with self._condition:
             return sum(self.dropped.values())
 
@@ -120,16 +124,20 @@ class DropOldestQueue(Generic[Item]):
         return None if taken is None else taken[1]
 
     def close(self) -> None:
+        """As :meth:`FairQueues.close`."""
         self._queues.close()
 
     @property
     def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
         return self._queues.closed
 
     @property
     def dropped(self) -> int:
+        """Items dropped for newer ones."""
         return self._queues.dropped[None]
 
     @property
     def accepted(self) -> int:
+        """Items put."""
         return self._queues.accepted[None]

@@ -37,6 +37,7 @@ class OfferedQoS:
 
     @classmethod
     def from_qos_profile(cls, profile: QoSProfile) -> OfferedQoS:
+        """The offer a publisher with ``profile`` makes."""
         return cls(
             history=HistoryPolicy(profile.history).short_key,
             depth=int(profile.depth),
@@ -163,6 +164,8 @@ def qos_profiles_from_yaml(text: str) -> tuple[OfferedQoS, ...]:
 def offered_profiles(
     qos: QoSProfile | OfferedQoS | Iterable[QoSProfile | OfferedQoS] | None,
 ) -> tuple[OfferedQoS, ...]:
+    """The offers to record for a topic: one per profile given, or a plain depth-10 publisher's
+    for None."""
     if qos is None:
         # What a plain rclpy publisher with depth 10 offers, stated rather than left empty.
         return (OfferedQoS(),)

@@ -80,10 +80,12 @@ class BagReader:
 
     @property
     def profile(self) -> str:
+        """The MCAP header's profile ('ros2' for a rosbag2 bag)."""
         return self.header.profile
 
     @property
     def library(self) -> str:
+        """The MCAP header's library: what wrote the file."""
         return self.header.library
 
     def topics(self) -> list[TopicInfo]:
@@ -92,6 +94,7 @@ class BagReader:
 
     @property
     def message_count(self) -> int:
+        """Messages in the bag, over all topics."""
         return sum(self._overview()[2].values())
 
     @property
@@ -391,6 +394,8 @@ def _reason(opcode: int, error: Exception) -> str:
 def topic_infos(
     channels: dict[int, Channel], schemas: dict[int, Schema], counts: dict[int, int]
 ) -> list[TopicInfo]:
+    """One TopicInfo per channel, in channel id order, from the records by id and the message
+    counts per channel id."""
     return [
         TopicInfo(
             name=channel.topic,

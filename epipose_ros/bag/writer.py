@@ -105,7 +105,10 @@ class BagWriter:
         self.path = Path(path)
         self._sink = _DirectSink(self.path)
         self._writer = McapWriter(
-            self._sink, chunk_size=chunk_size, compression=compressions[compression]
+            # mcap asks for IO[Any] but calls only write, tell, flush and close; the sink has them.
+            self._sink,  # type: ignore[arg-type]
+            chunk_size=chunk_size,
+            compression=compressions[compression],
         )
         self._writer.start(profile="ros2", library=_library())
         self._lock = threading.Lock()
@@ -130,6 +133,7 @@ class BagWriter:
 
     @property
     def closed(self) -> bool:
+        """Whether :meth:`close` has been called; nothing more can be written."""
         return self._closed
 
     @property

@@ -92,6 +92,8 @@ def camera_info_to_camera(message: CameraInfo, name: str) -> Camera:
 
 
 def camera_to_camera_info(camera: Camera, message_header: Header) -> CameraInfo:
+    """A camera's intrinsics as a CameraInfo: plumb_bob for up to 5 distortion coefficients,
+    rational_polynomial for more; P is K with a zero fourth column (a monocular camera)."""
     distortion = list(camera.dist) + [0.0] * max(0, 5 - camera.dist.size)
     projection = np.hstack([camera.K, np.zeros((3, 1))])
     return CameraInfo(

@@ -10,6 +10,7 @@ from .errors import MessageError
 
 
 def stamp_to_ns(stamp: Time) -> int:
+    """A builtin_interfaces/Time in nanoseconds (unchecked: see :func:`message_stamp_ns`)."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
@@ -26,14 +27,17 @@ def message_stamp_ns(message_header: Header) -> int:
 
 
 def ns_to_stamp(nanoseconds: int) -> Time:
+    """Nanoseconds as a builtin_interfaces/Time."""
     return Time(sec=int(nanoseconds // 1_000_000_000), nanosec=int(nanoseconds % 1_000_000_000))
 
 
 def header(stamp_ns: int, frame_id: str) -> Header:
+    """A std_msgs/Header with this stamp and frame."""
     return Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)
 
 
 def optical_frame(camera_name: str) -> str:
+    """The optical frame a camera gets by name, ``<cam>_optical_frame``."""
     return f"{camera_name}_optical_frame"
 
 
