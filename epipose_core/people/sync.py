@@ -34,11 +34,13 @@ Semantics (``slop`` is ``slop_ns``, ``timeout`` is ``timeout_ns``):
   real jump of the rig's clock is accepted as soon as messages from ``min(2, len(sources))``
   sources agree on it (each within ``max_lead_ns`` of the other's rejected stamp); before
   another source has been heard there is nothing to compare with, and every stamp is taken.
-- With ``jump_back_ns`` set, a message stamped more than that before its source's newest is a
-  jump back in time (a looped or replayed bag, a restarted simulation): the synchroniser
-  flushes, forgets every stamp (:meth:`ApproximateTimeSync.reset`), counts it in
-  ``time_jumps`` and takes the message, instead of refusing the rest of the recording as out
-  of order.
+- With ``jump_back_ns`` set, a message stamped more than that before its source's newest is
+  refused as out of order, and remembered: once a second message confirms the jump (another
+  source's, or the same source's next, within ``jump_back_ns`` of it), time went back (a looped
+  or replayed bag, a restarted simulation). The synchroniser then flushes, forgets every stamp
+  (:meth:`ApproximateTimeSync.reset`), counts it in ``time_jumps`` and takes the confirming
+  message, instead of refusing the rest of the recording. One stray stamp in the past moves
+  nothing.
 
 Choosing the parameters: ``slop`` must cover the spread of one frame's stamps (about twice the
 jitter's amplitude) and stay below half the shortest frame period, so that neighbouring frames
@@ -215,6 +217,9 @@ class ApproximateTimeSync:
         # Per source, the stamp of its latest message rejected as implausible: a second source
         # near it confirms a jump of the rig's clock.
         self._implausible: list[int | None] = [None] * len(self.sources)
+        # Per source, the stamp of its latest message far behind its newest (jump_back_ns): a
+        # second message near it confirms that time went back.
+        self._jumped_back: list[int | None] = [None] * len(self.sources)
         self._newest_accepted: int | None = None
         # Sources never heard from count as silent since the first stamp, so that a camera that
         # never comes up can be presumed stopped too.
@@ -252,7 +257,7 @@ class ApproximateTimeSync:
 
         newest = self._newest[index]
         if newest is not None and stamp <= newest:
-            if self.jump_back_ns is not None and newest - stamp > self.jump_back_ns:
+            if self._confirms_jump_back(index, stamp, newest):
                 statistics.time_jumps += 1
                 statistics.received -= 1  # counted again below, as the new time's first
                 return self.reset() + self.add(source, stamp, item)
@@ -284,6 +289,21 @@ class ApproximateTimeSync:
         if self._first_accepted is None:
             self._first_accepted = stamp
         return self._decide(force=False)
+
+    def _confirms_jump_back(self, index: int, stamp: int, newest: int) -> bool:
+        """Whether ``stamp``, far behind its source's ``newest``, confirms an earlier far-back
+        stamp (another source's, or this source's own before it); remembers it otherwise."""
+        window = self.jump_back_ns
+        if window is None or newest - stamp <= window:
+            return False
+        confirmed = any(
+            jumped is not None
+            and abs(stamp - jumped) <= window
+            and (position != index or stamp > jumped)
+            for position, jumped in enumerate(self._jumped_back)
+        )
+        self._jumped_back[index] = stamp
+        return confirmed
 
     def _implausible_lead(self, index: int, stamp: int, max_lead_ns: int) -> bool:
         """Whether ``stamp`` leads every other source by more than ``max_lead_ns`` with no

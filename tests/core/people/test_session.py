@@ -50,10 +50,13 @@ def test_a_stamp_far_in_the_future_does_not_hold_the_camera_out_for_good():
     session = RigSession(["cam0", "cam1"], LabelingOptions(min_frames=3, max_frames=10),
                          {**SYNC, "jump_back_ns": 1000 * MS}, 10)  # fmt: skip
     session.add_pose("cam0", _item(10**15))
-    for frame in range(4):
-        for camera in ("cam0", "cam1"):
-            _, refused = session.add_pose(camera, _item(frame * PERIOD))
-            assert refused is None
+    refusals = [
+        session.add_pose(camera, _item(frame * PERIOD))[1]
+        for frame in range(4)
+        for camera in ("cam0", "cam1")
+    ]
+    # cam0's first valid stamp is refused, its second confirms that time went back
+    assert refusals == ["out_of_order"] + [None] * 7
     # the valid stamps started the synchroniser and the tracks over, and count again
     assert session.sync.statistics.time_jumps == 1
     assert session.history.last_stamp(0) == 3 * PERIOD and session.ready()

@@ -443,11 +443,34 @@ def test_a_jump_back_in_time_starts_over_instead_of_refusing_the_rest():
                 old_sets += refused.add(source, stamp + (source == "b"), (source, stamp))
     sets += sync.flush()
     old_sets += refused.flush()
-    assert [s.stamp_ns for s in sets] == stamps * 2
-    assert sync.statistics.time_jumps == 1 and sync.statistics.rejected_out_of_order == 0
+    # a's first stamp of the second pass is refused, b's confirms the jump: one frame lost
+    assert [s.stamp_ns for s in sets] == stamps + stamps[1:]
+    assert sync.statistics.time_jumps == 1 and sync.statistics.rejected_out_of_order == 1
     # without it, the second pass is refused as out of order
     assert [s.stamp_ns for s in old_sets] == stamps
     assert refused.statistics.rejected_out_of_order == 6
+
+
+def test_one_stray_stamp_in_the_past_moves_nothing():
+    sync = ApproximateTimeSync(["a", "b"], slop_ns=10, min_sources=2, jump_back_ns=1_000)
+    sets = []
+    for stamp in (10_000, 12_000):
+        sets += sync.add("a", stamp, "a") + sync.add("b", stamp + 1, "b")
+    sets += sync.add("a", 5, "a")  # a bogus stamp from 1970
+    assert sync.last_rejection == "out_of_order"
+    for stamp in (14_000, 16_000):
+        sets += sync.add("a", stamp, "a") + sync.add("b", stamp + 1, "b")
+    sets += sync.flush()
+    assert [s.stamp_ns for s in sets] == [10_000, 12_000, 14_000, 16_000]
+    assert sync.statistics.time_jumps == 0
+
+
+def test_one_source_confirms_its_own_jump_back_with_its_next_stamp():
+    sync = ApproximateTimeSync(["a"], slop_ns=10, min_sources=1, jump_back_ns=1_000)
+    sync.add("a", 50_000, "old")
+    assert sync.add("a", 100, "new") == [] and sync.last_rejection == "out_of_order"
+    sets = sync.add("a", 200, "new") + sync.flush()
+    assert [s.stamp_ns for s in sets] == [200] and sync.statistics.time_jumps == 1
 
 
 def test_a_small_step_back_is_still_out_of_order():

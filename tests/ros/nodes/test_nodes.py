@@ -129,7 +129,8 @@ def test_calibration_node_self_calibrates_labels_backlog_and_recalibrates(ros, s
 
 def test_a_replayed_recording_keeps_its_labels_coming(ros, scene, tmp_path):
     """The same 40 frames played twice (ros2 bag play --loop): the second pass's stamps jump back
-    40 frames, and the node starts its synchroniser over instead of refusing them."""
+    40 frames, and once a second camera confirms the jump the node starts its synchroniser over
+    instead of refusing the rest."""
     known = tmp_path / "known.json"
     save_calibration(known, [c for c in scene.cameras])
     node = _calibration_node(ros, extrinsics_file=str(known), publish_markers=False)
@@ -143,8 +144,10 @@ def test_a_replayed_recording_keeps_its_labels_coming(ros, scene, tmp_path):
     # every frame of both passes is labelled in every camera (allowing for a set lost where
     # the cameras' first stamps of the second pass meet the first pass's last)
     assert wait_for(lambda: min(len(labels) for labels in source.labels.values()) >= 78)
-    assert node.counts["sets"] >= 78 and node.session.sync.statistics.time_jumps >= 1
-    assert node.session.sync.statistics.rejected_out_of_order == 0
+    statistics = node.session.sync.statistics
+    assert node.counts["sets"] >= 78 and statistics.time_jumps == 1
+    # the second pass's first pose2d waits for a second one to confirm the jump
+    assert statistics.rejected_out_of_order == 1
     stamps = [conversions.stamp_to_ns(label.header.stamp) for label in source.labels["cam1"]]
     assert stamps.count(STAMP0 + 10 * PERIOD) == 2  # frame 10 labelled in both passes
 
