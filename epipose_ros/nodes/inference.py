@@ -40,7 +40,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from visualization_msgs.msg import MarkerArray
@@ -68,6 +68,7 @@ from epipose_core.training.targets import (
 )
 
 from .. import conversions
+from ..diagnostics import publish_status
 from ..parameters import (
     declare_config,
     declare_device,
@@ -409,7 +410,6 @@ class InferenceNode(Node):
             return model(*tensors).cpu().numpy().astype(float)
 
     def _publish_diagnostics(self) -> None:
-        level = DiagnosticStatus.OK if self.errors == 0 else DiagnosticStatus.WARN
         values = {
             "published": self.published,
             "published_people": self.people_published,
@@ -423,14 +423,13 @@ class InferenceNode(Node):
             "checkpoint": str(self.checkpoint),
             "forward_ms": round(1000 * self._forward_s / max(1, self.published), 2),
         }
-        self._diagnostics.publish(
-            conversions.diagnostic_array(
-                self.get_clock().now().nanoseconds,
-                f"epipose/inference/{self.camera}",
-                level,
-                f"{self.published} skeletons",
-                values,
-            )
+        publish_status(
+            self,
+            self._diagnostics,
+            f"epipose/inference/{self.camera}",
+            f"{self.published} skeletons",
+            values,
+            warn=self.errors > 0,
         )
 
     def destroy_node(self) -> None:

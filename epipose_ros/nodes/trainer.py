@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -50,6 +50,7 @@ from epipose_core.training.settings import RUNTIME_SETTINGS, TrainerSettings
 from epipose_core.training.targets import crop_around, crop_image
 
 from .. import conversions
+from ..diagnostics import publish_status
 from ..parameters import (
     declare_config,
     declare_device,
@@ -473,7 +474,6 @@ class TrainerNode(Node):
 
     def _publish_diagnostics(self) -> None:
         trainer = self._made_trainer
-        level = DiagnosticStatus.OK if self.errors == 0 else DiagnosticStatus.WARN
         values = {
             "state": self._training_state(),
             "step": trainer.step_count,
@@ -494,14 +494,13 @@ class TrainerNode(Node):
             "errors": self.errors,
             **self._rejections.diagnostic_values(),
         }
-        self._diagnostics.publish(
-            conversions.diagnostic_array(
-                self.get_clock().now().nanoseconds,
-                "epipose/trainer",
-                level,
-                f"step {trainer.step_count}, {len(self.store)} samples",
-                values,
-            )
+        publish_status(
+            self,
+            self._diagnostics,
+            "epipose/trainer",
+            f"step {trainer.step_count}, {len(self.store)} samples",
+            values,
+            warn=self.errors > 0,
         )
 
     def destroy_node(self) -> None:
