@@ -3,11 +3,35 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
+from typing import TYPE_CHECKING, TypeVar
 
 from .commands.evaluate_cli import add_evaluation_commands
 from .commands.live import add_live_command
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+_Options = TypeVar("_Options", bound="DataclassInstance")
+
+
+def options_from(
+    options_type: type[_Options], arguments: argparse.Namespace, **explicit: object
+) -> _Options:
+    """An ``options_type`` dataclass from the parsed ``arguments`` by field name.
+
+    A field takes the argument of its name; a field the parser lacks keeps its default. An
+    argument with another name or meaning (``compressed=not arguments.raw``) goes in
+    ``explicit``, which wins over a namesake.
+    """
+    named = {
+        field.name: getattr(arguments, field.name)
+        for field in dataclasses.fields(options_type)
+        if field.init and hasattr(arguments, field.name)
+    }
+    return options_type(**{**named, **explicit})
 
 
 def _demo(arguments: argparse.Namespace) -> int:
@@ -58,16 +82,11 @@ def _milliseconds(text: str) -> tuple[float, ...]:
 def _bag_synth(arguments: argparse.Namespace) -> int:
     from epipose_ros.commands.make_bags import SynthOptions, synthesize_bag
 
-    options = SynthOptions(
-        cameras=arguments.cameras,
-        frames=arguments.frames,
-        fps=arguments.fps,
-        width=arguments.width,
-        height=arguments.height,
+    options = options_from(
+        SynthOptions,
+        arguments,
         compressed=not arguments.raw,
         jpeg_quality=arguments.quality,
-        seed=arguments.seed,
-        people=arguments.people,
         time_offsets_ms=arguments.time_offsets,
     )
     path = synthesize_bag(arguments.out, options)
@@ -108,25 +127,16 @@ def _bag_record(arguments: argparse.Namespace) -> int:
 def _pipeline(arguments: argparse.Namespace) -> int:
     from epipose_ros.commands.pipeline import PipelineOptions, run_pipeline
 
-    options = PipelineOptions(
-        detector=arguments.detector,
-        rate=arguments.rate,
+    options = options_from(
+        PipelineOptions,
+        arguments,
         params_file=arguments.params,
         calibration_file=arguments.calibration_out,
         extrinsics_file=arguments.extrinsics,
         noise_px=arguments.noise,
-        record_images=arguments.record_images,
-        checkpoint=arguments.checkpoint,
         learn=not arguments.no_learn,
         model_kind=arguments.model,
-        train_steps=arguments.train_steps,
-        init_checkpoint=arguments.init_checkpoint,
-        inference_camera=arguments.inference_camera,
-        training_dir=arguments.training_dir,
-        reference_calibration=arguments.reference_calibration,
         **({"protocols": tuple(arguments.joints)} if arguments.joints else {}),
-        eval_dir=arguments.eval_dir,
-        inference_backend=arguments.inference_backend,
     )
     summary = run_pipeline(arguments.bag, arguments.out, options)
     print(summary.text())
@@ -193,17 +203,7 @@ def _train(arguments: argparse.Namespace) -> int:
 
     if arguments.model == "lifter":
         return _train_lifter(arguments)
-    options = TrainingOptions(
-        epochs=arguments.epochs,
-        batch_size=arguments.batch_size,
-        learning_rate=arguments.learning_rate,
-        backbone=arguments.backbone,
-        depth_bins=arguments.depth_bins,
-        targets=arguments.targets,
-        device=arguments.device,
-        workers=arguments.workers,
-        seed=arguments.seed,
-    )
+    options = options_from(TrainingOptions, arguments)
     model = train(arguments.cache, arguments.out, options)
     launch = launch_from_environment()
     if launch.is_main:

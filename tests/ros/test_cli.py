@@ -16,7 +16,7 @@ from repo_paths import TINY
 from epipose_core.cameras.calibration_files import load_calibration, write_epipose_json
 from epipose_core.synthetic import ring_of_cameras
 from epipose_ros.bag import BagReader
-from epipose_ros.cli import build_parser, main
+from epipose_ros.cli import build_parser, main, options_from
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -163,6 +163,16 @@ def test_parser_defaults():
     assert arguments.out == "out/demo"
     convert = build_parser().parse_args(["convert-calibration", "a.json", "b.toml"])
     assert (convert.source, convert.target, convert.units) == ("a.json", "b.toml", "m")
+
+
+def test_options_from_takes_arguments_by_field_name():
+    from epipose_core.training.trainer import TrainingOptions
+
+    arguments = build_parser().parse_args(["train", "cache", "--out", "run", "--epochs", "3"])
+    options = options_from(TrainingOptions, arguments, seed=7)
+    assert (options.epochs, options.device, options.workers) == (3, "auto", 2)  # the parser's
+    assert options.augment is TrainingOptions().augment  # no --augment: the field's default
+    assert options.seed == 7  # an explicit value wins over the namesake argument
 
 
 def test_help_lists_both_subcommands():
