@@ -100,20 +100,12 @@ class BagReader:
     @property
     def start_ns(self) -> int:
         """Log time of the earliest message (0 for a bag without messages)."""
-        statistics = self._statistics()
-        if statistics is not None:
-            return statistics.message_start_time if statistics.message_count else 0
-        scan = self._scanned()
-        return min(scan.first_ns.values(), default=0)
+        return self._message_time(latest=False)
 
     @property
     def end_ns(self) -> int:
         """Log time of the latest message (0 for a bag without messages)."""
-        statistics = self._statistics()
-        if statistics is not None:
-            return statistics.message_end_time if statistics.message_count else 0
-        scan = self._scanned()
-        return max(scan.last_ns.values(), default=0)
+        return self._message_time(latest=True)
 
     # -- the messages ------------------------------------------------------------------------
 
@@ -237,6 +229,19 @@ class BagReader:
         except Exception:  # noqa: BLE001 - an unreadable summary is the same as none
             return None
         return summary
+
+    def _message_time(self, *, latest: bool) -> int:
+        """The earliest or ``latest`` message's log time (0 without messages): the summary's
+        statistics where the file has them, else a scan of the file."""
+        statistics = self._statistics()
+        if statistics is not None:
+            if not statistics.message_count:
+                return 0
+            return statistics.message_end_time if latest else statistics.message_start_time
+        scan = self._scanned()
+        if latest:
+            return max(scan.last_ns.values(), default=0)
+        return min(scan.first_ns.values(), default=0)
 
     def _statistics(self) -> Statistics | None:
         if self._summary is None:
