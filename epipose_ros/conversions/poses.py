@@ -9,6 +9,7 @@ import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
+from epipose_core.shapes import ShapeError, check_shape
 from epipose_core.skeleton import H36M_JOINTS
 
 from .errors import MessageError
@@ -120,14 +121,19 @@ def pose2d_to_cloud(
     and the (P,) track ids of the people in this camera (default 0..P-1)."""
     points2d = np.asarray(points2d, dtype=float)
     confidence = np.asarray(confidence, dtype=float)
-    if points2d.ndim != 3 or points2d.shape[-1] != 2 or confidence.shape != points2d.shape[:2]:
-        raise MessageError(
-            f"2D poses must be (P, J, 2) with (P, J) confidences, got {points2d.shape} and "
-            f"{confidence.shape}"
-        )
+    _check_pose2d_shapes(points2d, confidence)
     confidence = np.where(np.isfinite(points2d).all(-1), np.nan_to_num(confidence), 0.0)
     values = np.concatenate([points2d, confidence[..., None], _id_column(ids, points2d)], -1)
     return _cloud(values, (*POSE2D_FIELDS, PERSON_ID_FIELD), message_header)
+
+
+def _check_pose2d_shapes(points2d: np.ndarray, confidence: np.ndarray) -> None:
+    """MessageError unless ``points2d`` is (P, J, 2) and ``confidence`` (P, J)."""
+    try:
+        sizes = check_shape(points2d, "(P, J, 2)", "points2d")
+        check_shape(confidence, "(P, J)", "confidence", sizes)
+    except ShapeError as error:  # conversions raise MessageError for what a node rejects
+        raise MessageError(f"2D poses: {error}") from error
 
 
 def _id_column(ids: np.ndarray | None, points: np.ndarray) -> np.ndarray:

@@ -64,6 +64,20 @@ def test_bad_person_ids_are_refused_with_the_cause(ids, cause):
                                     conversions.header(1, "f"), ids=ids)  # fmt: skip
 
 
+@pytest.mark.parametrize(
+    "points, confidence, text",
+    [
+        ((2, 17), (2, 17), r"points2d must be \(P, J, 2\), got shape \(2, 17\)"),
+        ((2, 17, 2), (3, 17), "confidence must be .* with P = 2"),
+    ],
+)
+def test_misshapen_2d_poses_are_a_message_error(points, confidence, text):
+    with pytest.raises(conversions.MessageError, match=text) as caught:
+        conversions.pose2d_to_cloud(np.zeros(points), np.ones(confidence),
+                                    conversions.header(1, "f"))  # fmt: skip
+    assert isinstance(caught.value.__cause__, ValueError)  # the core's ShapeError
+
+
 def test_a_row_whose_points_disagree_on_the_id_is_refused():
     message = conversions.pose2d_to_cloud(
         np.zeros((1, 17, 2)), np.ones((1, 17)), conversions.header(1, "f")
