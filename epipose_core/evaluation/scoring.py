@@ -160,11 +160,11 @@ def oracle_mean_pose(gt: np.ndarray, gt_valid: np.ndarray | None = None) -> np.n
         return np.nan_to_num(np.nanmean(centred, axis=0))
 
 
-def mean_pose_set(poses: PoseSet) -> PoseSet:
+def mean_pose_set(poses: PoseSet, name: str = "mean pose") -> PoseSet:
     """The oracle mean pose of ``poses``' references, predicted for every one of them."""
     mean = oracle_mean_pose(poses.gt, poses.gt_valid)
     return PoseSet(
-        "mean pose",
+        name,
         np.repeat(mean[None], len(poses.gt), axis=0),
         poses.gt,
         np.ones(poses.gt.shape[:2], dtype=bool),

@@ -63,7 +63,10 @@ from .recorded_run import (
     truth_from_run,
 )
 
-__all__ = ["EvaluationReport", "evaluate_prediction_file", "evaluate_recording"]
+__all__ = ["CONSISTENT_MARK", "EvaluationReport", "evaluate_prediction_file", "evaluate_recording"]
+
+# The rows scored against the consistent reference (truth_from_calibration's consistent_only).
+CONSISTENT_MARK = "*"
 
 MILLIMETRES_PER_METRE = 1000.0
 # Labels are the same triangulated points in every camera's frame, stored as float32: a
@@ -304,7 +307,7 @@ def _figures(
         )
     )
     for pose_set, evaluation in zip(sets, evaluations):
-        if pose_set.name == "mean pose":
+        if pose_set.name.startswith("mean pose"):
             continue  # one pose drawn again and again says nothing
         pred, gt, titles = _skeleton_rows(pose_set, evaluation)
         figures.append(
@@ -478,35 +481,17 @@ def evaluate_recording(
             "calibration of the rig (a mocap system's) with --reference-calibration"
         )
     _check_extrinsics_order(run)
-    start_ns = min(truth.ground_truth)
-    lacking = "truth" if truth.complete else "a reference"
-    sets, header_parts, notes, switches = [], [], {}, {}
-    for name, source in (("monocular", run.skeletons), ("labels", run.labels)):
-        selected = {c: source[c] for c in chosen if source[c]}
-        if not selected and name == "monocular" and not require_skeletons:
-            header_parts.append("monocular: none recorded")
-            continue
-        pose_set, without_truth, switches[name] = _pose_set(name, selected, truth, start_ns)
-        total = sum(len(people[0]) for poses in selected.values() for people in poses.values())
-        if pose_set is None:
-            if name == "monocular":
-                raise ValueError(
-                    f"none of the {total} monocular skeletons in {out} has {lacking} at its "
-                    f"stamp in {truth.source}: is it the bag the pipeline ran on?"
-                )
-            header_parts.append(f"{name}: none with {lacking}")
-            continue
-        notes[name] = (
-            f"{total} poses from {', '.join(selected)}, {without_truth} without {lacking}, "
-            f"{switches[name]} identity switches"
-        )
-        header_parts.append(f"{name}: {notes[name]}")
-        sets.append(pose_set)
-        if name == "monocular":  # the baseline a model must beat: the references' mean pose
-            sets.append(mean_pose_set(pose_set))
-            notes["mean pose"] = "the oracle: the monocular references' own mean pose"
+    sets, header_parts, notes, switches = _scored_sets(run, chosen, truth, require_skeletons)
     header = [f"epipose eval: {out} against {truth.source}", *_reference_lines(truth)]
     header += [f"  {part}" for part in header_parts]
+    if reference_calibration is not None:
+        # the same sets against the joints the detections do not contradict themselves on
+        consistent = truth_from_calibration(run, reference_calibration, consistent_only=True)
+        more = _scored_sets(run, chosen, consistent, False, CONSISTENT_MARK)
+        sets += more[0]
+        notes.update(more[2])
+        switches.update(more[3])
+        header += _consistent_lines(consistent, more[1])
     extrinsics = None
     if run.extrinsics is not None and all(name in run.intrinsics for name in run.cameras):
         report, aligned, skeletons = _extrinsics_numbers(run, truth)
@@ -524,6 +509,63 @@ def evaluate_recording(
     )  # fmt: skip
     return _finish(sets, notes, pss_files, Path(out_dir or out.with_name(f"{out.stem}_eval")),
                    header, settings, extrinsics, started, protocols, switches)  # fmt: skip
+
+
+def _scored_sets(
+    run: RecordedRun, chosen: list[str], truth: Truth, require_skeletons: bool, mark: str = ""
+) -> tuple[list[PoseSet], list[str], dict[str, str], dict[str, int]]:
+    """The monocular skeletons, their oracle mean pose and the labels of ``chosen`` cameras
+    paired with ``truth``, each set's name followed by ``mark``; with the header's lines, the
+    notes and the identity switches by set name."""
+    start_ns = min(truth.ground_truth)
+    lacking = "truth" if truth.complete else "a reference"
+    sets, header_parts, notes, switches = [], [], {}, {}
+    for name, source in (("monocular", run.skeletons), ("labels", run.labels)):
+        selected = {c: source[c] for c in chosen if source[c]}
+        marked = name + mark
+        if not selected and name == "monocular" and not require_skeletons:
+            header_parts.append(f"{marked}: none recorded")
+            continue
+        pose_set, without_truth, switches[marked] = _pose_set(marked, selected, truth, start_ns)
+        total = sum(len(people[0]) for poses in selected.values() for people in poses.values())
+        if pose_set is None:
+            if name == "monocular" and require_skeletons:
+                raise ValueError(
+                    f"none of the {total} monocular skeletons in {run.path} has {lacking} at "
+                    f"its stamp in {truth.source}: is it the bag the pipeline ran on?"
+                )
+            header_parts.append(f"{marked}: none with {lacking}")
+            continue
+        notes[marked] = (
+            f"{total} poses from {', '.join(selected)}, {without_truth} without {lacking}, "
+            f"{switches[marked]} identity switches"
+        )
+        header_parts.append(f"{marked}: {notes[marked]}")
+        sets.append(pose_set)
+        if name == "monocular":  # the baseline a model must beat: the references' mean pose
+            sets.append(mean_pose_set(pose_set, name="mean pose" + mark))
+            notes["mean pose" + mark] = "the oracle: the monocular references' own mean pose"
+    return sets, header_parts, notes, switches
+
+
+def _consistent_lines(truth: Truth, parts: list[str]) -> list[str]:
+    """What the consistent reference keeps, for the header."""
+    details = truth.details
+    frame_px = [px for px in details["disagreement_px_per_frame"] if px is not None]
+    median, worst = (np.median(frame_px), max(frame_px)) if frame_px else (np.nan, np.nan)
+    gate = details["consistency_gate_px"]
+    return [
+        "  the reference triangulates robustly: it keeps the views that agree, as the labels "
+        "did, so where the detector contradicts itself it shares the labels' choice",
+        f"  detections against the reference calibration, per frame: {median:.1f} px (median "
+        f"frame), {worst:.1f} px (worst frame; eval.json has every frame)",
+        f"  rows marked {CONSISTENT_MARK}: only the joints {details['consistency_min_views']}+ "
+        f"views agree on within {gate:.0f} px "
+        f"({100 * details['consistent_joints_fraction']:.0f} % of the joints; "
+        f"{details['consistent_limb_frames']} of {len(frame_px)} frames with every limb joint "
+        "of someone)",
+        *[f"  {part}" for part in parts],
+    ]
 
 
 def evaluate_prediction_file(

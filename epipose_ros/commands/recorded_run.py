@@ -27,6 +27,10 @@ from epipose_core.evaluation import (
 )
 from epipose_core.evaluation.reference import (
     DEFAULT_METHOD,
+    LIMB_JOINTS,
+    MIN_AGREEING_VIEWS,
+    TriangulatedReference,
+    consistency_gate_for_images,
     match_reference_cameras,
     reference_people,
     threshold_for_images,
@@ -262,9 +266,16 @@ def truth_from_calibration(
     calibration: str | Path,
     method: str = DEFAULT_METHOD,
     threshold_px: float | None = None,
+    consistent_only: bool = False,
 ) -> Truth:
     """A reference from the recorded detections, triangulated through ``calibration``
     (``threshold_px`` None: scaled to the images, see ``threshold_for_images``).
+
+    The robust triangulation keeps the views that agree, as the labels' does, so where the
+    detector contradicts itself across the cameras the reference shares the labels' choice.
+    ``consistent_only`` keeps a joint only where at least ``MIN_AGREEING_VIEWS`` views agree
+    within the consistency gate (``consistency_gate_for_images``), a reference that shares no
+    such choice; its details say how many joints and frames it kept.
 
     ``run`` must have been read with its detections. The calibration's cameras are matched to
     the run's by name (else by order) and resized to its camera_info's image size; in each
@@ -295,11 +306,16 @@ def truth_from_calibration(
     if threshold_px is None:
         threshold_px = threshold_for_images(list(sizes.values()))
     reference = triangulate_reference(points2d, cameras, confidence, method, threshold_px)
+    gate_px = consistency_gate_for_images(list(sizes.values()))
+    consistent = reference.consistent(gate_px)
+    world = np.where(consistent[..., None], reference.world, np.nan)
+    if not consistent_only:
+        world = reference.world
     ground_truth: dict[int, np.ndarray] = {}
     by_camera: dict[str, dict[int, np.ndarray]] = {name: {} for name in run.cameras}
     people, first = [], 0
     for _, found in sets:
-        people.append(reference.world[first : first + len(found)])
+        people.append(world[first : first + len(found)])
         first += len(found)
     stamps = [min(members.values()) for members, _ in sets]
     for (members, _), world in zip(sets, rows_by_identity(people, stamps), strict=True):
@@ -319,10 +335,36 @@ def truth_from_calibration(
         "people": reference.summary()["frames"],
         "frames": len(sets),
         "frames_with_several_people": crowded,
+        **_agreement(reference, consistent, gate_px, [len(found) for _, found in sets]),
+        "consistent_only": consistent_only,
     }
     source = (
         f"the 2D detections in {run.path} (<cam>/pose2d) triangulated ({method}) through "
         f"{calibration} (units: {units})"
     )
+    if consistent_only:
+        source += f", joints {MIN_AGREEING_VIEWS}+ views agree on within {gate_px:.0f} px"
     camera_by_name = {camera.name: camera for camera in cameras}
     return Truth(source, camera_by_name, ground_truth, by_camera, complete=False, details=details)
+
+
+def _agreement(
+    reference: TriangulatedReference, consistent: np.ndarray, gate_px: float, people: list[int]
+) -> dict:
+    """How far the detections disagree with the reference calibration, per frame, and what
+    the consistent reference keeps of the joints and the frames (``people`` per frame)."""
+    disagreement = reference.disagreement_px()
+    per_frame = np.split(disagreement, np.cumsum(people)[:-1])
+    frame_px = [float(np.nanmax(values)) if np.isfinite(values).any() else None
+                for values in per_frame]  # fmt: skip
+    limbs = consistent[:, list(LIMB_JOINTS)]
+    kept = np.split(limbs.all(axis=1), np.cumsum(people)[:-1])
+    return {
+        "consistency_gate_px": gate_px,
+        "consistency_min_views": MIN_AGREEING_VIEWS,
+        "consistent_joints_fraction": float(consistent[reference.valid].mean())
+        if reference.valid.any()
+        else 0.0,
+        "consistent_limb_frames": int(sum(bool(frame.any()) for frame in kept)),
+        "disagreement_px_per_frame": frame_px,
+    }

@@ -31,7 +31,12 @@ LONER_FRAMES = range(10, 15)  # a third person, seen by cam0 only
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> tuple[Path, Path, np.ndarray, list]:
     """(the bag, the reference calibration, (2, F, 17, 3) world joints, the cameras)."""
-    folder = tmp_path_factory.mktemp("eval_people")
+    return _write_scene(tmp_path_factory.mktemp("eval_people"))
+
+
+def _write_scene(folder: Path, contradicted: int = 0) -> tuple[Path, Path, np.ndarray, list]:
+    """The scene's bag; ``contradicted`` cameras (from cam0) see the left wrist 40 px off in
+    the first 10 frames, as a detector that contradicts itself across the views."""
     cameras = ring_of_cameras(4, image_size=(640, 480), focal_px=500)
     people = walking_people(2, FRAMES, seed=3)
     loner = walking_people(1, FRAMES, seed=5)[0] + np.array([2.0, 0.0, 0.0])
@@ -53,6 +58,8 @@ def scene(tmp_path_factory) -> tuple[Path, Path, np.ndarray, list]:
                     world = np.concatenate([world, loner[None, frame]])
                     track_ids = np.append(track_ids, 99)
                 pixels = camera.project(world) + rng.normal(scale=0.5, size=(len(world), 17, 2))
+                if index < contradicted and frame < 10:
+                    pixels[:, 13] += 40.0
                 confidence = np.ones(pixels.shape[:2])
                 detections = conversions.pose2d_to_cloud(pixels, confidence, header, track_ids)
                 writer.write(topic + "pose2d", detections, stamp)
@@ -98,3 +105,24 @@ def test_both_people_are_scored_against_their_own_reference(scene, tmp_path):
         assert scored["protocols"]["h36m17"]["mpjpe_mm"] > 40.0
     assert "0 without a reference" in report.numbers["sets"]["labels"]["note"]
     assert "60 people in 30 frames" in report.text
+
+
+def test_the_consistent_reference_leaves_out_joints_two_views_contradict(tmp_path):
+    bag, calibration, _, _ = _write_scene(tmp_path, contradicted=2)
+    run = read_recorded_run(bag, with_detections=True)
+    full = truth_from_calibration(run, calibration)
+    consistent = truth_from_calibration(run, calibration, consistent_only=True)
+    early = [stamp for stamp in sorted(consistent.ground_truth)][:10]
+    late = [stamp for stamp in sorted(consistent.ground_truth)][10:]
+    # two of four views off: no three agree on the left wrist, which the robust one still has
+    assert all(np.isnan(consistent.ground_truth[stamp][:, 13]).all() for stamp in early)
+    assert all(np.isfinite(full.ground_truth[stamp][:, 13]).all() for stamp in early)
+    assert all(np.isfinite(consistent.ground_truth[stamp]).all() for stamp in late)
+    details = consistent.details
+    assert details["consistency_gate_px"] == pytest.approx(5.0 * 640 / 480)  # 640 px wide
+    assert details["consistent_only"]
+    assert len(details["disagreement_px_per_frame"]) == FRAMES
+    # eval scores both, the consistent rows marked, and says what they keep
+    report = evaluate_recording(bag, out_dir=tmp_path / "eval", reference_calibration=calibration)
+    assert {"labels", "labels*", "monocular*", "mean pose*"} <= set(report.numbers["sets"])
+    assert "rows marked *: only the joints 3+ views agree on within 7 px" in report.text
