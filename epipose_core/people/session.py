@@ -113,6 +113,7 @@ class RigSession:
         self.calibrating = False
         self.quality: dict[str, object] = {}
         self._keypoints: tuple[int, str] | None = None  # (per person, first camera) of the rig
+        self.time_jumps = 0  # times the stamps went back and the stream started over
         self._sync_settings = dict(sync_settings)
         self.sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
         # what the synchroniser subtracts from each camera's stamps (camera 0's clock)
@@ -163,6 +164,7 @@ class RigSession:
             # Time went back (a looped bag): the tracks of the old time would hold every newer
             # frame out, as tf2 clears its buffer. The calibration and the backlog stay.
             self.history = TrackHistory(len(self.cameras), self.history.max_frames)
+            self.time_jumps += 1
         if rejection in STAMP_REJECTIONS:
             return sets, rejection
         last = self.history.last_stamp(index)

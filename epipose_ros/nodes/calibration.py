@@ -115,7 +115,14 @@ class CalibrationNode(Node):
         item = (stamp_ns, reading.points, reading.confidence, reading.ids, message.header.frame_id)
         try:
             with self._lock:
+                jumps = self.session.time_jumps
                 sets, rejection = self.session.add_pose(camera, item)
+                if self.session.time_jumps > jumps:
+                    self.get_logger().info(
+                        f"time went back ({camera}/pose2d stamped {stamp_ns} ns: a looped or "
+                        "replayed recording?): synchroniser and tracks started over, the "
+                        "calibration stays"
+                    )
                 if rejection is not None:
                     self._rejections.reject(
                         f"{rejection}_stamp",

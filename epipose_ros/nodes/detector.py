@@ -23,7 +23,7 @@ from collections import OrderedDict
 from functools import partial
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, PointCloud2
@@ -37,6 +37,7 @@ from epipose_core.detectors.backends import (
 from epipose_core.detectors.settings import DetectorNodeSettings
 
 from .. import conversions
+from ..diagnostics import publish_status
 from ..parameters import (
     declare_config,
     declare_device,
@@ -291,7 +292,6 @@ class DetectorNode(Node):
     def _publish_diagnostics(self) -> None:
         published = sum(self._published.values())
         dropped = self._queue.total_dropped
-        level = DiagnosticStatus.OK if dropped == 0 else DiagnosticStatus.WARN
         per_camera = {
             f"{what}/{camera}": counts[camera]
             for camera in self.cameras
@@ -313,15 +313,9 @@ class DetectorNode(Node):
             **self._rejections.diagnostic_values(),
             **per_camera,
         }
-        self._diagnostics.publish(
-            conversions.diagnostic_array(
-                self.get_clock().now().nanoseconds,
-                "epipose/detector",
-                level,
-                f"{published} poses, {dropped} frames dropped",
-                values,
-            )
-        )
+        message = f"{published} poses, {dropped} frames dropped"
+        name = "epipose/detector"
+        publish_status(self, self._diagnostics, name, message, values, warn=dropped > 0)
 
     def stats(self) -> dict[str, int]:
         """Images published, dropped, failed, refused, and all images received ("handled"

@@ -7,7 +7,7 @@ method here turns one of the session's results into its messages and publishes t
 from __future__ import annotations
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, PointCloud2
@@ -18,6 +18,7 @@ from epipose_core.people.session import RigSession, SetLabels
 from epipose_core.people.settings import RigSettings
 
 from .. import conversions
+from ..diagnostics import publish_status
 from ..topic_qos import LATCHED_QOS, RESULT_QOS
 
 __all__ = ["RigOutputs"]
@@ -109,7 +110,5 @@ class RigOutputs:
             **{f"sync/{k}": v for k, v in vars(session.sync.statistics).items()},
             **session.view_repairs(),
         }
-        level = DiagnosticStatus.OK if calibrated else DiagnosticStatus.WARN
-        now_ns = self._node.get_clock().now().nanoseconds
-        self._diagnostics.publish(conversions.diagnostic_array(
-            now_ns, "epipose/calibration", level, session.state(), values))  # fmt: skip
+        publish_status(self._node, self._diagnostics, "epipose/calibration", session.state(),
+                       values, warn=not calibrated)  # fmt: skip

@@ -145,7 +145,7 @@ def test_a_replayed_recording_keeps_its_labels_coming(ros, scene, tmp_path):
     # the cameras' first stamps of the second pass meet the first pass's last)
     assert wait_for(lambda: min(len(labels) for labels in source.labels.values()) >= 78)
     statistics = node.session.sync.statistics
-    assert node.counts["sets"] >= 78 and statistics.time_jumps == 1
+    assert node.counts["sets"] >= 78 and statistics.time_jumps == node.session.time_jumps == 1
     # the second pass's first pose2d waits for a second one to confirm the jump
     assert statistics.rejected_out_of_order == 1
     stamps = [conversions.stamp_to_ns(label.header.stamp) for label in source.labels["cam1"]]
