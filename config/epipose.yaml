@@ -83,4 +83,9 @@ inference:
     max_image_pixels: 40000000    # larger images are refused (compressed: before decoding)
     device: cpu                   # cpu | cuda | cuda:N | mps
     refinement: ""                # a refinement unit from `epipose refine`; empty: none
+    smoothing: false              # One Euro filter over each person's joints (epipose live: on)
+    smoothing_min_cutoff_hz: 1.0  # its cut-off at rest: lower is smoother, with more lag
+    smoothing_beta: 0.5           # how fast the cut-off rises with speed (per m/s)
+    smoothing_derivative_cutoff_hz: 1.0
+    smoothing_forget_s: 1.0       # a person unseen this long starts afresh
     diagnostics_period_s: 1.0

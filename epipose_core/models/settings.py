@@ -26,6 +26,11 @@ class InferenceSettings:
     person_height: float = setting(1.7, "metres; sets the scale", minimum=0.5, maximum=2.5)
     refinement: str = setting("", "a refinement unit file (epipose refine); empty: none")
     reload_period_s: float = setting(1.0, "how often to look for a newer model", minimum=0.05)
+    smoothing: bool = setting(
+        False,
+        "smooth each person's joints over time (One Euro filter, the smoothing_* parameters); "
+        "epipose live turns it on",
+    )
 
     def __post_init__(self):
         if not PurePath(self.checkpoint).name:

@@ -24,16 +24,28 @@ class OneEuroSettings:
     """The filter's three parameters (Casiez et al.'s names) and when a person is forgotten."""
 
     min_cutoff_hz: float = setting(
-        1.0, "smoothing: the cut-off frequency at rest (lower: smoother, more lag)", minimum=1e-3
+        1.0,
+        "smoothing: the cut-off frequency at rest (lower: smoother, more lag)",
+        minimum=1e-3,
+        parameter="smoothing_min_cutoff_hz",
     )
     beta: float = setting(
-        0.5, "smoothing: how fast the cut-off rises with speed (per m/s)", minimum=0.0
+        0.5,
+        "smoothing: how fast the cut-off rises with speed (per m/s)",
+        minimum=0.0,
+        parameter="smoothing_beta",
     )
     derivative_cutoff_hz: float = setting(
-        1.0, "smoothing: the cut-off of the speed estimate", minimum=1e-3
+        1.0,
+        "smoothing: the cut-off of the speed estimate",
+        minimum=1e-3,
+        parameter="smoothing_derivative_cutoff_hz",
     )
     forget_s: float = setting(
-        1.0, "smoothing: a person unseen this long starts afresh", minimum=0.0
+        1.0,
+        "smoothing: a person unseen this long starts afresh",
+        minimum=0.0,
+        parameter="smoothing_forget_s",
     )
 
 

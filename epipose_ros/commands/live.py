@@ -47,14 +47,19 @@ def _node_class(name: str) -> Callable[..., Any]:
     return _load(NODES[name])
 
 
-def _overrides(name: str, cameras: Sequence[str], inference_camera: str) -> list:
+def _overrides(
+    name: str, cameras: Sequence[str], inference_camera: str, params_file: str | None
+) -> list:
     """The parameters the rig sets; the params file (or each node's default) sets the rest.
-    Each is checked against the node's settings class."""
-    from ..parameters import overrides
+    Each is checked against the node's settings class. A live rig's skeletons are smoothed
+    over time unless the params file says otherwise."""
+    from ..parameters import overrides, params_file_value
 
     settings = _load(SETTINGS[name])
     if name == "inference":
-        return overrides(settings, camera=inference_camera)
+        smoothing = params_file_value(params_file, "inference", "smoothing")
+        return overrides(settings, camera=inference_camera,
+                         smoothing=True if smoothing is None else bool(smoothing))  # fmt: skip
     return overrides(settings, cameras=list(cameras))
 
 
@@ -110,7 +115,8 @@ def run_live(
     executor = SingleThreadedExecutor()
 
     def start(name: str) -> None:
-        node = _node_class(name)(parameter_overrides=_overrides(name, cameras, inference_camera))
+        parameters = _overrides(name, cameras, inference_camera, params_file)
+        node = _node_class(name)(parameter_overrides=parameters)
         started.append(node)
         executor.add_node(node)
 

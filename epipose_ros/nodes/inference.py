@@ -59,6 +59,7 @@ from epipose_core.models.frozen import FrozenModel, freeze_for_inference
 from epipose_core.models.refinement import RefinementNet, load_refinement, refine
 from epipose_core.models.settings import InferenceSettings
 from epipose_core.people.one_person import N_H36M
+from epipose_core.people.smoothing import OneEuroSettings, PoseSmoother
 from epipose_core.training.targets import (
     Crop,
     crop_around,
@@ -131,6 +132,8 @@ class InferenceNode(Node):
         self._max_pixels = images.max_pixels
         refinement = self.settings.refinement
         period = self.settings.reload_period_s
+        smoothing = declare_config(self, OneEuroSettings)
+        self._smoother = PoseSmoother(smoothing) if self.settings.smoothing else None
         diagnostics_period = declare_diagnostics_period(self)
         self._rejections = RejectionLog(self.get_logger())
         self._model_lock = threading.Lock()
@@ -378,6 +381,9 @@ class InferenceNode(Node):
         if not finite.any():
             return
         joints, published = joints[finite], np.array(published)[finite]
+        if self._smoother is not None:  # by track id: each person's own filter
+            stamp_ns = conversions.stamp_to_ns(message_header.stamp)
+            joints = self._smoother.smooth(stamp_ns, published, joints)
         self._pose3d.publish(conversions.pose3d_to_cloud(joints, None, message_header, published))
         if self._skeleton.get_subscription_count() > 0:  # RViz's view: 0.3-0.7 ms a frame
             self._skeleton.publish(

@@ -107,6 +107,7 @@ def _node_settings() -> dict[str, tuple[type, ...]]:
     from epipose_core.detectors.settings import DetectorNodeSettings
     from epipose_core.models.settings import InferenceSettings
     from epipose_core.people.one_person import LabelingOptions
+    from epipose_core.people.smoothing import OneEuroSettings
     from epipose_core.training.settings import TrainerSettings
     from epipose_ros.parameters import ImageInputSettings
 
@@ -114,7 +115,7 @@ def _node_settings() -> dict[str, tuple[type, ...]]:
         "detector": (DetectorNodeSettings, ImageInputSettings),
         "calibration": (RigSettings, LabelingOptions),
         "trainer": (TrainerSettings, ImageInputSettings),
-        "inference": (InferenceSettings, ImageInputSettings),
+        "inference": (InferenceSettings, ImageInputSettings, OneEuroSettings),
     }
 
 

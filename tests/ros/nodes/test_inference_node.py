@@ -186,7 +186,8 @@ def _publishers(ros, name: str = "feeder"):
     return publishers, received
 
 
-def _node(ros, checkpoint) -> InferenceNode:
+def _node(ros, checkpoint, **parameters) -> InferenceNode:
+    extra = [Parameter(name, value=value) for name, value in parameters.items()]
     return ros.add(
         InferenceNode(
             context=ros.context,
@@ -194,6 +195,7 @@ def _node(ros, checkpoint) -> InferenceNode:
                 Parameter("camera", value="cam0"),
                 Parameter("checkpoint", value=str(checkpoint)),
                 Parameter("reliable_images", value=True),
+                *extra,
             ],
         )
     )
@@ -388,3 +390,40 @@ def test_every_person_of_a_frame_is_published_in_track_id_order(ros, tmp_path, k
     send(3_000, [0, 1, 2], confidence)
     assert conversions.read_pose3d(received[-1]).ids.tolist() == [5, 7]
     assert node.skipped["no_crop"] == 1 and batches[-1] == 2
+
+
+def _skeletons_of(ros, checkpoint, camera, pixels: np.ndarray, smoothing: bool) -> np.ndarray:
+    """(F, 17, 3) one person's skeletons from a node fed the (F, 17, 2) ``pixels``."""
+    node = _node(ros, checkpoint, smoothing=smoothing)
+    publishers, received = _publishers(ros, f"feeder_{smoothing}")
+    assert wait_for(lambda: publishers["pose"].get_subscription_count() > 0)
+    for frame, frame_pixels in enumerate(pixels):
+        header = conversions.header(1_000_000_000 + frame * 33_333_333, "cam0_optical_frame")
+        publishers["info"].publish(conversions.camera_to_camera_info(camera, header))
+        assert wait_for(lambda: node._info is not None)
+        publishers["pose"].publish(
+            conversions.pose2d_to_cloud(
+                frame_pixels[None], np.ones((1, 17)), header, np.array([7])
+            )
+        )
+        count = frame + 1
+        assert wait_for(lambda: len(received) == count, 30)  # noqa: B023 (called at once)
+    ros.remove(node)
+    return np.stack([conversions.cloud_to_pose3d(message)[0][0] for message in received])
+
+
+def test_smoothing_steadies_each_persons_skeleton_over_time(ros, tmp_path):
+    """The same jittery 2D poses through a node with and one without the One Euro filter."""
+    from epipose_core.models import KeypointLifter, LifterConfig
+
+    torch.manual_seed(0)
+    checkpoint = save_checkpoint(tmp_path / "lifter.pt", KeypointLifter(LifterConfig(hidden=32)))
+    camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+    still = camera.project(walking_person(1)[0])  # one person standing still, 2D jitter 1 px
+    pixels = still + np.random.default_rng(0).normal(scale=1.0, size=(40, 17, 2))
+    spreads = {}
+    for smoothing in (False, True):
+        skeletons = _skeletons_of(ros, checkpoint, camera, pixels, smoothing)
+        assert np.isfinite(skeletons).all()
+        spreads[smoothing] = np.linalg.norm(np.diff(skeletons[10:], axis=0), axis=-1).mean()
+    assert spreads[True] < 0.5 * spreads[False], spreads
