@@ -130,6 +130,7 @@ class TrainerNode(Node):
         # labelled people that gave no sample, by cause
         self.skipped = dict.fromkeys((*SKIP_REASONS, _NO_MATCH), 0)
         self.checkpoints = 0
+        self._saved_step = 0  # the step of the newest checkpoint written
         self.received = {"image": 0, "pose": 0, "label": 0, "camera_info": 0}
         # times the worker looked and did not train (paused, or too few samples)
         self.idle_passes = 0
@@ -415,6 +416,7 @@ class TrainerNode(Node):
         finally:
             self._ready.set()
         last_save = time.monotonic()
+        self._saved_step = trainer.step_count  # a resumed run starts where its file was
         while not self._stop.is_set():
             if self.max_steps and trainer.step_count >= self.max_steps:
                 if not self._done.is_set() or self._save_requested.is_set():
@@ -447,6 +449,8 @@ class TrainerNode(Node):
             ):
                 self._save()
                 last_save = time.monotonic()
+        if trainer.step_count != self._saved_step:  # Ctrl-C or SIGTERM: keep every step
+            self._save()
 
     def _save(self) -> None:
         self._save_requested.clear()
@@ -457,6 +461,7 @@ class TrainerNode(Node):
             self.errors += 1
             self.get_logger().error(f"checkpoint not written: {error}")
             return
+        self._saved_step = trainer.step_count
         self.checkpoints += 1
         self.get_logger().info(f"checkpoint at step {trainer.step_count}")
 
@@ -504,8 +509,8 @@ class TrainerNode(Node):
         )
 
     def destroy_node(self) -> None:
-        """Stop training (waiting 30 s at most for the step under way), then destroy the
-        node."""
+        """Stop training (waiting 30 s at most for the step under way and the checkpoint of
+        the step reached), then destroy the node."""
         self._stop.set()
         self._worker.join(timeout=30)
         super().destroy_node()

@@ -99,9 +99,9 @@ def test_trainer_node_stores_samples_and_trains(trained):
     assert read_checkpoint(folder / "run" / "last.pt")["training"]["step"] >= 1
 
 
-def _start(folder: Path) -> subprocess.Popen:
+def _start(folder: Path, **extra) -> subprocess.Popen:
     arguments = []
-    for name, value in _parameters(folder).items():
+    for name, value in _parameters(folder, **extra).items():
         text = (
             "[" + ", ".join(value) + "]"
             if isinstance(value, list)
@@ -146,6 +146,37 @@ def test_sigkill_mid_training_then_restart_resumes(trained, tmp_path):
         output, _ = process.communicate(timeout=60)
     assert f"training from step {killed_at}" in output, output[-2000:]
     assert process.returncode == 0, output[-2000:]
+
+
+def test_ctrl_c_writes_a_checkpoint_of_the_step_reached(trained, tmp_path):
+    """SIGINT long before the next periodic checkpoint: the step reached is not lost."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from epipose_ros import conversions
+
+    shutil.copytree(trained[0], tmp_path, dirs_exist_ok=True)
+    checkpoint = tmp_path / "run" / "last.pt"
+    start_step = read_checkpoint(checkpoint)["training"]["step"]
+    steps: list[int] = []
+
+    def heard(message: DiagnosticArray) -> None:
+        status = conversions.diagnostic_values(message).get("epipose/trainer")
+        if status and "step" in status:
+            steps.append(int(status["step"]))
+
+    ros = RosHarness()
+    ros.node("listener").create_subscription(DiagnosticArray, "/diagnostics", heard, 10)
+    process = _start(tmp_path, checkpoint_period_s=3600.0)
+    try:
+        assert wait_for(lambda: steps and steps[-1] >= start_step + 3, 120)
+    finally:
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=60)
+        ros.close()
+    assert process.returncode == 0, output[-2000:]
+    final_step = read_checkpoint(checkpoint)["training"]["step"]
+    assert final_step >= steps[-1] >= start_step + 3, output[-2000:]
+    assert f"checkpoint at step {final_step}" in output
 
 
 def test_trainer_parameters_pause_and_budget_training_at_run_time(trained, tmp_path):
