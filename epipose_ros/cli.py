@@ -439,6 +439,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="what runs the monocular model in the inference pass (onnxruntime: the trained "
         "checkpoint is exported beside it as .onnx first)",
     )
+    pipeline.add_argument(
+        "--ros-domain-id",
+        type=int,
+        metavar="ID",
+        help="run the nodes on this DDS domain, discovered as the environment says (default: "
+        "a private domain on this host only, unheard by a live rig or another run)",
+    )
     pipeline.set_defaults(handler=_pipeline)
 
     calibrate = commands.add_parser("calibrate", help="self-calibrate a bag's cameras offline")

@@ -27,12 +27,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import rclpy
-from rclpy.context import Context
 from tqdm import tqdm
 
 from epipose_core.detectors.backends import backend_named
 
+from ..dds import open_context
 from ..nodes.bag_player import BagPlayer
 from ..nodes.bag_recorder import BagRecorder
 from ..nodes.calibration import CalibrationNode
@@ -105,8 +104,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
     ros_arguments = (
         ["--ros-args", "--params-file", options.params_file] if options.params_file else []
     )
-    context = Context()
-    rclpy.init(args=ros_arguments, context=context)
+    context, domain = open_context(ros_arguments, options.ros_domain_id)
     session = NodeSession(context)
     try:
         session.add(
@@ -137,6 +135,10 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
             )
         )
         summary = _first_pass(session, bag, out, rig, backend, options, monitor, recorder)
+        summary.dds = (
+            f"domain {domain}" if options.ros_domain_id is not None
+            else f"private domain {domain}, this host only"
+        )  # fmt: skip
         if trainer is not None:
             assert inference_camera is not None  # chosen with the training folder (learn)
             summary.training = _train(monitor, training_cameras(rig, inference_camera), options)

@@ -71,6 +71,9 @@ class PipelineOptions:
         eval_dir: where eval.json and the figures go (default: OUT's name + '_eval').
         inference_backend: what runs the monocular model in the inference pass: 'torch' or
             'onnxruntime' (the trained checkpoint exported beside it as .onnx first).
+        ros_domain_id: the DDS domain the run's nodes talk on, with the environment's
+            discovery settings (None: a private domain of its own, discovered on this host
+            only, so that neither a live rig nor another run hears it).
     """
 
     detector: str = "auto"
@@ -91,6 +94,7 @@ class PipelineOptions:
     protocols: tuple[str, ...] = DEFAULT_PROTOCOLS
     eval_dir: str | None = None
     inference_backend: str = "torch"
+    ros_domain_id: int | None = None
 
 
 def backend_for(bag: str | Path, rig: BagRig, options: PipelineOptions) -> str:

@@ -37,6 +37,7 @@ class PipelineSummary:
         monocular: what the inference pass published, None without one.
         evaluation: ``epipose eval``'s numbers and text ({'error': ...}: it failed), None
             with nothing to score against.
+        dds: where the run's nodes talked (a private domain on this host, by default).
     """
 
     bag: str
@@ -51,6 +52,7 @@ class PipelineSummary:
     training: dict | None = None
     monocular: dict | None = None
     evaluation: dict | None = None
+    dds: str = ""
 
     @property
     def against_reference(self) -> dict | None:
@@ -73,7 +75,7 @@ class PipelineSummary:
             f"epipose pipeline: {self.bag} -> {self.out} in {self.seconds:.1f} s",
             f"  cameras: {', '.join(self.cameras)} ({self.frames} frames each), detector: "
             f"{self.detector}, {self.detector_stats.get('published', 0)} 2D poses, "
-            f"{self.detector_stats.get('dropped_oldest', 0)} frames dropped",
+            f"{self.detector_stats.get('dropped_oldest', 0)} frames dropped, DDS: {self.dds}",
             f"  calibration: {self._calibration_text()}",
             f"  labels: {self.labels.get('labels', 0)} of {self.labels.get('sets', 0)} "
             f"synchronised sets ({self.labels.get('label_messages', 0)} messages), "

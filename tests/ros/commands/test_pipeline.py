@@ -297,3 +297,44 @@ def test_pipeline_labels_every_person_with_stable_ids_on_cameras_whose_clocks_di
     for name in ("left_right_repairs", "unconfirmed_parts"):
         counts = [int(last[f"{name}/cam{index}"]) for index in range(4)]
         assert counts == [0, 0, 0, 0], (name, counts)
+
+
+def test_two_pipelines_side_by_side_neither_hear_each_other_nor_leak_onto_the_network(tmp_path):
+    """Each run's nodes talk on a private domain, discovered on this host only: two at once
+    record only their own messages, and a listener on the environment's domain hears none."""
+    import threading
+
+    from ros_fixtures import RosHarness
+    from sensor_msgs.msg import PointCloud2
+
+    rig = read_rig(TINY)
+    heard: list[str] = []
+    ros = RosHarness()  # the test's own context: the environment's ROS_DOMAIN_ID
+    listener = ros.node("network")
+    for camera in rig.names:
+        topic = f"/{camera}/pose2d"
+        listener.create_subscription(PointCloud2, topic, lambda _, t=topic: heard.append(t), 10)
+    summaries = {}
+
+    def run(name: str) -> None:
+        options = PipelineOptions(detector="ground_truth", learn=False)
+        summaries[name] = run_pipeline(TINY, tmp_path / f"{name}.mcap", options)
+
+    try:
+        threads = [threading.Thread(target=run, args=(name,)) for name in ("a", "b")]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=300)
+    finally:
+        ros.close()
+    assert set(summaries) == {"a", "b"}
+    for name in ("a", "b"):
+        counts = {
+            topic.name: topic.message_count
+            for topic in BagReader(tmp_path / f"{name}.mcap").topics()
+        }
+        for camera in rig.names:  # one run's messages each, not both runs'
+            assert counts[f"/{camera}/pose2d"] == rig.frames
+    assert heard == []
+    assert summaries["a"].dds != summaries["b"].dds and "this host only" in summaries["a"].dds

@@ -1,0 +1,61 @@
+"""Where an offline run's nodes talk: a DDS domain of their own, discovered on this host only.
+
+``epipose pipeline`` starts a player, the nodes and a recorder that talk over real DDS. On the
+default domain, with discovery beyond the host, a run beside a live rig would publish the
+recording's ``/cam01/image_raw`` into that rig's network, and two runs on one machine would
+mix each other's topics. So each run gets its own context on a private domain with localhost
+discovery, unless it is told to join one.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+
+from rclpy.context import Context
+
+__all__ = ["PRIVATE_DOMAINS", "open_context", "private_domain"]
+
+# Domain ids whose ports stay below Linux's ephemeral range (ROS 2's "Choosing a domain ID").
+PRIVATE_DOMAINS = range(1, 102)
+_DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
+_RUNS = itertools.count()  # two runs in one process get two domains
+
+
+def private_domain(avoid: int | None = None, seed: int | None = None) -> int:
+    """A domain id for this run (from the pid and the runs before it in this process, or
+    ``seed``), never ``avoid``: the environment's ROS_DOMAIN_ID, where a live rig may be."""
+    count = len(PRIVATE_DOMAINS)
+    if seed is None:
+        seed = os.getpid() * 7919 + next(_RUNS)  # spread nearby pids, then count up
+    start = seed % count
+    for offset in range(count):
+        domain = PRIVATE_DOMAINS[(start + offset) % count]
+        if domain != avoid:
+            return domain
+    raise RuntimeError("no private DDS domain left")  # unreachable: 101 ids, one avoided
+
+
+def _environment_domain() -> int:
+    value = os.environ.get("ROS_DOMAIN_ID", "").strip()
+    return int(value) if value.isdigit() else 0
+
+
+def open_context(args: list[str], domain_id: int | None = None) -> tuple[Context, int]:
+    """A new initialised context and its domain: ``domain_id`` with the environment's
+    discovery settings, or (None) a private domain discovered on this host only."""
+    context = Context()
+    if domain_id is not None:
+        context.init(args, domain_id=domain_id)
+        return context, domain_id
+    domain = private_domain(avoid=_environment_domain())
+    previous = os.environ.get(_DISCOVERY_RANGE)
+    os.environ[_DISCOVERY_RANGE] = "LOCALHOST"  # rcl reads it when the context starts
+    try:
+        context.init(args, domain_id=domain)
+    finally:
+        if previous is None:
+            del os.environ[_DISCOVERY_RANGE]
+        else:
+            os.environ[_DISCOVERY_RANGE] = previous
+    return context, domain
