@@ -16,8 +16,10 @@ from rclpy.context import Context
 
 __all__ = ["PRIVATE_DOMAINS", "open_context", "private_domain"]
 
-# Domain ids whose ports stay below Linux's ephemeral range (ROS 2's "Choosing a domain ID").
+# Domain ids whose ports stay below Linux's ephemeral range (ROS 2's "Choosing a domain ID");
+# EPIPOSE_PRIVATE_DOMAINS=FIRST-LAST narrows them (a test run keeps its runs apart this way).
 PRIVATE_DOMAINS = range(1, 102)
+_DOMAINS_VARIABLE = "EPIPOSE_PRIVATE_DOMAINS"
 _DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 _RUNS = itertools.count()  # two runs in one process get two domains
 
@@ -25,15 +27,29 @@ _RUNS = itertools.count()  # two runs in one process get two domains
 def private_domain(avoid: int | None = None, seed: int | None = None) -> int:
     """A domain id for this run (from the pid and the runs before it in this process, or
     ``seed``), never ``avoid``: the environment's ROS_DOMAIN_ID, where a live rig may be."""
-    count = len(PRIVATE_DOMAINS)
+    domains = _private_domains()
     if seed is None:
         seed = os.getpid() * 7919 + next(_RUNS)  # spread nearby pids, then count up
-    start = seed % count
-    for offset in range(count):
-        domain = PRIVATE_DOMAINS[(start + offset) % count]
+    start = seed % len(domains)
+    for offset in range(len(domains)):
+        domain = domains[(start + offset) % len(domains)]
         if domain != avoid:
             return domain
-    raise RuntimeError("no private DDS domain left")  # unreachable: 101 ids, one avoided
+    raise ValueError(f"{_DOMAINS_VARIABLE} leaves no domain but {avoid}, the environment's")
+
+
+def _private_domains() -> range:
+    text = os.environ.get(_DOMAINS_VARIABLE, "").strip()
+    if not text:
+        return PRIVATE_DOMAINS
+    first, _, last = text.partition("-")
+    try:
+        domains = range(int(first), int(last or first) + 1)
+    except ValueError:
+        domains = range(0)
+    if not domains or domains.start < 0 or domains.stop > 233:
+        raise ValueError(f"{_DOMAINS_VARIABLE}={text!r}: give FIRST-LAST within 0-232")
+    return domains
 
 
 def _environment_domain() -> int:
