@@ -17,10 +17,12 @@ bend in place, so their ankles define no plane.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..cameras.camera import Camera
 from ..shapes import check_shape
 from .errors import InsufficientDataError
 
@@ -61,6 +63,14 @@ class Floor:
     def apply(self, points: np.ndarray) -> np.ndarray:
         """(*, 3) points in camera 0's frame -> the floor frame."""
         return np.asarray(points, dtype=float) @ self.rotation.T + self.translation
+
+    def posed(self, cameras: Sequence[Camera]) -> list[Camera]:
+        """``cameras`` posed in camera 0's frame, posed in the floor frame instead."""
+        back = self.rotation.T  # floor -> camera 0
+        return [
+            replace(camera, R=camera.R @ back, t=camera.t - camera.R @ back @ self.translation)
+            for camera in cameras
+        ]
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:

@@ -23,6 +23,8 @@ from ..cameras.calibration_files import (
     save_calibration,
 )
 from ..cameras.camera import Camera
+from ..geometry.errors import InsufficientDataError
+from ..geometry.floor import Floor, estimate_floor
 from .everyone import PeopleCalibration, PeopleLabeler, PersonLabel, calibrate_people
 from .one_person import LabelingOptions
 from .settings import RigSettings
@@ -30,6 +32,7 @@ from .sync import ApproximateTimeSync, SyncedSet
 from .tracks import TrackHistory
 
 __all__ = [
+    "FLOOR_POSES",
     "STAMP_REJECTIONS",
     "RigSession",
     "SetLabels",
@@ -46,6 +49,8 @@ STAMP_REJECTIONS = {
 }
 # Offsets this close to those the sets were made with leave every frame in its set.
 _RESYNC_NS = 1_000_000
+# Labelled person-poses the floor is estimated from (a few seconds of one person at 30 Hz).
+FLOOR_POSES = 100
 # Sets the synchroniser keeps open per camera while it waits for the others.
 _SYNC_BUFFER = 32
 
@@ -114,6 +119,8 @@ class RigSession:
         self.quality: dict[str, object] = {}
         self._keypoints: tuple[int, str] | None = None  # (per person, first camera) of the rig
         self.time_jumps = 0  # times the stamps went back and the stream started over
+        self.floor: Floor | None = None  # the z-up frame on the floor, once labels found it
+        self._floor_poses: list[np.ndarray] = []
         self._sync_settings = dict(sync_settings)
         self.sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
         # what the synchroniser subtracts from each camera's stamps (camera 0's clock)
@@ -248,6 +255,7 @@ class RigSession:
         """Label with ``cameras`` from now on, synchronising by ``offsets_s`` (C,) when given;
         the caller then labels the backlog (:meth:`next_held`) and sets :attr:`calibrated`."""
         self.labeler = PeopleLabeler(cameras, self.options, self.association_px)
+        self.floor, self._floor_poses = None, []  # a new rig: its floor again
         if offsets_s is not None:
             offsets_ns = np.round(np.asarray(offsets_s) * 1e9).astype(np.int64)
             # An offset within the slop leaves every frame in its set; applied, two small ones
@@ -268,7 +276,27 @@ class RigSession:
             views[index], stamps[index] = (points, confidence, ids), stamp_ns
             frame_ids[index] = frame_id or None
         people, rejected = labeler.label(synced.stamp_ns, views)
+        self._collect_floor(people)
         return SetLabels(people, rejected, stamps, frame_ids)
+
+    def _collect_floor(self, people: list[PersonLabel]) -> None:
+        """Keep the first FLOOR_POSES labels; estimate the floor once they are in."""
+        if self.floor is not None or self.options.person_height <= 0:
+            return  # found, or no metric scale to know an ankle's height by
+        self._floor_poses += [person.label.points3d for person in people]
+        if len(self._floor_poses) < FLOOR_POSES:
+            return
+        try:
+            self.floor = estimate_floor(np.stack(self._floor_poses), self.options.person_height)
+        except InsufficientDataError:  # too many without ankles: keep collecting
+            self._floor_poses = self._floor_poses[-FLOOR_POSES:]
+            return
+        self.quality["floor"] = {
+            "up_from": self.floor.up_from,
+            "poses": self.floor.poses,
+            "tilt_deg": round(self.floor.tilt_deg, 2),
+        }
+        self._floor_poses = []
 
     def save(self, path: str, cameras: list[Camera], offsets_s: np.ndarray | None) -> None:
         """Write the calibration with what :attr:`quality` says of its units and scale."""

@@ -1,14 +1,10 @@
 """Calibration-triangulation node: synchronised 2D poses in, extrinsics and 3D pseudo-labels out.
 
-The node feeds each ``<cam>/pose2d`` to an :class:`epipose_core.people.session.RigSession`
-(sync by stamp, tracks, clock offsets, self-calibration in a worker thread, backlog, labels) and
-publishes what comes out: ``epipose/extrinsics`` (PoseArray, transient local, ``poses[i]`` =
-camera i of ``cameras`` in camera 0's optical frame), the same poses on ``/tf_static``
-(``rig_frame`` -> each camera's optical frame), ``calibration_file``, and ``<cam>/pose3d_label``
-in each camera's optical frame (one row per person, ``id`` the person's rig-wide id, rows in id
-order). ``epipose/recalibrate`` (std_srvs/Trigger) calibrates again from what it has;
-``epipose/flush`` emits the sets the synchroniser still holds; ``extrinsics_file`` skips
-self-calibration. Topics and parameters in docs/ros.md.
+Each ``<cam>/pose2d`` goes to an :class:`epipose_core.people.session.RigSession` (sync, tracks,
+clock offsets, self-calibration in a worker thread, backlog, labels, the floor), and
+:class:`.rig_outputs.RigOutputs` publishes what comes out: ``epipose/extrinsics``, the camera
+frames on ``/tf_static`` (under ``rig_frame``: z up on the floor once found),
+``calibration_file`` and ``<cam>/pose3d_label``. Topics, services and parameters: docs/ros.md.
 """
 
 from __future__ import annotations
@@ -119,9 +115,8 @@ class CalibrationNode(Node):
                 sets, rejection = self.session.add_pose(camera, item)
                 if self.session.time_jumps > jumps:
                     self.get_logger().info(
-                        f"time went back ({camera}/pose2d stamped {stamp_ns} ns: a looped or "
-                        "replayed recording?): synchroniser and tracks started over, the "
-                        "calibration stays"
+                        f"time went back ({camera}/pose2d at {stamp_ns} ns; a looped bag?): the "
+                        "synchroniser and tracks start over, the calibration stays"
                     )
                 if rejection is not None:
                     self._rejections.reject(
@@ -177,11 +172,14 @@ class CalibrationNode(Node):
 
     def _on_flush(self, request, response):
         """The input has ended (a bag played to its end): emit the sets still held back."""
+        response.success, response.message = True, f"{self._flush()} sets flushed"
+        return response
+
+    def _flush(self) -> int:
         flushed = self.session.flush()
         for synced in flushed:
             self._on_set(synced)
-        response.success, response.message = True, f"{len(flushed)} sets flushed"
-        return response
+        return len(flushed)
 
     def _on_recalibrate(self, request, response):
         with self._lock:
@@ -270,7 +268,11 @@ class CalibrationNode(Node):
             time.sleep(_BACKLOG_PAUSE_S)
 
     def _publish_labels(self, labeler: PeopleLabeler, synced: SyncedSet) -> None:
+        floor = self.session.floor
         found = self.session.label(labeler, synced)
+        if floor is None and self.session.floor is not None:  # up is known now: RViz's z
+            self.outputs.camera_frames(labeler.cameras, self.session.floor)
+            self.get_logger().info(f"{self.rig.rig_frame} on the floor: {self.quality['floor']}")
         self.counts["rejected"] += found.rejected
         self.counts["labels"] += len(found.people)
         self.counts["label_messages"] += self.outputs.labels(found, labeler.cameras)
@@ -283,8 +285,7 @@ class CalibrationNode(Node):
 
     def finish(self, timeout_s: float = 120.0) -> None:
         """Emit what the synchroniser still holds and wait for a running calibration."""
-        for synced in self.session.flush():
-            self._on_set(synced)
+        self._flush()
         if self._worker is not None:
             self._worker.join(timeout=timeout_s)
 

@@ -14,6 +14,7 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
 from epipose_core.cameras.camera import Camera
+from epipose_core.geometry.floor import Floor
 from epipose_core.people.session import RigSession, SetLabels
 from epipose_core.people.settings import RigSettings
 
@@ -63,15 +64,25 @@ class RigOutputs:
         return frame_id or conversions.camera_frame(camera, self._camera_info.get(camera))
 
     def extrinsics(self, cameras: list[Camera]) -> None:
-        """The installed rig on ``epipose/extrinsics`` and ``/tf_static``."""
+        """The installed rig on ``epipose/extrinsics`` (camera 0's frame) and ``/tf_static``
+        (until the floor is found, the rig frame is camera 0's optical frame)."""
+        now_ns = self._node.get_clock().now().nanoseconds
+        header = conversions.header(now_ns, self.frame_id(0))
+        self._extrinsics.publish(conversions.extrinsics_to_pose_array(cameras, header))
+        self.camera_frames(cameras, None)
+
+    def camera_frames(self, cameras: list[Camera], floor: Floor | None) -> None:
+        """``/tf_static``: ``rig_frame`` -> each camera's optical frame; with ``floor``, the
+        rig frame is that z-up frame on the floor (REP 103), else camera 0's optical frame."""
+        if self._tf_static is None:
+            return
         now_ns = self._node.get_clock().now().nanoseconds
         frames = [self.frame_id(index) for index in range(len(self._cameras))]
-        header = conversions.header(now_ns, frames[0])
-        self._extrinsics.publish(conversions.extrinsics_to_pose_array(cameras, header))
-        if self._tf_static is not None:
-            self._tf_static.publish(
-                conversions.extrinsics_to_tf(cameras, frames, self._rig.rig_frame, now_ns)
-            )
+        posed = cameras if floor is None else floor.posed(cameras)
+        message = conversions.extrinsics_to_tf(
+            posed, frames, self._rig.rig_frame, now_ns, relative_to_first=floor is None
+        )
+        self._tf_static.publish(message)
 
     def labels(self, found: SetLabels, cameras: list[Camera]) -> int:
         """One set's people on each of its cameras' ``pose3d_label`` (and the markers while

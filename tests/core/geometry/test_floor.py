@@ -48,3 +48,16 @@ def test_too_few_poses_are_refused(scene):
     poses[:12, 3] = np.nan  # a missing ankle leaves a pose out
     with pytest.raises(InsufficientDataError, match="8 poses with a hip and both ankles"):
         estimate_floor(poses)
+
+
+def test_cameras_posed_in_the_floor_frame_see_the_same_points(scene):
+    view = scene.cameras[0]
+    rig = [
+        camera.with_pose(camera.R @ view.R.T, camera.t - camera.R @ view.R.T @ view.t)
+        for camera in scene.cameras
+    ]  # fmt: skip  (posed in camera 0's frame)
+    floor = estimate_floor(view.to_camera_frame(scene.points3d), stature_m=1.75)
+    in_floor = floor.apply(view.to_camera_frame(scene.points3d[:5]))
+    for camera, posed in zip(rig, floor.posed(rig), strict=True):
+        in_camera0 = view.to_camera_frame(scene.points3d[:5])
+        np.testing.assert_allclose(posed.project(in_floor), camera.project(in_camera0), atol=1e-6)

@@ -152,6 +152,36 @@ def test_a_replayed_recording_keeps_its_labels_coming(ros, scene, tmp_path):
     assert stamps.count(STAMP0 + 10 * PERIOD) == 2  # frame 10 labelled in both passes
 
 
+def test_the_rig_frame_goes_onto_the_floor_once_the_labels_show_it(ros, scene, tmp_path):
+    """REP 103 for RViz: after FLOOR_POSES labels /tf_static's rig frame has z up, on the floor
+    (the synthetic world's z = 0), and each camera where it stands."""
+    from epipose_core.people.session import FLOOR_POSES
+
+    known = tmp_path / "known.json"
+    save_calibration(known, [c for c in scene.cameras])
+    node = _calibration_node(ros, extrinsics_file=str(known), publish_markers=False)
+    source = _Source(ros)
+    frames: list = []
+    source.node.create_subscription(
+        conversions.tf_message_class(), "/tf_static", frames.append, LATCHED_QOS
+    )
+    assert wait_for(lambda: _matched(source, node) and len(frames) == 1)
+    for frame in range(FLOOR_POSES + 5):
+        source.publish(scene, frame)
+    assert wait_for(lambda: len(frames) == 2, 30)
+    assert node.quality["floor"]["poses"] == FLOOR_POSES
+    R0, t0 = conversions.tf_to_extrinsics(frames[-1])["cam0_optical_frame"]  # rig -> camera 0
+    world_to_rig = R0.T @ scene.cameras[0].R, R0.T @ (scene.cameras[0].t - t0)
+    # people stand along +z: the world's up is the rig's
+    up = world_to_rig[0] @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(up[2])) < 2.0
+    # and on z = 0 within 5 cm: the true floor under them, in the rig frame
+    under = scene.points3d[:FLOOR_POSES, 0].copy()
+    under[:, 2] = 0.0
+    heights = (under @ world_to_rig[0].T + world_to_rig[1])[:, 2]
+    assert np.abs(heights).max() < 0.05, heights
+
+
 def test_known_extrinsics_label_at_once_and_a_stopped_camera_only_shrinks_sets(
     ros, scene, tmp_path
 ):
