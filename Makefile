@@ -39,8 +39,10 @@ demo-synthetic: $(INSTALLED)
 	mkdir -p $(SYNTHETIC_OUT)
 	$(VENV)/bin/epipose pipeline $(SYNTHETIC_BAG) --out $(SYNTHETIC_OUT)/pipeline.mcap --calibration-out $(SYNTHETIC_OUT)/calibration.json --eval-dir $(SYNTHETIC_OUT)/eval
 
+# Two pytest-xdist workers, each taking whole files (a module's fixtures run once): many tests
+# wait on DDS and subprocesses, so two at a time finish sooner even on two cores.
 test: $(INSTALLED)
-	$(PYTHON) -m pytest -q
+	$(PYTHON) -m pytest -q -n 2 --dist loadfile
 
 # A fresh venv from setup.py's open ranges, then its versions into $(LOCK): run it on purpose,
 # then `make test`, and commit the file with what changed.

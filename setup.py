@@ -38,7 +38,14 @@ setup(
         # the wheel carries BlazePose's two models; ai-edge-litert runs them for the
         # multi-person detector (mediapipe's own graph is the legacy single-person path)
         "mediapipe": ["mediapipe==0.10.14", "ai-edge-litert>=2.4"],
-        "dev": ["pytest>=7", "hypothesis>=6", "ruff>=0.5", "mypy>=1.10", "rosbags>=0.9"],
+        "dev": [
+            "pytest>=7",
+            "pytest-xdist>=3.2",
+            "hypothesis>=6",
+            "ruff>=0.5",
+            "mypy>=1.10",
+            "rosbags>=0.9",
+        ],
         "bench": ["aniposelib>=0.5"],
         # onnx 1.23 needs protobuf >= 5, which mediapipe 0.10.14 refuses (protobuf < 5);
         # onnxscript is what torch's default (torch.export-based) ONNX exporter runs on.

@@ -6,8 +6,9 @@ imported (conftest.py is loaded before any test module), and the subprocesses it
 the setting.
 
 Tests that start rclpy nodes talk over real DDS. Each pytest run takes a ROS domain of its own
-(from its process id, so that parallel runs on one machine do not hear each other) and keeps
-discovery on localhost; subprocesses inherit both.
+(from its process id, so that parallel runs on one machine do not hear each other), each
+pytest-xdist worker of a run one of its own, and keeps discovery on localhost; subprocesses
+inherit both.
 """
 
 from __future__ import annotations
@@ -16,7 +17,12 @@ import os
 
 for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
-os.environ["ROS_DOMAIN_ID"] = str(os.getpid() % 100 + 1)
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")  # gw0, gw1...: a pytest-xdist worker
+if _WORKER.startswith("gw"):
+    # the workers of one run are the children of one process: consecutive domains from its id
+    os.environ["ROS_DOMAIN_ID"] = str((os.getppid() + int(_WORKER[2:])) % 100 + 1)
+else:
+    os.environ["ROS_DOMAIN_ID"] = str(os.getpid() % 100 + 1)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 import numpy as np  # noqa: E402
