@@ -40,9 +40,11 @@ demo-synthetic: $(INSTALLED)
 	$(VENV)/bin/epipose pipeline $(SYNTHETIC_BAG) --out $(SYNTHETIC_OUT)/pipeline.mcap --calibration-out $(SYNTHETIC_OUT)/calibration.json --eval-dir $(SYNTHETIC_OUT)/eval
 
 # Two pytest-xdist workers, each taking whole files (a module's fixtures run once): many tests
-# wait on DDS and subprocesses, so two at a time finish sooner even on two cores.
+# wait on DDS and subprocesses, so two at a time finish sooner even on two cores. Files go out in
+# collection order, which tests/conftest.py starts with the longest (xdist's own reorder is by
+# number of tests, which put the 3-test, minute-long test_gpu_script.py last).
 test: $(INSTALLED)
-	$(PYTHON) -m pytest -q -n 2 --dist loadfile
+	$(PYTHON) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 # A fresh venv from setup.py's open ranges, then its versions into $(LOCK): run it on purpose,
 # then `make test`, and commit the file with what changed.

@@ -8,7 +8,7 @@ the setting.
 Tests that start rclpy nodes talk over real DDS. Each pytest run takes a ROS domain of its own
 (from its process id, so that parallel runs on one machine do not hear each other), each
 pytest-xdist worker of a run one of its own, and keeps discovery on localhost; subprocesses
-inherit both. The pipelines a test starts take their private domains from 215-232.
+inherit both.
 """
 
 from __future__ import annotations
@@ -24,14 +24,6 @@ if _WORKER.startswith("gw"):
 else:
     os.environ["ROS_DOMAIN_ID"] = str(os.getpid() % 100 + 1)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-# epipose pipeline's private domains (epipose_ros.dds): 215-232, apart from the 1-100 above, and
-# split between the workers so that two workers' pipelines never share one
-_RUN_DOMAINS = (215, 232)
-if _WORKER.startswith("gw"):
-    _first = _RUN_DOMAINS[0] + 6 * (int(_WORKER[2:]) % 3)
-    os.environ["EPIPOSE_PRIVATE_DOMAINS"] = f"{_first}-{_first + 5}"
-else:
-    os.environ["EPIPOSE_PRIVATE_DOMAINS"] = "-".join(map(str, _RUN_DOMAINS))
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -41,3 +33,21 @@ import pytest  # noqa: E402
 def rng() -> np.random.Generator:
     """A fresh, seeded generator per test, so that tests do not depend on their order."""
     return np.random.default_rng(12345)
+
+
+# The files that take longest (a minute or more each here), in that order. Under make test's
+# two workers (--dist loadfile) a free worker takes the next file in collection order: these
+# first, so that no worker is left alone with a long one at the end (test_gpu_script.py,
+# collected last, ended the run 60-90 s after the other worker was idle).
+_LONGEST_FIRST = (
+    "test_gpu_script.py",
+    "test_real_bag.py",
+    "test_cli.py",
+    "test_eval.py",
+    "test_live.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: index for index, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest as is
