@@ -8,7 +8,7 @@ the setting.
 Tests that start rclpy nodes talk over real DDS. Each pytest run takes a ROS domain of its own
 (from its process id, so that parallel runs on one machine do not hear each other), each
 pytest-xdist worker of a run one of its own, and keeps discovery on localhost; subprocesses
-inherit both.
+inherit both. The pipelines a test starts take their private domains from 215-232.
 """
 
 from __future__ import annotations
@@ -24,6 +24,14 @@ if _WORKER.startswith("gw"):
 else:
     os.environ["ROS_DOMAIN_ID"] = str(os.getpid() % 100 + 1)
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# epipose pipeline's private domains (epipose_ros.dds): 215-232, apart from the 1-100 above, and
+# split between the workers so that two workers' pipelines never share one
+_RUN_DOMAINS = (215, 232)
+if _WORKER.startswith("gw"):
+    _first = _RUN_DOMAINS[0] + 6 * (int(_WORKER[2:]) % 3)
+    os.environ["EPIPOSE_PRIVATE_DOMAINS"] = f"{_first}-{_first + 5}"
+else:
+    os.environ["EPIPOSE_PRIVATE_DOMAINS"] = "-".join(map(str, _RUN_DOMAINS))
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
