@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import itertools
 import os
+from collections.abc import Sequence
 
 from rclpy.context import Context
 
 __all__ = ["PRIVATE_DOMAINS", "open_context", "private_domain"]
 
 # Domain ids whose ports stay below Linux's ephemeral range (ROS 2's "Choosing a domain ID");
-# EPIPOSE_PRIVATE_DOMAINS=FIRST-LAST narrows them (a test run keeps its runs apart this way).
+# EPIPOSE_PRIVATE_DOMAINS=FIRST-LAST (or A,B,...) narrows them (how a test run keeps its
+# workers' runs apart).
 PRIVATE_DOMAINS = range(1, 102)
 _DOMAINS_VARIABLE = "EPIPOSE_PRIVATE_DOMAINS"
 _DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
@@ -38,17 +40,20 @@ def private_domain(avoid: int | None = None, seed: int | None = None) -> int:
     raise ValueError(f"{_DOMAINS_VARIABLE} leaves no domain but {avoid}, the environment's")
 
 
-def _private_domains() -> range:
+def _private_domains() -> Sequence[int]:
     text = os.environ.get(_DOMAINS_VARIABLE, "").strip()
     if not text:
         return PRIVATE_DOMAINS
-    first, _, last = text.partition("-")
     try:
-        domains = range(int(first), int(last or first) + 1)
+        if "-" in text:
+            first, _, last = text.partition("-")
+            domains: Sequence[int] = range(int(first), int(last) + 1)
+        else:
+            domains = [int(part) for part in text.split(",")]
     except ValueError:
-        domains = range(0)
-    if not domains or domains.start < 0 or domains.stop > 233:
-        raise ValueError(f"{_DOMAINS_VARIABLE}={text!r}: give FIRST-LAST within 0-232")
+        domains = []
+    if not domains or min(domains) < 0 or max(domains) > 232:
+        raise ValueError(f"{_DOMAINS_VARIABLE}={text!r}: give FIRST-LAST or A,B,... within 0-232")
     return domains
 
 

@@ -8,7 +8,7 @@ the setting.
 Tests that start rclpy nodes talk over real DDS. Each pytest run takes a ROS domain of its own
 (from its process id, so that parallel runs on one machine do not hear each other), each
 pytest-xdist worker of a run one of its own, and keeps discovery on localhost; subprocesses
-inherit both. The pipelines a test starts take their private domains from 215-232.
+inherit both. The pipelines a test starts get private domains of their worker's own.
 """
 
 from __future__ import annotations
@@ -18,20 +18,21 @@ import os
 for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 _WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")  # gw0, gw1...: a pytest-xdist worker
-if _WORKER.startswith("gw"):
-    # the workers of one run are the children of one process: consecutive domains from its id
-    os.environ["ROS_DOMAIN_ID"] = str((os.getppid() + int(_WORKER[2:])) % 100 + 1)
-else:
-    os.environ["ROS_DOMAIN_ID"] = str(os.getpid() % 100 + 1)
+_IN_XDIST = _WORKER.startswith("gw")
+# One value per test run (the workers are the children of one process), so that two runs on
+# one machine take other domains, and each worker its own from it.
+_BASE = os.getppid() if _IN_XDIST else os.getpid()
+_INDEX = int(_WORKER[2:]) if _IN_XDIST else 0
+_COUNT = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) if _IN_XDIST else 1
+_NODE_DOMAINS = [(_BASE + index) % 100 + 1 for index in range(_COUNT)]
+os.environ["ROS_DOMAIN_ID"] = str(_NODE_DOMAINS[_INDEX])
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-# epipose pipeline's private domains (epipose_ros.dds): 215-232, apart from the 1-100 above, and
-# split between the workers so that two workers' pipelines never share one
-_RUN_DOMAINS = (215, 232)
-if _WORKER.startswith("gw"):
-    _first = _RUN_DOMAINS[0] + 6 * (int(_WORKER[2:]) % 3)
-    os.environ["EPIPOSE_PRIVATE_DOMAINS"] = f"{_first}-{_first + 5}"
-else:
-    os.environ["EPIPOSE_PRIVATE_DOMAINS"] = "-".join(map(str, _RUN_DOMAINS))
+# epipose pipeline's private domains (epipose_ros.dds): two a worker, from the same run-wide
+# value, apart from every worker's nodes and from each other's
+_FREE = [domain for domain in range(1, 102) if domain not in _NODE_DOMAINS]
+_START = _BASE * 7919 % len(_FREE)
+_PIPELINE_DOMAINS = [_FREE[(_START + 2 * _INDEX + k) % len(_FREE)] for k in (0, 1)]
+os.environ["EPIPOSE_PRIVATE_DOMAINS"] = ",".join(map(str, _PIPELINE_DOMAINS))
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

@@ -22,8 +22,10 @@ def test_the_domains_can_be_narrowed_and_a_bad_range_is_named(monkeypatch):
     monkeypatch.setenv("EPIPOSE_PRIVATE_DOMAINS", "220-221")
     assert {private_domain(avoid=221, seed=seed) for seed in range(10)} == {220}
     monkeypatch.setenv("EPIPOSE_PRIVATE_DOMAINS", "230-240")
-    with pytest.raises(ValueError, match="FIRST-LAST within 0-232"):
+    with pytest.raises(ValueError, match="FIRST-LAST or A,B,... within 0-232"):
         private_domain()
+    monkeypatch.setenv("EPIPOSE_PRIVATE_DOMAINS", "9,3")
+    assert {private_domain(avoid=9, seed=seed) for seed in range(10)} == {3}
     monkeypatch.setenv("EPIPOSE_PRIVATE_DOMAINS", "7")
     with pytest.raises(ValueError, match="leaves no domain but 7"):
         private_domain(avoid=7)
