@@ -197,6 +197,8 @@ def read_recorded_run(path: str | Path, with_detections: bool = False) -> Record
         poses = named.get(topic)
         if poses is not None and all(frame in poses for frame in frames):
             setattr(run, attribute, [poses[frame] for frame in frames])
+    if run.extrinsics is not None:  # the rig frame may be on the floor: camera 0's, as recovered
+        run.extrinsics = _relative_to_first(run.extrinsics)
     for per_camera in (run.extrinsics, run.reference):
         if per_camera is not None and len(per_camera) != len(cameras):
             raise ValueError(
@@ -204,6 +206,18 @@ def read_recorded_run(path: str | Path, with_detections: bool = False) -> Record
                 f"{len(cameras)} ({', '.join(cameras)})"
             )
     return run
+
+
+def _relative_to_first(
+    poses: list[tuple[np.ndarray, np.ndarray]],
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """World-to-camera (R, t) poses expressed with camera 0 as the world (its pose identity)."""
+    R0, t0 = poses[0]
+    relative = []
+    for R, t in poses:
+        R_relative = R @ R0.T
+        relative.append((R_relative, t - R_relative @ t0))
+    return relative
 
 
 def truth_from_run(run: RecordedRun) -> Truth | None:
