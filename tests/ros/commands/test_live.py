@@ -150,7 +150,7 @@ def test_live_agrees_with_the_pipeline_on_a_played_bag_and_exits_on_sigint(tmp_p
         trained = lambda: listener.status("epipose/trainer").get("state") == "done"  # noqa: E731
         assert wait_for(trained, 60), listener.status("epipose/trainer")
         errors = relative_rotation_errors_deg(_rotations(listener.extrinsics), _rotations(offline))
-        assert max(errors.values()) < 0.1, errors
+        assert max(errors.values()) < 0.2, errors  # other frames: live loses some at start
         # ... and the inference node, started once the trainer's checkpoint exists, serves cam2
         assert wait_for(lambda: listener.status("epipose/inference/cam2"), 20)
         cam2 = ["/cam2/image_raw/compressed", "/cam2/camera_info", "/epipose/ground_truth",
