@@ -12,6 +12,8 @@ from .matching import (
     MAX_MATCH_SIZES,
     IdentitySwitches,
     directions,
+    identity_rows,
+    in_rows,
     match_people,
     rows_by_identity,
 )
@@ -48,6 +50,8 @@ __all__ = [
     "evaluate_pose_set",
     "fit_pss_reference",
     "format_table",
+    "identity_rows",
+    "in_rows",
     "load_pss_reference",
     "match_people",
     "mean_pose_set",

@@ -22,6 +22,8 @@ __all__ = [
     "IdentitySwitches",
     "directions",
     "match_people",
+    "identity_rows",
+    "in_rows",
     "rows_by_identity",
 ]
 
@@ -79,6 +81,38 @@ class IdentitySwitches:
         self._last_id[person] = int(pose_id)
 
 
+def identity_rows(people: Sequence[np.ndarray], stamps_ns: Sequence[int]) -> list[np.ndarray]:
+    """Each instant's people's rows: a person id that holds over time.
+
+    Args:
+        people: per instant, in time order, (P, J, 3) world joints (NaN where missing).
+        stamps_ns: the instants' stamps.
+
+    Returns:
+        per instant, (P,) int: each person's row (``PersonIdentities``), -1 for a person
+        without a single joint (nobody).
+    """
+    identities, rows = PersonIdentities(), []
+    for found, stamp in zip(people, stamps_ns, strict=True):
+        somebody = np.isfinite(found).all(axis=-1).any(axis=-1)
+        centres = np.array([np.nanmean(person, axis=0) for person in found[somebody]])
+        ids = np.full(len(found), -1, dtype=np.int64)
+        ids[somebody] = identities.assign(
+            int(stamp), centres.reshape(-1, 3), [set() for _ in range(int(somebody.sum()))]
+        )
+        rows.append(ids)
+    return rows
+
+
+def in_rows(found: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """(I, ...) ``found``'s (P, ...) people placed in their ``rows`` (:func:`identity_rows`),
+    NaN in the rows of people absent; a row of -1 is nobody's."""
+    kept = rows >= 0
+    by_id = np.full((int(rows.max(initial=-1)) + 1, *found.shape[1:]), np.nan)
+    by_id[rows[kept]] = found[kept]
+    return by_id
+
+
 def rows_by_identity(people: Sequence[np.ndarray], stamps_ns: Sequence[int]) -> list[np.ndarray]:
     """Each instant's people in rows by a person id that holds over time.
 
@@ -90,12 +124,7 @@ def rows_by_identity(people: Sequence[np.ndarray], stamps_ns: Sequence[int]) -> 
         per instant, (I, J, 3): row i is person i (``PersonIdentities``), NaN where absent; a
         person without a single joint is nobody.
     """
-    identities, rows = PersonIdentities(), []
-    for found, stamp in zip(people, stamps_ns, strict=True):
-        found = found[np.isfinite(found).all(axis=-1).any(axis=-1)]
-        centres = np.array([np.nanmean(person, axis=0) for person in found]).reshape(-1, 3)
-        ids = identities.assign(int(stamp), centres, [set() for _ in found])
-        by_id = np.full((max(ids, default=-1) + 1, *found.shape[1:]), np.nan)
-        by_id[ids] = found
-        rows.append(by_id)
-    return rows
+    return [
+        in_rows(found, rows)
+        for found, rows in zip(people, identity_rows(people, stamps_ns), strict=True)
+    ]

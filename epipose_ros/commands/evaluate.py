@@ -58,14 +58,14 @@ from .recorded_run import (
     RecordedRun,
     Truth,
     read_recorded_run,
+    reference_truths,
     truth_from_bag,
-    truth_from_calibration,
     truth_from_run,
 )
 
 __all__ = ["CONSISTENT_MARK", "EvaluationReport", "evaluate_prediction_file", "evaluate_recording"]
 
-# The rows scored against the consistent reference (truth_from_calibration's consistent_only).
+# The rows scored against the consistent reference (reference_truths' second).
 CONSISTENT_MARK = "*"
 
 MILLIMETRES_PER_METRE = 1000.0
@@ -443,7 +443,8 @@ def evaluate_recording(
         camera: evaluate only this camera's skeletons and labels.
         reference_calibration: a calibration of the rig (any format ``load_calibration``
             reads) to score against instead of ground truth: OUT's 2D detections triangulated
-            through it (:func:`truth_from_calibration`), its cameras the reference extrinsics.
+            through it (:func:`.recorded_run.reference_truths`), its cameras the reference
+            extrinsics.
         protocols: the joint protocols scored (``metrics.PROTOCOLS`` names); mPSS needs
             'h36m17'.
         require_skeletons: an OUT without monocular skeletons is an error (False: the labels
@@ -470,8 +471,9 @@ def evaluate_recording(
             f"{', '.join(with_skeletons)}"
         )
     truth: Truth | None
+    consistent: Truth | None = None
     if reference_calibration is not None:
-        truth = truth_from_calibration(run, reference_calibration)
+        truth, consistent = reference_truths(run, reference_calibration)
     else:
         truth = truth_from_bag(truth_bag, run) if truth_bag else truth_from_run(run)
     if truth is None:
@@ -484,9 +486,8 @@ def evaluate_recording(
     sets, header_parts, notes, switches = _scored_sets(run, chosen, truth, require_skeletons)
     header = [f"epipose eval: {out} against {truth.source}", *_reference_lines(truth)]
     header += [f"  {part}" for part in header_parts]
-    if reference_calibration is not None:
+    if consistent is not None:
         # the same sets against the joints the detections do not contradict themselves on
-        consistent = truth_from_calibration(run, reference_calibration, consistent_only=True)
         more = _scored_sets(run, chosen, consistent, False, CONSISTENT_MARK)
         sets += more[0]
         notes.update(more[2])

@@ -23,7 +23,8 @@ import numpy as np
 from epipose_core.cameras.calibration_files import calibration_units, load_calibration
 from epipose_core.cameras.camera import Camera
 from epipose_core.evaluation import (
-    rows_by_identity,
+    identity_rows,
+    in_rows,
 )
 from epipose_core.evaluation.reference import (
     DEFAULT_METHOD,
@@ -48,6 +49,7 @@ __all__ = [
     "RecordedRun",
     "Truth",
     "read_recorded_run",
+    "reference_truths",
     "truth_from_bag",
     "truth_from_calibration",
     "truth_from_run",
@@ -282,14 +284,28 @@ def truth_from_calibration(
     threshold_px: float | None = None,
     consistent_only: bool = False,
 ) -> Truth:
+    """One of :func:`reference_truths`: the robust reference, or the consistent one."""
+    robust, consistent = reference_truths(run, calibration, method, threshold_px)
+    return consistent if consistent_only else robust
+
+
+def reference_truths(
+    run: RecordedRun,
+    calibration: str | Path,
+    method: str = DEFAULT_METHOD,
+    threshold_px: float | None = None,
+) -> tuple[Truth, Truth]:
     """A reference from the recorded detections, triangulated through ``calibration``
     (``threshold_px`` None: scaled to the images, see ``threshold_for_images``).
 
     The robust triangulation keeps the views that agree, as the labels' does, so where the
-    detector contradicts itself across the cameras the reference shares the labels' choice.
-    ``consistent_only`` keeps a joint only where at least ``MIN_AGREEING_VIEWS`` views agree
-    within the consistency gate (``consistency_gate_for_images``), a reference that shares no
-    such choice; its details say how many joints and frames it kept.
+    detector contradicts itself across the cameras the reference shares the labels' choice. The
+    second truth keeps a joint only where at least ``MIN_AGREEING_VIEWS`` views agree within the
+    consistency gate (``consistency_gate_for_images``), a reference that shares no such choice;
+    its people keep the first's rows, and the details say how many joints and frames it kept.
+
+    Returns:
+        (the robust reference, the consistent one).
 
     ``run`` must have been read with its detections. The calibration's cameras are matched to
     the run's by name (else by order) and resized to its camera_info's image size; in each
@@ -322,20 +338,10 @@ def truth_from_calibration(
     reference = triangulate_reference(points2d, cameras, confidence, method, threshold_px)
     gate_px = consistency_gate_for_images(list(sizes.values()))
     consistent = reference.consistent(gate_px)
-    world = np.where(consistent[..., None], reference.world, np.nan)
-    if not consistent_only:
-        world = reference.world
-    ground_truth: dict[int, np.ndarray] = {}
-    by_camera: dict[str, dict[int, np.ndarray]] = {name: {} for name in run.cameras}
-    people, first = [], 0
-    for _, found in sets:
-        people.append(world[first : first + len(found)])
-        first += len(found)
+    per_set = np.cumsum([len(found) for _, found in sets])[:-1]
     stamps = [min(members.values()) for members, _ in sets]
-    for (members, _), world in zip(sets, rows_by_identity(people, stamps), strict=True):
-        ground_truth[min(members.values())] = world
-        for name, stamp in members.items():
-            by_camera[name][stamp] = world
+    # one assignment of rows, from the robust reference, for both
+    rows = identity_rows(np.split(reference.world, per_set), stamps)
     units = calibration_units(calibration)
     by_order = any(name != original for name, original in matched.items())
     details = {
@@ -350,16 +356,30 @@ def truth_from_calibration(
         "frames": len(sets),
         "frames_with_several_people": crowded,
         **_agreement(reference, consistent, gate_px, [len(found) for _, found in sets]),
-        "consistent_only": consistent_only,
     }
     source = (
         f"the 2D detections in {run.path} (<cam>/pose2d) triangulated ({method}) through "
         f"{calibration} (units: {units})"
     )
-    if consistent_only:
-        source += f", joints {MIN_AGREEING_VIEWS}+ views agree on within {gate_px:.0f} px"
-    camera_by_name = {camera.name: camera for camera in cameras}
-    return Truth(source, camera_by_name, ground_truth, by_camera, complete=False, details=details)
+    cameras_by_name = {camera.name: camera for camera in cameras}
+    truths = []
+    for consistent_only in (False, True):
+        world = (
+            np.where(consistent[..., None], reference.world, np.nan)
+            if consistent_only else reference.world
+        )  # fmt: skip
+        ground_truth: dict[int, np.ndarray] = {}
+        by_camera: dict[str, dict[int, np.ndarray]] = {name: {} for name in run.cameras}
+        for (members, _), found, ids in zip(sets, np.split(world, per_set), rows, strict=True):
+            in_set = in_rows(found, ids)
+            ground_truth[min(members.values())] = in_set
+            for name, stamp in members.items():
+                by_camera[name][stamp] = in_set
+        said = {**details, "consistent_only": consistent_only}
+        agreeing = f", joints {MIN_AGREEING_VIEWS}+ views agree on within {gate_px:.0f} px"
+        truths.append(Truth(source + (agreeing if consistent_only else ""), cameras_by_name,
+                            ground_truth, by_camera, complete=False, details=said))  # fmt: skip
+    return truths[0], truths[1]
 
 
 def _agreement(
