@@ -8,6 +8,8 @@ leading ``*`` stands for any number of leading dimensions.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 __all__ = ["ShapeError", "check_shape"]
@@ -17,14 +19,15 @@ class ShapeError(ValueError):
     """An array whose shape is not the one the function documents."""
 
 
-def _dimensions(spec: str) -> list[str]:
+@functools.cache  # a handful of specs, checked on every call of the hot paths (Camera.project)
+def _dimensions(spec: str) -> tuple[str, ...]:
     inner = spec.strip()
     if not (inner.startswith("(") and inner.endswith(")")):
         raise ValueError(f"a shape is written like '(N, J, 3)', got {spec!r}")
     names = [part.strip() for part in inner[1:-1].split(",") if part.strip()]
     if "*" in names[1:]:
         raise ValueError(f"'*' may only lead a shape, got {spec!r}")
-    return names
+    return tuple(names)
 
 
 def check_shape(
