@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import threading
 from collections.abc import Sequence
 
 from rclpy.context import Context
@@ -24,6 +25,7 @@ PRIVATE_DOMAINS = range(1, 102)
 _DOMAINS_VARIABLE = "EPIPOSE_PRIVATE_DOMAINS"
 _DISCOVERY_RANGE = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 _RUNS = itertools.count()  # two runs in one process get two domains
+_ENVIRONMENT = threading.Lock()
 
 
 def private_domain(avoid: int | None = None, seed: int | None = None) -> int:
@@ -70,13 +72,14 @@ def open_context(args: list[str], domain_id: int | None = None) -> tuple[Context
         context.init(args, domain_id=domain_id)
         return context, domain_id
     domain = private_domain(avoid=_environment_domain())
-    previous = os.environ.get(_DISCOVERY_RANGE)
-    os.environ[_DISCOVERY_RANGE] = "LOCALHOST"  # rcl reads it when the context starts
-    try:
-        context.init(args, domain_id=domain)
-    finally:
-        if previous is None:
-            del os.environ[_DISCOVERY_RANGE]
-        else:
-            os.environ[_DISCOVERY_RANGE] = previous
+    with _ENVIRONMENT:  # two runs starting at once must not restore each other's setting
+        previous = os.environ.get(_DISCOVERY_RANGE)
+        os.environ[_DISCOVERY_RANGE] = "LOCALHOST"  # rcl reads it when the context starts
+        try:
+            context.init(args, domain_id=domain)
+        finally:
+            if previous is None:
+                del os.environ[_DISCOVERY_RANGE]
+            else:
+                os.environ[_DISCOVERY_RANGE] = previous
     return context, domain

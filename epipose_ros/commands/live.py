@@ -57,9 +57,10 @@ def _overrides(
 
     settings = _load(SETTINGS[name])
     if name == "inference":
-        smoothing = params_file_value(params_file, "inference", "smoothing")
-        return overrides(settings, camera=inference_camera,
-                         smoothing=True if smoothing is None else bool(smoothing))  # fmt: skip
+        # smoothed unless the params file decides (its value, not a copy of it, then stands)
+        said = params_file_value(params_file, "inference", "smoothing") is not None
+        smoothing = {} if said else {"smoothing": True}
+        return overrides(settings, camera=inference_camera, **smoothing)
     return overrides(settings, cameras=list(cameras))
 
 
