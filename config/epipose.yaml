@@ -83,6 +83,7 @@ inference:
     max_image_pixels: 40000000    # larger images are refused (compressed: before decoding)
     device: cpu                   # cpu | cuda | cuda:N | mps
     refinement: ""                # a refinement unit from `epipose refine`; empty: none
+    left_right_continuity: true   # undo a sudden left/right swap of a 2D pose (lifter)
     smoothing: false              # One Euro filter over each person's joints (epipose live: on)
     smoothing_min_cutoff_hz: 1.0  # its cut-off at rest: lower is smoother, with more lag
     smoothing_beta: 0.5           # how fast the cut-off rises with speed (per m/s)

@@ -26,6 +26,11 @@ class InferenceSettings:
     person_height: float = setting(1.7, "metres; sets the scale", minimum=0.5, maximum=2.5)
     refinement: str = setting("", "a refinement unit file (epipose refine); empty: none")
     reload_period_s: float = setting(1.0, "how often to look for a newer model", minimum=0.05)
+    left_right_continuity: bool = setting(
+        True,
+        "undo a sudden left/right swap of a person's 2D pose from one frame to the next "
+        "(the detector reading them as turned away) before the lifter sees it",
+    )
     smoothing: bool = setting(
         False,
         "smooth each person's joints over time (One Euro filter, the smoothing_* parameters); "

@@ -11,7 +11,10 @@ person of the frame's pose2d: one row per person in the order of its pose2d trac
 the row's id, all of a frame's people lifted (or cropped and run) in one batched forward.
 Its worker checks ``checkpoint`` every ``reload_period_s`` and loads a newer one (a trainer
 writes them atomically); a checkpoint that fails to load is reported and the current model
-kept. With ``refinement`` set to a file from ``epipose refine``, the paper's refinement unit
+kept. With ``left_right_continuity`` (on by default) the lifter's 2D poses first go through
+``epipose_core.people.left_right_continuity``: a sudden left/right swap of a person from one
+frame to the next (BlazePose reading them as turned away) is undone. With ``refinement`` set to
+a file from ``epipose refine``, the paper's refinement unit
 corrects each pose before it is published.
 
 ``backend`` picks what runs the model: ``torch`` (the default; ``checkpoint`` is a torch
@@ -58,6 +61,7 @@ from epipose_core.models.export import OnnxPredictor, load_onnx
 from epipose_core.models.frozen import FrozenModel, freeze_for_inference
 from epipose_core.models.refinement import RefinementNet, load_refinement, refine
 from epipose_core.models.settings import InferenceSettings
+from epipose_core.people.left_right_continuity import LeftRightContinuity
 from epipose_core.people.one_person import N_H36M
 from epipose_core.people.smoothing import OneEuroSettings, PoseSmoother
 from epipose_core.training.targets import (
@@ -134,6 +138,7 @@ class InferenceNode(Node):
         period = self.settings.reload_period_s
         smoothing = declare_config(self, OneEuroSettings)
         self._smoother = PoseSmoother(smoothing) if self.settings.smoothing else None
+        self._continuity = LeftRightContinuity() if self.settings.left_right_continuity else None
         diagnostics_period = declare_diagnostics_period(self)
         self._rejections = RejectionLog(self.get_logger())
         self._model_lock = threading.Lock()
@@ -345,6 +350,13 @@ class InferenceNode(Node):
             message_header, points, confidence, ids = message
         if points.shape[0] == 0:
             raise _SkippedFrameError("nobody")
+        if self._continuity is not None and model.kind == "lifter":  # the image needs none
+            points, confidence, _ = self._continuity.repair(
+                conversions.stamp_to_ns(message_header.stamp),
+                ids,
+                points[:, :N_H36M],
+                confidence[:, :N_H36M],
+            )
         # The lifter reads its keypoints in crop units: a crop of one unit's side.
         size = model.config.input_size if isinstance(model.config, ModelConfig) else 1
         people: list[_Person] = []  # in track-id order
@@ -424,6 +436,7 @@ class InferenceNode(Node):
             **{f"skipped_{cause}": count for cause, count in self.skipped.items()},
             **self._rejections.diagnostic_values(),
             "reloads": self.reloads,
+            "left_right_undone": sum(self._continuity.undone.values()) if self._continuity else 0,
             "model_kind": self.kind,
             "backend": self.backend,
             "checkpoint": str(self.checkpoint),
