@@ -411,6 +411,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="the image network's starting weights (e.g. a model trained on synthetic bags)",
     )
     pipeline.add_argument(
+        "--model-checkpoint",
+        help="no training: the inference node runs this trained model (another run's "
+        "last.pt) on --inference-camera",
+    )
+    pipeline.add_argument(
         "--train-steps",
         type=int,
         help="training steps before inference (default: 4000 for the lifter, 40 for the "

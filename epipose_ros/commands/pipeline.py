@@ -100,7 +100,8 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
     rig = read_rig(bag)
     backend = backend_for(bag, rig, options)
     inference_camera = inference_camera_for(rig, options) if options.learn else None
-    folder = _fresh_training_dir(out, options) if options.learn else None
+    given = _given_model(options)
+    folder = _fresh_training_dir(out, options) if options.learn and given is None else None
     ros_arguments = (
         ["--ros-args", "--params-file", options.params_file] if options.params_file else []
     )
@@ -144,17 +145,34 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
             summary.training = _train(monitor, training_cameras(rig, inference_camera), options)
             session.remove(calibration)
             session.remove(trainer)
-            if "error" not in summary.training:
-                summary.monocular = _inference_pass(
-                    session, bag, rig, backend, inference_camera, summary.training, monitor,
-                    recorder, options.inference_backend,
-                )  # fmt: skip
+        elif given is not None and inference_camera is not None:
+            session.remove(calibration)
+            summary.training = given
+        if summary.training is not None and "error" not in summary.training:
+            assert inference_camera is not None  # chosen with the model (learn)
+            summary.monocular = _inference_pass(
+                session, bag, rig, backend, inference_camera, summary.training, monitor,
+                recorder, options.inference_backend,
+            )  # fmt: skip
     finally:
         session.close()
     summary.evaluation = _evaluate(out, rig, options)
     summary.seconds = time.perf_counter() - started
     Path(out).with_suffix(".summary.json").write_text(summary.to_json())
     return summary
+
+
+def _given_model(options: PipelineOptions) -> dict | None:
+    """The ``training`` entry of a run given its model (``--model-checkpoint``), or None;
+    ValueError when the file is missing or ``--no-learn`` says not to run a model."""
+    if options.model_checkpoint is None:
+        return None
+    if not options.learn:
+        raise ValueError("--model-checkpoint runs a model and --no-learn runs none: give one")
+    checkpoint = Path(options.model_checkpoint)
+    if not checkpoint.is_file():
+        raise ValueError(f"--model-checkpoint {checkpoint}: no such file")
+    return {"checkpoint": str(checkpoint), "cameras": [], "given": True}
 
 
 def _fresh_training_dir(out: str | Path, options: PipelineOptions) -> Path:
@@ -436,7 +454,7 @@ def _inference_pass(
     return {
         "camera": camera,
         "backend": model_backend,
-        "held_out": camera not in training["cameras"],
+        "held_out": None if training.get("given") else camera not in training["cameras"],
         "skeletons": published,
         "skipped": pace.sent - published,
     }

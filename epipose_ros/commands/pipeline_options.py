@@ -60,6 +60,9 @@ class PipelineOptions:
         train_steps: the trainer's steps before the inference pass (None: 4000 for the lifter,
             whose steps take milliseconds, 40 for the image network).
         init_checkpoint: the image network's starting weights (the trainer's init_checkpoint).
+        model_checkpoint: a trained monocular model (``last.pt`` of another run): no trainer;
+            the inference pass runs this model on ``inference_camera`` (new people, another
+            recording of the rig).
         inference_camera: the camera the monocular model runs on (default: the last one,
             held out of training when the rig has three or more cameras).
         training_dir: the trainer's store and checkpoints (default: OUT's name + '_training'
@@ -88,6 +91,7 @@ class PipelineOptions:
     model_kind: str | None = None
     train_steps: int | None = None
     init_checkpoint: str | None = None
+    model_checkpoint: str | None = None
     inference_camera: str | None = None
     training_dir: str | None = None
     reference_calibration: str | None = None

@@ -87,9 +87,9 @@ class PipelineSummary:
             lines.append(f"  training: {self._training_text()}")
         if self.monocular:
             report = self.monocular
+            seen = {True: "held out of training", False: "also trained on", None: "given model"}
             lines.append(
-                f"  monocular model on {report['camera']} "
-                f"({'held out of training' if report['held_out'] else 'also trained on'}): "
+                f"  monocular model on {report['camera']} ({seen[report['held_out']]}): "
                 f"{report['skeletons']} skeletons, {report['skipped']} images skipped"
             )
         if self.evaluation and "error" in self.evaluation:
@@ -102,6 +102,8 @@ class PipelineSummary:
         training = self.training or {}
         if training.get("error"):
             return f"none: {training['error']}"
+        if training.get("given"):
+            return f"none: the given model {training['checkpoint']} (--model-checkpoint)"
         return (
             f"{training['steps']} steps of {training['batch_size']} on {training['samples']} "
             f"samples from {', '.join(training['cameras'])} in {training['seconds']:.1f} s, "

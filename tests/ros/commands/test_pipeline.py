@@ -82,6 +82,25 @@ def test_pipeline_trains_and_the_held_out_camera_gets_monocular_skeletons(pipeli
     assert "monocular model on cam2 (held out of training): 60 skeletons" in summary.text()
 
 
+def test_a_trained_model_runs_on_another_camera_without_training(pipeline_run, tmp_path):
+    trained, _ = pipeline_run
+    out = tmp_path / "given.mcap"
+    options = PipelineOptions(
+        detector="ground_truth", model_checkpoint=trained.training["checkpoint"],
+        inference_camera="cam0",
+    )  # fmt: skip
+    summary = run_pipeline(TINY, out, options)
+    assert summary.training == {
+        "checkpoint": trained.training["checkpoint"], "cameras": [], "given": True
+    }  # fmt: skip
+    assert not out.with_name("given_training").exists()
+    assert summary.monocular["camera"] == "cam0" and summary.monocular["held_out"] is None
+    assert summary.monocular["skeletons"] == read_rig(TINY).frames
+    assert "monocular model on cam0 (given model)" in summary.text()
+    with pytest.raises(ValueError, match="no such file"):
+        run_pipeline(TINY, out, PipelineOptions(model_checkpoint=str(tmp_path / "none.pt")))
+
+
 def test_pipeline_extrinsics_match_the_bag_reference(pipeline_run):
     _, out = pipeline_run
     rig = read_rig(TINY)
