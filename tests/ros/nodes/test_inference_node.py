@@ -392,10 +392,12 @@ def test_every_person_of_a_frame_is_published_in_track_id_order(ros, tmp_path, k
     assert node.skipped["no_crop"] == 1 and batches[-1] == 2
 
 
-def _skeletons_of(ros, checkpoint, camera, pixels: np.ndarray, smoothing: bool) -> np.ndarray:
-    """(F, 17, 3) one person's skeletons from a node fed the (F, 17, 2) ``pixels``."""
-    node = _node(ros, checkpoint, smoothing=smoothing)
-    publishers, received = _publishers(ros, f"feeder_{smoothing}")
+def _skeletons_of(ros, checkpoint, camera, pixels: np.ndarray, **parameters) -> np.ndarray:
+    """(F, 17, 3) one person's skeletons from a node (with ``parameters``) fed the (F, 17, 2)
+    ``pixels``."""
+    node = _node(ros, checkpoint, **parameters)
+    feeder = "feeder_" + "_".join(f"{key}_{value}" for key, value in parameters.items())
+    publishers, received = _publishers(ros, feeder)
     assert wait_for(lambda: publishers["pose"].get_subscription_count() > 0)
     for frame, frame_pixels in enumerate(pixels):
         header = conversions.header(1_000_000_000 + frame * 33_333_333, "cam0_optical_frame")
@@ -423,7 +425,30 @@ def test_smoothing_steadies_each_persons_skeleton_over_time(ros, tmp_path):
     pixels = still + np.random.default_rng(0).normal(scale=1.0, size=(40, 17, 2))
     spreads = {}
     for smoothing in (False, True):
-        skeletons = _skeletons_of(ros, checkpoint, camera, pixels, smoothing)
+        skeletons = _skeletons_of(ros, checkpoint, camera, pixels, smoothing=smoothing)
         assert np.isfinite(skeletons).all()
         spreads[smoothing] = np.linalg.norm(np.diff(skeletons[10:], axis=0), axis=-1).mean()
     assert spreads[True] < 0.5 * spreads[False], spreads
+
+
+def test_a_stretch_the_detector_reads_swapped_is_lifted_as_the_pose_before_it(ros, tmp_path):
+    """A still person whose left and right the detector swaps in frames 4-7: with
+    left_right_continuity (the default) those frames give the skeleton of frames 0-3."""
+    from epipose_core.models import KeypointLifter, LifterConfig
+    from epipose_core.people.left_right import SWAPS
+
+    torch.manual_seed(0)
+    checkpoint = save_checkpoint(tmp_path / "lifter.pt", KeypointLifter(LifterConfig(hidden=32)))
+    camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+    joints = walking_person(1)[0]
+    pelvis, hips = joints[0], joints[4] - joints[1]
+    to_camera = camera.center - pelvis  # turn the person to face the camera
+    angle = np.pi / 2 + np.arctan2(to_camera[1], to_camera[0]) - np.arctan2(hips[1], hips[0])
+    cos, sin = np.cos(angle), np.sin(angle)
+    about_up = np.array([[cos, -sin, 0.0], [sin, cos, 0.0], [0.0, 0.0, 1.0]])
+    facing = camera.project((joints - pelvis) @ about_up.T + pelvis)
+    pixels = np.stack([facing] * 4 + [facing[SWAPS["all"]]] * 4)
+    repaired = _skeletons_of(ros, checkpoint, camera, pixels)
+    np.testing.assert_allclose(repaired[4:], repaired[:4], atol=1e-6)
+    as_detected = _skeletons_of(ros, checkpoint, camera, pixels, left_right_continuity=False)
+    assert np.abs(as_detected[4:] - as_detected[:4]).max() > 0.05  # metres: a mirrored pose
