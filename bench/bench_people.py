@@ -29,14 +29,13 @@ import subprocess
 import sys
 import tempfile
 import time
-import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from pose2sim_demo import CACHE, DEMO_NAMES, POSE2SIM_VERSION, pose2sim_demo  # noqa: E402
+from pose2sim_demo import DEMO_NAMES, POSE2SIM_VERSION, demo_folder, pose2sim_demo  # noqa: E402
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 OFFSETS_MS = (0.0, 17.0, -33.0, 50.0)
@@ -123,19 +122,6 @@ def offsets(folder: Path) -> dict:
     return results
 
 
-def _demo_folder(name: str) -> Path | None:
-    """Pose2Sim's Demo_<name> folder, unzipped from the cached wheel beside Demo_SinglePerson."""
-    if pose2sim_demo() is None:
-        return None
-    folder = CACHE / "Pose2Sim" / f"Demo_{name}"
-    if not folder.is_dir():
-        wheel = CACHE / f"pose2sim-{POSE2SIM_VERSION}-py3-none-any.whl"
-        with zipfile.ZipFile(wheel) as archive:
-            prefix = f"Pose2Sim/Demo_{name}/"
-            archive.extractall(CACHE, [m for m in archive.namelist() if m.startswith(prefix)])
-    return folder
-
-
 def _bag_from_videos(demo: Path, bag: Path) -> Path:
     calibration = demo / "calibration" / "Calib.qca.txt"
     videos = [str(demo / "videos" / f"{name}.mp4") for name in DEMO_NAMES]
@@ -177,7 +163,7 @@ def _coverage(out: Path) -> dict:
 
 
 def multi(folder: Path) -> dict | None:
-    demo = _demo_folder("MultiPerson")
+    demo = demo_folder("MultiPerson")
     if demo is None:
         return None
     bag = folder / "multi.mcap"

@@ -1,4 +1,5 @@
-"""Pose2Sim's Demo_SinglePerson (4 synchronised cameras, Qualisys calibration), fetched once.
+"""Pose2Sim's Demo_SinglePerson (4 synchronised cameras, Qualisys calibration), fetched once;
+its Demo_MultiPerson (the same rig, two other people) from the same wheel.
 
 The footage and its calibration are David Pagnon's, shipped in the ``pose2sim`` wheel on PyPI
 (BSD-3-Clause). The wheel is downloaded with ``pip download --no-deps`` (never installed) into
@@ -13,7 +14,7 @@ import sys
 import zipfile
 from pathlib import Path
 
-__all__ = ["CACHE", "DEMO_NAMES", "POSE2SIM_VERSION", "pose2sim_demo"]
+__all__ = ["CACHE", "DEMO_NAMES", "POSE2SIM_VERSION", "demo_folder", "pose2sim_demo"]
 
 CACHE = Path(__file__).resolve().parent / ".cache"
 POSE2SIM_VERSION = "0.10.49"
@@ -39,3 +40,17 @@ def pose2sim_demo(cache: Path = CACHE) -> Path | None:
         members = [name for name in archive.namelist() if name.startswith(_DEMO_FOLDER)]
         archive.extractall(cache, members)
     return demo if demo.is_dir() else None
+
+
+def demo_folder(name: str) -> Path | None:
+    """Pose2Sim's Demo_<name> folder (SinglePerson, MultiPerson), unzipped from the cached
+    wheel beside Demo_SinglePerson; None when PyPI cannot be reached."""
+    if pose2sim_demo() is None:
+        return None
+    folder = CACHE / "Pose2Sim" / f"Demo_{name}"
+    if not folder.is_dir():
+        wheel = CACHE / f"pose2sim-{POSE2SIM_VERSION}-py3-none-any.whl"
+        with zipfile.ZipFile(wheel) as archive:
+            prefix = f"Pose2Sim/Demo_{name}/"
+            archive.extractall(CACHE, [m for m in archive.namelist() if m.startswith(prefix)])
+    return folder

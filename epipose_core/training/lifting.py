@@ -8,7 +8,9 @@ seen by a camera rolled about its optical axis (``roll_deg``: real rigs mount ca
 24 degrees for one of Pose2Sim's),
 mirrored half of the time (left and right swapped, a valid pose too), and projected with the
 camera's intrinsics; noise of ``noise`` x the crop's side is added to the 2D and keypoints are
-dropped at random (``dropout``), as a detector does. The rest (``real_fraction``) are the real
+dropped at random (``dropout``), as a detector does; in a ``limb_dropout`` share of the pairs
+(real ones too) one limb's end goes missing, its wrist or ankle alone or with the elbow or knee
+before it, as when the limb is hidden behind the body. The rest (``real_fraction``) are the real
 detections with their labels, so the detector's own error pattern is learned too.
 
 The vertical is each camera's median spine direction (pelvis to thorax) over its labels: the
@@ -44,6 +46,9 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 THORAX = 8  # H36M
+# What a detector loses together when a limb is hidden behind the body: its end, or its last
+# two joints (H36M: wrists 13/16, elbows 12/15, feet 3/6, knees 2/5).
+OCCLUDED_LIMB_ENDS = ((13,), (12, 13), (16,), (15, 16), (3,), (2, 3), (6,), (5, 6))
 DETECTION_AGREEMENT = 0.05  # crop sides between a detection and its label's projection
 DEFAULT_LIFTER = LifterConfig()
 
@@ -54,12 +59,13 @@ class LiftingAugmentation:
 
     real_fraction: float = 0.25
     yaw_deg: float = 180.0
-    pitch_deg: float = 15.0
+    pitch_deg: float = 25.0
     roll_deg: float = 30.0
     depth_scale: tuple[float, float] = (0.8, 1.25)
     mirror_probability: float = 0.5
     noise: float = 0.01
     dropout: float = 0.05
+    limb_dropout: float = 0.3
 
 
 @dataclass
@@ -183,6 +189,18 @@ def virtual_joints(
     return moved, weights
 
 
+def occluded_limbs(
+    count: int, n_joints: int, probability: float, rng: np.random.Generator
+) -> np.ndarray:
+    """(count, n_joints) bool: True for the joints of one limb end (of
+    :data:`OCCLUDED_LIMB_ENDS`) hidden in a ``probability`` share of the poses."""
+    masks = np.zeros((len(OCCLUDED_LIMB_ENDS), n_joints), dtype=bool)
+    for row, joints in enumerate(OCCLUDED_LIMB_ENDS):
+        masks[row, list(joints)] = True
+    hidden = masks[rng.integers(len(OCCLUDED_LIMB_ENDS), size=count)]
+    return hidden & (rng.random(count) < probability)[:, None]
+
+
 def pairs_from_joints(
     joints: np.ndarray,
     weights: np.ndarray,
@@ -199,6 +217,7 @@ def pairs_from_joints(
         pixels = projected[..., :2] / projected[..., 2:]
     seen = np.isfinite(pixels).all(-1) & (joints[..., 2] > 0) & (weights > 0)
     seen &= rng.random(seen.shape) >= augmentation.dropout
+    seen &= ~occluded_limbs(len(seen), seen.shape[1], augmentation.limb_dropout, rng)
     _, side = _batched_crop(pixels, seen)
     noisy = pixels + rng.normal(size=pixels.shape) * augmentation.noise * side[:, None, None]
     corner, side = _batched_crop(noisy, seen)
@@ -250,6 +269,9 @@ def real_pairs(
         samples.keypoint_confidence[indices],
         samples.crop_size[indices, None, None],
     )
+    hidden = occluded_limbs(len(indices), inputs.shape[1], augmentation.limb_dropout, rng)
+    inputs = np.where(hidden[..., None], 0.0, inputs).astype(np.float32)
+    confidence = np.where(hidden, 0.0, confidence).astype(np.float32)
     targets = samples.targets[indices].copy()
     angles = np.radians(rng.uniform(-1, 1, len(indices)) * augmentation.roll_deg)
     turn = _rotations(np.tile([0.0, 0.0, 1.0], (len(indices), 1)), angles)[:, :2, :2]

@@ -34,7 +34,7 @@ from epipose_core.training.targets import crop_around, targets_from_joints  # no
 SMALL = LifterConfig(hidden=64, blocks=1, dropout=0.0)
 STILL = LiftingAugmentation(
     real_fraction=0.0, yaw_deg=0.0, pitch_deg=0.0, roll_deg=0.0, depth_scale=(1.0, 1.0),
-    mirror_probability=0.0, noise=0.0, dropout=0.0,
+    mirror_probability=0.0, noise=0.0, dropout=0.0, limb_dropout=0.0,
 )  # fmt: skip
 
 
@@ -107,7 +107,7 @@ def test_real_pairs_turned_in_the_image_are_cropped_again():
     inputs, _, targets, _ = real_pairs(samples, indices, STILL, rng)
     assert np.allclose(inputs, samples.keypoints / 64 - 0.5, atol=1e-6)
     assert np.allclose(targets, samples.targets, atol=1e-6)
-    rolled = LiftingAugmentation(roll_deg=40.0)
+    rolled = LiftingAugmentation(roll_deg=40.0, limb_dropout=0.0)
     inputs, _, targets, _ = real_pairs(samples, indices, rolled, rng)
     for points, original in ((inputs, samples.keypoints / 64), (targets, samples.targets)):
         # a turn and one scale per pose: distances between joints keep their ratios
@@ -125,7 +125,7 @@ def test_turned_virtual_views_keep_the_pose_and_change_the_view():
     cameras = ring_of_cameras(1, image_size=(320, 240), focal_px=300)
     samples = _samples(cameras, walking_person(8))
     turning = LiftingAugmentation(
-        real_fraction=0.0, mirror_probability=0.5, noise=0.0, dropout=0.0
+        real_fraction=0.0, mirror_probability=0.5, noise=0.0, dropout=0.0, limb_dropout=0.0
     )
     indices = np.arange(len(samples))
     rng = np.random.default_rng(1)
@@ -181,3 +181,22 @@ def test_an_upright_lifter_turns_its_output_with_a_rolled_camera():
         depth_rolled = plain((keypoints @ turn.T)[None], confidence)[0, :, 2]
         depth_straight = plain(keypoints[None], confidence)[0, :, 2]
     assert not torch.allclose(depth_rolled, depth_straight, atol=1e-3)
+
+
+def test_limb_dropout_hides_one_limb_end_of_each_pose_it_picks():
+    from epipose_core.training.lifting import OCCLUDED_LIMB_ENDS, occluded_limbs
+
+    hidden = occluded_limbs(2000, 17, 0.3, np.random.default_rng(0))
+    picked = hidden.any(axis=1)
+    assert 0.25 < picked.mean() < 0.35
+    chains = {tuple(np.flatnonzero(row)) for row in hidden[picked]}
+    assert chains == set(OCCLUDED_LIMB_ENDS)  # each chain, and nothing else
+    camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
+    joints = camera.to_camera_frame(walking_person(64))
+    always = LiftingAugmentation(**{**STILL.__dict__, "limb_dropout": 1.0})
+    _, confidence, _, _ = pairs_from_joints(
+        joints, np.ones((64, 17)), np.tile(camera.K, (64, 1, 1)), np.ones((64, 17)), always,
+        np.random.default_rng(1),
+    )  # fmt: skip
+    missing = {tuple(np.flatnonzero(row == 0)) for row in confidence}
+    assert missing <= set(OCCLUDED_LIMB_ENDS) and all(missing)
