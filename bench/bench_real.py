@@ -149,6 +149,21 @@ def _new_people(models: dict[str, dict], work: Path) -> dict[str, dict]:
     return rows
 
 
+def _tile_skeletons(rows: dict[str, dict], path: Path) -> Path:
+    """Each run's best, median and worst monocular skeletons against the consistent reference
+    (its eval's ``skeletons_monocular*.png``), side by side in one picture."""
+    import cv2
+    import numpy as np
+
+    pictures = [cv2.imread(str(Path(row["eval_dir"]) / "skeletons_monocular*.png"))
+                for row in rows.values()]  # fmt: skip
+    pictures = [picture for picture in pictures if picture is not None]
+    height = min(picture.shape[0] for picture in pictures)
+    pictures = [cv2.resize(p, (p.shape[1] * height // p.shape[0], height)) for p in pictures]
+    cv2.imwrite(str(path), np.hstack(pictures))
+    return path
+
+
 def _brief(row: dict) -> dict:
     return {mark or "robust": {key: row[f"monocular{mark}"][key] for key in
                                ("pmpjpe_mm", "mean_pose_pmpjpe_mm", "ratio", "scored")}
@@ -167,7 +182,8 @@ def main() -> None:
     parser.add_argument("--report", help="print the tables of this bench_real.json and stop")
     arguments = parser.parse_args()
     if arguments.report:
-        _print(strict_json.loads(Path(arguments.report).read_text()), arguments)
+        report = Path(arguments.report)
+        _report(strict_json.loads(report.read_text()), arguments, report.parent)
         return
     demo = pose2sim_demo()
     if demo is None:
@@ -203,8 +219,16 @@ def main() -> None:
             bag, out, calibration, "--no-learn", "--params", str(params)
         )
     (work / "bench_real.json").write_text(strict_json.dumps(results))
-    _print(results, arguments)
+    _report(results, arguments, work)
     print(f"(outputs in {work}; each run's figures in its *_eval folder)")
+
+
+def _report(results: dict, arguments, work: Path) -> None:
+    """The tables, and the skeletons of each section's runs in one picture each."""
+    _print(results, arguments)
+    for section in ("holdout", "new_people"):
+        if results.get(section):
+            print(f"{section}: {_tile_skeletons(results[section], work / f'{section}.png')}")
 
 
 def _ratio_rows(rows: dict[str, dict], mark: str) -> list[str]:
@@ -215,9 +239,9 @@ def _ratio_rows(rows: dict[str, dict], mark: str) -> list[str]:
             lines.append(f"| {camera} | no skeletons scored |")
             continue
         kept = (
-            f" | {row['consistent_limb_frames']} frames, "
-            f"{100 * row['consistent_joints_fraction']:.0f} % of joints"
-            if mark else " | every frame"
+            f" | {100 * row['consistent_joints_fraction']:.0f} % of the joints (all 12 limb "
+            f"joints in {row['consistent_limb_frames']} frames)"
+            if mark else " | every joint"
         )  # fmt: skip
         lines.append(
             f"| {camera} | {model['scored']} of {model['poses']} | {model['pmpjpe_mm']:.1f} | "
@@ -265,8 +289,8 @@ def _print(results: dict, arguments) -> None:
         print(f"\nimage network on {HELD_OUT}: {training['steps']} steps in "
               f"{training['seconds']:.0f} s{start}, {row['pmpjpe_mm']:.1f} mm vs the mean "
               f"pose's {row['mean_pose_pmpjpe_mm']:.1f} ({row['ratio']:.2f})")  # fmt: skip
-    print("\n| labels | run | poses | scored | PMPJPE mm | consistent* mm |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("\n| labels of the run | poses | scored | PMPJPE mm | consistent* mm |")
+    print("| --- | --- | --- | --- | --- |")
     runs = {f"holdout {camera}": row for camera, row in results.get("holdout", {}).items()}
     runs.update({name: results[name] for name in ("image", "labels_dlt") if name in results})
     for name, row in runs.items():
