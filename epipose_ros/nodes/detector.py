@@ -10,6 +10,11 @@ Every processed image gives one pose2d message with the image's header, also whe
 seen (then with height 0), so that downstream nodes can tell "no person" from "no data"; each
 row's ``id`` field is that person's track id in this camera (``ground_truth``: the truth's
 person id).
+A camera whose stamps jump back in time by more than a quarter of a second (a looped or
+replayed bag, ``epipose pipeline``'s inference pass) gets a fresh detector: a video backend's
+tracks and regions of interest belong to the frames before, and BlazePose followed from the end
+of a recording reads its start otherwise than it did the first time. Logged once per camera,
+counted as ``restarts`` on /diagnostics.
 Malformed input is refused where it arrives (a compressed image by its header, before it is
 decoded) and counted as ``rejected_<cause>``, with one warning per cause (then at most every
 10 s).
@@ -53,6 +58,7 @@ __all__ = ["DetectorNode", "main"]
 
 _TRUTH_WAIT_S = 0.5
 _TRUTH_KEPT = 600
+_JUMP_BACK_NS = 250_000_000  # a few frames out of order are not a restart
 
 
 class DetectorNode(Node):
@@ -75,6 +81,8 @@ class DetectorNode(Node):
         self._rejected_images = dict.fromkeys(self.cameras, 0)
         self._camera_info: dict[str, CameraInfo] = {}
         self._detectors: dict[str, PoseDetector] = {}
+        self._last_stamp_ns: dict[str, int] = {}
+        self._restarts = dict.fromkeys(self.cameras, 0)
         self._truth: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._arrivals = threading.Condition()
         self._reference_poses: list[tuple[np.ndarray, np.ndarray]] | None = None
@@ -217,6 +225,7 @@ class DetectorNode(Node):
             )
         pixels = conversions.image_message_to_array(message, info, self._max_pixels)
         stamp_ns = conversions.stamp_to_ns(message.header.stamp)
+        self._restart_after_a_jump_back(camera, stamp_ns)
         detector = self._detector(camera, info)
         truth, truth_ids = self._truth_at(stamp_ns) if self._backend.needs_truth else (None, None)
         found = detector.detect(pixels, stamp_ns, truth, truth_ids)
@@ -226,6 +235,20 @@ class DetectorNode(Node):
             )
         )
         self._published[camera] += 1
+
+    def _restart_after_a_jump_back(self, camera: str, stamp_ns: int) -> None:
+        """Drop the camera's detector (its tracks) when its stamps jumped back in time."""
+        last = self._last_stamp_ns.get(camera)
+        self._last_stamp_ns[camera] = stamp_ns
+        if last is None or last - stamp_ns <= _JUMP_BACK_NS or camera not in self._detectors:
+            return
+        self._detectors.pop(camera).close()
+        self._restarts[camera] += 1
+        if self._restarts[camera] == 1:  # once per camera; the count is in diagnostics
+            self.get_logger().info(
+                f"{camera}: time jumped back {(last - stamp_ns) / 1e9:.2f} s (a replayed bag?): "
+                "its detector starts afresh"
+            )
 
     def _detector(self, camera: str, info: CameraInfo | None) -> PoseDetector:
         if camera not in self._detectors:
@@ -300,6 +323,7 @@ class DetectorNode(Node):
                 ("published", self._published),
                 ("dropped_oldest", self._queue.dropped),
                 ("rejected", self._rejected_images),
+                ("restarts", self._restarts),
             )
         }
         values = {

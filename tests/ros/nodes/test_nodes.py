@@ -262,6 +262,52 @@ def test_detector_node_reports_bad_images_and_keeps_running(ros):
     assert poses[1].header.stamp == message_header.stamp
 
 
+def test_a_replayed_recording_is_detected_as_the_first_time(ros):
+    """Real footage played twice into the mediapipe detector: after the jump back in time the
+    camera's detector starts afresh, so the second pass gives the first pass's poses (followed
+    on from the recording's end, BlazePose read its start otherwise)."""
+    pytest.importorskip("mediapipe")
+    from epipose_ros.bag import BagReader
+
+    recording = BagReader(ROOT / "bags" / "real.mcap").messages(
+        topics=["/cam02/image_raw/compressed", "/cam02/camera_info"]
+    )
+    frames = [item.message for item in recording][:60]  # 30 frames: 0.5 s at 60 fps
+    node = ros.add(
+        DetectorNode(
+            context=ros.context,
+            parameter_overrides=[
+                Parameter("cameras", value=["cam02"]),
+                Parameter("backend", value="mediapipe"),
+                Parameter("image_transport", value="compressed"),
+                Parameter("reliable_images", value=True),
+            ],
+        )
+    )
+    source = ros.node("replay")
+    images = source.create_publisher(CompressedImage, "cam02/image_raw/compressed", RESULT_QOS)
+    infos = source.create_publisher(CameraInfo, "cam02/camera_info", 10)
+    poses: list[PointCloud2] = []
+    source.create_subscription(PointCloud2, "cam02/pose2d", poses.append, RESULT_QOS)
+    assert wait_for(lambda: images.get_subscription_count() > 0)
+    for _ in range(2):
+        for message in frames:
+            if isinstance(message, CameraInfo):
+                infos.publish(message)
+                assert wait_for(lambda: "cam02" in node._camera_info)
+                continue
+            count = len(poses) + 1
+            images.publish(message)
+            assert wait_for(lambda: len(poses) == count, 30)  # noqa: B023 (called at once)
+    half = len(poses) // 2
+    first, second = poses[:half], poses[half:]
+    assert half == 30 and node._restarts == {"cam02": 1}
+    for before, again in zip(first, second):
+        points_before, points_again = (conversions.read_pose2d(m).points for m in (before, again))
+        assert len(points_before) >= 1
+        np.testing.assert_allclose(points_again, points_before, atol=1e-3)
+
+
 def _costly_png(width: int, height: int) -> bytes:
     """A gradient PNG: 17 kB on the wire at 2400 x 1800, about 20 ms for the detector to decode
     (a slow model, without the CPU threads of a real one that would starve DDS here)."""
