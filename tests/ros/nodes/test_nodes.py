@@ -222,23 +222,28 @@ def test_bad_pose_messages_are_counted_and_the_node_keeps_labelling(ros, scene, 
     assert np.isfinite(first[0]).all()  # the NaN view was ignored, the other two triangulate
 
 
+def _detector_with_a_feeder(ros, camera: str, feeder: str, compressed: bool = False):
+    """A mediapipe detector node on ``camera`` (reliable images), the publishers of its images
+    and camera_info, and the pose2d it publishes."""
+    overrides = [Parameter("cameras", value=[camera]), Parameter("reliable_images", value=True)]
+    if compressed:
+        overrides.append(Parameter("image_transport", value="compressed"))
+    node = ros.add(DetectorNode(context=ros.context, parameter_overrides=overrides))
+    source = ros.node(feeder)
+    image_type, suffix = (CompressedImage, "image_raw/compressed") if compressed else (
+        Image, "image_raw"
+    )  # fmt: skip
+    images = source.create_publisher(image_type, f"{camera}/{suffix}", RESULT_QOS)
+    infos = source.create_publisher(CameraInfo, f"{camera}/camera_info", 10)
+    poses: list[PointCloud2] = []
+    source.create_subscription(PointCloud2, f"{camera}/pose2d", poses.append, RESULT_QOS)
+    assert wait_for(lambda: images.get_subscription_count() > 0)
+    return node, images, infos, poses
+
+
 def test_detector_node_reports_bad_images_and_keeps_running(ros):
     pytest.importorskip("mediapipe")
-    node = ros.add(
-        DetectorNode(
-            context=ros.context,
-            parameter_overrides=[
-                Parameter("cameras", value=["cam0"]),
-                Parameter("reliable_images", value=True),
-            ],
-        )
-    )
-    source = ros.node("test_images")
-    images = source.create_publisher(Image, "cam0/image_raw", RESULT_QOS)
-    infos = source.create_publisher(CameraInfo, "cam0/camera_info", 10)
-    poses: list[PointCloud2] = []
-    source.create_subscription(PointCloud2, "cam0/pose2d", poses.append, RESULT_QOS)
-    assert wait_for(lambda: images.get_subscription_count() > 0)
+    node, images, infos, poses = _detector_with_a_feeder(ros, "cam0", "test_images")
     pixels = np.full((120, 160, 3), 90, np.uint8)
     message_header = conversions.header(STAMP0, "cam0_optical_frame")
     images.publish(conversions.array_to_image(pixels, message_header))  # no camera_info yet
@@ -273,23 +278,7 @@ def test_a_replayed_recording_is_detected_as_the_first_time(ros):
         topics=["/cam02/image_raw/compressed", "/cam02/camera_info"]
     )
     frames = [item.message for item in recording][:60]  # 30 frames: 0.5 s at 60 fps
-    node = ros.add(
-        DetectorNode(
-            context=ros.context,
-            parameter_overrides=[
-                Parameter("cameras", value=["cam02"]),
-                Parameter("backend", value="mediapipe"),
-                Parameter("image_transport", value="compressed"),
-                Parameter("reliable_images", value=True),
-            ],
-        )
-    )
-    source = ros.node("replay")
-    images = source.create_publisher(CompressedImage, "cam02/image_raw/compressed", RESULT_QOS)
-    infos = source.create_publisher(CameraInfo, "cam02/camera_info", 10)
-    poses: list[PointCloud2] = []
-    source.create_subscription(PointCloud2, "cam02/pose2d", poses.append, RESULT_QOS)
-    assert wait_for(lambda: images.get_subscription_count() > 0)
+    node, images, infos, poses = _detector_with_a_feeder(ros, "cam02", "replay", compressed=True)
     for _ in range(2):
         for message in frames:
             if isinstance(message, CameraInfo):
