@@ -10,6 +10,7 @@ from contextlib import contextmanager
 
 import rclpy
 from rclpy.context import Context
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
@@ -31,18 +32,30 @@ def spin_node(
     shutdown_limit_s: float = SHUTDOWN_LIMIT_S,
 ) -> None:
     """Init rclpy with ``args``, spin the node until Ctrl-C or SIGTERM, then clean up, exiting
-    the process if the clean-up takes more than ``shutdown_limit_s``."""
+    the process if the clean-up takes more than ``shutdown_limit_s``. A node that cannot start
+    with its parameters (a range, a choice, a missing file) says why in one line and the
+    process exits with status 1, without a traceback (launch's respawn then retries it)."""
     rclpy.init(args=args)
     node = None
     try:
         with ended_by_shutdown():
-            node = make_node()
+            try:
+                node = make_node()
+            except (ValueError, ParameterException) as error:
+                reason = str(error)
+                reason = reason if reason.startswith("cannot start") else f"cannot start: {reason}"
+                print(f"{_executable()}: {reason}", file=sys.stderr, flush=True)
+                raise SystemExit(1) from None
             _spin_until_shutdown(node)
     finally:
         _exit_if_still_here_after(shutdown_limit_s)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def _executable() -> str:
+    return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "epipose node"
 
 
 def _spin_until_shutdown(node: Node) -> None:

@@ -76,11 +76,17 @@ def check_motion(points2d: np.ndarray, names: list[str], min_motion: float) -> N
     """
     ratios = []
     for camera_points in points2d:
-        with np.errstate(invalid="ignore"):
-            spread = np.nanstd(camera_points, axis=0)  # (J, 2)
-        spread = np.nanmedian(np.linalg.norm(spread, axis=-1))
-        extent = np.nanmax(camera_points, axis=1) - np.nanmin(camera_points, axis=1)  # (F, 2)
-        size = np.nanmedian(np.linalg.norm(extent, axis=-1))
+        finite = np.isfinite(camera_points).all(-1)  # (F, J)
+        # only joints and frames that were seen: an empty slice is no motion, and no warning
+        joints, frames = finite.any(0), finite.any(1)
+        if not joints.any():
+            ratios.append(0.0)
+            continue
+        spread = np.nanstd(camera_points[:, joints], axis=0)  # (J', 2)
+        spread = np.median(np.linalg.norm(spread, axis=-1))
+        seen = camera_points[frames]
+        extent = np.nanmax(seen, axis=1) - np.nanmin(seen, axis=1)  # (F', 2)
+        size = np.median(np.linalg.norm(extent, axis=-1))
         ratios.append(spread / size if size > 0 else 0.0)
     ratios = np.nan_to_num(np.asarray(ratios))
     if (ratios < min_motion).all():

@@ -538,7 +538,8 @@ def test_a_params_file_that_breaks_a_range_is_refused(tmp_path):
         text=True,
         timeout=30,
     )
-    assert run.returncode != 0 and "min_frames" in run.stderr
+    assert run.returncode == 1 and "min_frames" in run.stderr
+    assert "Traceback" not in run.stderr  # one line that says what to fix
 
 
 def test_a_failed_calibration_is_reported_and_retried_only_while_the_buffer_can_grow(ros, scene):
