@@ -272,7 +272,9 @@ def test_bag_record_and_play_from_the_command_line(tmp_path):
         text=True,
     )
     try:
-        played = _run("bag", "play", str(tiny), "--rate", "4", "--delay", "2", timeout=60)
+        # Real time, and 5 s for the recorder (which looks for topics every 0.5 s) to find
+        # them: at 4x with 2 s the 2-worker suite once lost one image of 60 (keep-last 10).
+        played = _run("bag", "play", str(tiny), "--rate", "1", "--delay", "5", timeout=60)
         assert played.returncode == 0, played.stderr
     finally:
         recorder.send_signal(signal.SIGINT)
