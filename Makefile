@@ -16,6 +16,9 @@ LOCK_EXCLUDES := ^(torch|torchvision|triton|nvidia-|cuda-|tf2.msgs)
 DEMO_BAG ?= bags/real.mcap
 DEMO_REFERENCE ?= bags/real_Calib.qca.txt
 DEMO_OUT ?= out/demo
+# More pipeline options for the demo, e.g. DEMO_OPTIONS="--train-steps 4000" (quicker, a weaker
+# lifter than the default 16000 steps).
+DEMO_OPTIONS ?=
 SYNTHETIC_BAG ?= bags/demo.mcap
 SYNTHETIC_OUT ?= out/demo_synthetic
 
@@ -33,7 +36,7 @@ $(INSTALLED): setup.py setup.cfg $(LOCK)
 
 demo: $(INSTALLED)
 	mkdir -p $(DEMO_OUT)
-	$(VENV)/bin/epipose pipeline $(DEMO_BAG) --out $(DEMO_OUT)/pipeline.mcap --detector mediapipe --calibration-out $(DEMO_OUT)/calibration.json --reference-calibration $(DEMO_REFERENCE) --joints limbs12 --eval-dir $(DEMO_OUT)/eval
+	$(VENV)/bin/epipose pipeline $(DEMO_BAG) --out $(DEMO_OUT)/pipeline.mcap --detector mediapipe --calibration-out $(DEMO_OUT)/calibration.json --reference-calibration $(DEMO_REFERENCE) --joints limbs12 --eval-dir $(DEMO_OUT)/eval $(DEMO_OPTIONS)
 
 demo-synthetic: $(INSTALLED)
 	mkdir -p $(SYNTHETIC_OUT)
