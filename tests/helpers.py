@@ -87,3 +87,20 @@ trainer:
     batch_size: 8
     min_samples: 16
 """
+
+
+def turned_about_up(joints: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(F, J, 3) world joints each turned by (F,) angles (radians) about the vertical (z)
+    through its pelvis."""
+    pelvis = joints[:, :1]
+    turns = Rotation.from_euler("z", np.asarray(angles, dtype=float)[:, None]).as_matrix()
+    return np.einsum("fij,fkj->fki", turns, joints - pelvis) + pelvis
+
+
+def facing(camera: Camera, joints: np.ndarray) -> np.ndarray:
+    """(F, J, 3) world joints (H36M) each turned about the vertical through its pelvis so that
+    the person faces ``camera``: the hips' line across the line of sight."""
+    hips = joints[:, 4] - joints[:, 1]  # right hip to left hip
+    to_camera = camera.center - joints[:, 0]
+    angles = np.arctan2(to_camera[:, 1], to_camera[:, 0]) - np.arctan2(hips[:, 1], hips[:, 0])
+    return turned_about_up(joints, angles + np.pi / 2)

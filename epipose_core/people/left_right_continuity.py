@@ -37,6 +37,8 @@ __all__ = ["LeftRightContinuity"]
 _MIN_JUMP = 0.15
 _CLEARLY_CLOSER = 0.5
 _MIN_JOINTS = 4
+# The joints each swap moves, on which it is judged.
+_MOVED = {name: columns != np.arange(len(columns)) for name, columns in SWAPS.items()}
 
 
 @dataclass
@@ -96,7 +98,7 @@ class LeftRightContinuity:
         size = box_diagonal(np.where(seen[:, None], points, np.nan))
         best, best_match = "", np.inf
         for name, columns in SWAPS.items():
-            moved = (columns != np.arange(len(columns))) & seen & seen[columns] & last.seen
+            moved = _MOVED[name] & seen & seen[columns] & last.seen
             if moved.sum() < _MIN_JOINTS:
                 continue
             as_detected = np.median(np.linalg.norm(points[moved] - last.points[moved], axis=-1))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from helpers import facing, turned_about_up
 
 from epipose_core.people.left_right import SWAPS
 from epipose_core.people.left_right_continuity import LeftRightContinuity
@@ -15,32 +16,12 @@ from epipose_core.synthetic import ring_of_cameras, walking_person
 FRAME_NS = 33_333_333  # 30 fps
 
 
-def _about_up(angles: np.ndarray) -> np.ndarray:
-    """(F, 3, 3) turns by (F,) angles about the world's vertical (z)."""
-    turns = np.zeros((len(angles), 3, 3))
-    cos, sin = np.cos(angles), np.sin(angles)
-    turns[:, 0, 0], turns[:, 0, 1], turns[:, 1, 0], turns[:, 1, 1] = cos, -sin, sin, cos
-    turns[:, 2, 2] = 1.0
-    return turns
-
-
-def _turned(joints: np.ndarray, angles: np.ndarray) -> np.ndarray:
-    """(F, 17, 3) joints each turned about the vertical through its pelvis."""
-    pelvis = joints[:, :1]
-    return np.einsum("fij,fkj->fki", _about_up(angles), joints - pelvis) + pelvis
-
-
 @pytest.fixture(scope="module")
 def walk() -> np.ndarray:
     """(F, 17, 2) exact pixels of a person walking and gesturing, seen by one camera, turned
     each frame to face it (the view in which BlazePose's swaps were seen)."""
     camera = ring_of_cameras(1, seed=1)[0]
-    joints = walking_person(60, seed=6)
-    hips = joints[:, 4] - joints[:, 1]  # right hip to left hip
-    to_camera = camera.center - joints[:, 0]
-    # the hips' line across the line of sight: the person faces the camera
-    angles = np.arctan2(to_camera[:, 1], to_camera[:, 0]) - np.arctan2(hips[:, 1], hips[:, 0])
-    return camera.project(_turned(joints, angles + np.pi / 2))
+    return camera.project(facing(camera, walking_person(60, seed=6)))
 
 
 def _replay(poses: np.ndarray, track: int = 0, filter=None):
@@ -68,7 +49,7 @@ def test_a_stretch_read_swapped_is_undone(walk, swap):
 def test_a_real_turn_and_plain_motion_are_left_alone():
     camera = ring_of_cameras(1, seed=1)[0]
     walker = walking_person(90, seed=5)
-    turning = _turned(walker, np.radians(np.linspace(0.0, 180.0, len(walker))))  # in 3 s
+    turning = turned_about_up(walker, np.radians(np.linspace(0.0, 180.0, len(walker))))  # 3 s
     for poses in (camera.project(turning), camera.project(walker)):
         noisy = poses + np.random.default_rng(0).normal(scale=2.0, size=poses.shape)
         repaired, swaps = _replay(noisy)

@@ -9,6 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from helpers import facing  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from ros_fixtures import RosHarness, wait_for  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
@@ -440,14 +441,8 @@ def test_a_stretch_the_detector_reads_swapped_is_lifted_as_the_pose_before_it(ro
     torch.manual_seed(0)
     checkpoint = save_checkpoint(tmp_path / "lifter.pt", KeypointLifter(LifterConfig(hidden=32)))
     camera = ring_of_cameras(1, image_size=(160, 120), focal_px=150)[0]
-    joints = walking_person(1)[0]
-    pelvis, hips = joints[0], joints[4] - joints[1]
-    to_camera = camera.center - pelvis  # turn the person to face the camera
-    angle = np.pi / 2 + np.arctan2(to_camera[1], to_camera[0]) - np.arctan2(hips[1], hips[0])
-    cos, sin = np.cos(angle), np.sin(angle)
-    about_up = np.array([[cos, -sin, 0.0], [sin, cos, 0.0], [0.0, 0.0, 1.0]])
-    facing = camera.project((joints - pelvis) @ about_up.T + pelvis)
-    pixels = np.stack([facing] * 4 + [facing[SWAPS["all"]]] * 4)
+    still = camera.project(facing(camera, walking_person(1))[0])
+    pixels = np.stack([still] * 4 + [still[SWAPS["all"]]] * 4)
     repaired = _skeletons_of(ros, checkpoint, camera, pixels)
     np.testing.assert_allclose(repaired[4:], repaired[:4], atol=1e-6)
     as_detected = _skeletons_of(ros, checkpoint, camera, pixels, left_right_continuity=False)
