@@ -145,7 +145,7 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
             summary.training = _train(monitor, training_cameras(rig, inference_camera), options)
             session.remove(calibration)
             session.remove(trainer)
-        elif given is not None and inference_camera is not None:
+        elif given is not None:  # learn is set (_given_model checked), so is the camera
             session.remove(calibration)
             summary.training = given
         if summary.training is not None and "error" not in summary.training:
