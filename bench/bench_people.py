@@ -35,7 +35,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from pose2sim_demo import DEMO_NAMES, POSE2SIM_VERSION, demo_folder, pose2sim_demo  # noqa: E402
+from pose2sim_demo import (  # noqa: E402
+    DEMO_NAMES,
+    POSE2SIM_VERSION,
+    demo_folder,
+    from_videos_arguments,
+    pose2sim_demo,
+)
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 OFFSETS_MS = (0.0, 17.0, -33.0, 50.0)
@@ -123,10 +129,8 @@ def offsets(folder: Path) -> dict:
 
 
 def _bag_from_videos(demo: Path, bag: Path) -> Path:
-    calibration = demo / "calibration" / "Calib.qca.txt"
-    videos = [str(demo / "videos" / f"{name}.mp4") for name in DEMO_NAMES]
-    _epipose("bag", "from-videos", *videos, "--calibration", str(calibration), "--out", str(bag))
-    return calibration
+    _epipose(*from_videos_arguments(demo, bag))
+    return demo / "calibration" / "Calib.qca.txt"
 
 
 def _against_qualisys(calibration: Path, qualisys: Path) -> dict:

@@ -44,7 +44,7 @@ def _pairs_text(report: dict) -> str:
 
 
 def bench_pose2sim(work: Path) -> list[str]:
-    from pose2sim_demo import pose2sim_demo
+    from pose2sim_demo import from_videos_arguments, pose2sim_demo
 
     try:
         import mediapipe  # noqa: F401
@@ -53,17 +53,8 @@ def bench_pose2sim(work: Path) -> list[str]:
     demo = pose2sim_demo()
     if demo is None:
         return ["pose2sim: skipped (the pose2sim wheel could not be fetched from PyPI)"]
-    videos = [str(demo / "videos" / f"cam0{index}.mp4") for index in range(1, 5)]
     bag, out = work / "pose2sim.mcap", work / "pose2sim_out.mcap"
-    convert_s, _ = _epipose(
-        "bag",
-        "from-videos",
-        *videos,
-        "--calibration",
-        str(demo / "calibration" / "Calib.qca.txt"),
-        "--out",
-        str(bag),
-    )
+    convert_s, _ = _epipose(*from_videos_arguments(demo, bag))
     # calibration and labels only: the footage has no 3D truth to judge a monocular model by
     reference = str(demo / "calibration" / "Calib.qca.txt")
     pipeline_s, _ = _epipose(

@@ -44,7 +44,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from pose2sim_demo import CACHE, DEMO_NAMES, demo_folder, pose2sim_demo  # noqa: E402
+from pose2sim_demo import (  # noqa: E402
+    CACHE,
+    DEMO_NAMES,
+    demo_folder,
+    from_videos_arguments,
+    pose2sim_demo,
+)
 
 from epipose_core import strict_json  # noqa: E402
 
@@ -78,9 +84,7 @@ def _epipose(*arguments: str) -> float:
 def _real_bag(demo: Path, name: str) -> Path:
     bag = CACHE / f"Demo_{name}_full.mcap"
     if not bag.exists():
-        videos = [str(demo / "videos" / f"{camera}.mp4") for camera in DEMO_NAMES]
-        calibration = str(demo / "calibration" / "Calib.qca.txt")
-        _epipose("bag", "from-videos", *videos, "--calibration", calibration, "--out", str(bag))
+        _epipose(*from_videos_arguments(demo, bag))
     return bag
 
 

@@ -14,7 +14,14 @@ import sys
 import zipfile
 from pathlib import Path
 
-__all__ = ["CACHE", "DEMO_NAMES", "POSE2SIM_VERSION", "demo_folder", "pose2sim_demo"]
+__all__ = [
+    "CACHE",
+    "DEMO_NAMES",
+    "POSE2SIM_VERSION",
+    "demo_folder",
+    "from_videos_arguments",
+    "pose2sim_demo",
+]
 
 CACHE = Path(__file__).resolve().parent / ".cache"
 POSE2SIM_VERSION = "0.10.49"
@@ -54,3 +61,11 @@ def demo_folder(name: str) -> Path | None:
             prefix = f"Pose2Sim/Demo_{name}/"
             archive.extractall(CACHE, [m for m in archive.namelist() if m.startswith(prefix)])
     return folder
+
+
+def from_videos_arguments(demo: Path, bag: Path) -> list[str]:
+    """The ``epipose`` arguments that make ``bag`` of a demo folder's four videos, with its
+    Qualisys calibration in camera_info."""
+    videos = [str(demo / "videos" / f"{name}.mp4") for name in DEMO_NAMES]
+    calibration = str(demo / "calibration" / "Calib.qca.txt")
+    return ["bag", "from-videos", *videos, "--calibration", calibration, "--out", str(bag)]
