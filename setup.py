@@ -1,8 +1,43 @@
 """ament_python package: the pure library epipose_core and the ROS 2 adapter epipose_ros."""
 
+import os
+from pathlib import Path
+
 from setuptools import find_packages, setup
 
+try:
+    from setuptools.command.bdist_wheel import bdist_wheel
+except ImportError:  # setuptools < 70.1 (an apt ROS's colcon, which builds no wheel)
+    from wheel.bdist_wheel import bdist_wheel
+
 PACKAGE = "epipose_ros"
+# `ros2 run epipose_ros <name>` finds these in lib/epipose_ros: colcon's setup.py install puts
+# them there (setup.cfg), a wheel carries a launcher of bin/<name> for each (WheelWithRosLauncher)
+ROS_EXECUTABLES = {
+    "detector_node": "epipose_ros.nodes.detector:main",
+    "calibration_node": "epipose_ros.nodes.calibration:main",
+    "inference_node": "epipose_ros.nodes.inference:main",
+    "trainer_node": "epipose_ros.nodes.trainer:main",
+    "bag_player": "epipose_ros.nodes.bag_player:main",
+    "bag_recorder": "epipose_ros.nodes.bag_recorder:main",
+}
+LAUNCHERS = Path("build", "ros_launchers")
+
+
+class WheelWithRosLaunchers(bdist_wheel):
+    """A wheel whose data holds ``lib/epipose_ros/<name>``: pip installs console scripts in bin/,
+    where ``ros2 run`` does not look. Each launcher runs ``<prefix>/bin/<name>``."""
+
+    def run(self) -> None:
+        LAUNCHERS.mkdir(parents=True, exist_ok=True)
+        for name in ROS_EXECUTABLES:
+            launcher = LAUNCHERS / name
+            launcher.write_text(f'#!/bin/sh\nexec "$(dirname "$0")/../../bin/{name}" "$@"\n')
+            os.chmod(launcher, 0o755)
+        launchers = [str(LAUNCHERS / name) for name in ROS_EXECUTABLES]
+        self.distribution.data_files.append((f"lib/{PACKAGE}", launchers))
+        super().run()
+
 
 setup(
     name=PACKAGE,
@@ -54,14 +89,9 @@ setup(
     entry_points={
         "console_scripts": [
             "epipose = epipose_ros.cli:main",
-            # `ros2 run epipose_ros <name>` finds these in lib/epipose_ros (setup.cfg)
-            "detector_node = epipose_ros.nodes.detector:main",
-            "calibration_node = epipose_ros.nodes.calibration:main",
-            "inference_node = epipose_ros.nodes.inference:main",
-            "trainer_node = epipose_ros.nodes.trainer:main",
-            "bag_player = epipose_ros.nodes.bag_player:main",
-            "bag_recorder = epipose_ros.nodes.bag_recorder:main",
+            *(f"{name} = {target}" for name, target in ROS_EXECUTABLES.items()),
         ]
     },
+    cmdclass={"bdist_wheel": WheelWithRosLaunchers},
     zip_safe=True,
 )

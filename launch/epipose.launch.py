@@ -16,13 +16,17 @@ from __future__ import annotations
 import os
 
 import yaml
-from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 PACKAGE = "epipose_ros"
+# share/epipose_ros/launch/../config when installed, launch/../config in a checkout: the file
+# works by path (ros2 launch launch/epipose.launch.py) and needs no ament index to find it
+DEFAULT_PARAMS = os.path.join(
+    os.path.dirname(os.path.abspath(__file__)), "..", "config", "epipose.yaml"
+)
 NODES = ("detector", "calibration", "trainer", "inference")
 
 
@@ -66,12 +70,13 @@ def _nodes(context, *args, **kwargs) -> list[Node]:
 
 
 def generate_launch_description() -> LaunchDescription:
-    default_params = os.path.join(get_package_share_directory(PACKAGE), "config", "epipose.yaml")
     return LaunchDescription(
         [
             DeclareLaunchArgument("cameras", description="camera names, camera 0 first"),
             DeclareLaunchArgument(
-                "params_file", default_value=default_params, description="ROS params YAML"
+                "params_file",
+                default_value=os.path.normpath(DEFAULT_PARAMS),
+                description="ROS params YAML",
             ),
             DeclareLaunchArgument(
                 "nodes", default_value=f"[{', '.join(NODES)}]", description="the nodes to start"

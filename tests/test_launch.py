@@ -13,15 +13,15 @@ from repo_paths import ROOT
 LAUNCH_FILE = ROOT / "launch" / "epipose.launch.py"
 
 
-def _console_scripts() -> set[str]:
-    """The executables setup.py installs into lib/epipose_ros (``name = module:function``)."""
+def _ros_executables() -> set[str]:
+    """The executables setup.py installs into lib/epipose_ros (its ROS_EXECUTABLES)."""
     tree = ast.parse((ROOT / "setup.py").read_text())
-    entries = [
+    (table,) = [
         node.value
-        for node in ast.walk(tree)
-        if isinstance(node, ast.Constant) and isinstance(node.value, str) and " = " in node.value
+        for node in tree.body
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "ROS_EXECUTABLES"
     ]
-    return {entry.split(" = ")[0] for entry in entries}
+    return set(ast.literal_eval(table))
 
 
 def test_the_launch_file_starts_installed_executables_and_is_installed():
@@ -33,7 +33,7 @@ def test_the_launch_file_starts_installed_executables_and_is_installed():
     )
     executables = {f"{element.value}_node" for element in nodes.elts}
     assert executables == {"detector_node", "calibration_node", "trainer_node", "inference_node"}
-    assert executables <= _console_scripts()
+    assert executables <= _ros_executables()
     assert '"launch/epipose.launch.py"' in (ROOT / "setup.py").read_text()
     assert "<exec_depend>launch_ros</exec_depend>" in (ROOT / "package.xml").read_text()
 
