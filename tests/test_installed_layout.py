@@ -52,6 +52,7 @@ def test_a_wheel_installs_share_and_launchers_in_lib(tmp_path):
     prefix = tmp_path / "prefix"
     subprocess.run(
         [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-compile",
+         "--ignore-installed",  # else pip uninstalls the suite's own editable install first
          "--prefix", str(prefix), str(wheel)],
         check=True,
     )  # fmt: skip
