@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .native_stderr import native_info_to_debug
+
 __all__ = [
     "LandmarkOutput",
     "TfliteModel",
@@ -53,8 +55,9 @@ class TfliteModel:
                 "the multi-person BlazePose detector runs on ai-edge-litert: "
                 "pip install -e '.[mediapipe]'"
             ) from error
-        self._interpreter = Interpreter(model_path=str(path), num_threads=threads)
-        self._interpreter.allocate_tensors()
+        with native_info_to_debug():  # LiteRT's "Created ... XNNPACK delegate" INFO line
+            self._interpreter = Interpreter(model_path=str(path), num_threads=threads)
+            self._interpreter.allocate_tensors()
         (self._input,) = self._interpreter.get_input_details()
         self.input_size = int(self._input["shape"][1])
         self._outputs = {d["name"]: d["index"] for d in self._interpreter.get_output_details()}
