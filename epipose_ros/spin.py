@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import NoReturn
 
 import rclpy
 from rclpy.context import Context
@@ -15,7 +17,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 
-__all__ = ["ended_by_shutdown", "spin_node"]
+__all__ = ["end_process", "ended_by_shutdown", "spin_node"]
 
 # After Ctrl-C or SIGTERM, rclpy's teardown of a node waits in the middleware. Once (one of six
 # inference node runs of a bench) Fast DDS spun there at full CPU for good and the process never
@@ -31,10 +33,11 @@ def spin_node(
     args: list[str] | None = None,
     shutdown_limit_s: float = SHUTDOWN_LIMIT_S,
 ) -> None:
-    """Init rclpy with ``args``, spin the node until Ctrl-C or SIGTERM, then clean up, exiting
-    the process if the clean-up takes more than ``shutdown_limit_s``. A node that cannot start
-    with its parameters (a range, a choice, a missing file) says why in one line and the
-    process exits with status 1, without a traceback (launch's respawn then retries it)."""
+    """Init rclpy with ``args``, spin the node until Ctrl-C or SIGTERM, clean up and end the
+    process (:func:`end_process`), exiting anyway if the clean-up takes more than
+    ``shutdown_limit_s``. A node that cannot start with its parameters (a range, a choice, a
+    missing file) says why in one line and the process exits with status 1, without a
+    traceback (launch's respawn then retries it)."""
     rclpy.init(args=args)
     node = None
     try:
@@ -52,6 +55,24 @@ def spin_node(
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    end_process(0)
+
+
+def end_process(status: int) -> NoReturn:
+    """Exit now with ``status``, once the nodes are destroyed and rclpy is shut down, without
+    Python's finalisation.
+
+    Why: that finalisation is where a node's exit time went (gdb on an inference node after
+    SIGINT, 2026-12-21): the garbage collection of every module (torch's) and then Fast DDS's
+    ``DomainParticipantFactory`` destructor, which sleeps, took 1.7 s of a 1.7 s exit on an
+    idle machine and over 4 s on a busy one, where ``ros2 launch`` escalates to SIGTERM at 5 s.
+    Everything that matters is written by then: the nodes closed their files in
+    ``destroy_node`` and rclpy's shutdown flushed the ROS log; Python's streams are flushed here.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # a closed or broken pipe must not block the exit
+            stream.flush()
+    os._exit(status)
 
 
 def _executable() -> str:

@@ -1,30 +1,48 @@
-"""``epipose live``: the epipose nodes composed in one process on a live rig's topics.
+"""``epipose live``: the epipose nodes on a live rig's topics, each in a process of its own.
 
-What a launch file would start, without one: the detector, calibration, trainer and inference
-nodes (or any subset) on one executor, with their parameters from a ROS params
-file exactly as ``ros2 run ... --ros-args --params-file`` gives them. ``--cameras`` and
-``--inference-camera`` only fill in the ``cameras`` and ``camera`` parameters the rig decides;
-everything else is the file's. Ctrl-C and SIGTERM end it cleanly: rclpy's signal handler stops
-the executor, every node is destroyed (the trainer writes its checkpoint, workers join) and the
-process exits 0. An inference node whose checkpoint the trainer beside it has not written yet
-starts once the file exists (it needs a model to know what to subscribe to).
+What the launch file starts, without launch: the detector, calibration, trainer and inference
+nodes (or any subset), each as ``python -m epipose_ros.nodes.<name>`` (what ``ros2 run
+epipose_ros <name>_node`` runs) with the parameters of a ROS params file. ``--cameras`` and
+``--inference-camera`` only fill in the ``cameras`` and ``camera`` parameters the rig decides,
+in a second params file that follows the user's; everything else is the user's file's. One
+process a node, so that the detector, the calibration and the trainer each have a core: in one
+process they shared one (issue 22: 272 labels of 1,600 where separate processes gave 1,349).
+
+Ctrl-C and SIGTERM go to every node; each writes what it holds (the trainer its checkpoint) and
+exits; the command exits 0 once all have. An inference node whose checkpoint the trainer beside it
+has not written yet starts once the file exists (it needs a model to know what to subscribe to).
+A node that exits on its own is reported with its status; the others go on.
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable, Sequence
+import contextlib
+import ctypes
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
-__all__ = ["NODES", "add_live_command", "run_live"]
+import yaml
 
-# Each node's module is imported only when it runs: the trainer and inference nodes need torch.
+__all__ = ["NODES", "NodeProcesses", "add_live_command", "run_live"]
+
+# How long the nodes have to end after Ctrl-C: the trainer finishes its step and writes its
+# checkpoint; launch gives 5 s before SIGTERM, this kills only what is stuck.
+STOP_TIMEOUT_S = 30.0
+
+# The module each node runs from (``python -m``), as its ``<name>_node`` executable does.
 NODES: dict[str, str] = {
-    "detector": "epipose_ros.nodes.detector:DetectorNode",
-    "calibration": "epipose_ros.nodes.calibration:CalibrationNode",
-    "trainer": "epipose_ros.nodes.trainer:TrainerNode",
-    "inference": "epipose_ros.nodes.inference:InferenceNode",
+    "detector": "epipose_ros.nodes.detector",
+    "calibration": "epipose_ros.nodes.calibration",
+    "trainer": "epipose_ros.nodes.trainer",
+    "inference": "epipose_ros.nodes.inference",
 }
 
 
@@ -43,13 +61,9 @@ def _load(where: str) -> Any:
     return getattr(__import__(module, fromlist=[attribute]), attribute)
 
 
-def _node_class(name: str) -> Callable[..., Any]:
-    return _load(NODES[name])
-
-
-def _overrides(
+def _rig_parameters(
     name: str, cameras: Sequence[str], inference_camera: str, params_file: str | None
-) -> list:
+) -> dict[str, Any]:
     """The parameters the rig sets; the params file (or each node's default) sets the rest.
     Each is checked against the node's settings class. A live rig's skeletons are smoothed
     over time unless the params file says otherwise."""
@@ -59,9 +73,12 @@ def _overrides(
     if name == "inference":
         # smoothed unless the params file decides (its value, not a copy of it, then stands)
         said = params_file_value(params_file, "inference", "smoothing") is not None
-        smoothing = {} if said else {"smoothing": True}
-        return overrides(settings, camera=inference_camera, **smoothing)
-    return overrides(settings, cameras=list(cameras))
+        values: dict[str, Any] = {"camera": inference_camera}
+        values.update({} if said else {"smoothing": True})
+    else:
+        values = {"cameras": list(cameras)}
+    overrides(settings, **values)  # a misspelt name fails here, not silently in the node
+    return values
 
 
 def _awaited_checkpoint(nodes: Sequence[str], params_file: str | None) -> Path | None:
@@ -69,12 +86,70 @@ def _awaited_checkpoint(nodes: Sequence[str], params_file: str | None) -> Path |
     yet (the inference node needs a model to start), else None."""
     if "inference" not in nodes or "trainer" not in nodes:
         return None
-    from ..parameters import params_file_value  # rclpy: only once the nodes run
+    from ..parameters import params_file_value
 
     checkpoint = params_file_value(params_file, "inference", "checkpoint")
     if not checkpoint or Path(checkpoint).exists():
         return None
     return Path(checkpoint)
+
+
+def _end_with_parent() -> None:
+    """In the child, before it runs: SIGTERM when the ``epipose live`` process dies, so that a
+    killed supervisor (SIGKILL, a crash) leaves no node behind (Linux's PR_SET_PDEATHSIG)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+
+
+class NodeProcesses:
+    """The nodes' processes: started, watched, and stopped with one signal each.
+
+    Args:
+        params_files: the ROS params files every node gets, in order (later ones win).
+        ros_arguments: more ROS arguments for every node, as after ``--ros-args``.
+    """
+
+    def __init__(self, params_files: Sequence[Path | str], ros_arguments: Sequence[str]):
+        self._arguments = [
+            *(part for path in params_files for part in ("--params-file", str(path))),
+            *ros_arguments,
+        ]
+        self.running: dict[str, subprocess.Popen] = {}
+        self.statuses: dict[str, int] = {}
+
+    def start(self, name: str) -> None:
+        """Start node ``name`` (a key of :data:`NODES`) as ``python -m`` its module."""
+        self.running[name] = subprocess.Popen(
+            [sys.executable, "-m", NODES[name], "--ros-args", *self._arguments],
+            # the terminal's Ctrl-C reaches this process only, which passes it on once
+            start_new_session=True,
+            preexec_fn=_end_with_parent,
+        )
+
+    def reap(self) -> list[tuple[str, int]]:
+        """The nodes that exited since the last call, with their exit status."""
+        ended = [(name, p.returncode) for name, p in self.running.items() if p.poll() is not None]
+        for name, status in ended:
+            del self.running[name]
+            self.statuses[name] = status
+        return ended
+
+    def stop(self, signal_number: int, timeout_s: float) -> list[str]:
+        """Send ``signal_number`` to every node, wait ``timeout_s`` for all of them to exit and
+        kill those still running; the names of the killed ones."""
+        for process in self.running.values():
+            with contextlib.suppress(ProcessLookupError):
+                process.send_signal(signal_number)
+        deadline = time.monotonic() + timeout_s
+        while self.running and time.monotonic() < deadline:
+            self.reap()
+            time.sleep(0.05)
+        killed = list(self.running)
+        for process in self.running.values():
+            process.kill()
+            process.wait()
+        self.running.clear()
+        return killed
 
 
 def run_live(
@@ -83,15 +158,17 @@ def run_live(
     inference_camera: str | None = None,
     params_file: str | None = None,
     ros_arguments: Sequence[str] = (),
+    stop_timeout_s: float = STOP_TIMEOUT_S,
 ) -> int:
-    """Spin ``nodes`` until Ctrl-C or SIGTERM; the exit status (0 after a clean shutdown).
+    """Run ``nodes`` until Ctrl-C or SIGTERM; the exit status (0 after a clean shutdown).
 
     Args:
         nodes: names of :data:`NODES`, each started once.
         cameras: the rig's camera names (topic namespaces), camera 0 first.
         inference_camera: the camera the inference node serves (default: the last).
-        params_file: a ROS params YAML, given to rclpy as ``--ros-args --params-file``.
+        params_file: a ROS params YAML, given to each node as ``--ros-args --params-file``.
         ros_arguments: more ROS arguments, as after ``--ros-args`` (remaps, ``-p n:=v``).
+        stop_timeout_s: how long the nodes have to exit after the signal before they are killed.
     """
     unknown = [name for name in nodes if name not in NODES]
     if unknown or not nodes:
@@ -101,55 +178,53 @@ def run_live(
     inference_camera = inference_camera or cameras[-1]
     if inference_camera not in cameras:
         raise ValueError(f"--inference-camera {inference_camera} is not one of {list(cameras)}")
-    import rclpy  # the CLI imports this module; rclpy only when the nodes run
-    from rclpy.executors import SingleThreadedExecutor
+    if params_file and not Path(params_file).is_file():
+        raise ValueError(f"--params-file {params_file}: no such file")
+    names = list(dict.fromkeys(nodes))
+    rig = {
+        name: {"ros__parameters": _rig_parameters(name, cameras, inference_camera, params_file)}
+        for name in names
+    }
+    checkpoint = _awaited_checkpoint(names, params_file)
+    requested: list[int] = []
 
-    from ..spin import ended_by_shutdown
+    def request_stop(signal_number: int, frame: FrameType | None) -> None:
+        requested.append(signal_number)
 
-    arguments = [*(["--params-file", params_file] if params_file else []), *ros_arguments]
-    rclpy.init(args=["epipose_live", *(["--ros-args", *arguments] if arguments else [])])
-    started: list = []
-    # One thread: the nodes' callbacks only check and queue, their models run in worker
-    # threads of their own. rclpy's MultiThreadedExecutor could not keep up with a 3-camera
-    # bag played at 45 images/s beside the calibration node here (the detector waited 0.46 s
-    # a frame for ground truth that sat unread); this one took every image at 1.7 ms a frame.
-    executor = SingleThreadedExecutor()
-
-    def start(name: str) -> None:
-        parameters = _overrides(name, cameras, inference_camera, params_file)
-        node = _node_class(name)(parameter_overrides=parameters)
-        started.append(node)
-        executor.add_node(node)
-
-    try:
-        with ended_by_shutdown():
-            names = list(dict.fromkeys(nodes))
-            checkpoint = _awaited_checkpoint(names, params_file)
+    previous = {n: signal.signal(n, request_stop) for n in (signal.SIGINT, signal.SIGTERM)}
+    with tempfile.TemporaryDirectory(prefix="epipose_live_") as folder:
+        rig_file = Path(folder) / "rig.yaml"
+        rig_file.write_text(yaml.safe_dump(rig))
+        processes = NodeProcesses(
+            [*([params_file] if params_file else []), rig_file], ros_arguments
+        )
+        try:
             for name in names:
                 if name != "inference" or checkpoint is None:
-                    start(name)
-            logger = rclpy.logging.get_logger("epipose_live")
-            logger.info(f"{', '.join(names)} on {', '.join(cameras)}")
+                    processes.start(name)
+            _say(f"{', '.join(names)} on {', '.join(cameras)}, one process each")
             if checkpoint is not None:
-                # The trainer beside it writes the model: the inference node starts once it exists.
-                logger.info(f"inference: starts once {checkpoint} exists (the trainer writes it)")
-                watcher = rclpy.create_node("epipose_live")
-                executor.add_node(watcher)
-                started.insert(0, watcher)
+                _say(f"inference: starts once {checkpoint} exists (the trainer writes it)")
+            while not requested and (processes.running or checkpoint is not None):
+                for name, status in processes.reap():
+                    _say(f"{name} node exited with status {status}; the others go on")
+                if checkpoint is not None and checkpoint.exists():
+                    processes.start("inference")
+                    checkpoint = None
+                time.sleep(0.1)
+        finally:
+            signal_number = requested[0] if requested else signal.SIGINT
+            killed = processes.stop(signal_number, stop_timeout_s)
+            for number, handler in previous.items():
+                signal.signal(number, handler)
+    if killed:
+        _say(f"killed {', '.join(killed)}: not ended {stop_timeout_s:g} s after the signal")
+    failed = [name for name, status in processes.statuses.items() if status != 0]
+    return 1 if killed or failed else 0
 
-                def start_inference() -> None:
-                    if checkpoint.exists():
-                        timer.cancel()
-                        start("inference")
 
-                timer = watcher.create_timer(1.0, start_inference)
-            executor.spin()
-    finally:
-        executor.shutdown(timeout_sec=5)
-        for node in reversed(started):
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+def _say(text: str) -> None:
+    print(f"epipose live: {text}", file=sys.stderr, flush=True)
 
 
 def _live(arguments: argparse.Namespace) -> int:
@@ -166,9 +241,9 @@ def add_live_command(commands) -> None:
     """Add ``live`` to the ``epipose`` subparsers ``commands``."""
     live = commands.add_parser(
         "live",
-        help="run the nodes in one process on live camera topics (Ctrl-C or SIGTERM ends it)",
-        description="The detector, calibration, trainer and inference nodes (or --nodes) on one "
-        "executor, with the parameters of a ROS params file as under ros2 run.",
+        help="run the nodes on live camera topics, one process each (Ctrl-C or SIGTERM ends it)",
+        description="The detector, calibration, trainer and inference nodes (or --nodes), each "
+        "in a process of its own, with the parameters of a ROS params file as under ros2 run.",
     )
     live.add_argument("--cameras", nargs="+", required=True, help="camera names, camera 0 first")
     live.add_argument(

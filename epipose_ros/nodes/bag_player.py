@@ -35,7 +35,7 @@ from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
 from epipose_ros.bag import BagError, BagReader, OfferedQoS, message_class
-from epipose_ros.spin import ended_by_shutdown
+from epipose_ros.spin import end_process, ended_by_shutdown
 
 __all__ = ["BagPlayer", "main", "playback_qos"]
 
@@ -304,8 +304,7 @@ def main(args: Sequence[str] | None = None) -> None:
         if player is not None:
             player.destroy_node()
         rclpy.try_shutdown()
-    if failure is not None:
-        raise SystemExit(1)
+    end_process(0 if failure is None else 1)
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ from rclpy.topic_endpoint_info import TopicEndpointInfo
 from rclpy.utilities import remove_ros_args
 
 from epipose_ros.bag import DEFAULT_CHUNK_SIZE, BagWriter, OfferedQoS, message_class
+from epipose_ros.spin import end_process
 
 __all__ = ["EXCLUDED_BY_DEFAULT", "BagRecorder", "main", "subscription_qos"]
 
@@ -338,8 +339,7 @@ def main(args: Sequence[str] | None = None) -> None:
         rclpy.try_shutdown()
         for number, handler in previous.items():
             signal.signal(number, handler)
-    if failed:
-        raise SystemExit(1)
+    end_process(1 if failed else 0)
 
 
 if __name__ == "__main__":

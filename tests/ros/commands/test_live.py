@@ -189,3 +189,32 @@ def test_live_refuses_what_it_cannot_run():
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert run.returncode == 2 and "--inference-camera cam9 is not one of" in run.stderr
+
+
+def _children(pid: int) -> list[int]:
+    """The processes ``pid`` started (Linux's /proc)."""
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(child) for child in path.read_text().split()] if path.exists() else []
+
+
+def _alive(pid: int) -> bool:
+    status = Path(f"/proc/{pid}/status")
+    return status.exists() and "State:\tZ" not in status.read_text()
+
+
+def test_live_runs_each_node_in_a_process_and_leaves_none_behind_when_killed(tmp_path):
+    ros = RosHarness()
+    live = _live(_params(tmp_path), "detector", "calibration")
+    try:
+        listener = _Listener(ros)
+        names = ["epipose/detector", "epipose/calibration"]
+        assert wait_for(lambda: all(listener.status(n) for n in names), 60), listener.statuses
+        nodes = _children(live.pid)
+        assert len(nodes) == 2, nodes  # one process a node
+        live.kill()  # no chance to stop its nodes itself
+        live.wait(timeout=10)
+        assert wait_for(lambda: not any(_alive(pid) for pid in nodes), 30), nodes
+    finally:
+        if live.poll() is None:
+            live.kill()
+        ros.close()
