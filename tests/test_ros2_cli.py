@@ -9,6 +9,7 @@ tests/conftest.py gives it, discovery on localhost. The nodes run the ground-tru
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -145,6 +146,7 @@ inference:
             # A shell that starts the suite in the background ignores SIGINT for it, and that
             # would pass to launch and to its nodes: they get the default back.
             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+            start_new_session=True,  # its nodes in its process group, for _stopped
         )
 
     def launch_output(self) -> str:
@@ -180,6 +182,7 @@ inference:
 
     def close(self) -> None:
         self.ros.close()
+        self.ros2("daemon", "stop")  # in case a command started one despite --no-daemon
 
 
 def _ros2(*arguments: str) -> subprocess.CompletedProcess[str]:
@@ -215,9 +218,16 @@ def rig(request: pytest.FixtureRequest, tmp_path, monkeypatch) -> Iterator[Rig]:
 
 
 def _stopped(launch: subprocess.Popen[str]) -> None:
+    """After a test, whatever happened in it: launch and every node it started have ended."""
     if launch.poll() is None:
-        launch.kill()
-        launch.wait()
+        launch.send_signal(signal.SIGINT)
+        try:
+            launch.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            pass
+    with contextlib.suppress(ProcessLookupError):  # a node left behind by a failed launch
+        os.killpg(launch.pid, signal.SIGKILL)
+    launch.wait()
 
 
 @pytest.mark.parametrize("rig", [0], indirect=True)
@@ -285,9 +295,11 @@ def test_ros2_node_topic_service_and_param_against_the_running_nodes(rig):
         assert f"success=True, message='calibrating from {FRAMES} frames'" in called.stdout, (
             called.stdout
         )
+        # latched: without the daemon's graph, echo would subscribe volatile and get nothing
         extrinsics = rig.ros2(
-            "topic", "echo", "--once", "/epipose/extrinsics", "geometry_msgs/msg/PoseArray"
-        )
+            "topic", "echo", "--once", "--no-daemon", "--qos-durability", "transient_local",
+            "--qos-reliability", "reliable", "/epipose/extrinsics", "geometry_msgs/msg/PoseArray",
+        )  # fmt: skip
         assert extrinsics.returncode == 0, extrinsics.stderr
         assert extrinsics.stdout.count("orientation:") == 3, extrinsics.stdout
         assert rig.stop_launch(launch, signal.SIGINT) == 0, rig.launch_output()
