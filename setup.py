@@ -14,10 +14,10 @@ PACKAGE = "epipose_ros"
 # `ros2 run epipose_ros <name>` finds these in lib/epipose_ros: colcon's setup.py install puts
 # them there (setup.cfg), a wheel carries a launcher of bin/<name> for each (WheelWithRosLauncher)
 ROS_EXECUTABLES = {
-    "detector_node": "epipose_ros.nodes.detector:main",
-    "calibration_node": "epipose_ros.nodes.calibration:main",
-    "inference_node": "epipose_ros.nodes.inference:main",
-    "trainer_node": "epipose_ros.nodes.trainer:main",
+    "detector_node": "epipose_ros.nodes.start:detector",
+    "calibration_node": "epipose_ros.nodes.start:calibration",
+    "inference_node": "epipose_ros.nodes.start:inference",
+    "trainer_node": "epipose_ros.nodes.start:trainer",
     "bag_player": "epipose_ros.nodes.bag_player:main",
     "bag_recorder": "epipose_ros.nodes.bag_recorder:main",
 }

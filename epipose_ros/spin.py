@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -16,6 +17,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 __all__ = ["end_process", "ended_by_shutdown", "spin_node"]
 
@@ -24,8 +26,9 @@ __all__ = ["end_process", "ended_by_shutdown", "spin_node"]
 # ended. The nodes' own cleanup comes first (a trainer waits up to 30 s for its last
 # checkpoint); past this limit the process exits anyway.
 SHUTDOWN_LIMIT_S = 60.0
-# The longest the process waits in one executor wait before it looks at the context again.
-_WAKE_S = 0.5
+# The longest the process waits in one executor wait before it looks at the stop request and
+# the context again (Python runs a signal handler only once the wait has returned).
+_WAKE_S = 0.2
 
 
 def spin_node(
@@ -37,9 +40,21 @@ def spin_node(
     process (:func:`end_process`), exiting anyway if the clean-up takes more than
     ``shutdown_limit_s``. A node that cannot start with its parameters (a range, a choice, a
     missing file) says why in one line and the process exits with status 1, without a
-    traceback (launch's respawn then retries it)."""
-    rclpy.init(args=args)
+    traceback (launch's respawn then retries it).
+
+    The signals are this function's, not rclpy's: rclpy's handler shuts the context down inside
+    the signal, and the node's own clean-up then ran on a dead context (under ros2 launch: the
+    calibration's worker raised "publisher's context is invalid" on its next label, the
+    trainer's last log line failed to reach /rosout). Here the spin stops, the node is destroyed
+    with the context still up, and only then does rclpy shut down."""
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    previous = {
+        number: signal.signal(number, lambda *_: stop.set())
+        for number in (signal.SIGINT, signal.SIGTERM)
+    }
     node = None
+    status = 0
     try:
         with ended_by_shutdown():
             try:
@@ -48,14 +63,19 @@ def spin_node(
                 reason = str(error)
                 reason = reason if reason.startswith("cannot start") else f"cannot start: {reason}"
                 print(f"{_executable()}: {reason}", file=sys.stderr, flush=True)
-                raise SystemExit(1) from None
-            _spin_until_shutdown(node)
+                status = 1
+            if node is not None:
+                _spin_until(node, stop)
     finally:
         _exit_if_still_here_after(shutdown_limit_s)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-    end_process(0)
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+    # also for a node that could not start: launch's respawn may SIGINT it while Python's
+    # finalisation runs, whose default handler then kills it ("process has died", -2)
+    end_process(status)
 
 
 def end_process(status: int) -> NoReturn:
@@ -79,17 +99,15 @@ def _executable() -> str:
     return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "epipose node"
 
 
-def _spin_until_shutdown(node: Node) -> None:
-    """``rclpy.spin``, but waking at least every ``_WAKE_S`` to look at the context.
+def _spin_until(node: Node, stop: threading.Event) -> None:
+    """``rclpy.spin``, but waking at least every ``_WAKE_S`` to look at ``stop`` and the context.
 
     tests/test_nodes.py's stuck-teardown test hung past 20 s after SIGTERM in 2 of about 40
-    runs (2026-12-20), before the exit timer was armed, so in the spin: a signal that shuts the
-    context down while the executor is between its check and its wait can leave an unbounded
-    wait with nothing to end it (not caught in a dump; this bounds that wait either way)."""
+    runs (2026-12-20) with an unbounded wait, so the wait is bounded either way."""
     executor = rclpy.get_global_executor()
     executor.add_node(node)
     try:
-        while executor.context.ok():
+        while not stop.is_set() and executor.context.ok():
             executor.spin_once(timeout_sec=_WAKE_S)
     finally:
         executor.remove_node(node)

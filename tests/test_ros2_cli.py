@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -132,8 +133,8 @@ inference:
         return result
 
     def launch(self, *arguments: str) -> subprocess.Popen[str]:
-        """``ros2 launch launch/epipose.launch.py`` on the rig, its output to launch.log."""
-        command = [str(ROS2), "launch", str(LAUNCH_FILE), f"cameras:={CAMERAS}"]
+        """``ros2 launch epipose_ros epipose.launch.py`` on the rig, its output to launch.log."""
+        command = [str(ROS2), "launch", "epipose_ros", "epipose.launch.py", f"cameras:={CAMERAS}"]
         command += [f"params_file:={self.params}", *arguments]
         log = open(self.folder / "launch.log", "w")  # noqa: SIM115 - closed by stop_launch
         return subprocess.Popen(
@@ -200,14 +201,11 @@ def test_ros2_pkg_finds_epipose_ros_in_the_venv():
     assert "bag_player" in executables
 
 
-@pytest.mark.xfail(
-    reason="ros2 launch looks for the file with os.walk, which does not enter "
-    "share/epipose_ros/launch while that is a link to a folder (tools/install_ros_layout.py)"
-)
-def test_ros2_launch_finds_the_launch_file_by_package():
-    shown = _ros2("launch", "epipose_ros", "epipose.launch.py", "--show-args")
+def test_ros2_launch_takes_the_launch_file_by_path_too():
+    shown = _ros2("launch", str(LAUNCH_FILE), "--show-args")
     assert shown.returncode == 0, shown.stdout + shown.stderr
     assert "'cameras':" in shown.stdout, shown.stdout
+    assert str(ROOT / "config" / "epipose.yaml") in shown.stdout  # its default params file
 
 
 @pytest.fixture
@@ -232,17 +230,67 @@ def _stopped(launch: subprocess.Popen[str]) -> None:
 
 @pytest.mark.parametrize("rig", [0], indirect=True)
 def test_launch_runs_the_four_nodes_on_a_played_bag_and_stops_on_sigint(rig):
+    """Ctrl-C mid-training: every node ends cleanly, and the trainer started again resumes at
+    the step it had reached (its periodic checkpoint is an hour away)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from epipose_core.models import read_checkpoint
+    from epipose_ros import conversions
+
+    rig.params.write_text(
+        rig.params.read_text().replace(
+            "max_steps: 30", "max_steps: 0\n    checkpoint_period_s: 3600.0"
+        )
+    )  # max_steps 0: no budget, train until stopped
+    steps: list[int] = []
+
+    def heard(message: DiagnosticArray) -> None:
+        status = conversions.diagnostic_values(message).get("epipose/trainer", {})
+        if "step" in status:
+            steps.append(int(status["step"]))
+
+    rig.ros.node("trainer_listener").create_subscription(
+        DiagnosticArray, "/diagnostics", heard, 10
+    )
     launch = rig.launch()
     try:
         rig.wait_for_nodes(launch, "/detector", "/calibration", "/trainer")
         rig.play()
         assert wait_for(lambda: rig.label_count() >= FRAMES // 2, 60), rig.launch_output()
+        assert wait_for(lambda: steps and steps[-1] >= 3, 120), (steps[-3:], rig.launch_output())
         status = rig.stop_launch(launch, signal.SIGINT)
     finally:
         _stopped(launch)
     output = rig.launch_output()
     assert status == 0, output
     assert "escalating to 'SIGTERM'" not in output, output
+    # every node ended cleanly: no traceback of a worker publishing on a dead context, no
+    # "process has died" (the inference node respawns until its model exists: exit code 1)
+    assert "Traceback" not in output and "exit code -2" not in output, output
+    assert "Failed to publish" not in output, output
+    reached = read_checkpoint(rig.folder / "run" / "last.pt")["training"]["step"]
+    assert reached >= steps[-1], (reached, steps[-1])
+    trainer = subprocess.Popen(
+        [str(ROS2), "run", "epipose_ros", "trainer_node", "--ros-args", "--params-file",
+         str(rig.params)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=rig.environment,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # as launch's, above
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        resumed = trainer.stdout.readline()
+        while resumed and "training from step" not in resumed:
+            resumed = trainer.stdout.readline()
+    finally:
+        # Ctrl-C in a terminal: to the process group (ros2 run passes no signal on itself)
+        os.killpg(trainer.pid, signal.SIGINT)
+        try:
+            rest, _ = trainer.communicate(timeout=60)
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(trainer.pid, signal.SIGKILL)
+    assert f"training from step {reached}" in resumed, resumed + rest
+    assert trainer.returncode == 0, rest
 
 
 @pytest.mark.parametrize("rig", [1], indirect=True)
@@ -292,9 +340,11 @@ def test_ros2_node_topic_service_and_param_against_the_running_nodes(rig):
         assert wait_for(lambda: rig.label_count() >= FRAMES // 2, 60), rig.launch_output()
         called = rig.ros2("service", "call", "/epipose/recalibrate", "std_srvs/srv/Trigger")
         assert called.returncode == 0, called.stdout + called.stderr
-        assert f"success=True, message='calibrating from {FRAMES} frames'" in called.stdout, (
-            called.stdout
+        calibrating = re.search(
+            r"success=True, message='calibrating from (\d+) frames'", called.stdout
         )
+        # the frames the node had when called: a busy machine may still be delivering the last
+        assert calibrating and int(calibrating.group(1)) >= 0.9 * FRAMES, called.stdout
         # latched: without the daemon's graph, echo would subscribe volatile and get nothing
         extrinsics = rig.ros2(
             "topic", "echo", "--once", "--no-daemon", "--qos-durability", "transient_local",

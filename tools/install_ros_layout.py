@@ -8,7 +8,9 @@ writes them itself, but an editable install (``make venv``) installs no data fil
 puts console scripts in ``bin/``. This writes, into ``sys.prefix``:
 
 - the marker;
-- ``share/epipose_ros/{package.xml, config, launch}``: links to this checkout, so that edits show;
+- ``share/epipose_ros/{package.xml, config/*, launch/*}``: links to this checkout's files, so that
+  edits show (in real folders: ``ros2 launch`` looks for a launch file with an ``os.walk`` that
+  follows no link to a folder);
 - ``lib/epipose_ros/<executable>``: a link to ``bin/<executable>`` for each of the package's
   console scripts but the ``epipose`` CLI;
 - ``site-packages/epipose_ros_ament_prefix.pth``: puts ``sys.prefix`` on ``AMENT_PREFIX_PATH``
@@ -31,7 +33,8 @@ from pathlib import Path
 
 PACKAGE = "epipose_ros"
 CHECKOUT = Path(__file__).resolve().parents[1]
-SHARED_FROM_CHECKOUT = ("package.xml", "config", "launch")
+SHARED_FILES = ("package.xml",)
+SHARED_FOLDERS = ("config", "launch")
 NOT_A_ROS_EXECUTABLE = {"epipose"}
 AMENT_PREFIX_PTH = "epipose_ros_ament_prefix.pth"
 # one line: a .pth runs a line that starts with "import"
@@ -58,6 +61,17 @@ def site_packages(prefix: Path) -> Path:
     return prefix / "lib" / version / "site-packages"
 
 
+def _shared(prefix: Path) -> dict[Path, Path]:
+    """{path under ``prefix``'s share/epipose_ros: the checkout's file it links to}."""
+    share = prefix / "share" / PACKAGE
+    files = {share / name: CHECKOUT / name for name in SHARED_FILES}
+    for folder in SHARED_FOLDERS:
+        for source in sorted((CHECKOUT / folder).iterdir()):
+            if source.is_file() and not source.name.startswith("."):
+                files[share / folder / source.name] = source
+    return files
+
+
 def layout_paths(prefix: Path) -> list[Path]:
     """Every path this script writes under ``prefix``, files before the folders that hold them."""
     share = prefix / "share" / PACKAGE
@@ -65,8 +79,9 @@ def layout_paths(prefix: Path) -> list[Path]:
     return [
         site_packages(prefix) / AMENT_PREFIX_PTH,
         prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE,
-        *(share / name for name in SHARED_FROM_CHECKOUT),
+        *_shared(prefix),
         *(lib / name for name in ros_executables()),
+        *(share / folder for folder in SHARED_FOLDERS),
         share,
         lib,
     ]
@@ -86,8 +101,11 @@ def install(prefix: Path) -> None:
     marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
     marker.parent.mkdir(parents=True, exist_ok=True)
     marker.write_text("")
-    for name in SHARED_FROM_CHECKOUT:
-        _replace_with_link(prefix / "share" / PACKAGE / name, CHECKOUT / name)
+    for folder in SHARED_FOLDERS:  # an earlier version linked the folders themselves
+        if (prefix / "share" / PACKAGE / folder).is_symlink():
+            (prefix / "share" / PACKAGE / folder).unlink()
+    for path, source in _shared(prefix).items():
+        _replace_with_link(path, source)
     for name in ros_executables():
         console_script = prefix / "bin" / name
         if not os.access(console_script, os.X_OK):

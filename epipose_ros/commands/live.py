@@ -1,7 +1,7 @@
 """``epipose live``: the epipose nodes on a live rig's topics, each in a process of its own.
 
 What the launch file starts, without launch: the detector, calibration, trainer and inference
-nodes (or any subset), each as ``python -m epipose_ros.nodes.<name>`` (what ``ros2 run
+nodes (or any subset), each as ``python -m epipose_ros.nodes.start <name>`` (what ``ros2 run
 epipose_ros <name>_node`` runs) with the parameters of a ROS params file. ``--cameras`` and
 ``--inference-camera`` only fill in the ``cameras`` and ``camera`` parameters the rig decides,
 in a second params file that follows the user's; everything else is the user's file's. One
@@ -37,13 +37,8 @@ __all__ = ["NODES", "NodeProcesses", "add_live_command", "run_live"]
 # checkpoint; launch gives 5 s before SIGTERM, this kills only what is stuck.
 STOP_TIMEOUT_S = 30.0
 
-# The module each node runs from (``python -m``), as its ``<name>_node`` executable does.
-NODES: dict[str, str] = {
-    "detector": "epipose_ros.nodes.detector",
-    "calibration": "epipose_ros.nodes.calibration",
-    "trainer": "epipose_ros.nodes.trainer",
-    "inference": "epipose_ros.nodes.inference",
-}
+# The nodes, each started as its ``<name>_node`` executable starts it (nodes/start.py).
+NODES = ("detector", "calibration", "trainer", "inference")
 
 
 # The settings class each node declares its parameters from (the rig's part of them).
@@ -118,9 +113,16 @@ class NodeProcesses:
         self.statuses: dict[str, int] = {}
 
     def start(self, name: str) -> None:
-        """Start node ``name`` (a key of :data:`NODES`) as ``python -m`` its module."""
+        """Start node ``name`` (one of :data:`NODES`) in a process of its own."""
         self.running[name] = subprocess.Popen(
-            [sys.executable, "-m", NODES[name], "--ros-args", *self._arguments],
+            [
+                sys.executable,
+                "-m",
+                "epipose_ros.nodes.start",
+                name,
+                "--ros-args",
+                *self._arguments,
+            ],
             # the terminal's Ctrl-C reaches this process only, which passes it on once
             start_new_session=True,
             preexec_fn=_end_with_parent,

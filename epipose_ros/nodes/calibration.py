@@ -62,6 +62,7 @@ class CalibrationNode(Node):
         self._camera_info: dict[str, CameraInfo] = {}
         self._rejections = RejectionLog(self.get_logger())
         self._worker: threading.Thread | None = None
+        self._stopping = threading.Event()  # destroy_node: the worker publishes no more
         self.counts = dict.fromkeys(_COUNTS, 0)
         for camera in self.cameras:
             self.create_subscription(PointCloud2, f"{camera}/pose2d",
@@ -243,8 +244,14 @@ class CalibrationNode(Node):
                 "the rig uncalibrated; calibrated with none (set time_offsets_ms if the clocks "
                 "are known to differ)"
             )
+        if self._stopping.is_set():
+            return
         self.get_logger().info(f"calibrated: {self.quality}")
-        self._install(found.result.cameras, found.offsets.offsets_s)
+        try:
+            self._install(found.result.cameras, found.offsets.offsets_s)
+        except Exception:
+            if not self._stopping.is_set():  # else: a publisher destroyed under it, at exit
+                raise
 
     def _install(self, cameras: list[Camera], offsets_s: np.ndarray | None) -> None:
         """Publish and save the calibration, then label the backlog with it."""
@@ -257,7 +264,7 @@ class CalibrationNode(Node):
                 self.get_logger().error(f"could not write {self.rig.calibration_file}: {error}")
         with self._lock:
             labeler = self.session.install(cameras, offsets_s)
-        while True:
+        while not self._stopping.is_set():
             with self._lock:
                 synced = self.session.next_held()
                 self.session.calibrated = cameras
@@ -282,6 +289,14 @@ class CalibrationNode(Node):
     def _publish_diagnostics(self) -> None:
         values = {"busy": self.busy, **self.counts, **self._rejections.diagnostic_values()}
         self.outputs.diagnostics(self.session, values)
+
+    def destroy_node(self) -> None:
+        """Stop the worker's labelling (a calibration under way is left to end with the
+        process), then destroy the node."""
+        self._stopping.set()
+        if self._worker is not None:
+            self._worker.join(timeout=1.0)
+        super().destroy_node()
 
     def finish(self, timeout_s: float = 120.0) -> None:
         """Emit what the synchroniser still holds and wait for a running calibration."""
