@@ -138,7 +138,8 @@ def main() -> None:
         live.wait(timeout=60)
         wall_s = time.monotonic() - started
         load = os.getloadavg()[0]
-    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+        # before the CPU-bound processes are reaped: the nodes (reaped by live) and the player
+        usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     counter.node.destroy_node()
     rclpy.shutdown()
     possible = arguments.frames * arguments.cameras

@@ -10,7 +10,9 @@ four nodes), or its first log line (the player and the recorder).
     .venv/bin/python bench/bench_shutdown.py               # 3 runs a node, 2 busy processes
     .venv/bin/python bench/bench_shutdown.py --runs 5 --load 0
 
-Prints each node's exit times; target: every one under 5 s with the machine busy.
+Prints each node's exit times; target: every one under 5 s with the machine busy. The four
+nodes are also timed, in the same run and alternating, with Python's own finalisation at the end
+(``spin.end_process`` replaced by ``sys.exit``): the baseline, what they did before.
 """
 
 from __future__ import annotations
@@ -87,6 +89,25 @@ def _commands(folder: Path, checkpoint: Path) -> dict[str, list[str]]:
     }  # fmt: skip
 
 
+def _with_finalisation(command: list[str]) -> list[str] | None:
+    """The same node, ending through Python's finalisation (None for the player and recorder,
+    which import ``end_process`` by name)."""
+    module = {
+        "detector_node": "detector",
+        "calibration_node": "calibration",
+        "trainer_node": "trainer",
+        "inference_node": "inference",
+    }.get(Path(command[0]).name)
+    if module is None:
+        return None
+    code = (
+        "import sys, epipose_ros.spin as spin; spin.end_process = sys.exit; "
+        f"sys.argv[0] = {command[0]!r}; "
+        f"from epipose_ros.nodes.{module} import main; main()"
+    )
+    return [sys.executable, "-c", code, *command[1:]]
+
+
 def _exit_time(command: list[str], ready: str, heard: DiagnosticsHeard) -> tuple[float, int]:
     log = tempfile.TemporaryFile(mode="w+")
     process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
@@ -107,6 +128,11 @@ def _exit_time(command: list[str], ready: str, heard: DiagnosticsHeard) -> tuple
     return time.monotonic() - signalled, process.returncode
 
 
+def _times(runs: list[tuple[float, int]]) -> str:
+    seconds = ", ".join(f"{s:.2f}" for s, _ in runs)
+    return f"{seconds} s; exit status {[status for _, status in runs]}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=3)
@@ -123,14 +149,16 @@ def main() -> None:
             print(f"{arguments.load} CPU-bound processes beside each node, {os.cpu_count()} cores")
             worst = 0.0
             for node in arguments.nodes or list(commands):
-                runs = [
-                    _exit_time(commands[node], READY[node], heard) for _ in range(arguments.runs)
-                ]
-                seconds = [s for s, _ in runs]
-                worst = max(worst, *seconds)
-                statuses = [status for _, status in runs]
-                times = ", ".join(f"{s:.2f}" for s in seconds)
-                print(f"{node:17s} exit after SIGINT: {times} s; exit status {statuses}")
+                baseline = _with_finalisation(commands[node])
+                shipped, before = [], []
+                for _ in range(arguments.runs):
+                    shipped.append(_exit_time(commands[node], READY[node], heard))
+                    if baseline is not None:
+                        before.append(_exit_time(baseline, READY[node], heard))
+                worst = max(worst, *(seconds for seconds, _ in shipped))
+                print(f"{node:17s} exit after SIGINT: {_times(shipped)}")
+                if before:
+                    print(f"{'':17s} with Python's finalisation: {_times(before)}")
     verdict = "under" if worst < LAUNCH_ESCALATES_S else "NOT under"
     print(f"worst {worst:.2f} s: {verdict} launch's {LAUNCH_ESCALATES_S:g} s")
 
