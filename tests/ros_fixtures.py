@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import rclpy
 from rclpy.context import Context
@@ -60,3 +61,36 @@ def wait_for(condition: Callable[[], bool], timeout_s: float = 15.0) -> bool:
             return False
         time.sleep(0.02)
     return True
+
+
+def tiny_bag_params(folder: Path) -> Path:
+    """``folder``/params.yaml for the four nodes on bags/tiny.mcap (cam0-cam2): the
+    ground-truth detector with 1 px of noise, calibration from 40 frames, a 30-step trainer on
+    cam0 and cam1 storing under ``folder``, the inference node serving its checkpoint."""
+    path = folder / "params.yaml"
+    path.write_text(
+        f"""
+detector:
+  ros__parameters:
+    backend: ground_truth
+    image_transport: compressed
+    noise_px: 1.0
+calibration:
+  ros__parameters:
+    min_frames: 40
+trainer:
+  ros__parameters:
+    cameras: [cam0, cam1]
+    image_transport: compressed
+    min_samples: 16
+    max_steps: 30
+    dataset_dir: {folder / "dataset"}
+    run_dir: {folder / "run"}
+inference:
+  ros__parameters:
+    image_transport: compressed
+    checkpoint: {folder / "run" / "last.pt"}
+    reload_period_s: 0.5
+"""
+    )
+    return path

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 from repo_paths import ROOT, TINY
-from ros_fixtures import RosHarness, wait_for
+from ros_fixtures import RosHarness, tiny_bag_params, wait_for
 from sensor_msgs.msg import PointCloud2
 
 from epipose_ros.topic_qos import RESULT_QOS
@@ -66,32 +66,7 @@ class Rig:
         self._lock = threading.Lock()
         node = self.ros.node("ros2_cli_listener")
         node.create_subscription(PointCloud2, "/cam0/pose3d_label", self._on_label, RESULT_QOS)
-        self.params = folder / "params.yaml"
-        self.params.write_text(
-            f"""
-detector:
-  ros__parameters:
-    backend: ground_truth
-    image_transport: compressed
-    noise_px: 1.0
-calibration:
-  ros__parameters:
-    min_frames: 40
-trainer:
-  ros__parameters:
-    cameras: [cam0, cam1]
-    image_transport: compressed
-    min_samples: 16
-    max_steps: 30
-    dataset_dir: {folder / "dataset"}
-    run_dir: {folder / "run"}
-inference:
-  ros__parameters:
-    image_transport: compressed
-    checkpoint: {folder / "run" / "last.pt"}
-    reload_period_s: 0.5
-"""
-        )
+        self.params = tiny_bag_params(folder)
 
     def _on_label(self, message: PointCloud2) -> None:
         with self._lock:

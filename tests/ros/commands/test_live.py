@@ -14,7 +14,7 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from repo_paths import TINY
-from ros_fixtures import RosHarness, wait_for
+from ros_fixtures import RosHarness, tiny_bag_params, wait_for
 from sensor_msgs.msg import PointCloud2
 
 from epipose_core.geometry import relative_rotation_errors_deg
@@ -32,33 +32,7 @@ FRAMES = 60
 
 def _params(folder: Path) -> Path:
     """One params file for both runs: the same detector noise and calibration frames."""
-    path = folder / "params.yaml"
-    path.write_text(
-        f"""
-detector:
-  ros__parameters:
-    backend: ground_truth
-    image_transport: compressed
-    noise_px: 1.0
-calibration:
-  ros__parameters:
-    min_frames: 40
-trainer:
-  ros__parameters:
-    cameras: [cam0, cam1]
-    image_transport: compressed
-    min_samples: 16
-    max_steps: 30
-    dataset_dir: {folder / "dataset"}
-    run_dir: {folder / "run"}
-inference:
-  ros__parameters:
-    image_transport: compressed
-    checkpoint: {folder / "run" / "last.pt"}
-    reload_period_s: 0.5
-"""
-    )
-    return path
+    return tiny_bag_params(folder)
 
 
 class _Listener:
