@@ -77,6 +77,7 @@ inference:
     backend: torch                # torch | onnxruntime (checkpoint: a .onnx from epipose export)
     person_height: 1.7            # metres; the monocular model has no scale of its own
     reload_period_s: 1.0          # looks for a newer checkpoint this often
+    input_wait_s: 0.2             # an image waits this long for its pose2d and camera_info
     image_transport: raw          # raw | compressed
     reliable_images: false        # true: reliable (lockstep replay); false: sensor-data QoS
     image_queue_depth: 5          # images kept in the subscription (keep last)

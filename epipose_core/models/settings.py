@@ -26,6 +26,12 @@ class InferenceSettings:
     person_height: float = setting(1.7, "metres; sets the scale", minimum=0.5, maximum=2.5)
     refinement: str = setting("", "a refinement unit file (epipose refine); empty: none")
     reload_period_s: float = setting(1.0, "how often to look for a newer model", minimum=0.05)
+    input_wait_s: float = setting(
+        0.2,
+        "how long an image waits for its pose2d and the camera_info before it gives no skeleton "
+        "(a live rig: short; a lockstep replay, where nothing else comes meanwhile: long)",
+        minimum=0.0,
+    )
     left_right_continuity: bool = setting(
         True,
         "undo a sudden left/right swap of a person's 2D pose from one frame to the next "

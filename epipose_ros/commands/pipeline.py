@@ -243,13 +243,10 @@ def _first_pass(
     recorded = set(_recorded_topics(rig, options.record_images))
     wanted = {topic for topic in recorded if topic in set(player.topics) or "/pose2d" in topic}
     wanted |= {topic for topic in recorded if "/pose3d_label" in topic}
-    await_or_fail(
-        lambda: wanted <= set(recorder.recorded_topics), "the recorder's subscriptions", 10
-    )
+    await_or_fail(lambda: wanted <= set(recorder.recorded_topics), "the recorder's subscriptions")
     await_or_fail(
         lambda: all(player.count_subscribers(topic) > 0 for topic in player.topics),
         "subscribers of every played topic",
-        10,
     )
     player.play()  # returns at the bag's end
     sent = rig.frames * len(cameras)
@@ -435,11 +432,11 @@ def _inference_pass(
             context=session.context,
         )
     )
-    await_or_fail(lambda: f"/{camera}/pose3d" in recorder.recorded_topics, "the recorder", 10)
+    # discovery: seconds on a busy machine
+    await_or_fail(lambda: f"/{camera}/pose3d" in recorder.recorded_topics, "the recorder")
     await_or_fail(
         lambda: all(player.count_subscribers(topic) > 0 for topic in played),
         f"subscribers of {played}",
-        10,
     )
     player.play()  # returns at the bag's end
     await_or_fail(

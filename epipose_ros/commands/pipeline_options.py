@@ -217,11 +217,16 @@ def backlog(options: PipelineOptions) -> int:
     return DEFAULT_BACKLOG if value is None else int(value)
 
 
+# An image of the lockstep replay waits this long for its pose2d: the detector's time on it.
+LOCKSTEP_INPUT_WAIT_S = 60.0
+
+
 def inference_overrides(
     rig: BagRig, camera: str, model_file: str, model_backend: str
 ) -> list[Parameter]:
     """The inference node's parameters: ``camera``'s images through ``model_file`` on
-    ``model_backend``, received reliably (the bag is replayed in lockstep)."""
+    ``model_backend``, received reliably, each waiting as long as its pose2d takes (the bag is
+    replayed in lockstep: a busy machine's slow detector must not cost skeletons)."""
     return overrides(
         InferenceSettings,
         ImageInputSettings,
@@ -230,4 +235,5 @@ def inference_overrides(
         backend=model_backend,
         image_transport="compressed" if rig.compressed else "raw",
         reliable_images=True,
+        input_wait_s=LOCKSTEP_INPUT_WAIT_S,
     )

@@ -88,7 +88,6 @@ from ..work_queue import DropOldestQueue
 __all__ = ["InferenceNode", "main"]
 
 _POSES_KEPT = 120
-_POSE_WAIT_S = 0.2
 _SKIP_CAUSES = {
     "no_pose2d": "no pose2d came with the image's stamp",
     "nobody": "its pose2d holds nobody",
@@ -284,7 +283,7 @@ class InferenceNode(Node):
     def _pose_for(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The pose2d with exactly this stamp (waiting briefly for it), or _SkippedFrameError."""
         with self._poses_ready:
-            self._poses_ready.wait_for(lambda: stamp_ns in self._poses, _POSE_WAIT_S)
+            self._poses_ready.wait_for(lambda: stamp_ns in self._poses, self.settings.input_wait_s)
             pose = self._poses.pop(stamp_ns, None)
         if pose is None:
             raise _SkippedFrameError("no_pose2d")
@@ -336,7 +335,9 @@ class InferenceNode(Node):
         """One image (image network) or a pose2d's (header, points, confidences, track ids)
         (lifter) to one published pose3d of every person in it, rows in track-id order."""
         with self._poses_ready:  # topics arrive in any order: give camera_info a moment
-            self._poses_ready.wait_for(lambda: self._intrinsics is not None, _POSE_WAIT_S)
+            self._poses_ready.wait_for(
+                lambda: self._intrinsics is not None, self.settings.input_wait_s
+            )
         if self._intrinsics is None:
             raise ValueError(f"no camera_info on {self.camera}/camera_info yet")
         info, camera = self._intrinsics
