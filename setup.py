@@ -7,12 +7,15 @@ from setuptools import find_packages, setup
 
 try:
     from setuptools.command.bdist_wheel import bdist_wheel
-except ImportError:  # setuptools < 70.1 (an apt ROS's colcon, which builds no wheel)
-    from wheel.bdist_wheel import bdist_wheel
+except ImportError:  # setuptools < 70.1: an apt ROS's colcon, which builds no wheel
+    try:
+        from wheel.bdist_wheel import bdist_wheel
+    except ImportError:
+        bdist_wheel = None
 
 PACKAGE = "epipose_ros"
 # `ros2 run epipose_ros <name>` finds these in lib/epipose_ros: colcon's setup.py install puts
-# them there (setup.cfg), a wheel carries a launcher of bin/<name> for each (WheelWithRosLauncher)
+# them there (setup.cfg), a wheel carries a launcher of bin/<name> for each (WheelWithRosLaunchers)
 ROS_EXECUTABLES = {
     "detector_node": "epipose_ros.nodes.start:detector",
     "calibration_node": "epipose_ros.nodes.start:calibration",
@@ -24,7 +27,7 @@ ROS_EXECUTABLES = {
 LAUNCHERS = Path("build", "ros_launchers")
 
 
-class WheelWithRosLaunchers(bdist_wheel):
+class WheelWithRosLaunchers(bdist_wheel or object):
     """A wheel whose data holds ``lib/epipose_ros/<name>``: pip installs console scripts in bin/,
     where ``ros2 run`` does not look. Each launcher runs ``<prefix>/bin/<name>``."""
 
@@ -92,6 +95,6 @@ setup(
             *(f"{name} = {target}" for name, target in ROS_EXECUTABLES.items()),
         ]
     },
-    cmdclass={"bdist_wheel": WheelWithRosLaunchers},
+    cmdclass={"bdist_wheel": WheelWithRosLaunchers} if bdist_wheel else {},
     zip_safe=True,
 )
