@@ -30,6 +30,8 @@ import rclpy
 from cpu_load import busy_cores
 from diagnostic_msgs.msg import DiagnosticArray
 
+from epipose_ros.nodes.start import NODE_MODULES
+
 ROOT = Path(__file__).resolve().parents[1]
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
@@ -92,18 +94,13 @@ def _commands(folder: Path, checkpoint: Path) -> dict[str, list[str]]:
 def _with_finalisation(command: list[str]) -> list[str] | None:
     """The same node, ending through Python's finalisation (None for the player and recorder,
     which import ``end_process`` by name)."""
-    module = {
-        "detector_node": "detector",
-        "calibration_node": "calibration",
-        "trainer_node": "trainer",
-        "inference_node": "inference",
-    }.get(Path(command[0]).name)
-    if module is None:
+    node = Path(command[0]).name.removesuffix("_node")
+    if node not in NODE_MODULES:
         return None
     code = (
         "import sys, epipose_ros.spin as spin; spin.end_process = sys.exit; "
         f"sys.argv[0] = {command[0]!r}; "
-        f"from epipose_ros.nodes.{module} import main; main()"
+        f"from {NODE_MODULES[node]} import main; main()"
     )
     return [sys.executable, "-c", code, *command[1:]]
 

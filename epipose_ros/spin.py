@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -18,6 +17,8 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
+
+from .stop_signals import StopRequest, stop_on_signals
 
 __all__ = ["end_process", "ended_by_shutdown", "spin_node"]
 
@@ -48,31 +49,26 @@ def spin_node(
     trainer's last log line failed to reach /rosout). Here the spin stops, the node is destroyed
     with the context still up, and only then does rclpy shut down."""
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-    previous = {
-        number: signal.signal(number, lambda *_: stop.set())
-        for number in (signal.SIGINT, signal.SIGTERM)
-    }
     node = None
     status = 0
-    try:
-        with ended_by_shutdown():
-            try:
-                node = make_node()
-            except (ValueError, ParameterException) as error:
-                reason = str(error)
-                reason = reason if reason.startswith("cannot start") else f"cannot start: {reason}"
-                print(f"{_executable()}: {reason}", file=sys.stderr, flush=True)
-                status = 1
+    with stop_on_signals() as stop:
+        try:
+            with ended_by_shutdown():
+                try:
+                    node = make_node()
+                except (ValueError, ParameterException) as error:
+                    reason = str(error)
+                    if not reason.startswith("cannot start"):
+                        reason = f"cannot start: {reason}"
+                    print(f"{_executable()}: {reason}", file=sys.stderr, flush=True)
+                    status = 1
+                if node is not None:
+                    _spin_until(node, stop)
+        finally:
+            _exit_if_still_here_after(shutdown_limit_s)
             if node is not None:
-                _spin_until(node, stop)
-    finally:
-        _exit_if_still_here_after(shutdown_limit_s)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for number, handler in previous.items():
-            signal.signal(number, handler)
+                node.destroy_node()
+            rclpy.try_shutdown()
     # also for a node that could not start: launch's respawn may SIGINT it while Python's
     # finalisation runs, whose default handler then kills it ("process has died", -2)
     end_process(status)
@@ -84,8 +80,9 @@ def end_process(status: int) -> NoReturn:
 
     Why: that finalisation is where a node's exit time went (gdb on an inference node after
     SIGINT, 2026-12-21): the garbage collection of every module (torch's) and then Fast DDS's
-    ``DomainParticipantFactory`` destructor, which sleeps, took 1.7 s of a 1.7 s exit on an
-    idle machine and over 4 s on a busy one, where ``ros2 launch`` escalates to SIGTERM at 5 s.
+    ``DomainParticipantFactory`` destructor, which sleeps, took 1.4-1.7 s on an idle machine and
+    2.6-3.8 s with both cores busy (bench/bench_shutdown.py); ``ros2 launch`` escalates to
+    SIGTERM at 5 s.
     Everything that matters is written by then: the nodes closed their files in
     ``destroy_node`` and rclpy's shutdown flushed the ROS log; Python's streams are flushed here.
     """
@@ -99,7 +96,7 @@ def _executable() -> str:
     return os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "epipose node"
 
 
-def _spin_until(node: Node, stop: threading.Event) -> None:
+def _spin_until(node: Node, stop: StopRequest) -> None:
     """``rclpy.spin``, but waking at least every ``_WAKE_S`` to look at ``stop`` and the context.
 
     tests/test_nodes.py's stuck-teardown test hung past 20 s after SIGTERM in 2 of about 40

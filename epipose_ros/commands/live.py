@@ -26,10 +26,12 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 import yaml
+
+from ..nodes.start import NODE_MODULES
+from ..stop_signals import stop_on_signals
 
 __all__ = ["NODES", "NodeProcesses", "add_live_command", "run_live"]
 
@@ -38,7 +40,7 @@ __all__ = ["NODES", "NodeProcesses", "add_live_command", "run_live"]
 STOP_TIMEOUT_S = 30.0
 
 # The nodes, each started as its ``<name>_node`` executable starts it (nodes/start.py).
-NODES = ("detector", "calibration", "trainer", "inference")
+NODES = tuple(NODE_MODULES)
 
 
 # The settings class each node declares its parameters from (the rig's part of them).
@@ -188,13 +190,7 @@ def run_live(
         for name in names
     }
     checkpoint = _awaited_checkpoint(names, params_file)
-    requested: list[int] = []
-
-    def request_stop(signal_number: int, frame: FrameType | None) -> None:
-        requested.append(signal_number)
-
-    previous = {n: signal.signal(n, request_stop) for n in (signal.SIGINT, signal.SIGTERM)}
-    with tempfile.TemporaryDirectory(prefix="epipose_live_") as folder:
+    with stop_on_signals() as stop, tempfile.TemporaryDirectory(prefix="epipose_live_") as folder:
         rig_file = Path(folder) / "rig.yaml"
         rig_file.write_text(yaml.safe_dump(rig))
         processes = NodeProcesses(
@@ -207,7 +203,7 @@ def run_live(
             _say(f"{', '.join(names)} on {', '.join(cameras)}, one process each")
             if checkpoint is not None:
                 _say(f"inference: starts once {checkpoint} exists (the trainer writes it)")
-            while not requested and (processes.running or checkpoint is not None):
+            while not stop.is_set() and (processes.running or checkpoint is not None):
                 for name, status in processes.reap():
                     _say(f"{name} node exited with status {status}; the others go on")
                 if checkpoint is not None and checkpoint.exists():
@@ -215,10 +211,7 @@ def run_live(
                     checkpoint = None
                 time.sleep(0.1)
         finally:
-            signal_number = requested[0] if requested else signal.SIGINT
-            killed = processes.stop(signal_number, stop_timeout_s)
-            for number, handler in previous.items():
-                signal.signal(number, handler)
+            killed = processes.stop(stop.signal_number or signal.SIGINT, stop_timeout_s)
     if killed:
         _say(f"killed {', '.join(killed)}: not ended {stop_timeout_s:g} s after the signal")
     failed = [name for name, status in processes.statuses.items() if status != 0]

@@ -28,12 +28,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import threading
 import time
 from collections.abc import Iterable, Sequence
 from functools import partial
-from types import FrameType
 
 import rclpy
 import rclpy.logging
@@ -47,6 +45,7 @@ from rclpy.utilities import remove_ros_args
 
 from epipose_ros.bag import DEFAULT_CHUNK_SIZE, BagWriter, OfferedQoS, message_class
 from epipose_ros.spin import end_process
+from epipose_ros.stop_signals import stop_on_signals
 
 __all__ = ["EXCLUDED_BY_DEFAULT", "BagRecorder", "main", "subscription_qos"]
 
@@ -301,44 +300,35 @@ def main(args: Sequence[str] | None = None) -> None:
     rclpy.init(
         args=None if args is None else list(args), signal_handler_options=SignalHandlerOptions.NO
     )
-    stop = threading.Event()
-
-    def request_stop(signal_number: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {
-        number: signal.signal(number, request_stop) for number in (signal.SIGINT, signal.SIGTERM)
-    }
     recorder = None
     failed = False
     executor = SingleThreadedExecutor()
-    try:
-        recorder = BagRecorder(
-            arguments.output,
-            arguments.topics or None,
-            flush_period_s=arguments.flush_period,
-            compression=arguments.compression,
-        )
-        executor.add_node(recorder)
-        while not stop.is_set() and rclpy.ok():
-            # A short timeout: Python runs signal handlers only between these waits.
-            executor.spin_once(timeout_sec=0.1)
-        # Take what DDS had already received when the signal came, before closing the file.
-        drain_until = time.monotonic() + _DRAIN_S
-        while rclpy.ok() and time.monotonic() < drain_until:
-            executor.spin_once(timeout_sec=0.02)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if recorder is not None:
-            recorder.close()
-            failed = bool(recorder.write_errors)
-            executor.remove_node(recorder)
-            recorder.destroy_node()
-        executor.shutdown()
-        rclpy.try_shutdown()
-        for number, handler in previous.items():
-            signal.signal(number, handler)
+    with stop_on_signals() as stop:
+        try:
+            recorder = BagRecorder(
+                arguments.output,
+                arguments.topics or None,
+                flush_period_s=arguments.flush_period,
+                compression=arguments.compression,
+            )
+            executor.add_node(recorder)
+            while not stop.is_set() and rclpy.ok():
+                # A short timeout: Python runs signal handlers only between these waits.
+                executor.spin_once(timeout_sec=0.1)
+            # Take what DDS had already received when the signal came, before closing the file.
+            drain_until = time.monotonic() + _DRAIN_S
+            while rclpy.ok() and time.monotonic() < drain_until:
+                executor.spin_once(timeout_sec=0.02)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            if recorder is not None:
+                recorder.close()
+                failed = bool(recorder.write_errors)
+                executor.remove_node(recorder)
+                recorder.destroy_node()
+            executor.shutdown()
+            rclpy.try_shutdown()
     end_process(1 if failed else 0)
 
 

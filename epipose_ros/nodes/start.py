@@ -18,9 +18,10 @@ import signal
 import sys
 from types import FrameType
 
-__all__ = ["calibration", "detector", "inference", "trainer"]
+__all__ = ["NODE_MODULES", "calibration", "detector", "inference", "trainer"]
 
-_MODULES = {
+# Each node and the module it runs from (its executable is ``<name>_node``).
+NODE_MODULES = {
     "detector": "epipose_ros.nodes.detector",
     "calibration": "epipose_ros.nodes.calibration",
     "trainer": "epipose_ros.nodes.trainer",
@@ -37,7 +38,7 @@ def _start(name: str) -> None:
     whose ``spin_node`` replaces these handlers with the node's own before it makes the node."""
     for number in (signal.SIGINT, signal.SIGTERM):
         signal.signal(number, _ended_while_starting)
-    importlib.import_module(_MODULES[name]).main()
+    importlib.import_module(NODE_MODULES[name]).main()
 
 
 def detector() -> None:
@@ -61,7 +62,9 @@ def inference() -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) < 2 or sys.argv[1] not in _MODULES:
-        raise SystemExit(f"usage: python -m epipose_ros.nodes.start {{{','.join(_MODULES)}}} ...")
+    if len(sys.argv) < 2 or sys.argv[1] not in NODE_MODULES:
+        raise SystemExit(
+            f"usage: python -m epipose_ros.nodes.start {{{','.join(NODE_MODULES)}}} ..."
+        )
     name = sys.argv.pop(1)
     _start(name)
