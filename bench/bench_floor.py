@@ -50,8 +50,8 @@ def _centre(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
 def measure(recording: Path, reference_file: Path) -> dict[str, float]:
     """Up (deg), the floor under the ankles and the ankles above the reference floor (cm)."""
     reader = BagReader(recording)
-    (*_, last) = [m.message for m in reader.messages(topics=["/tf_static"])]
-    rig = tf_to_extrinsics(last)
+    tf_static = [m.message for m in reader.messages(topics=["/tf_static"])]
+    rig = tf_to_extrinsics(tf_static[-1])
     reference = load_calibration(reference_file)
     frames = [next(f for f in rig if f.startswith(camera.name)) for camera in reference]
     rig_centres = np.stack([_centre(*rig[frame]) for frame in frames])
@@ -93,7 +93,7 @@ def measure(recording: Path, reference_file: Path) -> dict[str, float]:
         ),
         "ankles_cm": float(np.median(world_ankles[:, 2]) * 100),
         "ankle_rows": float(len(world_ankles)),
-        "tf_static": float(len(list(reader.messages(topics=["/tf_static"])))),
+        "tf_static": float(len(tf_static)),
     }
 
 

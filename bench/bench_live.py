@@ -30,6 +30,7 @@ from cpu_load import busy_cores  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from sensor_msgs.msg import PointCloud2  # noqa: E402
 
+from epipose_ros import conversions  # noqa: E402
 from epipose_ros.topic_qos import RESULT_QOS  # noqa: E402
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
@@ -85,8 +86,7 @@ class LabelCounter:
 
     def _diagnostics(self, message: DiagnosticArray) -> None:
         with self._lock:
-            for status in message.status:
-                self.statuses[status.name] = {v.key: v.value for v in status.values}
+            self.statuses.update(conversions.diagnostic_values(message))
 
 
 def _spin_until(counter: LabelCounter, condition, timeout_s: float) -> bool:

@@ -24,8 +24,8 @@ from launch_ros.actions import Node
 PACKAGE = "epipose_ros"
 # share/epipose_ros/launch/../config when installed, launch/../config in a checkout: the file
 # works by path (ros2 launch launch/epipose.launch.py) and needs no ament index to find it
-DEFAULT_PARAMS = os.path.join(
-    os.path.dirname(os.path.abspath(__file__)), "..", "config", "epipose.yaml"
+DEFAULT_PARAMS = os.path.normpath(
+    os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "config", "epipose.yaml")
 )
 NODES = ("detector", "calibration", "trainer", "inference")
 
@@ -75,7 +75,7 @@ def generate_launch_description() -> LaunchDescription:
             DeclareLaunchArgument("cameras", description="camera names, camera 0 first"),
             DeclareLaunchArgument(
                 "params_file",
-                default_value=os.path.normpath(DEFAULT_PARAMS),
+                default_value=DEFAULT_PARAMS,
                 description="ROS params YAML",
             ),
             DeclareLaunchArgument(

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import sysconfig
 import zipfile
 from pathlib import Path
 
@@ -58,8 +59,8 @@ def test_a_wheel_installs_share_and_launchers_in_lib(tmp_path):
     )  # fmt: skip
     _check_installed_tree(prefix)
     # a launcher runs the prefix's own console script, with the prefix's package on the path
-    site = prefix / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}"
-    environment = {**os.environ, "PYTHONPATH": str(site / "site-packages")}
+    site = sysconfig.get_path("purelib", "posix_prefix", vars={"base": str(prefix)})
+    environment = {**os.environ, "PYTHONPATH": site}
     done = subprocess.run(
         [str(prefix / "lib" / PACKAGE / "bag_player"), "--help"],
         capture_output=True, text=True, env=environment,

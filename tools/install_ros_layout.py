@@ -29,6 +29,7 @@ import importlib.metadata
 import os
 import shutil
 import sys
+import sysconfig
 from pathlib import Path
 
 PACKAGE = "epipose_ros"
@@ -57,8 +58,12 @@ def ros_executables(distribution: str = PACKAGE) -> list[str]:
 
 def site_packages(prefix: Path) -> Path:
     """This Python's site-packages under ``prefix``."""
-    version = f"python{sys.version_info.major}.{sys.version_info.minor}"
-    return prefix / "lib" / version / "site-packages"
+    return Path(sysconfig.get_path("purelib", vars={"base": str(prefix)}))
+
+
+def _marker(prefix: Path) -> Path:
+    """The ament index's mark that ``prefix`` holds the package."""
+    return prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
 
 
 def _shared(prefix: Path) -> dict[Path, Path]:
@@ -78,7 +83,7 @@ def layout_paths(prefix: Path) -> list[Path]:
     lib = prefix / "lib" / PACKAGE
     return [
         site_packages(prefix) / AMENT_PREFIX_PTH,
-        prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE,
+        _marker(prefix),
         *_shared(prefix),
         *(lib / name for name in ros_executables()),
         *(share / folder for folder in SHARED_FOLDERS),
@@ -98,9 +103,8 @@ def _replace_with_link(path: Path, target: Path) -> None:
 
 def install(prefix: Path) -> None:
     """Write the marker, ``share/epipose_ros`` and ``lib/epipose_ros`` under ``prefix``."""
-    marker = prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE
-    marker.parent.mkdir(parents=True, exist_ok=True)
-    marker.write_text("")
+    _marker(prefix).parent.mkdir(parents=True, exist_ok=True)
+    _marker(prefix).write_text("")
     for folder in SHARED_FOLDERS:  # an earlier version linked the folders themselves
         if (prefix / "share" / PACKAGE / folder).is_symlink():
             (prefix / "share" / PACKAGE / folder).unlink()
