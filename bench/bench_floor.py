@@ -11,9 +11,10 @@ scale nor its heading enters. Then, in the reference's world:
 - floor: the height of the rig's z = 0 plane under each labelled person's ankles (0 is right);
 - ankles: the labelled ankles' height above the reference floor, and the height of the same
   detections' ankles triangulated through the reference calibration alone (eval's consistent
-  reference): the rig puts its floor an ankle's height (0.039 of stature) and a shoe (3 cm),
-  about 10 cm, below the standing ankles, so where the detector's ankles stand higher or lower
-  above the reference's floor than that, the floor follows them.
+  reference). With BlazePose the rig takes the floor's height from the heels and toes
+  (``epipose_core.geometry.floor``); with a detector without feet it puts it an ankle's height
+  and a shoe, about 10 cm, below the standing ankles, so where the detector's ankles stand
+  higher above the reference's floor than that, the floor follows them.
 
     .venv/bin/python bench/bench_floor.py OUT.mcap Calib.qca.txt [OUT2.mcap Calib2.qca.txt ...]
 
@@ -88,6 +89,7 @@ def measure(recording: Path, reference_file: Path) -> dict[str, float]:
         "reference_ankles_cm": float(np.median(triangulated[:, 2]) * 100),
         "up_deg": float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0)))),
         "floor_cm": float(np.median(below[:, 2]) * 100),
+        "within_target": float(np.mean(np.abs(below[:, 2]) <= TARGET_CM / 100)),
         "floor_spread_cm": float(
             np.percentile(below[:, 2], 95) * 100 - np.percentile(below[:, 2], 5) * 100
         ),
@@ -108,7 +110,8 @@ def main() -> None:
         print(
             f"{Path(recording).name}: up {figures['up_deg']:.1f} deg from the reference's; the "
             f"rig's floor {figures['floor_cm']:+.1f} cm under the ankles (5-95 % spread "
-            f"{figures['floor_spread_cm']:.1f} cm), the ankles {figures['ankles_cm']:.1f} cm "
+            f"{figures['floor_spread_cm']:.1f} cm; within {TARGET_CM:g} cm under "
+            f"{figures['within_target']:.0%} of them), the ankles {figures['ankles_cm']:.1f} cm "
             f"above the reference floor ({figures['ankle_rows']:.0f} ankles, "
             f"{figures['tf_static']:.0f} /tf_static messages); the detections triangulated "
             f"through the reference alone put the ankles {figures['reference_ankles_cm']:.1f} cm "

@@ -21,6 +21,8 @@ __all__ = [
     "COCO_JOINTS",
     "PANOPTIC_JOINTS",
     "BLAZEPOSE_JOINTS",
+    "BLAZEPOSE_BODY",
+    "BLAZEPOSE_FEET",
     "FROM_MPII",
     "FROM_COCO",
     "FROM_PANOPTIC",
@@ -32,6 +34,7 @@ __all__ = [
     "HUMAN_PROPORTIONS",
     "LIMB_BONES",
     "MIN_KEYPOINT_CONFIDENCE",
+    "foot_columns",
 ]
 
 # A 2D keypoint less sure than this is treated as missing (crops, lifting, labels, matching).
@@ -111,6 +114,22 @@ BLAZEPOSE_JOINTS: tuple[str, ...] = (
     "left_thumb", "right_thumb", "left_hip", "right_hip", "left_knee", "right_knee",
     "left_ankle", "right_ankle", "left_heel", "right_heel", "left_foot_index", "right_foot_index",
 )  # fmt: skip
+
+# The BlazePose landmarks a mediapipe pose2d carries after its 17 H36M joints: 11-32, shoulders
+# to toes (the face is left out), and of those the feet's outline.
+BLAZEPOSE_BODY: tuple[int, ...] = tuple(range(11, 33))
+BLAZEPOSE_FEET = ("left_heel", "right_heel", "left_foot_index", "right_foot_index")
+
+
+def foot_columns(n_keypoints: int) -> list[int]:
+    """The columns of a pose2d with ``n_keypoints`` keypoints that hold BlazePose's heels and
+    toes ([] for a layout without feet: 17 H36M joints alone, or 17 + MPII's)."""
+    if n_keypoints != len(H36M_JOINTS) + len(BLAZEPOSE_BODY):
+        return []
+    return [
+        len(H36M_JOINTS) + BLAZEPOSE_BODY.index(BLAZEPOSE_JOINTS.index(name))
+        for name in BLAZEPOSE_FEET
+    ]
 
 
 @dataclass(frozen=True)

@@ -8,8 +8,8 @@ follow the people from frame to frame; a person keeps their id in that camera wh
 - ``mediapipe``: BlazePose (pose_detection and pose_landmark_full, bundled in mediapipe==0.10.14)
   run with LiteRT for every person in the frame: the detector on the whole frame and on tiles,
   each person then followed by the landmark model (:mod:`.blazepose`); ids are the tracks'.
-  K = 17 + 22 (BlazePose landmarks 11-32, shoulders to toes, hands included; the face landmarks
-  are left out because BlazePose places them even on a person seen from behind).
+  K = 17 + 22 (``BLAZEPOSE_BODY``: landmarks 11-32, shoulders to toes, hands included; the
+  face landmarks are left out because BlazePose places them even on a person seen from behind).
 - ``mediapipe_tasks``: the same models through mediapipe's Tasks PoseLandmarker (one look at the
   letterboxed frame; :mod:`.blazepose.task` adds the metadata that API needs), ids from
   :class:`~epipose_core.people.pose_tracker.PoseTracker`. It misses people who are small in the
@@ -31,7 +31,7 @@ import numpy as np
 
 from ..cameras.camera import Camera
 from ..people.pose_tracker import PoseTracker, distinct_people
-from ..skeleton import FROM_BLAZEPOSE, H36M_JOINTS
+from ..skeleton import BLAZEPOSE_BODY, FROM_BLAZEPOSE, H36M_JOINTS
 from .blazepose.people import BlazePoseSettings
 
 __all__ = [
@@ -46,8 +46,6 @@ __all__ = [
     "backend_named",
     "make_detector",
 ]
-
-BLAZEPOSE_BODY = tuple(range(11, 33))
 
 
 class Detections(NamedTuple):

@@ -6,13 +6,20 @@ stand on are close to vertical, and the foot they stand on touches the floor.
 :func:`estimate_floor` takes up from the legs (hips over the ankles, averaged over the most
 upright half of the poses: people bend, lean and squat, but stand in between), then, when the
 people walked far enough for a plane to be defined, fits the plane of the standing ankles (the
-lower ankle of each pose). It returns the frame whose z is up, whose origin lies on the floor
-under the people, and whose x is camera 0's viewing direction laid on the floor.
+lower ankle of each pose). The floor's height comes from the feet where the detector has them
+(BlazePose's heels and toes): the lowest of each pose's foot keypoints, at its 10th percentile
+(the poses standing flat-footed), lies about ``FOOT_KEYPOINT_HEIGHT_M`` above the floor.
+Without feet it is the standing ankles' median less an ankle's height and a shoe's, which on
+real footage put the floor 9-13 cm too high: BlazePose's ankles sit higher in the leg than the
+anatomical ankle. It returns the frame whose z is up, whose origin lies on the floor under the
+people, and whose x is camera 0's viewing direction laid on the floor.
 
 Measured on Pose2Sim's demos, the Qualisys-triangulated detections (whose z is the lab's
 vertical): the legs' direction is 0.9 deg (Demo_SinglePerson) and 3.1 deg (Demo_MultiPerson)
 from vertical, the torsos' (hip to thorax) 20.9 and 10.8 deg on average; those people turn and
-bend in place, so their ankles define no plane.
+bend in place, so their ankles define no plane. Through the rigs our nodes found there
+(``bench/bench_floor.py``), the floor from the feet lies +4.1 cm (Demo_SinglePerson) and +1.2 cm
+(Demo_MultiPerson) from Qualisys's under the people, from the ankles +9.3 and +12.8 cm.
 """
 
 from __future__ import annotations
@@ -26,12 +33,25 @@ from ..cameras.camera import Camera
 from ..shapes import check_shape
 from .errors import InsufficientDataError
 
-__all__ = ["ANKLE_HEIGHT_OF_STATURE", "SHOE_HEIGHT_M", "Floor", "estimate_floor"]
+__all__ = [
+    "ANKLE_HEIGHT_OF_STATURE",
+    "FOOT_KEYPOINT_HEIGHT_M",
+    "SHOE_HEIGHT_M",
+    "Floor",
+    "estimate_floor",
+]
 
 # The ankle joint's height above the floor as a fraction of stature (Drillis & Contini, 1966),
 # and what a shoe's sole and heel add to it.
 ANKLE_HEIGHT_OF_STATURE = 0.039
 SHOE_HEIGHT_M = 0.03
+# BlazePose's heel and toe keypoints lie on the shoe's outline, not its sole: the lower of them on
+# a foot standing flat sits about this high. It is chosen between the two real demos we have
+# (2 cm: +4.5 / +1.5 cm, 3 cm: +3.6 / +0.8 cm), so those figures are not held out.
+FOOT_KEYPOINT_HEIGHT_M = 0.025
+# The percentile of the poses' lowest foot keypoint taken as standing flat on the floor: people
+# lift a heel or a toe while they move; the very lowest are the detector's outliers.
+_FLAT_FOOT_PERCENTILE = 10.0
 _HIP, _RIGHT_FOOT, _LEFT_FOOT = 0, 3, 6
 # The standing ankles must spread this far across the floor (RMS, metres, along the plane's
 # narrower direction) before their plane is trusted over the spines' direction.
@@ -51,6 +71,7 @@ class Floor:
         translation: (3,) metres.
         up_from: 'ankles' (the plane of the standing ankles) or 'legs' (their direction).
         poses: how many poses it was estimated from.
+        height_from: 'feet' (the lowest foot keypoints) or 'ankles' (the standing ankles).
         tilt_deg: the angle between the legs' direction and the chosen up.
     """
 
@@ -59,6 +80,7 @@ class Floor:
     up_from: str
     poses: int
     tilt_deg: float
+    height_from: str = "ankles"
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """(*, 3) points in camera 0's frame -> the floor frame."""
@@ -97,8 +119,23 @@ def _standing_ankles(ankles: np.ndarray, up: np.ndarray) -> np.ndarray:
     return ankles[np.arange(len(ankles)), heights.argmin(axis=1)]
 
 
+def _height_from_feet(feet: np.ndarray, up: np.ndarray, centre: np.ndarray) -> float | None:
+    """The floor's height along ``up`` relative to ``centre`` from (N, F, 3) foot keypoints
+    (NaN where missing), or None with fewer than ``_MIN_POSES`` poses that have one."""
+    if feet.shape[1] == 0:
+        return None
+    heights = np.where(np.isfinite(feet).all(-1), (feet - centre) @ up, np.inf).min(axis=1)
+    heights = heights[np.isfinite(heights)]
+    if len(heights) < _MIN_POSES:
+        return None
+    return float(np.percentile(heights, _FLAT_FOOT_PERCENTILE)) - FOOT_KEYPOINT_HEIGHT_M
+
+
 def estimate_floor(
-    poses: np.ndarray, stature_m: float = 1.75, min_spread_m: float = _MIN_SPREAD_M
+    poses: np.ndarray,
+    stature_m: float = 1.75,
+    min_spread_m: float = _MIN_SPREAD_M,
+    feet: np.ndarray | None = None,
 ) -> Floor:
     """The floor under (N, 17, 3) H36M poses given in camera 0's frame, metres.
 
@@ -107,12 +144,17 @@ def estimate_floor(
         stature_m: the people's height (the labels' scale): the ankle joint lies
             ``ANKLE_HEIGHT_OF_STATURE`` of it above the floor, plus ``SHOE_HEIGHT_M``.
         min_spread_m: how far the standing ankles must spread for their plane to be used.
+        feet: (N, F, 3) the same poses' foot keypoints (heels, toes; NaN where missing), or
+            None: the floor's height from them when 10 or more poses have one.
 
     Raises:
         InsufficientDataError: fewer than 10 poses with a hip and both ankles.
     """
-    check_shape(poses, "(N, 17, 3)", "poses")
+    sizes = check_shape(poses, "(N, 17, 3)", "poses")
     poses = np.asarray(poses, dtype=float)
+    if feet is not None:
+        check_shape(feet, "(N, F, 3)", "feet", sizes={"N": sizes["N"]})
+        feet = np.asarray(feet, dtype=float)
     ankles = poses[:, [_RIGHT_FOOT, _LEFT_FOOT]]
     legs = poses[:, _HIP] - ankles.mean(axis=1)
     usable = np.isfinite(legs).all(-1)
@@ -135,9 +177,15 @@ def estimate_floor(
         up, up_from = normal, "ankles"
     standing = _standing_ankles(ankles, up)
     centre = standing.mean(axis=0)
-    lift = (
-        np.median((standing - centre) @ up) - ANKLE_HEIGHT_OF_STATURE * stature_m - SHOE_HEIGHT_M
-    )
+    lift = None if feet is None else _height_from_feet(feet[usable], up, centre)
+    height_from = "feet"
+    if lift is None:
+        height_from = "ankles"
+        lift = (
+            np.median((standing - centre) @ up)
+            - ANKLE_HEIGHT_OF_STATURE * stature_m
+            - SHOE_HEIGHT_M
+        )
     floor_point = centre + lift * up
     forward = np.array([0.0, 0.0, 1.0]) - up[2] * up  # camera 0's optical axis on the floor
     if np.linalg.norm(forward) < 1e-3:  # camera 0 looks straight down: its x instead
@@ -145,4 +193,4 @@ def estimate_floor(
     x_axis = _unit(forward)
     rotation = np.stack([x_axis, np.cross(up, x_axis), up])
     tilt = _angle_deg(up, legs_up)
-    return Floor(rotation, -rotation @ floor_point, up_from, int(usable.sum()), tilt)
+    return Floor(rotation, -rotation @ floor_point, up_from, int(usable.sum()), tilt, height_from)

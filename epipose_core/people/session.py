@@ -23,8 +23,10 @@ from ..cameras.calibration_files import (
     save_calibration,
 )
 from ..cameras.camera import Camera
+from ..geometry import triangulate
 from ..geometry.errors import InsufficientDataError
 from ..geometry.floor import Floor, estimate_floor
+from ..skeleton import foot_columns
 from .everyone import PeopleCalibration, PeopleLabeler, PersonLabel, calibrate_people
 from .one_person import LabelingOptions
 from .settings import RigSettings
@@ -121,6 +123,7 @@ class RigSession:
         self.time_jumps = 0  # times the stamps went back and the stream started over
         self.floor: Floor | None = None  # the z-up frame on the floor, once labels found it
         self._floor_poses: list[np.ndarray] = []
+        self._floor_feet: list[np.ndarray] = []  # (F, 3) per pose, F = 0 without foot keypoints
         self._sync_settings = dict(sync_settings)
         self.sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
         # what the synchroniser subtracts from each camera's stamps (camera 0's clock)
@@ -255,7 +258,7 @@ class RigSession:
         """Label with ``cameras`` from now on, synchronising by ``offsets_s`` (C,) when given;
         the caller then labels the backlog (:meth:`next_held`) and sets :attr:`calibrated`."""
         self.labeler = PeopleLabeler(cameras, self.options, self.association_px)
-        self.floor, self._floor_poses = None, []  # a new rig: its floor again
+        self.floor, self._floor_poses, self._floor_feet = None, [], []  # a new rig: its floor
         if offsets_s is not None:
             offsets_ns = np.round(np.asarray(offsets_s) * 1e9).astype(np.int64)
             # An offset within the slop leaves every frame in its set; applied, two small ones
@@ -276,27 +279,63 @@ class RigSession:
             views[index], stamps[index] = (points, confidence, ids), stamp_ns
             frame_ids[index] = frame_id or None
         people, rejected = labeler.label(synced.stamp_ns, views)
-        self._collect_floor(people)
+        self._collect_floor(labeler, people, views)
         return SetLabels(people, rejected, stamps, frame_ids)
 
-    def _collect_floor(self, people: list[PersonLabel]) -> None:
-        """Keep the first FLOOR_POSES labels; estimate the floor once they are in."""
+    def _collect_floor(
+        self,
+        labeler: PeopleLabeler,
+        people: list[PersonLabel],
+        views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    ) -> None:
+        """Keep the first FLOOR_POSES labels, with their feet where the detector has them;
+        estimate the floor once they are in."""
         if self.floor is not None or self.options.person_height <= 0:
             return  # found, or no metric scale to know an ankle's height by
         self._floor_poses += [person.label.points3d for person in people]
+        self._floor_feet += [self._feet(labeler, person, views) for person in people]
         if len(self._floor_poses) < FLOOR_POSES:
             return
+        widths = {len(feet) for feet in self._floor_feet}  # 0: a detector without feet
+        feet = np.stack(self._floor_feet) if len(widths) == 1 and widths != {0} else None
         try:
-            self.floor = estimate_floor(np.stack(self._floor_poses), self.options.person_height)
+            self.floor = estimate_floor(
+                np.stack(self._floor_poses), self.options.person_height, feet=feet
+            )
         except InsufficientDataError:  # too many without ankles: keep collecting
             self._floor_poses = self._floor_poses[-FLOOR_POSES:]
+            self._floor_feet = self._floor_feet[-FLOOR_POSES:]
             return
         self.quality["floor"] = {
             "up_from": self.floor.up_from,
+            "height_from": self.floor.height_from,
             "poses": self.floor.poses,
             "tilt_deg": round(self.floor.tilt_deg, 2),
         }
-        self._floor_poses = []
+        self._floor_poses, self._floor_feet = [], []
+
+    def _feet(
+        self,
+        labeler: PeopleLabeler,
+        person: PersonLabel,
+        views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    ) -> np.ndarray:
+        """(F, 3) the person's heels and toes triangulated from the views that made the label,
+        in camera 0's frame (NaN where fewer than two views agree); (0, 3) without them."""
+        widths = {views[camera][0].shape[1] for camera in person.detections}
+        columns = foot_columns(widths.pop()) if len(widths) == 1 else []
+        if not columns:  # no feet, or cameras with different detectors
+            return np.zeros((0, 3))
+        points = np.full((len(labeler.cameras), len(columns), 2), np.nan)
+        confidence = np.zeros((len(labeler.cameras), len(columns)))
+        for camera, row in person.detections.items():
+            points[camera] = views[camera][0][row, columns]
+            confidence[camera] = views[camera][1][row, columns]
+        confidence[confidence < self.options.min_confidence] = 0.0
+        points[confidence == 0] = np.nan
+        return triangulate(
+            points, labeler.cameras, confidence, "robust", self.options.max_reprojection_px
+        )
 
     def save(self, path: str, cameras: list[Camera], offsets_s: np.ndarray | None) -> None:
         """Write the calibration with what :attr:`quality` says of its units and scale."""

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from epipose_core.geometry import InsufficientDataError
-from epipose_core.geometry.floor import SHOE_HEIGHT_M, estimate_floor
+from epipose_core.geometry.floor import FOOT_KEYPOINT_HEIGHT_M, SHOE_HEIGHT_M, estimate_floor
 from epipose_core.synthetic import make_scene, walking_person
 
 GRID = np.array([[x, y, 0.0] for x in (-2.0, 0.0, 2.0) for y in (-2.0, 0.0, 2.0)])
@@ -32,6 +32,44 @@ def test_a_person_walking_the_room_gives_the_true_floor_from_any_camera(scene, c
     assert floor.apply(np.array([0.0, 0.0, 1.0]))[1] == pytest.approx(floor.apply(np.zeros(3))[1])
     assert np.allclose(floor.rotation @ floor.rotation.T, np.eye(3), atol=1e-9)
     assert np.linalg.det(floor.rotation) == pytest.approx(1.0)
+
+
+def synthetic_feet(points3d: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(N, 4, 3) heels and toes under each (N, 17, 3) pose's ankles (world, z up): a flat foot's
+    lowest keypoint FOOT_KEYPOINT_HEIGHT_M above the floor, with 2 mm of noise (more lowers the
+    lowest of four and its 10th percentile: on real footage the constant takes that in)."""
+    ankles = points3d[:, [3, 6]]
+    standing = ankles[..., 2].min()  # the figure's ankle joint on a foot that stands
+    heels = ankles + [0.0, 0.0, FOOT_KEYPOINT_HEIGHT_M - standing]
+    toes = heels + [0.15, 0.0, 0.0]
+    feet = np.concatenate([heels, toes], axis=1)
+    return feet + np.random.default_rng(seed).normal(scale=0.002, size=feet.shape)
+
+
+def test_the_feet_put_the_floor_where_the_heels_and_toes_stand(scene):
+    view = scene.cameras[1]
+    feet = synthetic_feet(scene.points3d)
+    feet[::7, 2] = np.nan  # a heel the views did not agree on
+    poses = view.to_camera_frame(scene.points3d)
+    floor = estimate_floor(poses, stature_m=1.75, feet=view.to_camera_frame(feet))
+    assert floor.height_from == "feet"
+    heights = floor.apply(view.to_camera_frame(GRID))[:, 2]
+    # the ankles alone would put it a shoe lower (SHOE_HEIGHT_M): the feet say where it is
+    assert np.abs(heights).max() < 0.01
+    assert estimate_floor(poses, stature_m=1.75).height_from == "ankles"
+
+
+def test_too_few_feet_leave_the_height_to_the_ankles(scene):
+    view = scene.cameras[0]
+    feet = synthetic_feet(scene.points3d)
+    feet[9:] = np.nan  # 9 poses with a foot keypoint: too few
+    floor = estimate_floor(view.to_camera_frame(scene.points3d), feet=view.to_camera_frame(feet))
+    assert floor.height_from == "ankles"
+    no_feet = np.zeros((len(feet), 0, 3))  # a detector without them (17 H36M joints)
+    floor = estimate_floor(view.to_camera_frame(scene.points3d), feet=no_feet)
+    assert floor.height_from == "ankles"
+    with pytest.raises(ValueError, match="feet"):
+        estimate_floor(view.to_camera_frame(scene.points3d), feet=feet[:5])
 
 
 def test_someone_who_stays_in_place_gives_up_from_the_legs(scene):

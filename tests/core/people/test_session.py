@@ -105,3 +105,40 @@ def test_a_failed_calibration_asks_for_twice_the_frames_until_the_history_is_ful
     assert session.failed(3) and session.min_frames == 6
     assert session.failed(5) and session.min_frames == 10
     assert not session.failed(10) and not session.auto_calibrate
+
+
+def test_blazepose_feet_in_the_pose2d_put_the_floor_under_the_heels_and_toes():
+    """With mediapipe's layout (17 + 22 keypoints) the session triangulates each labelled
+    person's heels and toes and the floor's height comes from them, not from the ankles."""
+    from epipose_core.geometry.floor import FOOT_KEYPOINT_HEIGHT_M
+    from epipose_core.people.session import FLOOR_POSES
+    from epipose_core.skeleton import foot_columns
+    from epipose_core.synthetic import make_scene
+
+    scene = make_scene(n_cameras=3, n_frames=FLOOR_POSES + 2, noise_px=0.0)
+    view = scene.cameras[0]
+    in_camera0 = [  # the rig as self-calibration finds it: in camera 0's frame
+        camera.with_pose(camera.R @ view.R.T, camera.t - camera.R @ view.R.T @ view.t)
+        for camera in scene.cameras
+    ]
+    ankles = scene.points3d[:, [3, 6]]
+    heels = ankles + [0.0, 0.0, FOOT_KEYPOINT_HEIGHT_M - ankles[..., 2].min()]
+    feet = np.concatenate([heels, heels + [0.15, 0.0, 0.0]], axis=1)  # (F, 4, 3) world
+    names = ["cam0", "cam1", "cam2"]
+    session = RigSession(names, LabelingOptions(min_frames=3, max_frames=10), SYNC, 10)
+    labeler = session.install(in_camera0, None)
+    for frame in range(FLOOR_POSES + 2):
+        for index, camera in enumerate(scene.cameras):
+            points = np.full((1, 39, 2), np.nan)
+            points[0, :17] = camera.project(scene.points3d[frame])
+            points[0, foot_columns(39)] = camera.project(feet[frame])
+            confidence = np.isfinite(points).all(-1).astype(float)
+            item = (frame * PERIOD, points, confidence, np.array([0]), names[index])
+            for synced in session.add_pose(names[index], item)[0]:
+                session.label(labeler, synced)
+    assert session.floor is not None and session.quality["floor"]["height_from"] == "feet"
+    under = scene.points3d[:FLOOR_POSES, 0] * [1.0, 1.0, 0.0]  # the world floor under the hips
+    heights = session.floor.apply(view.to_camera_frame(under))[:, 2]
+    # under the people on average: the ankles would have put it a shoe (3 cm) lower; the legs'
+    # direction over 3 s of walking tilts it by a degree or so across the room
+    assert abs(np.median(heights)) < 0.01 and np.abs(heights).max() < 0.03, heights
