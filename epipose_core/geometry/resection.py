@@ -1,0 +1,216 @@
+"""Re-estimating one camera's pose against the rest of a calibrated rig (resection).
+
+When one camera of a rig is bumped, the others still agree: the people they triangulate are
+world points this camera's detections can be registered to, by PnP. :func:`resect_camera`
+runs RANSAC over those correspondences and refines the pose with a robust loss, keeping the
+camera's intrinsics and the rig's world frame and scale.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from ..cameras.camera import Camera
+from ..shapes import check_shape
+from .errors import InputShapeError, InsufficientDataError
+from .rotations import rotation_angle_deg
+
+__all__ = ["Resection", "resect_camera"]
+
+# Detections are off by a pixel or two; beyond that a residual counts linearly (soft L1),
+# as in the rig's bundle adjustment.
+LOSS_SCALE_PX = 2.0
+# Rounds of (select the points within the threshold, refit): the first selection comes from
+# RANSAC's pose, fitted to a minimal sample's consensus; the refit pose selects better.
+_REFINEMENT_ROUNDS = 2
+
+
+@dataclass(frozen=True)
+class Resection:
+    """One camera's pose re-estimated from world points and its detections of them.
+
+    Attributes:
+        camera: the camera with its intrinsics, distortion, size and name unchanged and the new
+            world-to-camera R, t.
+        n_points: correspondences usable (finite world point, finite detection, confidence > 0).
+        n_inliers: of those, the ones that reproject within the threshold under the new pose.
+        median_error_px: median reprojection error of the inliers, in undistorted pixels.
+        rotation_change_deg: angle of the rotation between the input camera and the new one.
+        translation_change_m: how far the camera centre moved, in the world's units (metres for
+            a rig with a metric scale).
+        inliers: (*,) True where a correspondence is an inlier, in the input's leading shape.
+    """
+
+    camera: Camera
+    n_points: int
+    n_inliers: int
+    median_error_px: float
+    rotation_change_deg: float
+    translation_change_m: float
+    inliers: np.ndarray
+
+
+def resect_camera(
+    camera: Camera,
+    points3d: np.ndarray,
+    points2d: np.ndarray,
+    confidence: np.ndarray | None = None,
+    threshold_px: float = 8.0,
+    min_points: int = 30,
+    seed: int = 0,
+) -> Resection:
+    """Re-estimate ``camera``'s pose from world points and its detections of the same points.
+
+    The world points should come from the OTHER cameras of the rig: a triangulation that
+    includes this camera is pulled toward its old pose. The input pose only serves to report
+    the change; the new one is found from scratch (EPnP in RANSAC), so a camera knocked far
+    from where it was is found as well as one nudged.
+
+    Args:
+        camera: the camera as installed (its intrinsics and distortion are kept).
+        points3d: (*, 3) world points, e.g. (N, 3) or (F, J, 3), NaN where not triangulated.
+        points2d: (*, 2) this camera's distorted pixel detections of them, NaN where missing.
+        confidence: (*,) weights of the detections, or None for equal weights; a point of zero
+            confidence is not used.
+        threshold_px: reprojection error (undistorted pixels) above which a correspondence is
+            an outlier.
+        min_points: usable correspondences, and inliers, below which there is no answer.
+        seed: seeds OpenCV's RANSAC sampling.
+
+    Returns:
+        The :class:`Resection`.
+
+    Raises:
+        InputShapeError: arrays whose shapes disagree.
+        InsufficientDataError: fewer than ``min_points`` usable correspondences, or RANSAC and
+            the refinement leave fewer than ``min_points`` inliers; the message names the
+            camera and the counts.
+    """
+    points3d = np.asarray(points3d, dtype=float)
+    points2d = np.asarray(points2d, dtype=float)
+    check_shape(points3d, "(*, 3)", "points3d", error=InputShapeError)
+    check_shape(points2d, "(*, 2)", "points2d", error=InputShapeError)
+    leading = points3d.shape[:-1]
+    if points2d.shape[:-1] != leading:
+        raise InputShapeError(
+            f"points2d {points2d.shape} must hold one detection per world point {points3d.shape}"
+        )
+    weights = np.ones(leading) if confidence is None else np.asarray(confidence, dtype=float)
+    if weights.shape != leading:
+        raise InputShapeError(f"confidence must be {leading}, got {weights.shape}")
+    name = camera.name or "the camera"
+    world, pixels = points3d.reshape(-1, 3), points2d.reshape(-1, 2)
+    weights = weights.reshape(-1)
+    usable = np.isfinite(world).all(1) & np.isfinite(pixels).all(1)
+    usable &= np.isfinite(weights) & (weights > 0)
+    n_points = int(usable.sum())
+    if n_points < min_points:
+        raise InsufficientDataError(
+            f"{name}: {n_points} of its detections match a triangulated point, "
+            f"{min_points} needed to re-estimate its pose"
+        )
+    world, weights = world[usable], weights[usable]
+    observed = camera.undistort(pixels[usable])  # normalized, where PnP needs no K
+    focal = camera.focal_length
+    rotation, translation, n_ransac = _ransac_pose(world, observed, threshold_px / focal, seed)
+    if n_ransac < min_points:
+        raise InsufficientDataError(
+            f"{name}: RANSAC found {n_ransac} of {n_points} correspondences within "
+            f"{threshold_px:g} px of one pose, {min_points} needed"
+        )
+    for _ in range(_REFINEMENT_ROUNDS):
+        errors = _errors_px(rotation, translation, world, observed, focal)
+        selected = errors <= threshold_px
+        if selected.sum() < min_points:
+            break
+        rotation, translation = _refine_pose(
+            rotation, translation, world[selected], observed[selected], weights[selected], focal
+        )
+    errors = _errors_px(rotation, translation, world, observed, focal)
+    within = errors <= threshold_px
+    if within.sum() < min_points:
+        raise InsufficientDataError(
+            f"{name}: {int(within.sum())} of {n_points} correspondences reproject within "
+            f"{threshold_px:g} px of the refined pose, {min_points} needed"
+        )
+    inliers = np.zeros(usable.shape, dtype=bool)
+    inliers[np.flatnonzero(usable)[within]] = True
+    resected = camera.with_pose(rotation, translation)
+    return Resection(
+        camera=resected,
+        n_points=n_points,
+        n_inliers=int(within.sum()),
+        median_error_px=float(np.median(errors[within])),
+        rotation_change_deg=float(rotation_angle_deg(rotation @ camera.R.T)),
+        translation_change_m=float(np.linalg.norm(resected.center - camera.center)),
+        inliers=inliers.reshape(leading),
+    )
+
+
+def _ransac_pose(
+    world: np.ndarray, observed: np.ndarray, threshold: float, seed: int
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """World-to-camera R (3, 3), t (3,) and the inlier count from world points (N, 3) and
+    their normalized observations (N, 2), by EPnP in RANSAC; ``threshold`` in normalized
+    units. A failed RANSAC gives zero inliers."""
+    cv2.setRNGSeed(seed)
+    found, rotation_vector, translation, inliers = cv2.solvePnPRansac(
+        np.ascontiguousarray(world), np.ascontiguousarray(observed), np.eye(3), None,
+        reprojectionError=threshold, confidence=0.9999, iterationsCount=2000,
+        flags=cv2.SOLVEPNP_EPNP,
+    )  # fmt: skip
+    if not found or inliers is None:
+        return np.eye(3), np.zeros(3), 0
+    rotation, _ = cv2.Rodrigues(rotation_vector)
+    return rotation, translation.reshape(3), len(inliers)
+
+
+def _errors_px(
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    world: np.ndarray,
+    observed: np.ndarray,
+    focal: float,
+) -> np.ndarray:
+    """(N,) reprojection errors in undistorted pixels of world points (N, 3) against their
+    normalized observations (N, 2); infinite for a point at or behind the camera."""
+    in_camera = world @ rotation.T + translation
+    depth = in_camera[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        errors = focal * np.linalg.norm(in_camera[:, :2] / depth[:, None] - observed, axis=1)
+    return np.where(depth > 1e-9, errors, np.inf)
+
+
+def _refine_pose(
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    world: np.ndarray,
+    observed: np.ndarray,
+    weights: np.ndarray,
+    focal: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """R (3, 3), t (3,) refined by confidence-weighted soft-L1 least squares over world points
+    (N, 3), normalized observations (N, 2) and weights (N,)."""
+    scale = focal * np.sqrt(weights)[:, None]
+
+    def residuals(params: np.ndarray) -> np.ndarray:
+        # an update about the start rather than the whole rotation as a vector: it stays
+        # small, far from the vector's singularity at 180 degrees
+        candidate = Rotation.from_rotvec(params[:3]).as_matrix() @ rotation
+        in_camera = world @ candidate.T + translation + params[3:]
+        return ((in_camera[:, :2] / in_camera[:, 2:] - observed) * scale).ravel()
+
+    # lsmr rather than an SVD of the (2N, 6) Jacobian each step, to the same pose: 40 against
+    # 30 ms for 5000 points on one BLAS thread, but 40 against 300 ms where OpenBLAS splits
+    # the SVD over the threads of a two-core machine
+    solution = least_squares(
+        residuals, np.zeros(6), loss="soft_l1", f_scale=LOSS_SCALE_PX, x_scale="jac",
+        tr_solver="lsmr",
+    )  # fmt: skip
+    refined = Rotation.from_rotvec(solution.x[:3]).as_matrix() @ rotation
+    return refined, translation + solution.x[3:]
