@@ -45,10 +45,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from pose2sim_demo import (  # noqa: E402
-    CACHE,
     DEMO_NAMES,
     demo_folder,
-    from_videos_arguments,
+    full_bag,
     pose2sim_demo,
 )
 
@@ -79,13 +78,6 @@ def _epipose(*arguments: str) -> float:
     if run.returncode != 0:
         raise RuntimeError(f"epipose {' '.join(arguments)} failed:\n{run.stderr[-3000:]}")
     return time.perf_counter() - started
-
-
-def _real_bag(demo: Path, name: str) -> Path:
-    bag = CACHE / f"Demo_{name}_full.mcap"
-    if not bag.exists():
-        _epipose(*from_videos_arguments(demo, bag))
-    return bag
 
 
 def _limbs(summary: dict, pose_set: str) -> dict | None:
@@ -142,7 +134,7 @@ def _new_people(models: dict[str, dict], work: Path) -> dict[str, dict]:
     if demo is None:
         print("bench_real: new people skipped (the pose2sim wheel could not be fetched)")
         return {}
-    bag, calibration = _real_bag(demo, "MultiPerson"), demo / "calibration" / "Calib.qca.txt"
+    bag, calibration = full_bag(demo, "MultiPerson"), demo / "calibration" / "Calib.qca.txt"
     rows = {}
     for camera, trained in models.items():
         checkpoint = trained["training"]["checkpoint"]
@@ -199,7 +191,7 @@ def main() -> None:
         print("bench_real: skipped (mediapipe is not installed: pip install -e '.[mediapipe]')")
         return
     calibration = demo / "calibration" / "Calib.qca.txt"
-    bag = _real_bag(demo, "SinglePerson")
+    bag = full_bag(demo, "SinglePerson")
     work = Path(arguments.work or tempfile.mkdtemp(prefix="bench_real_"))
     work.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict] = {}

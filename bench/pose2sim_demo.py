@@ -20,6 +20,7 @@ __all__ = [
     "POSE2SIM_VERSION",
     "demo_folder",
     "from_videos_arguments",
+    "full_bag",
     "pose2sim_demo",
 ]
 
@@ -69,3 +70,17 @@ def from_videos_arguments(demo: Path, bag: Path) -> list[str]:
     videos = [str(demo / "videos" / f"{name}.mp4") for name in DEMO_NAMES]
     calibration = str(demo / "calibration" / "Calib.qca.txt")
     return ["bag", "from-videos", *videos, "--calibration", calibration, "--out", str(bag)]
+
+
+def full_bag(demo: Path, name: str) -> Path:
+    """``bench/.cache/Demo_<name>_full.mcap``: the demo's four videos at full resolution with
+    Qualisys's camera_info, made with ``epipose bag from-videos`` on the first call."""
+    bag = CACHE / f"Demo_{name}_full.mcap"
+    if not bag.exists():
+        epipose = Path(sys.executable).parent / "epipose"
+        run = subprocess.run(
+            [str(epipose), *from_videos_arguments(demo, bag)], capture_output=True, text=True
+        )
+        if run.returncode != 0:
+            raise RuntimeError(f"epipose bag from-videos failed:\n{run.stderr[-3000:]}")
+    return bag

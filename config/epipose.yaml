@@ -39,6 +39,7 @@ calibration:
     partial_timeout_ms: 100.0
     camera_stopped_ms: 100.0
     calibration_file: ""        # e.g. rig.json, written after each calibration
+    estimate_intrinsics: false  # find every focal length from the people (a K of zeros: always)
     extrinsics_file: ""         # a known calibration: skips self-calibration
     publish_markers: true
     backlog: 3000               # sets kept until calibrated; beyond, the oldest are dropped (counted)

@@ -130,6 +130,7 @@ def save_calibration(
     scale: str | None = None,
     time_offsets_s: list[float] | None = None,
     time_offsets_note: str | None = None,
+    focal_std_px: list[float] | None = None,
 ) -> None:
     """Write by extension: .json (epipose), .toml (Pose2Sim) or .yaml (one camera_info).
 
@@ -142,10 +143,14 @@ def save_calibration(
             refuses a calibration known to be in baselines.
         time_offsets_s: each camera's clock offset; only the epipose JSON records it.
         time_offsets_note: how the offsets were found or why one was not used (epipose JSON).
+        focal_std_px: each focal length's uncertainty where the people gave it, 0 where it
+            was given (epipose JSON).
     """
     name = str(path).lower()
     if name.endswith(".json"):
-        write_epipose_json(path, cameras, units, scale, time_offsets_s, time_offsets_note)
+        write_epipose_json(
+            path, cameras, units, scale, time_offsets_s, time_offsets_note, focal_std_px
+        )
     elif name.endswith(".toml"):
         stated, _ = describe_scale(scale, units)
         if stated not in ("m", UNKNOWN_UNITS):

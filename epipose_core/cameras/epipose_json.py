@@ -169,14 +169,19 @@ def write_epipose_json(
     scale: str | None = None,
     time_offsets_s: list[float] | None = None,
     time_offsets_note: str | None = None,
+    focal_std_px: list[float] | None = None,
 ) -> None:
     """The epipose JSON (see :mod:`epipose_core.cameras.calibration_files`); ``units`` and
     ``scale`` as in :func:`describe_scale`; ``time_offsets_s``: each camera's clock offset
     against camera 0 (its stamp minus camera 0's for one instant), written as the cameras'
     ``time_offset_s``; ``time_offsets_note``: how they were found, or why an estimate was not
-    used."""
+    used; ``focal_std_px``: each camera's focal length uncertainty where it was found from
+    the people (0: given), written as ``focal_std_px`` of those cameras."""
     if time_offsets_s is not None and len(time_offsets_s) != len(cameras):
         raise ValueError(f"{len(time_offsets_s)} time offsets for {len(cameras)} cameras")
+    if focal_std_px is not None and len(focal_std_px) != len(cameras):
+        raise ValueError(f"{len(focal_std_px)} focal uncertainties for {len(cameras)} cameras")
+    found = [0.0] * len(cameras) if focal_std_px is None else focal_std_px
     units, description = describe_scale(scale, units)
     document = {
         "format": FORMAT_NAME,
@@ -196,6 +201,7 @@ def write_epipose_json(
                 "R": camera.R.tolist(),
                 "t": camera.t.tolist(),
                 **({} if time_offsets_s is None else {"time_offset_s": float(time_offsets_s[i])}),
+                **({"focal_std_px": float(found[i])} if found[i] > 0 else {}),
             }  # fmt: skip
             for i, camera in enumerate(cameras)
         ],

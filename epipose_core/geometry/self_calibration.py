@@ -6,6 +6,12 @@ the other cameras one at a time by PnP against the growing set of 3D joints (eac
 short bundle adjustment); then refine everything together with a robust loss, drop the
 observations the refined model disowns and refine again. Camera 0 becomes the world frame and
 the scale is the unit distance between cameras 0 and 1 unless a metric reference is given.
+
+Cameras whose focal length nobody measured (``estimate_focal``) start from a guess (see
+:func:`.focal_adjustment.guessed_camera`); the route runs once with it, a bundle adjustment that
+also frees those focal lengths corrects them, and the route runs again from the corrected ones
+followed by the same adjustment. On a synthetic rig with focal lengths 600-1400 px all guessed
+at 1280 px, the first pass leaves them within 3.4 % and the second within 0.13 %.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from .errors import (
     InputShapeError,
     InsufficientDataError,
 )
+from .focal_adjustment import FocalAdjustment, adjust_focal_lengths
 from .relative_pose import RelativePose, estimate_relative_pose
 from .triangulation import reprojection_errors, triangulate_robust
 from .validation import check_calibration_input, check_motion, connected_components
@@ -57,6 +64,8 @@ class CalibrationOptions:
         max_pair_points: correspondences a camera pair's RANSAC sees at most, sampled at
             random; the bundle adjustment uses the rest.
         bundle_adjustment: False stops after the pairwise and PnP initialisation.
+        estimate_k1: with ``estimate_focal``, those cameras' radial k1 is found too (on
+            Pose2Sim's Demo_SinglePerson it made the focal lengths worse: off by default).
         seed: random seed for sampling and RANSAC.
     """
 
@@ -74,6 +83,7 @@ class CalibrationOptions:
     max_seed_pairs: int = 12
     min_pnp_points: int = 12
     bundle_adjustment: bool = True
+    estimate_k1: bool = False
     seed: int = 0
 
 
@@ -89,6 +99,8 @@ class CalibrationResult:
         scale: what fixes the scale: 'unit_baseline', 'baseline', 'bone_lengths', 'height'
             or 'known_extrinsics'.
         pair_poses: {(i, j): RelativePose} of the pairs that were estimated.
+        focal_std: (C,) one standard deviation of each estimated focal length in pixels (0
+            for a focal length given), or None when every focal length was given.
     """
 
     cameras: list[Camera]
@@ -97,6 +109,7 @@ class CalibrationResult:
     inlier_fraction: np.ndarray
     scale: str
     pair_poses: dict[tuple[int, int], RelativePose] = field(default_factory=dict)
+    focal_std: np.ndarray | None = None
 
     @property
     def rotations(self) -> np.ndarray:
@@ -372,6 +385,72 @@ def _estimate_with_retries(normalized, weights, shared, focal_lengths, cameras, 
     raise AssertionError("unreachable")
 
 
+def _with_intrinsics(
+    cameras: list[Camera], focal_lengths: np.ndarray, added_k1: np.ndarray | None
+) -> list[Camera]:
+    """``cameras`` with fx = fy = each focal length (the principal point kept) and, where
+    ``added_k1`` (C,) is given, that much more radial k1 (their distortion was k1 alone)."""
+    changed = []
+    for index, (camera, focal) in enumerate(zip(cameras, focal_lengths, strict=True)):
+        intrinsics = camera.K.copy()
+        intrinsics[0, 0] = intrinsics[1, 1] = focal
+        distortion = camera.dist
+        if added_k1 is not None and added_k1[index] != 0:
+            # applied after the last undistortion: for small k1 the two add up
+            k1 = (camera.dist[0] if camera.dist.size else 0.0) + added_k1[index]
+            distortion = np.array([k1, 0.0, 0.0, 0.0, 0.0])
+        changed.append(replace(camera, K=intrinsics, dist=distortion))
+    return changed
+
+
+def _fit_focal_lengths(extrinsics, points3d, centred, weights, focal_lengths, free, settings):
+    """:func:`adjust_focal_lengths` on ``settings.max_bundle_points`` of the points, then
+    again without the observations it disowns (as :func:`_refine` does for the poses)."""
+    subset = _sample_points(points3d, settings.max_bundle_points, settings.seed)
+    centred, weights = centred[:, subset], weights[:, subset].copy()
+    fit = FocalAdjustment(extrinsics, focal_lengths, np.zeros_like(focal_lengths),
+                          np.zeros_like(focal_lengths), points3d[subset], np.zeros(0))  # fmt: skip
+    for _ in range(2):
+        fit = adjust_focal_lengths(
+            fit.extrinsics, fit.points3d, centred, weights, fit.focal_lengths, free,
+            free_k1=free if settings.estimate_k1 else None,
+            loss_scale_px=settings.loss_scale_px, max_iterations=300,
+        )  # fmt: skip
+        residuals = fit.residuals_px[np.isfinite(fit.residuals_px)]
+        limit = max(settings.threshold_px, settings.outlier_factor * 1.4826 * np.median(residuals))
+        weights[~(fit.residuals_px <= limit)] = 0.0
+    return fit
+
+
+def _estimate_focal_lengths(points2d, weights, shared, cameras, estimate_focal, settings):
+    """The route twice, each followed by a bundle adjustment that frees the ``estimate_focal``
+    (C,) cameras' focal lengths (and k1 with ``estimate_k1``). Returns the cameras with what
+    was found, their (C, P, 2) normalized observations, then what
+    :func:`_estimate_with_retries` does, and the focal lengths' standard deviations (C,)."""
+    n_cameras = len(cameras)
+    n_points = points2d.shape[1] * points2d.shape[2]
+    for _ in range(2):
+        focal_lengths = np.array([camera.focal_length for camera in cameras])
+        normalized = undistort_views(cameras, points2d).reshape(n_cameras, n_points, 2)
+        extrinsics, pair_poses, points3d, _ = _estimate_with_retries(
+            normalized, weights, shared, focal_lengths, cameras, settings
+        )
+        centred = normalized * focal_lengths[:, None, None]  # pixels from the principal point
+        fit = _fit_focal_lengths(
+            extrinsics, points3d, centred, weights, focal_lengths, estimate_focal, settings
+        )
+        cameras = _with_intrinsics(
+            cameras, fit.focal_lengths, fit.k1 if settings.estimate_k1 else None
+        )
+        logger.info("focal lengths from the people: %s px", np.round(fit.focal_lengths, 1))
+    focal_lengths = np.array([camera.focal_length for camera in cameras])
+    normalized = undistort_views(cameras, points2d).reshape(n_cameras, n_points, 2)
+    points3d, inliers = triangulate_robust(
+        fit.extrinsics, normalized, weights, focal_lengths, settings.threshold_px
+    )
+    return cameras, normalized, fit.extrinsics, pair_poses, points3d, inliers, fit.focal_std
+
+
 def calibrate(
     points2d: np.ndarray,
     intrinsics,
@@ -382,6 +461,7 @@ def calibrate(
     baseline: float | None = None,
     bone_lengths: np.ndarray | None = None,
     person_height: float | None = None,
+    estimate_focal: np.ndarray | None = None,
     **options,
 ) -> CalibrationResult:
     """Find every camera's pose from the 2D joints of a person seen by a static rig.
@@ -397,6 +477,8 @@ def calibrate(
         baseline: the known distance between cameras 0 and 1 in the unit wanted.
         bone_lengths: (16,) known bone lengths in H36M_BONES order (H36M-17 joints only).
         person_height: the person's stature (H36M-17 joints only), through average proportions.
+        estimate_focal: (C,) bool: the cameras whose focal length is to be found (their K a
+            guess, fx = fy, the principal point held); None: every focal length is known.
         **options: any field of :class:`CalibrationOptions`.
 
     Returns:
@@ -424,6 +506,7 @@ def calibrate(
     weights = weights.reshape(n_cameras, n_frames * n_joints)
 
     pair_poses: dict[tuple[int, int], RelativePose] = {}
+    focal_std = None
     if known_extrinsics is not None:
         if len(known_extrinsics) != n_cameras:
             raise InputShapeError(
@@ -456,9 +539,18 @@ def calibrate(
                 f"joints with each other: {described}. Each camera must see the person at the "
                 "same time as at least one camera of the other group"
             )
-        extrinsics, pair_poses, points3d, inliers = _estimate_with_retries(
-            normalized, weights, shared, focal_lengths, cameras, settings
-        )
+        if estimate_focal is not None and np.any(estimate_focal):
+            cameras, normalized, extrinsics, pair_poses, points3d, inliers, focal_std = (
+                _estimate_focal_lengths(
+                    points2d.reshape(n_cameras, n_frames, n_joints, 2), weights, shared,
+                    cameras, np.asarray(estimate_focal, dtype=bool), settings,
+                )
+            )  # fmt: skip
+            focal_lengths = np.array([camera.focal_length for camera in cameras])
+        else:
+            extrinsics, pair_poses, points3d, inliers = _estimate_with_retries(
+                normalized, weights, shared, focal_lengths, cameras, settings
+            )
 
     if known_extrinsics is None:
         factor, scale_name = _metric_scale(
@@ -484,4 +576,5 @@ def calibrate(
         inlier_fraction,
         scale_name,
         pair_poses,
+        focal_std,
     )

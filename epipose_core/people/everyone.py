@@ -74,6 +74,7 @@ def calibrate_people(
     known_offsets_s: np.ndarray | None = None,
     max_offset_s: float = 0.2,
     min_offset_s: float | None = None,
+    estimate_focal: np.ndarray | None = None,
 ) -> PeopleCalibration:
     """Self-calibrate ``cameras`` (intrinsics as given) from every person in the history.
 
@@ -87,6 +88,8 @@ def calibrate_people(
             period (8.3 ms at 60 fps). On the low-resolution 30 fps tiny bag the estimate found
             spurious -12.6 and +4.2 ms that made the calibration worse; a floor of 15 ms (the
             synchroniser's slop) also hid a real +12.5 ms at 60 fps (estimated 12.4 ms).
+        estimate_focal: (C,) bool: the cameras whose K is a guess (``guessed_camera``) and
+            whose focal length the calibration finds; None: every K is known.
 
     Raises:
         CalibrationError: no person seen by two cameras, or what ``calibrate`` raises.
@@ -128,7 +131,9 @@ def calibrate_people(
     else:
         offsets = _not_estimated(np.asarray(known_offsets_s, dtype=float))
     try:
-        result, frames = _calibrate_at(history, raw, people, offsets, cameras, options)
+        result, frames = _calibrate_at(
+            history, raw, people, offsets, cameras, options, estimate_focal
+        )
     except CalibrationError as error:
         if known_offsets_s is not None or not offsets.offsets_s.any():
             raise
@@ -143,7 +148,9 @@ def calibrate_people(
         )
         rejected = offsets.offsets_s
         offsets = _not_estimated(np.zeros(n_cameras))
-        result, frames = _calibrate_at(history, raw, people, offsets, cameras, options)
+        result, frames = _calibrate_at(
+            history, raw, people, offsets, cameras, options, estimate_focal
+        )
         return PeopleCalibration(result, offsets, people, frames, rejected, ignored,
                                  min_offset_s or 0.0)  # fmt: skip
     return PeopleCalibration(result, offsets, people, frames, None, ignored, min_offset_s or 0.0)
@@ -154,7 +161,7 @@ def _not_estimated(offsets_s: np.ndarray) -> TimeOffsets:
     return TimeOffsets(offsets_s, np.full(len(offsets_s), np.nan), np.full(len(offsets_s), -1))
 
 
-def _calibrate_at(history, raw, people, offsets: TimeOffsets, cameras, options):
+def _calibrate_at(history, raw, people, offsets: TimeOffsets, cameras, options, estimate_focal):
     """The self-calibration from every person-frame at these offsets, and the frame count."""
     points, confidence, _, persons = person_frames(history, raw, people, offsets.offsets_s)
     buffer = CorrespondenceBuffer(len(cameras), options)
@@ -168,7 +175,8 @@ def _calibrate_at(history, raw, people, offsets: TimeOffsets, cameras, options):
         np.round(1e3 * offsets.offsets_s, 1).tolist(),
         len(buffer),
     )
-    return calibrate_from_buffer(buffer, cameras, options), len(buffer)
+    found = calibrate_from_buffer(buffer, cameras, options, estimate_focal=estimate_focal)
+    return found, len(buffer)
 
 
 @dataclass(frozen=True)

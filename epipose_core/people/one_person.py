@@ -15,7 +15,7 @@ other landmarks and add noise to the epipolar geometry.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -233,14 +233,7 @@ def calibrate_from_buffer(
         Camera(c.K, c.dist, c.R, c.t, cameras[i].width, cameras[i].height, cameras[i].name)
         for i, c in enumerate(result.cameras)
     ]
-    return CalibrationResult(
-        calibrated,
-        result.points3d,
-        result.reprojection_error_px,
-        result.inlier_fraction,
-        result.scale,
-        result.pair_poses,
-    )
+    return replace(result, cameras=calibrated)
 
 
 def _rescale_by_height(result, points2d, confidence, person_height) -> CalibrationResult:
@@ -252,14 +245,7 @@ def _rescale_by_height(result, points2d, confidence, person_height) -> Calibrati
         )
         return result
     cameras = [camera.with_pose(camera.R, camera.t * factor) for camera in result.cameras]
-    return CalibrationResult(
-        cameras,
-        result.points3d * factor,
-        result.reprojection_error_px,
-        result.inlier_fraction,
-        "height",
-        result.pair_poses,
-    )
+    return replace(result, cameras=cameras, points3d=result.points3d * factor, scale="height")
 
 
 @dataclass(frozen=True)

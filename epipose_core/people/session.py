@@ -238,10 +238,14 @@ class RigSession:
             self.backlog.extend(self.sync.add(camera, corrected, item))
 
     def calibrate(
-        self, intrinsics: list[Camera], history: TrackHistory | None = None
+        self,
+        intrinsics: list[Camera],
+        history: TrackHistory | None = None,
+        estimate_focal: np.ndarray | None = None,
     ) -> PeopleCalibration:
         """Self-calibrate from a snapshot of the tracks (the session's own when None) and
-        record its :func:`calibration_quality` (``calibrate_people``; raises what it raises)."""
+        record its :func:`calibration_quality` (``calibrate_people``; raises what it raises);
+        ``estimate_focal`` (C,) marks the cameras whose focal length is to be found."""
         started = time.perf_counter()
         found = calibrate_people(
             history or self.history,
@@ -249,6 +253,7 @@ class RigSession:
             self.options,
             self.known_offsets_s,
             self.max_offset_s,
+            estimate_focal=estimate_focal,
         )
         known = self.known_offsets_s is not None
         self.quality = calibration_quality(found, time.perf_counter() - started, known)
@@ -341,6 +346,7 @@ class RigSession:
         """Write the calibration with what :attr:`quality` says of its units and scale."""
         units, scale = self.quality.get("units"), self.quality.get("scale")
         note = self.quality.get("time_offsets")
+        focal_std = self.quality.get("focal_std_px")  # focal lengths found from the people
         save_calibration(
             path,
             cameras,
@@ -348,6 +354,7 @@ class RigSession:
             scale=None if scale is None else str(scale),
             time_offsets_s=None if offsets_s is None else [float(v) for v in offsets_s],
             time_offsets_note=None if note is None else str(note),
+            focal_std_px=[float(v) for v in focal_std] if isinstance(focal_std, list) else None,
         )
 
     def state(self) -> str:
@@ -396,6 +403,9 @@ def calibration_quality(found: PeopleCalibration, seconds: float, known_offsets:
         "time_offsets_ms": [round(1e3 * float(v), 2) for v in offsets],
         "time_offsets": "known" if known_offsets else "estimated",
     }
+    if result.focal_std is not None:  # focal lengths found from the people
+        quality["focal_lengths_px"] = [round(camera.focal_length, 1) for camera in result.cameras]
+        quality["focal_std_px"] = [round(float(v), 2) for v in result.focal_std]
     if found.ignored_offsets_s is not None:
         ignored = [round(1e3 * float(v), 2) for v in found.ignored_offsets_s]
         quality["time_offsets_ignored_ms"] = ignored

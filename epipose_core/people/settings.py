@@ -31,6 +31,12 @@ class RigSettings:
         100.0, "a camera silent this long (stamp time) is not waited for", minimum=1.0
     )
     calibration_file: str = setting("", "write the result here")
+    estimate_intrinsics: bool = setting(
+        False,
+        "find every camera's focal length from the people, whatever its camera_info says "
+        "(the principal point at the image centre, no distortion); a camera_info whose K is "
+        "all zeros (ROS's uncalibrated camera) always has its focal length found",
+    )
     extrinsics_file: str = setting("", "known calibration: no self-cal")
     publish_markers: bool = setting(True, "epipose/skeleton markers")
     backlog: int = setting(DEFAULT_BACKLOG, "sets kept for labelling after calibration", minimum=0)

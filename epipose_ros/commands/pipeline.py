@@ -87,6 +87,7 @@ def _recorded_topics(rig: BagRig, record_images: bool) -> list[str]:
     for camera in rig.names:
         topics += [f"/{camera}/{name}" for name in ("pose2d", "pose3d_label", "camera_info")]
         topics += [f"/{camera}/pose3d", f"/{camera}/skeleton"]
+        topics += [f"/epipose/{camera}/camera_info"]  # the rig's intrinsics, found or given
     return topics + (rig.image_topics if record_images else [])
 
 
@@ -312,7 +313,8 @@ def _first_pass(
 
 
 _LABEL_COUNTS = ("sets", "labels", "rejected", "partial_sets", "bad_messages", "label_messages")
-_QUALITY_KEYS = ("frames", "seconds", "reprojection_px", "inlier_fraction", "scale", "source")
+_QUALITY_KEYS = ("frames", "seconds", "reprojection_px", "inlier_fraction", "scale", "source",
+                 "focal_lengths_px", "focal_std_px")  # fmt: skip
 
 
 def _value(text: str | None):

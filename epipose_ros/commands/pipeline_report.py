@@ -118,9 +118,16 @@ class PipelineSummary:
             return f"known, from {quality['source']}"
         reprojection = quality["reprojection_px"]
         inliers = quality["inlier_fraction"]
+        focal = ""
+        if "focal_lengths_px" in quality:  # found from the people
+            found = ", ".join(
+                f"{value:.0f} +- {std:.0f}"
+                for value, std in zip(quality["focal_lengths_px"], quality["focal_std_px"])
+            )
+            focal = f", focal lengths {found} px"
         return (
             f"{quality['frames']} frames in {quality['seconds']:.1f} s, reprojection "
             f"{min(reprojection):.2f}-{max(reprojection):.2f} px, inliers "
             f"{100 * min(inliers):.0f}-{100 * max(inliers):.0f} % per camera, "
-            f"{_SCALE_TEXT.get(quality['scale'], quality['scale'])}"
+            f"{_SCALE_TEXT.get(quality['scale'], quality['scale'])}{focal}"
         )

@@ -56,6 +56,7 @@ __all__ = [
 ]
 
 EXTRINSICS_TOPIC = "/epipose/extrinsics"
+RIG_INTRINSICS_PREFIX = "/epipose/"  # /epipose/<cam>/camera_info: the rig's, not a camera's
 TF_STATIC = "/tf_static"
 # Detections of one frame, as the calibration node and `epipose calibrate` group them.
 _SLOP_MS = 15.0
@@ -151,7 +152,11 @@ def read_recorded_run(path: str | Path, with_detections: bool = False) -> Record
     path = Path(path)
     reader = BagReader(path)
     topics = {topic.name: topic for topic in reader.topics()}
-    names = [name[1 : -len("/camera_info")] for name in topics if name.endswith("/camera_info")]
+    names = [
+        name[1 : -len("/camera_info")]
+        for name in topics
+        if name.endswith("/camera_info") and not name.startswith(RIG_INTRINSICS_PREFIX)
+    ]
     if not names:
         raise ValueError(
             f"{path} has no <cam>/camera_info topics: it is not an epipose pipeline output"

@@ -20,6 +20,7 @@ from .cameras import (
     camera_info_to_camera,
     camera_to_camera_info,
     extrinsics_to_pose_array,
+    has_no_intrinsics,
     pose_array_to_extrinsics,
     same_camera_info,
 )
@@ -64,6 +65,7 @@ __all__ = [
     "array_to_image",
     "camera_info_to_camera",
     "camera_to_camera_info",
+    "has_no_intrinsics",
     "check_image_message",
     "check_keypoint_count",
     "cloud_to_pose2d",

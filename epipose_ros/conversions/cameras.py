@@ -49,6 +49,11 @@ def same_camera_info(first: CameraInfo, second: CameraInfo) -> bool:
     )
 
 
+def has_no_intrinsics(message: CameraInfo) -> bool:
+    """Whether a camera_info is ROS's uncalibrated camera: K all zeros."""
+    return not np.any(np.asarray(message.k, dtype=float))
+
+
 def camera_info_to_camera(message: CameraInfo, name: str) -> Camera:
     """The camera of a camera_info (intrinsics only; the pose is what calibration finds)."""
     model = message.distortion_model
@@ -66,9 +71,16 @@ def camera_info_to_camera(message: CameraInfo, name: str) -> Camera:
         or not np.array_equal(intrinsics[2], [0.0, 0.0, 1.0])
         or intrinsics[1, 0] != 0
     ):
+        uncalibrated = (
+            " (all zeros: an uncalibrated camera; the calibration node estimates its focal "
+            "length and publishes it on epipose/<cam>/camera_info: remap this node's "
+            "camera_info there)"
+            if has_no_intrinsics(message)
+            else ""
+        )
         raise MessageError(
             f"camera_info of '{name}' has no valid K (fx, fy > 0, finite, last row 0 0 1): "
-            f"{intrinsics.tolist()}",
+            f"{intrinsics.tolist()}{uncalibrated}",
             "camera_info",
         )
     distortion = np.asarray(message.d, dtype=float)

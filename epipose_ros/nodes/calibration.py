@@ -19,6 +19,7 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 
 from epipose_core.cameras.camera import Camera
+from epipose_core.geometry.focal_adjustment import guessed_camera
 from epipose_core.people import TrackHistory
 from epipose_core.people.everyone import PeopleLabeler
 from epipose_core.people.one_person import LabelingOptions
@@ -144,6 +145,8 @@ class CalibrationNode(Node):
         previous = self._camera_info.get(camera)
         if previous is not None and conversions.same_camera_info(previous, message):
             self._camera_info[camera] = message
+        elif conversions.has_no_intrinsics(message) and message.width and message.height:
+            self._camera_info[camera] = message  # uncalibrated: its focal length is found
         elif self._rejections.camera_info(camera, message) is not None:
             self._camera_info[camera] = message
 
@@ -194,20 +197,31 @@ class CalibrationNode(Node):
                 response.success, response.message = True, f"calibrating from {frames} frames"
         return response
 
-    def _intrinsics(self) -> list[Camera] | None:
+    def _intrinsics(self) -> tuple[list[Camera], np.ndarray] | None:
+        """Every camera's intrinsics and (C,) whether its focal length is to be found (a K of
+        zeros, or ``estimate_intrinsics``: a guess from the image size); None until every
+        camera's camera_info is in."""
         missing = [camera for camera in self.cameras if camera not in self._camera_info]
         if missing:
             self.get_logger().warning(
                 f"cannot calibrate yet: no camera_info from {missing}", throttle_duration_sec=5
             )
             return None
+        infos = [self._camera_info[camera] for camera in self.cameras]
+        unknown = np.array([
+            self.rig.estimate_intrinsics or conversions.has_no_intrinsics(info) for info in infos
+        ])  # fmt: skip
         try:
-            return [
-                conversions.camera_info_to_camera(self._camera_info[c], c) for c in self.cameras
+            cameras = [
+                guessed_camera(info.width, info.height, name)
+                if guess
+                else conversions.camera_info_to_camera(info, name)
+                for name, info, guess in zip(self.cameras, infos, unknown, strict=True)
             ]
-        except conversions.MessageError as error:
+        except (conversions.MessageError, ValueError) as error:
             self.get_logger().error(f"cannot calibrate: {error}", throttle_duration_sec=5)
             return None
+        return cameras, unknown
 
     def _start_calibration(self) -> None:
         intrinsics = self._intrinsics()
@@ -216,15 +230,23 @@ class CalibrationNode(Node):
         self.session.calibrating = True
         history = self.session.history.snapshot()
         self._worker = threading.Thread(
-            target=self._calibrate, args=(intrinsics, history), name="calibration", daemon=True
+            target=self._calibrate, args=(*intrinsics, history), name="calibration", daemon=True
         )
         self._worker.start()
 
-    def _calibrate(self, intrinsics: list[Camera], history: TrackHistory) -> None:
+    def _calibrate(
+        self, intrinsics: list[Camera], estimate_focal: np.ndarray, history: TrackHistory
+    ) -> None:
         frames = self.session.frames_collected()
-        self.get_logger().info(f"self-calibrating {len(intrinsics)} cameras from {frames} frames")
+        found_focal = [name for name, guess in zip(self.cameras, estimate_focal) if guess]
+        focal_note = f", finding the focal lengths of {found_focal}" if found_focal else ""
+        self.get_logger().info(
+            f"self-calibrating {len(intrinsics)} cameras from {frames} frames{focal_note}"
+        )
         try:
-            found = self.session.calibrate(intrinsics, history)
+            found = self.session.calibrate(
+                intrinsics, history, estimate_focal if estimate_focal.any() else None
+            )
         except Exception as error:  # the node keeps collecting and may try again
             self.counts["failed_calibrations"] += 1
             self.get_logger().error(f"self-calibration failed: {error}")
@@ -256,6 +278,7 @@ class CalibrationNode(Node):
     def _install(self, cameras: list[Camera], offsets_s: np.ndarray | None) -> None:
         """Publish and save the calibration, then label the backlog with it."""
         self.outputs.extrinsics(cameras)
+        self.outputs.intrinsics(cameras)
         if self.rig.calibration_file:
             try:
                 self.session.save(self.rig.calibration_file, cameras, offsets_s)

@@ -44,6 +44,10 @@ class RigOutputs:
             for camera in cameras
         }
         self._extrinsics = node.create_publisher(PoseArray, "epipose/extrinsics", LATCHED_QOS)
+        self._intrinsics = {  # the rig's own view of each camera, focal lengths it found included
+            camera: node.create_publisher(CameraInfo, f"epipose/{camera}/camera_info", LATCHED_QOS)
+            for camera in cameras
+        }
         self._tf_static = self._tf_static_publisher()
         self._markers = node.create_publisher(MarkerArray, "epipose/skeleton", 10)
         self._diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -70,6 +74,14 @@ class RigOutputs:
         header = conversions.header(now_ns, self.frame_id(0))
         self._extrinsics.publish(conversions.extrinsics_to_pose_array(cameras, header))
         self.camera_frames(cameras, None)
+
+    def intrinsics(self, cameras: list[Camera]) -> None:
+        """Each installed camera's intrinsics on ``epipose/<cam>/camera_info`` (latched), in its
+        optical frame: a camera_info of zeros answered with the focal length found."""
+        now_ns = self._node.get_clock().now().nanoseconds
+        for index, (name, camera) in enumerate(zip(self._cameras, cameras, strict=True)):
+            header = conversions.header(now_ns, self.frame_id(index))
+            self._intrinsics[name].publish(conversions.camera_to_camera_info(camera, header))
 
     def camera_frames(self, cameras: list[Camera], floor: Floor | None) -> None:
         """``/tf_static``: ``rig_frame`` -> each camera's optical frame; with ``floor``, the

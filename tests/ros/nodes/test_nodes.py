@@ -64,15 +64,16 @@ class _Source:
             PoseArray, "epipose/extrinsics", self.extrinsics.append, LATCHED_QOS
         )
 
-    def publish(self, scene, frame: int, cameras=None, points=None):
+    def publish(self, scene, frame: int, cameras=None, points=None, zero_k=False):
         stamp = STAMP0 + frame * PERIOD
         for index, name in enumerate(NAMES):
             if cameras is not None and index not in cameras:
                 continue
             message_header = conversions.header(stamp, f"{name}_optical_frame")
-            self.infos[name].publish(
-                conversions.camera_to_camera_info(scene.cameras[index], message_header)
-            )
+            info = conversions.camera_to_camera_info(scene.cameras[index], message_header)
+            if zero_k:  # ROS's uncalibrated camera
+                info.k, info.p, info.d = [0.0] * 9, [0.0] * 12, []
+            self.infos[name].publish(info)
             frame_points = scene.points2d[index, frame] if points is None else points
             self.poses[name].publish(
                 conversions.pose2d_to_cloud(
@@ -125,6 +126,35 @@ def test_calibration_node_self_calibrates_labels_backlog_and_recalibrates(ros, s
     assert wait_for(future.done)
     assert future.result().success, future.result().message
     assert wait_for(lambda: len(source.extrinsics) == 2, 60)
+
+
+def test_cameras_with_a_zero_k_get_their_focal_lengths_from_the_people(ros, tmp_path):
+    """camera_info K of zeros (no intrinsics): the node guesses from the image size, finds the
+    focal lengths with the extrinsics, and publishes them on epipose/<cam>/camera_info."""
+    rig = ring_of_cameras(3, jitter=0.2, focal_px=550.0, distortion=(0.0,) * 5)
+    scene = make_scene(cameras=rig, n_frames=100, noise_px=1.0)
+    written = tmp_path / "rig.json"
+    node = _calibration_node(ros, min_frames=80, calibration_file=str(written))
+    source = _Source(ros)
+    found: dict[str, CameraInfo] = {}
+    for name in NAMES:
+        source.node.create_subscription(
+            CameraInfo, f"epipose/{name}/camera_info",
+            lambda message, name=name: found.__setitem__(name, message), LATCHED_QOS,
+        )  # fmt: skip
+    assert wait_for(lambda: _matched(source, node))
+    for frame in range(100):
+        source.publish(scene, frame, zero_k=True)
+    assert wait_for(lambda: len(found) == 3 and not node.busy, 120)
+    focal = np.array([found[name].k[0] for name in NAMES])
+    assert np.abs(focal / 550.0 - 1).max() < 0.02, focal  # the guess was 640 px
+    assert found["cam1"].header.frame_id == "cam1_optical_frame"
+    assert node.quality["focal_lengths_px"] == pytest.approx(focal, abs=0.1)
+    assert all(0 < std < 10 for std in node.quality["focal_std_px"])
+    saved = json.loads(written.read_text())["cameras"][2]
+    assert saved["K"][0][0] == pytest.approx(focal[2], abs=0.1)
+    assert saved["focal_std_px"] == node.quality["focal_std_px"][2]
+    assert wait_for(lambda: len(source.labels["cam0"]) >= 95)
 
 
 def test_a_replayed_recording_keeps_its_labels_coming(ros, scene, tmp_path):
