@@ -12,6 +12,7 @@ clock offsets:
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -214,16 +215,28 @@ class PeopleLabeler:
         self.left_right_repairs = np.zeros(len(cameras), dtype=np.int64)
         self.unconfirmed_parts = np.zeros(len(cameras), dtype=np.int64)
 
+    def replace_camera(self, index: int, camera: Camera) -> None:
+        """Label with ``camera`` as camera ``index`` from now on (a camera re-estimated alone),
+        keeping the people's ids."""
+        cameras = list(self.cameras)
+        cameras[index] = camera
+        self.cameras = cameras
+        self._essentials = essential_table(cameras)
+
     def label(
         self,
         stamp_ns: int,
         views: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+        leave_out: Callable[[np.ndarray, np.ndarray], int | None] | None = None,
     ) -> tuple[list[PersonLabel], int]:
         """The accepted people of one set, by id, and how many candidates were rejected.
 
         Args:
             stamp_ns: the set's stamp in camera 0's clock.
             views: camera index -> ((P, K, 2) pixels, (P, K) confidences, (P,) track ids).
+            leave_out: given the set's stacked (C, P, J, 2) pixels and (C, P, J) confidences
+                of its people, a camera whose views are to be left out of this set's labels
+                (they are labelled again without it), or None.
         """
         n_cameras = len(self.cameras)
         if all(len(points) <= 1 for points, _, _ in views.values()):
@@ -252,6 +265,12 @@ class PeopleLabeler:
         labels = label_frames(self.cameras, points, confidence, self.options) if groups else []
         if groups and self._views_disagree(points, confidence, labels):
             points, confidence = self._agreed(points, confidence)
+            labels = label_frames(self.cameras, points, confidence, self.options)
+        left_out = leave_out(points, confidence) if groups and leave_out else None
+        if left_out is not None:
+            confidence[left_out] = 0.0
+            points[left_out] = np.nan
+            groups = [{c: row for c, row in group.items() if c != left_out} for group in groups]
             labels = label_frames(self.cameras, points, confidence, self.options)
         accepted = [(label, group) for label, group in zip(labels, groups, strict=True)
                     if label.accepted]  # fmt: skip

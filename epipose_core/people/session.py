@@ -27,8 +27,9 @@ from ..geometry import triangulate
 from ..geometry.errors import InsufficientDataError
 from ..geometry.floor import Floor, estimate_floor
 from ..skeleton import foot_columns
+from .bump import BumpEvent, BumpWatch
 from .everyone import PeopleCalibration, PeopleLabeler, PersonLabel, calibrate_people
-from .one_person import LabelingOptions
+from .one_person import N_H36M, LabelingOptions
 from .settings import RigSettings
 from .sync import ApproximateTimeSync, SyncedSet
 from .tracks import TrackHistory
@@ -77,13 +78,16 @@ class SetLabels:
     """The labelled people of one synchronised set, and where each camera's copy goes.
 
     ``people`` are in id order; ``stamps`` and ``frame_ids`` map each camera index of the set
-    to its pose2d's stamp (its own clock) and frame id (None: the camera's default frame).
+    to its pose2d's stamp (its own clock) and frame id (None: the camera's default frame); a
+    camera left out of the set's labels (bumped) has no stamp: no label goes to it. ``bump`` is
+    what the set changed of a bumped camera, if anything.
     """
 
     people: list[PersonLabel]
     rejected: int
     stamps: dict[int, int]
     frame_ids: dict[int, str | None]
+    bump: BumpEvent | None = None
 
 
 class RigSession:
@@ -108,8 +112,11 @@ class RigSession:
         max_offset_s: float = 0.2,
         association_px: float | None = None,
         history_frames: int | None = None,
+        rig: RigSettings | None = None,
     ):
         self.cameras = list(cameras)
+        self.rig = rig  # its watch_cameras, drift_* and resection_* settings; None: no watch
+        self.watch: BumpWatch | None = None  # the installed rig's watch for a bumped camera
         self.known_offsets_s = known_offsets_s
         self.max_offset_s = max_offset_s
         self.association_px = association_px or RigSettings.association_px
@@ -141,7 +148,7 @@ class RigSession:
         known = np.asarray(offsets_ms, dtype=float) * 1e-3 if offsets_ms else None
         settings = sync_settings(rig, options.min_cameras)
         return cls(rig.cameras, options, settings, rig.backlog, known,
-                   1e-3 * rig.max_time_offset_ms, rig.association_px)  # fmt: skip
+                   1e-3 * rig.max_time_offset_ms, rig.association_px, rig=rig)  # fmt: skip
 
     def check_keypoints(self, camera: str, keypoints: int) -> str | None:
         """Why a detection of ``keypoints`` per person does not fit this rig, or None: every
@@ -264,6 +271,12 @@ class RigSession:
         the caller then labels the backlog (:meth:`next_held`) and sets :attr:`calibrated`."""
         self.labeler = PeopleLabeler(cameras, self.options, self.association_px)
         self.floor, self._floor_poses, self._floor_feet = None, [], []  # a new rig: its floor
+        watched = self.rig is not None and self.rig.watch_cameras and len(cameras) >= 3
+        self.watch = (
+            BumpWatch(len(cameras), self.rig, self.options.min_confidence)
+            if watched and self.rig is not None
+            else None
+        )
         if offsets_s is not None:
             offsets_ns = np.round(np.asarray(offsets_s) * 1e9).astype(np.int64)
             # An offset within the slop leaves every frame in its set; applied, two small ones
@@ -283,9 +296,64 @@ class RigSession:
             index = self.cameras.index(camera)
             views[index], stamps[index] = (points, confidence, ids), stamp_ns
             frame_ids[index] = frame_id or None
-        people, rejected = labeler.label(synced.stamp_ns, views)
+        watch = self.watch
+        if watch is None:
+            people, rejected = labeler.label(synced.stamp_ns, views)
+            self._collect_floor(labeler, people, views)
+            return SetLabels(people, rejected, stamps, frame_ids)
+        suspended, event = watch.suspended, None
+        if suspended is not None:  # named: its views wait for its new pose, off the labels
+            held_out = views.pop(suspended, None)
+            stamps.pop(suspended, None)
+            people, rejected = labeler.label(synced.stamp_ns, views)
+            if held_out is not None:
+                self._pair(watch, people, held_out)
+                event = self._try_resection(watch, labeler)
+        else:
+            verdict: list = [None, None]  # (camera left out, event), once the people are known
+
+            def leave_out(points: np.ndarray, confidence: np.ndarray) -> int | None:
+                verdict[:] = watch.judge(labeler.cameras, points, confidence)
+                return verdict[0]
+
+            people, rejected = labeler.label(synced.stamp_ns, views, leave_out)
+            camera, event = verdict
+            if camera is not None:  # no label in its frame either
+                stamps.pop(camera, None)
         self._collect_floor(labeler, people, views)
-        return SetLabels(people, rejected, stamps, frame_ids)
+        return SetLabels(people, rejected, stamps, frame_ids, event)
+
+    @staticmethod
+    def _pair(watch: BumpWatch, people: list[PersonLabel], view: tuple[np.ndarray, ...]) -> None:
+        """Pair the suspended camera's detections with the joints the others triangulated,
+        where the set holds one person in its view and one label: with several, which of its
+        detections is whom would need its pose, the one in doubt."""
+        points, confidence = view[0], view[1]
+        if len(points) != 1 or len(people) != 1:
+            return
+        label = people[0].label
+        world = np.where(label.confidence[:, None] > 0, label.points3d, np.nan)
+        watch.collect(world, points[0, :N_H36M], confidence[0, :N_H36M])
+
+    def _try_resection(self, watch: BumpWatch, labeler: PeopleLabeler) -> BumpEvent | None:
+        """Re-estimate the suspended camera when it is due; install it if it passes."""
+        index = watch.suspended
+        assert index is not None
+        event = watch.try_resection(labeler.cameras[index])
+        if event is not None and event.kind == "re-estimated" and event.resection is not None:
+            labeler.replace_camera(index, event.resection.camera)
+            self.calibrated = labeler.cameras
+        return event
+
+    def bump_errors(self) -> np.ndarray:
+        """(C,) each camera's windowed leave-one-out error (pixels), NaN where unknown."""
+        if self.watch is None:
+            return np.full(len(self.cameras), np.nan)
+        return self.watch.monitor.state.window_median_px
+
+    def bump_values(self) -> dict[str, object]:
+        """The watch for a bumped camera's diagnostics (:meth:`BumpWatch.values`), or {}."""
+        return {} if self.watch is None else self.watch.values(self.cameras)
 
     def _collect_floor(
         self,

@@ -70,6 +70,45 @@ class RigSettings:
         minimum=0.1,
     )
 
+    watch_cameras: bool = setting(
+        True,
+        "once calibrated, watch each camera's leave-one-out reprojection error and re-estimate "
+        "alone (resection) a camera that departs from the others: a bumped camera; 3 cameras "
+        "or more",
+    )
+    drift_window: int = setting(30, "labelled sets each camera's error is judged over", minimum=3)
+    drift_ratio: float = setting(
+        3.0, "a camera departs when its error is this many times the others'", minimum=1.0
+    )
+    drift_min_error_px: float = setting(
+        5.0, "an error at or below this (pixels) never departs", minimum=0.0
+    )
+    drift_patience: int = setting(
+        3, "sets a camera must stay departed before it is named and re-estimated", minimum=1
+    )
+    drop_departed_views: bool = setting(
+        True,
+        "leave out of a set's labels a view whose leave-one-out error in that set alone departs "
+        "from the others' (drift_ratio, drift_min_error_px): fewer labels with a camera bumped "
+        "but not yet named",
+    )
+    resection_sets: int = setting(
+        20, "sets of a named camera's detections with the others' labels it is re-estimated "
+        "from", minimum=1,
+    )  # fmt: skip
+    resection_threshold_px: float = setting(
+        8.0, "a detection within this (pixels) of the re-estimated camera's projection agrees",
+        minimum=0.1,
+    )  # fmt: skip
+    resection_min_inliers: float = setting(
+        0.6, "share of the detections that must agree with a re-estimate", minimum=0.0,
+        maximum=1.0,
+    )  # fmt: skip
+    resection_max_error_px: float = setting(
+        4.0, "a re-estimate whose agreeing detections' median error (pixels) is larger is "
+        "refused", minimum=0.1,
+    )  # fmt: skip
+
     def __post_init__(self):
         if len(self.cameras) < 2:
             raise ValueError(f"parameter 'cameras' needs at least 2 cameras, got {self.cameras}")

@@ -1,10 +1,10 @@
 """Calibration-triangulation node: synchronised 2D poses in, extrinsics and 3D pseudo-labels out.
 
 Each ``<cam>/pose2d`` goes to an :class:`epipose_core.people.session.RigSession` (sync, tracks,
-clock offsets, self-calibration in a worker thread, backlog, labels, the floor), and
-:class:`.rig_outputs.RigOutputs` publishes what comes out: ``epipose/extrinsics``, the camera
-frames on ``/tf_static`` (under ``rig_frame``: z up on the floor once found),
-``calibration_file`` and ``<cam>/pose3d_label``. Topics, services and parameters: docs/ros.md.
+clock offsets, self-calibration in a worker thread, backlog, labels, the floor, the watch for a
+bumped camera), and :class:`.rig_outputs.RigOutputs` publishes what comes out:
+``epipose/extrinsics``, the camera frames on ``/tf_static`` (under ``rig_frame``: z up on the
+floor once found), ``calibration_file`` and ``<cam>/pose3d_label``. Topics, services and parameters: docs/ros.md.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from std_srvs.srv import Trigger
 from epipose_core.cameras.camera import Camera
 from epipose_core.geometry.focal_adjustment import guessed_camera
 from epipose_core.people import TrackHistory
+from epipose_core.people.bump import BumpEvent
 from epipose_core.people.everyone import PeopleLabeler
 from epipose_core.people.one_person import LabelingOptions
 from epipose_core.people.session import STAMP_REJECTIONS, RigSession, known_calibration
@@ -303,9 +304,45 @@ class CalibrationNode(Node):
         if floor is None and self.session.floor is not None:  # up is known now: RViz's z
             self.outputs.camera_frames(labeler.cameras, self.session.floor)
             self.get_logger().info(f"{self.rig.rig_frame} on the floor: {self.quality['floor']}")
+        if found.bump is not None:
+            self._on_bump(found.bump, labeler.cameras)
         self.counts["rejected"] += found.rejected
         self.counts["labels"] += len(found.people)
         self.counts["label_messages"] += self.outputs.labels(found, labeler.cameras)
+
+    def _on_bump(self, event: BumpEvent, cameras: list[Camera]) -> None:
+        """Say what the watch found of a bumped camera; publish and save its new pose."""
+        name, logger = self.cameras[event.camera], self.get_logger()
+        if event.kind == "named":
+            errors = np.round(self.session.bump_errors(), 1).tolist()
+            logger.warning(
+                f"{name} departs from the other cameras (leave-one-out errors {errors} px over "
+                f"the last sets): it labels no more until it is re-estimated from the next "
+                f"{self.rig.resection_sets} sets"
+            )
+            return
+        found = event.resection
+        fit = "" if found is None else (
+            f" ({found.n_inliers} of {found.n_points} detections within "
+            f"{self.rig.resection_threshold_px:g} px, median {found.median_error_px:.1f} px)"
+        )  # fmt: skip
+        if event.kind == "refused":
+            logger.warning(f"{name}'s re-estimate refused: {event.reason}{fit}; collecting more",
+                           throttle_duration_sec=5)  # fmt: skip
+            return
+        assert found is not None
+        logger.info(
+            f"{name} re-estimated: turned {found.rotation_change_deg:.1f} deg, moved "
+            f"{100 * found.translation_change_m:.1f} cm{fit}"
+        )
+        self.outputs.extrinsics(cameras, self.session.floor)
+        if self.rig.calibration_file:
+            offsets_s = self.session.offsets_ns / 1e9
+            try:
+                self.session.save(self.rig.calibration_file, cameras, offsets_s)
+                logger.info(f"wrote {self.rig.calibration_file}")
+            except (OSError, ValueError) as error:
+                logger.error(f"could not write {self.rig.calibration_file}: {error}")
 
     # ------------------------------------------------------------ status
 

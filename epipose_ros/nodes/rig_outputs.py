@@ -67,13 +67,13 @@ class RigOutputs:
         camera = self._cameras[index]
         return frame_id or conversions.camera_frame(camera, self._camera_info.get(camera))
 
-    def extrinsics(self, cameras: list[Camera]) -> None:
+    def extrinsics(self, cameras: list[Camera], floor: Floor | None = None) -> None:
         """The installed rig on ``epipose/extrinsics`` (camera 0's frame) and ``/tf_static``
-        (until the floor is found, the rig frame is camera 0's optical frame)."""
+        (on ``floor`` once it is found, else the rig frame is camera 0's optical frame)."""
         now_ns = self._node.get_clock().now().nanoseconds
         header = conversions.header(now_ns, self.frame_id(0))
         self._extrinsics.publish(conversions.extrinsics_to_pose_array(cameras, header))
-        self.camera_frames(cameras, None)
+        self.camera_frames(cameras, floor)
 
     def intrinsics(self, cameras: list[Camera]) -> None:
         """Each installed camera's intrinsics on ``epipose/<cam>/camera_info`` (latched), in its
@@ -124,7 +124,8 @@ class RigOutputs:
 
     def diagnostics(self, session: RigSession, node_values: dict) -> None:
         """The node's status on /diagnostics: the session's state, calibration quality,
-        synchroniser statistics and view repairs beside the node's own ``node_values``."""
+        synchroniser statistics, view repairs and the watch for a bumped camera beside the
+        node's own ``node_values``."""
         calibrated = session.calibrated is not None
         values = {
             "state": session.state(),
@@ -132,6 +133,7 @@ class RigOutputs:
             **session.quality,
             **{f"sync/{k}": v for k, v in vars(session.sync.statistics).items()},
             **session.view_repairs(),
+            **session.bump_values(),
         }
         publish_status(self._node, self._diagnostics, "epipose/calibration", session.state(),
                        values, warn=not calibrated)  # fmt: skip

@@ -1,0 +1,194 @@
+"""A calibrated rig that watches for a bumped camera and re-estimates it alone.
+
+:class:`BumpWatch` is the session's half of issue 23's "a camera that moves": every labelled
+set gives each camera a leave-one-out reprojection error (:mod:`.drift`), a
+:class:`~.drift.DriftMonitor` names the one camera whose errors leave the others', and from
+then on that camera is left out of the labels while its detections are paired with the
+joints the other cameras triangulate; once enough are in, :func:`resect_camera` re-estimates
+its pose, which is installed if it reprojects well and refused (collection goes on) if not.
+
+Between the bump and the monitor naming the camera the labels would still use the stale
+pose. Each set is therefore also judged on its own: a view whose leave-one-out error in that
+very set is over the monitor's threshold against the other views' is left out of that set.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..cameras.camera import Camera
+from ..geometry.errors import InsufficientDataError
+from ..geometry.resection import Resection, resect_camera
+from .drift import DriftMonitor, leave_one_out_errors
+from .settings import RigSettings
+
+__all__ = ["BumpEvent", "BumpWatch"]
+
+# A refused re-estimate is tried again after this many more sets, not on every set.
+_RETRY_SETS = 5
+
+
+@dataclass(frozen=True)
+class BumpEvent:
+    """What happened to one camera in one set.
+
+    Attributes:
+        camera: the camera's index.
+        kind: 'named' (the monitor found it departed: no more labels with it),
+            're-estimated' (its new pose is installed) or 'refused' (the re-estimate did not
+            pass the checks; collection goes on).
+        resection: the re-estimate, for 're-estimated' and a refused one that got that far.
+        reason: why a re-estimate was refused, else ''.
+    """
+
+    camera: int
+    kind: str
+    resection: Resection | None = None
+    reason: str = ""
+
+
+class BumpWatch:
+    """Watches a calibrated rig's cameras set by set, and re-estimates the one that moved.
+
+    Args:
+        n_cameras: C >= 3 (leave-one-out needs two others to triangulate).
+        rig: the drift_* and resection_* settings.
+        min_confidence: detections below this are not used (the labels' own threshold).
+    """
+
+    def __init__(self, n_cameras: int, rig: RigSettings, min_confidence: float):
+        window = rig.drift_window
+        self.monitor = DriftMonitor(
+            n_cameras, window, max(1, window // 3), rig.drift_ratio, rig.drift_min_error_px,
+            rig.drift_patience,
+        )  # fmt: skip
+        self.rig = rig
+        self.min_confidence = min_confidence
+        self.suspended: int | None = None  # the camera being re-estimated
+        # (J, 3) world joints of the others, (J, 2) and (J,) the suspended camera's detections
+        self._pairs: deque = deque(maxlen=3 * rig.resection_sets)
+        self._next_try = rig.resection_sets
+        self.bumps = np.zeros(n_cameras, dtype=np.int64)
+        self.refused = np.zeros(n_cameras, dtype=np.int64)
+        self.dropped_views = np.zeros(n_cameras, dtype=np.int64)
+        self.last_errors = np.full(n_cameras, np.nan)
+
+    def set_errors(
+        self, cameras: list[Camera], points2d: np.ndarray, confidence: np.ndarray
+    ) -> np.ndarray:
+        """(C,) each camera's leave-one-out error (pixels) over one set's people, from
+        (C, P, J, 2) pixels and (C, P, J) confidences as the labeler stacked them; NaN where
+        a camera sees no joint two others see."""
+        n_cameras = points2d.shape[0]
+        weights = np.where(confidence >= self.min_confidence, confidence, 0.0)
+        errors = leave_one_out_errors(
+            cameras,
+            points2d.reshape(n_cameras, -1, 2),
+            weights.reshape(n_cameras, -1),
+            threshold_px=self.rig.resection_threshold_px,
+        )
+        self.last_errors = errors
+        return errors
+
+    def judge(
+        self, cameras: list[Camera], points2d: np.ndarray, confidence: np.ndarray
+    ) -> tuple[int | None, BumpEvent | None]:
+        """One set's people, (C, P, J, 2) pixels and (C, P, J) confidences: the camera to
+        leave out of its labels (named by the monitor, or departed in this set alone) and the
+        'named' event, each or both None."""
+        errors = self.set_errors(cameras, points2d, confidence)
+        event = self.observe(errors)
+        if event is not None:
+            return event.camera, event
+        return self.departed_in_set(errors), None
+
+    def departed_in_set(self, errors_px: np.ndarray) -> int | None:
+        """The one camera whose error in this set alone is over the monitor's threshold
+        (``drift_min_error_px`` and ``drift_ratio`` times the others' median), or None."""
+        if not self.rig.drop_departed_views:
+            return None
+        finite = np.isfinite(errors_px)
+        if finite.sum() < 3:
+            return None
+        worst = int(np.nanargmax(errors_px))
+        others = np.delete(errors_px, worst)
+        limit = max(self.rig.drift_min_error_px, self.rig.drift_ratio * np.nanmedian(others))
+        if errors_px[worst] <= limit:
+            return None
+        self.dropped_views[worst] += 1
+        return worst
+
+    def observe(self, errors_px: np.ndarray) -> BumpEvent | None:
+        """Feed one set's (C,) errors to the monitor; 'named' when it names a camera, which is
+        then suspended: the caller leaves its views out from now on."""
+        named = self.monitor.update(errors_px)
+        if named is None:
+            return None
+        self.suspended = named
+        self._pairs.clear()
+        self._next_try = self.rig.resection_sets
+        return BumpEvent(named, "named")
+
+    def collect(self, points3d: np.ndarray, points2d: np.ndarray, confidence: np.ndarray):
+        """One pairing of the suspended camera's detections (J, 2), (J,) with the world joints
+        (J, 3) the other cameras triangulated (NaN where not)."""
+        weights = np.where(confidence >= self.min_confidence, confidence, 0.0)
+        self._pairs.append((points3d, points2d, weights))
+
+    def try_resection(self, camera: Camera) -> BumpEvent | None:
+        """Re-estimate the suspended ``camera`` (as installed) once enough sets are paired:
+        're-estimated' (it is no longer suspended; install ``event.resection.camera``),
+        'refused' (collection goes on) or None (not yet)."""
+        index = self.suspended
+        if index is None or len(self._pairs) < self._next_try:
+            return None
+        world, pixels, weights = (np.stack(column) for column in zip(*self._pairs, strict=True))
+        try:
+            found = resect_camera(
+                camera, world, pixels, weights, self.rig.resection_threshold_px, seed=index
+            )
+        except InsufficientDataError as error:
+            return self._refuse(index, None, str(error))
+        fraction = found.n_inliers / found.n_points
+        if fraction < self.rig.resection_min_inliers:
+            return self._refuse(
+                index, found, f"{fraction:.0%} of {found.n_points} detections agree with it, "
+                f"{self.rig.resection_min_inliers:.0%} needed"
+            )  # fmt: skip
+        if found.median_error_px > self.rig.resection_max_error_px:
+            return self._refuse(
+                index, found, f"its median reprojection error is {found.median_error_px:.1f} "
+                f"px, over {self.rig.resection_max_error_px:g}"
+            )  # fmt: skip
+        self.bumps[index] += 1
+        self.suspended = None
+        self._pairs.clear()
+        self.monitor.reset(index)
+        return BumpEvent(index, "re-estimated", found)
+
+    def _refuse(self, index: int, found: Resection | None, reason: str) -> BumpEvent:
+        self.refused[index] += 1
+        self._next_try = len(self._pairs) + _RETRY_SETS
+        return BumpEvent(index, "refused", found, reason)
+
+    def values(self, names: list[str]) -> dict[str, object]:
+        """Diagnostics: the watch's state, per camera its window's error, bumps re-estimated,
+        re-estimates refused and single-set views left out."""
+        state = self.monitor.state
+        if self.suspended is None:
+            status = "watching"
+        else:
+            needed = max(self._next_try, len(self._pairs))
+            status = f"re-estimating {names[self.suspended]} ({len(self._pairs)}/{needed} sets)"
+        values: dict[str, object] = {"drift/state": status}
+        for index, name in enumerate(names):
+            median = state.window_median_px[index]
+            if np.isfinite(median):
+                values[f"drift/error_px/{name}"] = round(float(median), 2)
+            values[f"bumps/{name}"] = int(self.bumps[index])
+            values[f"resections_refused/{name}"] = int(self.refused[index])
+            values[f"views_left_out/{name}"] = int(self.dropped_views[index])
+        return values

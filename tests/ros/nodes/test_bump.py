@@ -1,0 +1,160 @@
+"""A bumped camera through the calibration node over DDS: a known 4-camera rig, then camera 2
+rolled 8 degrees about its optical axis. The node names it, labels with the other three
+meanwhile, re-estimates it and publishes the new extrinsics."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseArray
+from rclpy.parameter import Parameter
+from ros_fixtures import RosHarness, wait_for
+from sensor_msgs.msg import CameraInfo, PointCloud2
+
+from epipose_core.cameras.calibration_files import save_calibration
+from epipose_core.cameras.camera import Camera
+from epipose_core.geometry import rotation_angle_deg
+from epipose_core.synthetic import make_scene, observe
+from epipose_ros import conversions
+from epipose_ros.nodes.calibration import CalibrationNode
+from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS
+
+NAMES = ["cam0", "cam1", "cam2", "cam3"]
+BUMPED = 2
+BUMP_AT = 40  # frames before camera 2 is rolled
+N_FRAMES = 110
+STAMP0 = 1_800_000_000_000_000_000
+PERIOD = 33_333_333
+
+
+def roll(camera: Camera, degrees: float) -> Camera:
+    """The camera turned about its optical axis, its centre kept: R' = Rz R, t' = Rz t."""
+    angle = np.radians(degrees)
+    about_z = np.array(
+        [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
+    )
+    return camera.with_pose(about_z @ camera.R, about_z @ camera.t)
+
+
+@pytest.fixture
+def ros():
+    harness = RosHarness()
+    yield harness
+    harness.close()
+
+
+class _Rig:
+    """Publishes the four cameras' camera_info and pose2d, and collects what the node says."""
+
+    def __init__(self, ros: RosHarness):
+        self.node = ros.node("test_rig")
+        self.poses = {
+            n: self.node.create_publisher(PointCloud2, f"{n}/pose2d", RESULT_QOS) for n in NAMES
+        }
+        self.infos = {
+            n: self.node.create_publisher(CameraInfo, f"{n}/camera_info", 10) for n in NAMES
+        }
+        self.labels: dict[str, list[int]] = {n: [] for n in NAMES}  # frames labelled
+        self.extrinsics: list[PoseArray] = []
+        self.diagnostics: list[dict] = []
+        for name in NAMES:
+            self.node.create_subscription(
+                PointCloud2, f"{name}/pose3d_label",
+                lambda m, name=name: self.labels[name].append(self._frame(m)), RESULT_QOS,
+            )  # fmt: skip
+        self.node.create_subscription(
+            PoseArray, "epipose/extrinsics", self.extrinsics.append, LATCHED_QOS
+        )
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_status, 10)
+
+    @staticmethod
+    def _frame(message: PointCloud2) -> int:
+        return (conversions.stamp_to_ns(message.header.stamp) - STAMP0) // PERIOD
+
+    def _on_status(self, message: DiagnosticArray) -> None:
+        for name, values in conversions.diagnostic_values(message).items():
+            if name.endswith("epipose/calibration"):
+                self.diagnostics.append(values)
+
+    def publish(self, cameras: list[Camera], points2d, confidence, frame: int) -> None:
+        header = conversions.header(STAMP0 + frame * PERIOD, "")
+        for index, name in enumerate(NAMES):
+            header.frame_id = f"{name}_optical_frame"
+            self.infos[name].publish(conversions.camera_to_camera_info(cameras[index], header))
+            self.poses[name].publish(
+                conversions.pose2d_to_cloud(
+                    points2d[index, frame][None], confidence[index, frame][None], header
+                )
+            )
+
+
+def _longest_gap(labelled: set[int], first: int, end: int) -> tuple[int, int]:
+    """[start, stop) of the longest run of frames in [first, end) with no label."""
+    best, start = (first, first), None
+    for frame in range(first, end + 1):
+        if frame < end and frame not in labelled:
+            start = frame if start is None else start
+        elif start is not None:
+            best, start = max(best, (start, frame), key=lambda run: run[1] - run[0]), None
+    return best
+
+
+def test_a_rolled_camera_is_named_re_estimated_and_published_while_the_others_label(ros, tmp_path):
+    scene = make_scene(n_cameras=4, n_frames=N_FRAMES, noise_px=1.0)
+    rolled = roll(scene.cameras[BUMPED], 8.0)
+    points2d, confidence = scene.points2d.copy(), scene.confidence.copy()
+    later, weights, _ = observe([rolled], scene.points3d[BUMP_AT:], 1.0, seed=7)
+    points2d[BUMPED, BUMP_AT:], confidence[BUMPED, BUMP_AT:] = later[0], weights[0]
+    known, written = tmp_path / "known.json", tmp_path / "rig.json"
+    save_calibration(known, list(scene.cameras))
+    overrides = [
+        Parameter("cameras", value=NAMES),
+        Parameter("extrinsics_file", value=str(known)),
+        Parameter("calibration_file", value=str(written)),
+        Parameter("publish_markers", value=False),
+        Parameter("diagnostics_period_s", value=0.2),
+    ]
+    node = ros.add(CalibrationNode(context=ros.context, parameter_overrides=overrides))
+    rig = _Rig(ros)
+    assert wait_for(lambda: all(p.get_subscription_count() for p in rig.poses.values()))
+    assert wait_for(lambda: len(rig.extrinsics) == 1)  # the known rig, latched
+    for frame in range(N_FRAMES):
+        # the camera_info stays the known one: only the detections say it moved
+        rig.publish(scene.cameras, points2d, confidence, frame)
+        time.sleep(0.01)
+    node.finish()
+    assert wait_for(lambda: len(rig.extrinsics) == 2, 30), "no new extrinsics"
+    assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2)
+    # cam2's labels stop within 30 sets of the bump (its longest gap: left out while it is
+    # re-estimated from 20 sets), and start again once it is
+    cam2 = set(rig.labels["cam2"])
+    named_at, back_at = _longest_gap(cam2, BUMP_AT, N_FRAMES)
+    assert BUMP_AT <= named_at < BUMP_AT + 30 and back_at - named_at >= 20
+    assert {back_at, back_at + 1} <= cam2 and len(cam2 & set(range(back_at, N_FRAMES))) >= 25
+    # measured 1-4 of the ~17 frames between the bump and cam2 being named: labels with the
+    # stale cam2 that the per-set check did not leave out (without it, every one)
+    stale = len(cam2 & set(range(BUMP_AT, named_at)))
+    assert stale <= 5, stale
+    # the others labelled every frame meanwhile
+    for name in ("cam0", "cam1", "cam3"):
+        assert set(range(named_at, back_at)) <= set(rig.labels[name]), name
+    # the new extrinsics (in camera 0's frame) hold cam2 within 0.2 deg of the rolled truth,
+    # the others as they were
+    published = [R for R, _ in conversions.pose_array_to_extrinsics(rig.extrinsics[-1])]
+    before = [R for R, _ in conversions.pose_array_to_extrinsics(rig.extrinsics[0])]
+    truth = rolled.R @ scene.cameras[0].R.T
+    assert rotation_angle_deg(published[BUMPED] @ truth.T) < 0.2
+    assert rotation_angle_deg(before[BUMPED] @ truth.T) == pytest.approx(8.0, abs=0.01)
+    for index in (0, 1, 3):
+        assert rotation_angle_deg(published[index] @ before[index].T) < 1e-6
+    # and the calibration file, and /diagnostics, say so
+    from epipose_core.cameras.calibration_files import load_calibration
+
+    saved = load_calibration(written)[BUMPED]
+    assert rotation_angle_deg(saved.R @ rolled.R.T) < 0.2
+    assert wait_for(lambda: rig.diagnostics and rig.diagnostics[-1].get("bumps/cam2") == "1")
+    assert rig.diagnostics[-1]["drift/state"] == "watching"
+    assert rig.diagnostics[-1]["bumps/cam0"] == "0"
