@@ -61,6 +61,7 @@ setup(
         "numpy>=1.24",
         "scipy>=1.10",
         "scikit-learn>=1.3",
+        "threadpoolctl>=3",  # also scikit-learn's; one BLAS thread in the calibration
         # mediapipe requires this one; one OpenCV package, since each of them writes cv2/
         "opencv-contrib-python>=4.8",
         "matplotlib>=3.7",

@@ -15,7 +15,7 @@ from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 from scipy.spatial.transform import Rotation
 
-from .rotations import skew_matrix
+from .rotations import right_jacobians, skew_matrix
 
 __all__ = ["BundleAdjustmentResult", "bundle_adjust"]
 
@@ -151,13 +151,13 @@ def bundle_adjust(
         blocks = []
         free = observed_slot >= 0
         if free.any():
-            right_jacobians = _right_jacobians(camera_params[:, :3])  # (free cameras, 3, 3)
+            jacobians_r = right_jacobians(camera_params[:, :3])  # (free cameras, 3, 3)
             rotation_free = rotations[observed_camera[free]]
             # d(R X)/d(omega) = -R [X]x J_r(omega), exact for the rotation-vector parameters.
             d_rotation = -(
                 rotation_free
                 @ skew_matrix(points[observed_point[free]])
-                @ right_jacobians[observed_slot[free]]
+                @ jacobians_r[observed_slot[free]]
             )
             camera_block = np.concatenate(
                 [d_projection[free] @ d_rotation, d_projection[free]], axis=2
@@ -237,17 +237,6 @@ def _jacobian_layout(
         rows.append(np.full(6, 2 * n_observations))
         columns.append(6 * camera_slot[scale_camera] + np.arange(6))
     return np.concatenate(rows), np.concatenate(columns)
-
-
-def _right_jacobians(rotation_vectors: np.ndarray) -> np.ndarray:
-    """(N, 3) rotation vectors -> (N, 3, 3) right Jacobians of SO(3)."""
-    angle = np.linalg.norm(rotation_vectors, axis=-1)[:, None, None]
-    skew = skew_matrix(rotation_vectors)
-    small = angle < 1e-8
-    safe = np.where(small, 1.0, angle)
-    first = np.where(small, 0.5, (1 - np.cos(safe)) / safe**2)
-    second = np.where(small, 1.0 / 6.0, (safe - np.sin(safe)) / safe**3)
-    return np.eye(3) - first * skew + second * skew @ skew
 
 
 def _scale_row(params, slot, scale_residual_of, step=1e-7):

@@ -22,6 +22,7 @@ from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
 
 from ..cameras.camera import Camera
+from .rotations import right_jacobians, skew_matrix
 
 __all__ = ["FocalAdjustment", "adjust_focal_lengths", "guessed_camera"]
 
@@ -142,11 +143,63 @@ def adjust_focal_lengths(
         gauge = _SCALE_WEIGHT * (np.linalg.norm(centre1 - centre0) - distance01)
         return np.append(reprojection, gauge)
 
-    sparsity = _sparsity(free, camera_of, point_of, len(point_index))
+    columns = np.full(free.shape, -1)  # each camera parameter's column, -1 where held
+    columns[free] = np.arange(n_free)
+    n_rows, n_columns = 2 * len(camera_of) + 1, n_free + 3 * len(point_index)
+    point_columns = n_free + 3 * point_of[:, None] + np.arange(3)  # (N, 3)
+
+    def jacobian(params):
+        cameras, points = unpack(params)
+        rotations = Rotation.from_rotvec(cameras[:, :3]).as_matrix()
+        rotation = rotations[camera_of]
+        in_camera = np.einsum("nij,nj->ni", rotation, points[point_of]) + cameras[camera_of, 3:6]
+        depth = np.maximum(in_camera[:, 2], 1e-6)
+        normalized = in_camera[:, :2] / depth[:, None]
+        squared = (normalized**2).sum(1)
+        k1, focal = cameras[camera_of, 7], np.exp(cameras[camera_of, 6])
+        scale = root_weight[:, 0] * focal
+        # d(normalized)/d(in_camera) (N, 2, 3) and d(distorted)/d(normalized) (N, 2, 2)
+        d_normalized = np.zeros((len(depth), 2, 3))
+        d_normalized[:, 0, 0] = d_normalized[:, 1, 1] = 1.0 / depth
+        d_normalized[:, :, 2] = -normalized / depth[:, None]
+        d_distorted = (1 + k1 * squared)[:, None, None] * np.eye(2) + 2 * k1[:, None, None] * (
+            normalized[:, :, None] * normalized[:, None, :]
+        )
+        d_camera = scale[:, None, None] * d_distorted @ d_normalized  # d r / d in_camera
+        blocks = {  # (N, 2, k) derivatives by the camera's parameter slots
+            0: d_camera @ (-rotation @ skew_matrix(points[point_of])
+                           @ right_jacobians(cameras[:, :3])[camera_of]),
+            3: d_camera,
+            6: (scale * (1 + k1 * squared))[:, None, None] * normalized[:, :, None],
+            7: (scale * squared)[:, None, None] * normalized[:, :, None],
+        }  # fmt: skip
+        rows, cols, values = [], [], []
+        row_pair = 2 * np.arange(len(camera_of))[:, None] + np.arange(2)  # (N, 2)
+        for first, block in blocks.items():
+            for offset in range(block.shape[2]):
+                column = columns[camera_of, first + offset]
+                held = column < 0
+                rows.append(row_pair[~held].ravel())
+                cols.append(np.repeat(column[~held], 2))
+                values.append(block[~held, :, offset].ravel())
+        point_block = d_camera @ rotation  # (N, 2, 3)
+        rows.append(np.repeat(row_pair, 3, axis=1).ravel())
+        cols.append(np.tile(point_columns, (1, 2)).ravel())
+        values.append(point_block.reshape(-1))
+        gauge_columns = columns[1, :6]
+        rows.append(np.full(6, n_rows - 1))
+        cols.append(gauge_columns)
+        values.append(_gauge_row(params, gauge_columns, lambda x: residuals(x)[-1]))
+        matrix = coo_matrix(
+            (np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(n_rows, n_columns),
+        )
+        return matrix.tocsr()
+
     start = np.concatenate([start_cameras.reshape(-1)[free_slots], points3d[point_index].ravel()])
     solution = least_squares(
-        residuals, start, jac_sparsity=sparsity, method="trf", loss="soft_l1",
-        f_scale=loss_scale_px, x_scale="jac", max_nfev=max_iterations, xtol=1e-10, ftol=1e-10,
+        residuals, start, jac=jacobian, method="trf", loss="soft_l1", f_scale=loss_scale_px,
+        x_scale="jac", tr_solver="lsmr", max_nfev=max_iterations, xtol=1e-10, ftol=1e-10,
     )  # fmt: skip
     cameras, points = unpack(solution.x)
     rotations = Rotation.from_rotvec(cameras[:, :3]).as_matrix()
@@ -161,29 +214,15 @@ def adjust_focal_lengths(
     return FocalAdjustment(refined, focal, std, cameras[:, 7], refined_points, residuals_px)
 
 
-def _sparsity(free: np.ndarray, camera_of: np.ndarray, point_of: np.ndarray, n_points: int):
-    """Which residual depends on which parameter: each observation's two rows on its camera's
-    free parameters and its point's three; the gauge row on camera 1's pose."""
-    columns = np.full(free.shape, -1)
-    columns[free] = np.arange(free.sum())
-    n_free = int(free.sum())
-    rows, cols = [], []
-    for camera in range(len(free)):
-        observations = np.flatnonzero(camera_of == camera)
-        own = columns[camera][columns[camera] >= 0]
-        for offset in (0, 1):
-            rows.append(np.repeat(2 * observations + offset, len(own)))
-            cols.append(np.tile(own, len(observations)))
-    for offset in (0, 1):
-        rows.append(np.repeat(2 * np.arange(len(camera_of)) + offset, 3))
-        cols.append((n_free + 3 * point_of[:, None] + np.arange(3)).ravel())
-    gauge = columns[1, :6]
-    rows.append(np.full(len(gauge), 2 * len(camera_of)))
-    cols.append(gauge)
-    row_index, column_index = np.concatenate(rows), np.concatenate(cols)
-    shape = (2 * len(camera_of) + 1, n_free + 3 * n_points)
-    ones = np.ones(len(row_index), dtype=np.int8)
-    return coo_matrix((ones, (row_index, column_index)), shape=shape).tocsr()
+def _gauge_row(params: np.ndarray, columns: np.ndarray, gauge, step: float = 1e-7):
+    """Forward differences of the one gauge residual over camera 1's pose ``columns``."""
+    base = gauge(params)
+    row = np.empty(len(columns))
+    for index, column in enumerate(columns):
+        moved = params.copy()
+        moved[column] += step
+        row[index] = (gauge(moved) - base) / step
+    return row
 
 
 def _focal_std(jacobian, n_free: int, free_slots: np.ndarray, focal: np.ndarray, residuals_px):

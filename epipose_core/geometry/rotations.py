@@ -12,6 +12,7 @@ __all__ = [
     "similarity_transform",
     "apply_similarity",
     "skew_matrix",
+    "right_jacobians",
 ]
 
 
@@ -95,3 +96,15 @@ def skew_matrix(vectors: np.ndarray) -> np.ndarray:
     skew[..., 1, 0], skew[..., 1, 2] = vectors[..., 2], -vectors[..., 0]
     skew[..., 2, 0], skew[..., 2, 1] = -vectors[..., 1], vectors[..., 0]
     return skew
+
+
+def right_jacobians(rotation_vectors: np.ndarray) -> np.ndarray:
+    """(N, 3) rotation vectors -> (N, 3, 3) right Jacobians of SO(3): with them
+    d(R(w) X)/dw = -R [X]x J_r(w), exactly, for rotation-vector parameters."""
+    angle = np.linalg.norm(rotation_vectors, axis=-1)[:, None, None]
+    skew = skew_matrix(rotation_vectors)
+    small = angle < 1e-8
+    safe = np.where(small, 1.0, angle)
+    first = np.where(small, 0.5, (1 - np.cos(safe)) / safe**2)
+    second = np.where(small, 1.0 / 6.0, (safe - np.sin(safe)) / safe**3)
+    return np.eye(3) - first * skew + second * skew @ skew

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, fields, replace
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..cameras.camera import Camera, as_cameras, undistort_views
 from ..skeleton import H36M_BONES, MIN_KEYPOINT_CONFIDENCE, height_scale
@@ -489,7 +490,21 @@ def calibrate(
         InputShapeError, InsufficientDataError, DegenerateGeometryError,
         DisconnectedCamerasError: each naming what is wrong with the input.
     """
-    settings = _options(options)
+    # One BLAS thread: the solvers' vector operations are small, and on a busy machine
+    # OpenBLAS's waiting threads made a calibration with focal lengths 6x slower (262 s
+    # against 43 s beside two other processes on two cores).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _calibrate(
+            points2d, intrinsics, confidence, names, known_extrinsics, baseline, bone_lengths,
+            person_height, estimate_focal, _options(options),
+        )  # fmt: skip
+
+
+def _calibrate(
+    points2d, intrinsics, confidence, names, known_extrinsics, baseline, bone_lengths,
+    person_height, estimate_focal, settings: CalibrationOptions,
+) -> CalibrationResult:  # fmt: skip
+    """:func:`calibrate`'s work, with its arguments checked by it."""
     cameras = as_cameras(intrinsics)
     points2d, weights = check_calibration_input(
         points2d, cameras, confidence, settings.min_confidence, names

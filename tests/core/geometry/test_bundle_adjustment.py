@@ -13,12 +13,8 @@ from helpers import (
 )
 from scipy.spatial.transform import Rotation
 
-from epipose_core.geometry.bundle_adjustment import (
-    BundleAdjustmentResult,
-    _right_jacobians,
-    bundle_adjust,
-)
-from epipose_core.geometry.rotations import skew_matrix
+from epipose_core.geometry.bundle_adjustment import BundleAdjustmentResult, bundle_adjust
+from epipose_core.geometry.rotations import right_jacobians, skew_matrix
 
 N_CAMERAS, N_POINTS = 4, 150
 
@@ -91,7 +87,7 @@ def test_rotation_derivative_of_the_jacobian_matches_finite_differences(angle_sc
     points = rng.normal(size=(6, 3))
     rotations = Rotation.from_rotvec(rotvecs).as_matrix()
     analytic = -np.einsum(
-        "nij,njk,nkl->nil", rotations, skew_matrix(points), _right_jacobians(rotvecs)
+        "nij,njk,nkl->nil", rotations, skew_matrix(points), right_jacobians(rotvecs)
     )
     step = 1e-6
     numeric = np.empty_like(analytic)
@@ -105,7 +101,7 @@ def test_rotation_derivative_of_the_jacobian_matches_finite_differences(angle_sc
 
 
 def test_right_jacobian_is_identity_at_zero():
-    np.testing.assert_allclose(_right_jacobians(np.zeros((1, 3)))[0], np.eye(3), atol=1e-15)
+    np.testing.assert_allclose(right_jacobians(np.zeros((1, 3)))[0], np.eye(3), atol=1e-15)
 
 
 # --- smoke and shapes ----------------------------------------------------------------------
