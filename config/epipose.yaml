@@ -54,7 +54,7 @@ calibration:
     drift_min_error_px: 5.0     # ...and over this
     drift_patience: 3           # sets departed before the camera is named and left out
     drop_departed_views: true   # leave out of one set a view departed in that set alone
-    resection_sets: 20          # sets of the named camera's detections it is re-estimated from
+    resection_sets: 30          # sets of the named camera's detections it is re-estimated from
     resection_threshold_px: 8.0 # a detection this close to the re-estimate agrees with it
     resection_min_inliers: 0.6  # share of its detections that must agree, else refused
     resection_max_error_px: 4.0 # median error of those that agree, else refused

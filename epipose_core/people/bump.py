@@ -80,16 +80,24 @@ class BumpWatch:
         self, cameras: list[Camera], points2d: np.ndarray, confidence: np.ndarray
     ) -> np.ndarray:
         """(C,) each camera's leave-one-out error (pixels) over one set's people, from
-        (C, P, J, 2) pixels and (C, P, J) confidences as the labeler stacked them; NaN where
-        a camera sees no joint two others see."""
+        (C, P, J, 2) pixels and (C, P, J) confidences as the labeler stacked them; with four
+        cameras or more seeing it, the others' errors are taken without the worst camera; NaN
+        where a camera sees no joint two others see."""
         n_cameras = points2d.shape[0]
         weights = np.where(confidence >= self.min_confidence, confidence, 0.0)
-        errors = leave_one_out_errors(
-            cameras,
-            points2d.reshape(n_cameras, -1, 2),
-            weights.reshape(n_cameras, -1),
-            threshold_px=self.rig.resection_threshold_px,
-        )
+        flat, weights = points2d.reshape(n_cameras, -1, 2), weights.reshape(n_cameras, -1)
+        threshold = self.rig.resection_threshold_px
+        errors = leave_one_out_errors(cameras, flat, weights, threshold_px=threshold)
+        if np.isfinite(errors).sum() >= 4:
+            # The others' errors again without the worst camera: a bumped camera takes part
+            # in every other camera's leave-one-out triangulation and raises its error too
+            # (synthetic: a camera facing the rolled one went from 1.9 to 9.5 px, as high as
+            # the rolled one's, and the monitor named neither for 48 sets).
+            worst = int(np.nanargmax(errors))
+            without, kept = flat.copy(), weights.copy()
+            without[worst], kept[worst] = np.nan, 0.0
+            others = leave_one_out_errors(cameras, without, kept, threshold_px=threshold)
+            errors = np.where(np.arange(n_cameras) == worst, errors, others)
         self.last_errors = errors
         return errors
 
@@ -166,7 +174,9 @@ class BumpWatch:
         self.bumps[index] += 1
         self.suspended = None
         self._pairs.clear()
-        self.monitor.reset(index)
+        # every camera's window: the others' errors were made with the stale camera
+        for other in range(self.monitor.n_cameras):
+            self.monitor.reset(other)
         return BumpEvent(index, "re-estimated", found)
 
     def _refuse(self, index: int, found: Resection | None, reason: str) -> BumpEvent:

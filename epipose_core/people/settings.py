@@ -93,7 +93,7 @@ class RigSettings:
         "but not yet named",
     )
     resection_sets: int = setting(
-        20, "sets of a named camera's detections with the others' labels it is re-estimated "
+        30, "sets of a named camera's detections with the others' labels it is re-estimated "
         "from", minimum=1,
     )  # fmt: skip
     resection_threshold_px: float = setting(

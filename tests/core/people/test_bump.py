@@ -82,8 +82,8 @@ def test_a_rolled_camera_is_named_left_out_re_estimated_and_installed(scene):
     (named_at, _, named), (installed_at, _, installed) = happened
     assert named == installed == BUMPED
     assert BUMP_AT <= named_at < BUMP_AT + 30
-    # resection_sets (20) sets of its detections with the other cameras' labels
-    assert installed_at - named_at == 20
+    # resection_sets (30) sets of its detections with the other cameras' labels
+    assert installed_at - named_at == 30
     # while it is out, the others' labels go on, none to it
     for labelled in found[named_at:installed_at]:
         assert BUMPED not in labelled.stamps and len(labelled.people) == 1

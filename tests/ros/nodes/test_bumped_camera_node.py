@@ -25,7 +25,7 @@ from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS
 NAMES = ["cam0", "cam1", "cam2", "cam3"]
 BUMPED = 2
 BUMP_AT = 40  # frames before camera 2 is rolled
-N_FRAMES = 110
+N_FRAMES = 130
 STAMP0 = 1_800_000_000_000_000_000
 PERIOD = 33_333_333
 
@@ -129,10 +129,10 @@ def test_a_rolled_camera_is_named_re_estimated_and_published_while_the_others_la
     assert wait_for(lambda: len(rig.extrinsics) == 2, 30), "no new extrinsics"
     assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2)
     # cam2's labels stop within 30 sets of the bump (its longest gap: left out while it is
-    # re-estimated from 20 sets), and start again once it is
+    # re-estimated from 30 sets), and start again once it is
     cam2 = set(rig.labels["cam2"])
     named_at, back_at = _longest_gap(cam2, BUMP_AT, N_FRAMES)
-    assert BUMP_AT <= named_at < BUMP_AT + 30 and back_at - named_at >= 20
+    assert BUMP_AT <= named_at < BUMP_AT + 30 and back_at - named_at >= 30
     assert {back_at, back_at + 1} <= cam2 and len(cam2 & set(range(back_at, N_FRAMES))) >= 25
     # measured 1-4 of the ~17 frames between the bump and cam2 being named: labels with the
     # stale cam2 that the per-set check did not leave out (without it, every one)
