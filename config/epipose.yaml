@@ -50,14 +50,14 @@ calibration:
     association_px: 20.0        # one person's detections lie this close to each other's epipolar lines
     watch_cameras: true         # once calibrated, re-estimate alone a camera that departs (bumped)
     drift_window: 30            # labelled sets each camera's leave-one-out error is judged over
-    drift_ratio: 3.0            # departed: this many times the other cameras' error...
+    drift_ratio: 2.0            # departed: this many times the other cameras' error...
     drift_min_error_px: 5.0     # ...and over this
     drift_patience: 3           # sets departed before the camera is named and left out
     drop_departed_views: true   # leave out of one set a view departed in that set alone
     resection_sets: 30          # sets of the named camera's detections it is re-estimated from
-    resection_threshold_px: 8.0 # a detection this close to the re-estimate agrees with it
-    resection_min_inliers: 0.6  # share of its detections that must agree, else refused
-    resection_max_error_px: 4.0 # median error of those that agree, else refused
+    resection_threshold_px: 20.0 # a detection this close to the re-estimate agrees with it
+    resection_min_inliers: 0.5  # share of its detections that must agree, else refused
+    resection_max_error_px: 10.0 # median error of those that agree, else refused
     diagnostics_period_s: 1.0
 trainer:
   ros__parameters:

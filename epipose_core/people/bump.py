@@ -86,8 +86,7 @@ class BumpWatch:
         n_cameras = points2d.shape[0]
         weights = np.where(confidence >= self.min_confidence, confidence, 0.0)
         flat, weights = points2d.reshape(n_cameras, -1, 2), weights.reshape(n_cameras, -1)
-        threshold = self.rig.resection_threshold_px
-        errors = leave_one_out_errors(cameras, flat, weights, threshold_px=threshold)
+        errors = leave_one_out_errors(cameras, flat, weights)
         if np.isfinite(errors).sum() >= 4:
             # The others' errors again without the worst camera: a bumped camera takes part
             # in every other camera's leave-one-out triangulation and raises its error too
@@ -96,7 +95,7 @@ class BumpWatch:
             worst = int(np.nanargmax(errors))
             without, kept = flat.copy(), weights.copy()
             without[worst], kept[worst] = np.nan, 0.0
-            others = leave_one_out_errors(cameras, without, kept, threshold_px=threshold)
+            others = leave_one_out_errors(cameras, without, kept)
             errors = np.where(np.arange(n_cameras) == worst, errors, others)
         self.last_errors = errors
         return errors

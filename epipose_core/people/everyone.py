@@ -263,10 +263,11 @@ class PeopleLabeler:
                 points[camera, person] = views[camera][0][row, :N_H36M]
                 confidence[camera, person] = views[camera][1][row, :N_H36M]
         labels = label_frames(self.cameras, points, confidence, self.options) if groups else []
+        judged = points, confidence
         if groups and self._views_disagree(points, confidence, labels):
-            points, confidence = self._agreed(points, confidence)
+            points, confidence, judged = self._agreed(points, confidence)
             labels = label_frames(self.cameras, points, confidence, self.options)
-        left_out = leave_out(points, confidence) if groups and leave_out else None
+        left_out = leave_out(*judged) if groups and leave_out else None
         if left_out is not None:
             confidence[left_out] = 0.0
             points[left_out] = np.nan
@@ -298,9 +299,15 @@ class PeopleLabeler:
         off = parts_off(self.cameras, masked, seen, triangulated, self.options.max_reprojection_px)
         return bool(off.any())
 
-    def _agreed(self, points: np.ndarray, confidence: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _agreed(
+        self, points: np.ndarray, confidence: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
         """(C, P, J, 2) points and (C, P, J) confidences with left and right made to agree
-        across the views and the parts no other view confirms dropped; counted per camera."""
+        across the views and the parts no other view confirms dropped; counted per camera.
+        Also the points and confidences before the parts were dropped, which a bumped camera
+        is judged by: its parts that disagree are most of its error (real footage: a view
+        36 px off by leave-one-out kept 19 px after the drop), while a swap of left and right
+        is no sign of a bump."""
         repair = repair_left_right(
             self.cameras, points, confidence,
             min_confidence=self.options.min_confidence,
@@ -314,4 +321,4 @@ class PeopleLabeler:
             triangulated=repair.triangulated,
         )  # fmt: skip
         self.unconfirmed_parts += parts.drops_per_camera()
-        return repair.points2d, parts.confidence
+        return repair.points2d, parts.confidence, (repair.points2d, repair.confidence)

@@ -78,7 +78,7 @@ class RigSettings:
     )
     drift_window: int = setting(30, "labelled sets each camera's error is judged over", minimum=3)
     drift_ratio: float = setting(
-        3.0, "a camera departs when its error is this many times the others'", minimum=1.0
+        2.0, "a camera departs when its error is this many times the others'", minimum=1.0
     )
     drift_min_error_px: float = setting(
         5.0, "an error at or below this (pixels) never departs", minimum=0.0
@@ -97,15 +97,15 @@ class RigSettings:
         "from", minimum=1,
     )  # fmt: skip
     resection_threshold_px: float = setting(
-        8.0, "a detection within this (pixels) of the re-estimated camera's projection agrees",
+        20.0, "a detection within this (pixels) of the re-estimated camera's projection agrees",
         minimum=0.1,
     )  # fmt: skip
     resection_min_inliers: float = setting(
-        0.6, "share of the detections that must agree with a re-estimate", minimum=0.0,
+        0.5, "share of the detections that must agree with a re-estimate", minimum=0.0,
         maximum=1.0,
     )  # fmt: skip
     resection_max_error_px: float = setting(
-        4.0, "a re-estimate whose agreeing detections' median error (pixels) is larger is "
+        10.0, "a re-estimate whose agreeing detections' median error (pixels) is larger is "
         "refused", minimum=0.1,
     )  # fmt: skip
 

@@ -4,7 +4,8 @@ Each ``<cam>/pose2d`` goes to an :class:`epipose_core.people.session.RigSession`
 clock offsets, self-calibration in a worker thread, backlog, labels, the floor, the watch for a
 bumped camera), and :class:`.rig_outputs.RigOutputs` publishes what comes out:
 ``epipose/extrinsics``, the camera frames on ``/tf_static`` (under ``rig_frame``: z up on the
-floor once found), ``calibration_file`` and ``<cam>/pose3d_label``. Topics, services and parameters: docs/ros.md.
+floor once found), ``calibration_file`` and ``<cam>/pose3d_label``. Topics, services and
+parameters: docs/ros.md.
 """
 
 from __future__ import annotations
