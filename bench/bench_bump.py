@@ -40,7 +40,7 @@ from epipose_core.geometry import relative_rotation_errors_deg, rotation_angle_d
 from epipose_core.people.one_person import LabelingOptions  # noqa: E402
 from epipose_core.people.session import RigSession, SetLabels  # noqa: E402
 from epipose_core.people.settings import RigSettings  # noqa: E402
-from epipose_core.synthetic import make_scene, observe  # noqa: E402
+from epipose_core.synthetic import make_scene, observe, rolled  # noqa: E402
 
 ROLL_DEG = 8.0
 BUMPED = 2  # cam2 of the synthetic rig, cam02 (index 1) of the demo's is BUMPED_REAL
@@ -50,15 +50,6 @@ N_SETS = 200
 PERIOD_NS = 33_333_333
 EPIPOSE = ROOT / ".venv" / "bin" / "epipose"
 WORK = CACHE / "bump"
-
-
-def roll(camera: Camera, degrees: float) -> Camera:
-    """The camera turned about its optical axis, its centre kept: R' = Rz R, t' = Rz t."""
-    angle = np.radians(degrees)
-    about_z = np.array(
-        [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
-    )
-    return camera.with_pose(about_z @ camera.R, about_z @ camera.t)
 
 
 # --- (a) synthetic ---------------------------------------------------------------------------
@@ -82,9 +73,9 @@ def synthetic(seed: int, drop_departed_views: bool = True) -> dict[str, float]:
     """One scene: sets to the naming, the re-estimate's errors, stale labels before it."""
     scene = make_scene(n_cameras=4, n_frames=N_SETS, noise_px=1.0, seed=seed)
     names = [f"cam{index}" for index in range(4)]
-    rolled = roll(scene.cameras[BUMPED], ROLL_DEG)
+    bumped = rolled(scene.cameras[BUMPED], ROLL_DEG)
     points2d, confidence = scene.points2d.copy(), scene.confidence.copy()
-    later, weights, _ = observe([rolled], scene.points3d[BUMP_AT:], 1.0, seed=seed + 100)
+    later, weights, _ = observe([bumped], scene.points3d[BUMP_AT:], 1.0, seed=seed + 100)
     points2d[BUMPED, BUMP_AT:], confidence[BUMPED, BUMP_AT:] = later[0], weights[0]
     started = time.perf_counter()
     found = _through_session(scene.cameras, points2d, confidence, names,
@@ -105,8 +96,8 @@ def synthetic(seed: int, drop_departed_views: bool = True) -> dict[str, float]:
         installed_at, event = events["re-estimated"]
         new = event.resection.camera
         row["installed_after"] = installed_at - BUMP_AT
-        row["rotation_error_deg"] = rotation_angle_deg(new.R @ rolled.R.T)
-        row["centre_error_mm"] = 1e3 * np.linalg.norm(new.center - rolled.center)
+        row["rotation_error_deg"] = rotation_angle_deg(new.R @ bumped.R.T)
+        row["centre_error_mm"] = 1e3 * np.linalg.norm(new.center - bumped.center)
         row["inliers"] = event.resection.n_inliers / event.resection.n_points
     return row
 
@@ -149,7 +140,7 @@ def roll_sign(camera: Camera, turn: np.ndarray) -> tuple[float, dict[float, floa
     turned = pixels @ turn[:, :2].T + turn[:, 2]
     errors = {
         sign * ROLL_DEG: float(np.median(np.linalg.norm(
-            roll(camera, sign * ROLL_DEG).project(world) - turned, axis=1)))
+            rolled(camera, sign * ROLL_DEG).project(world) - turned, axis=1)))
         for sign in (1.0, -1.0)
     }  # fmt: skip
     return min(errors, key=lambda k: errors[k]), errors
@@ -213,7 +204,7 @@ def score_real(out: Path, calibration: list[Camera], sign: float, pass_start_ns:
                   for m in reader.messages(topics=["/epipose/extrinsics"])]  # fmt: skip
     by_name = {camera.name: camera for camera in calibration}
     order = run.cameras
-    bumped = [roll(c, sign) if c.name == BUMPED_REAL else c for c in
+    bumped = [rolled(c, sign) if c.name == BUMPED_REAL else c for c in
               (by_name[name] for name in order)]  # fmt: skip
     unbumped = [by_name[name] for name in order]
 

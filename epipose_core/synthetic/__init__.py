@@ -12,7 +12,7 @@ from .body import BODY_PART_COLOURS
 from .crowd import crossing_paths, walking_people
 from .motion import walking_person
 from .rendering import render_people_view, render_person_view, render_room, render_views
-from .rig import cameras_at, look_at, ring_of_cameras
+from .rig import cameras_at, look_at, ring_of_cameras, rolled
 from .room import Room
 from .scene import SyntheticScene, make_scene, observe
 
@@ -30,6 +30,7 @@ __all__ = [
     "render_room",
     "render_views",
     "ring_of_cameras",
+    "rolled",
     "walking_people",
     "walking_person",
 ]

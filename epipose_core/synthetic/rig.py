@@ -6,7 +6,7 @@ import numpy as np
 
 from ..cameras.camera import Camera
 
-__all__ = ["cameras_at", "look_at", "ring_of_cameras"]
+__all__ = ["cameras_at", "look_at", "ring_of_cameras", "rolled"]
 
 
 def look_at(position, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
@@ -71,3 +71,13 @@ def ring_of_cameras(
     )
     positions += rng.normal(scale=jitter, size=positions.shape)
     return cameras_at(positions, target=target, **camera_options)
+
+
+def rolled(camera: Camera, degrees: float) -> Camera:
+    """``camera`` turned by ``degrees`` about its optical axis, its centre kept (a bumped
+    camera): R' = Rz R, t' = Rz t."""
+    angle = np.radians(degrees)
+    about_z = np.array(
+        [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
+    )
+    return camera.with_pose(about_z @ camera.R, about_z @ camera.t)

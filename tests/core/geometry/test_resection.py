@@ -9,20 +9,11 @@ from helpers import rotation_error_deg
 from epipose_core.cameras.camera import Camera
 from epipose_core.geometry import InputShapeError, InsufficientDataError, triangulate
 from epipose_core.geometry.resection import Resection, resect_camera
-from epipose_core.synthetic import make_scene, observe
+from epipose_core.synthetic import make_scene, observe, rolled
 
 BUMPED = 2
 OTHERS = [0, 1, 3]
 ROLL_DEG = 8.0
-
-
-def roll(camera: Camera, degrees: float) -> Camera:
-    """The camera turned about its optical axis, its centre kept: R' = Rz R, t' = Rz t."""
-    angle = np.radians(degrees)
-    about_z = np.array(
-        [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
-    )
-    return camera.with_pose(about_z @ camera.R, about_z @ camera.t)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +31,7 @@ def by_the_others(scene) -> np.ndarray:
 @pytest.fixture(scope="module")
 def bumped(scene) -> tuple[Camera, np.ndarray, np.ndarray]:
     """The bumped camera's true pose and its (F, J, 2) detections, (F, J) confidences."""
-    camera = roll(scene.cameras[BUMPED], ROLL_DEG)
+    camera = rolled(scene.cameras[BUMPED], ROLL_DEG)
     points2d, confidence, _ = observe([camera], scene.points3d, noise_px=1.0, seed=7)
     return camera, points2d[0], confidence[0]
 
@@ -80,7 +71,7 @@ def test_gross_outliers_and_a_far_starting_pose_do_not_mislead_it(scene, by_the_
     points2d[wrong] = rng.random((int(wrong.sum()), 2)) * [640, 480]
     # the installed pose only measures the change: a camera knocked 40 degrees and half a
     # metre away is found from scratch all the same
-    knocked = roll(scene.cameras[BUMPED], -40.0)
+    knocked = rolled(scene.cameras[BUMPED], -40.0)
     knocked = knocked.with_pose(knocked.R, knocked.t + [0.5, 0.0, 0.0])
     result = resect_camera(knocked, by_the_others, points2d, confidence)
     assert rotation_error_deg(result.camera.R, truth.R) < 0.2

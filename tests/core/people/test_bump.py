@@ -6,27 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from epipose_core.cameras.camera import Camera
 from epipose_core.geometry import rotation_angle_deg
 from epipose_core.people.one_person import LabelingOptions
 from epipose_core.people.session import RigSession, SetLabels
 from epipose_core.people.settings import RigSettings
-from epipose_core.synthetic import make_scene, observe
+from epipose_core.synthetic import make_scene, observe, rolled
 
 NAMES = ["cam0", "cam1", "cam2", "cam3"]
 BUMPED = 2
 BUMP_AT = 60  # sets before the bump
 N_SETS = 160
 PERIOD = 33_333_333
-
-
-def roll(camera: Camera, degrees: float) -> Camera:
-    """The camera turned about its optical axis, its centre kept: R' = Rz R, t' = Rz t."""
-    angle = np.radians(degrees)
-    about_z = np.array(
-        [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
-    )
-    return camera.with_pose(about_z @ camera.R, about_z @ camera.t)
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +27,8 @@ def scene():
 def bumped_detections(scene, degrees: float = 8.0) -> tuple[np.ndarray, np.ndarray]:
     """(C, F, J, 2), (C, F, J): camera 2's detections from BUMP_AT on by the rolled camera."""
     points2d, confidence = scene.points2d.copy(), scene.confidence.copy()
-    rolled = [roll(scene.cameras[BUMPED], degrees)]
-    later, weights, _ = observe(rolled, scene.points3d[BUMP_AT:], 1.0, seed=7)
+    bumped = [rolled(scene.cameras[BUMPED], degrees)]
+    later, weights, _ = observe(bumped, scene.points3d[BUMP_AT:], 1.0, seed=7)
     points2d[BUMPED, BUMP_AT:], confidence[BUMPED, BUMP_AT:] = later[0], weights[0]
     return points2d, confidence
 
@@ -89,7 +79,7 @@ def test_a_rolled_camera_is_named_left_out_re_estimated_and_installed(scene):
         assert BUMPED not in labelled.stamps and len(labelled.people) == 1
         assert all(BUMPED not in person.detections for person in labelled.people)
     # it comes back re-estimated, within 0.2 deg of the rolled truth
-    truth = roll(scene.cameras[BUMPED], 8.0)
+    truth = rolled(scene.cameras[BUMPED], 8.0)
     new = session.calibrated[BUMPED]
     assert rotation_angle_deg(new.R @ truth.R.T) < 0.2
     assert np.linalg.norm(new.center - truth.center) < 0.02

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from epipose_core.cameras.camera import Camera
 from epipose_core.geometry import InputShapeError, triangulate
 from epipose_core.people.drift import (
     DriftMonitor,
@@ -13,20 +12,11 @@ from epipose_core.people.drift import (
     leave_one_out_errors,
 )
 from epipose_core.shapes import ShapeError
-from epipose_core.synthetic import make_scene, observe
+from epipose_core.synthetic import make_scene, observe, rolled
 
 BUMPED = 2
 BUMP_AT = 100  # sets before the bump
 N_SETS = 300
-
-
-def roll(camera: Camera, degrees: float) -> Camera:
-    """The camera turned about its optical axis, its centre kept: R' = Rz R, t' = Rz t."""
-    angle = np.radians(degrees)
-    about_z = np.array(
-        [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
-    )
-    return camera.with_pose(about_z @ camera.R, about_z @ camera.t)
 
 
 def errors_of(cameras, points2d: np.ndarray, confidence: np.ndarray) -> np.ndarray:
@@ -60,7 +50,7 @@ def clean_errors(scene) -> np.ndarray:
 def bumped_sets(scene) -> tuple[np.ndarray, np.ndarray]:
     """(C, F, J, 2) detections, (C, F, J) confidences from BUMP_AT on, camera 2 rolled 8 deg."""
     later = scene.points3d[BUMP_AT : BUMP_AT + 100]
-    detections, confidence, _ = observe([roll(scene.cameras[BUMPED], 8.0)], later, 1.0, seed=7)
+    detections, confidence, _ = observe([rolled(scene.cameras[BUMPED], 8.0)], later, 1.0, seed=7)
     points2d = scene.points2d[:, BUMP_AT : BUMP_AT + 100].copy()
     weights = scene.confidence[:, BUMP_AT : BUMP_AT + 100].copy()
     points2d[BUMPED], weights[BUMPED] = detections[0], confidence[0]

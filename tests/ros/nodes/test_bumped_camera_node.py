@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
@@ -17,7 +16,7 @@ from sensor_msgs.msg import CameraInfo, PointCloud2
 from epipose_core.cameras.calibration_files import save_calibration
 from epipose_core.cameras.camera import Camera
 from epipose_core.geometry import rotation_angle_deg
-from epipose_core.synthetic import make_scene, observe
+from epipose_core.synthetic import make_scene, observe, rolled
 from epipose_ros import conversions
 from epipose_ros.nodes.calibration import CalibrationNode
 from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS
@@ -28,15 +27,6 @@ BUMP_AT = 40  # frames before camera 2 is rolled
 N_FRAMES = 130
 STAMP0 = 1_800_000_000_000_000_000
 PERIOD = 33_333_333
-
-
-def roll(camera: Camera, degrees: float) -> Camera:
-    """The camera turned about its optical axis, its centre kept: R' = Rz R, t' = Rz t."""
-    angle = np.radians(degrees)
-    about_z = np.array(
-        [[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0], [0, 0, 1]]
-    )
-    return camera.with_pose(about_z @ camera.R, about_z @ camera.t)
 
 
 @pytest.fixture
@@ -104,9 +94,9 @@ def _longest_gap(labelled: set[int], first: int, end: int) -> tuple[int, int]:
 
 def test_a_rolled_camera_is_named_re_estimated_and_published_while_the_others_label(ros, tmp_path):
     scene = make_scene(n_cameras=4, n_frames=N_FRAMES, noise_px=1.0)
-    rolled = roll(scene.cameras[BUMPED], 8.0)
+    bumped = rolled(scene.cameras[BUMPED], 8.0)
     points2d, confidence = scene.points2d.copy(), scene.confidence.copy()
-    later, weights, _ = observe([rolled], scene.points3d[BUMP_AT:], 1.0, seed=7)
+    later, weights, _ = observe([bumped], scene.points3d[BUMP_AT:], 1.0, seed=7)
     points2d[BUMPED, BUMP_AT:], confidence[BUMPED, BUMP_AT:] = later[0], weights[0]
     known, written = tmp_path / "known.json", tmp_path / "rig.json"
     save_calibration(known, list(scene.cameras))
@@ -145,7 +135,7 @@ def test_a_rolled_camera_is_named_re_estimated_and_published_while_the_others_la
     # the others as they were
     published = [R for R, _ in conversions.pose_array_to_extrinsics(rig.extrinsics[-1])]
     before = [R for R, _ in conversions.pose_array_to_extrinsics(rig.extrinsics[0])]
-    truth = rolled.R @ scene.cameras[0].R.T
+    truth = bumped.R @ scene.cameras[0].R.T
     assert rotation_angle_deg(published[BUMPED] @ truth.T) < 0.2
     assert rotation_angle_deg(before[BUMPED] @ truth.T) == pytest.approx(8.0, abs=0.01)
     for index in (0, 1, 3):
@@ -154,7 +144,7 @@ def test_a_rolled_camera_is_named_re_estimated_and_published_while_the_others_la
     from epipose_core.cameras.calibration_files import load_calibration
 
     saved = load_calibration(written)[BUMPED]
-    assert rotation_angle_deg(saved.R @ rolled.R.T) < 0.2
+    assert rotation_angle_deg(saved.R @ bumped.R.T) < 0.2
     assert wait_for(lambda: rig.diagnostics and rig.diagnostics[-1].get("bumps/cam2") == "1")
     assert rig.diagnostics[-1]["drift/state"] == "watching"
     assert rig.diagnostics[-1]["bumps/cam0"] == "0"
