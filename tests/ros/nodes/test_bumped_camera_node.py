@@ -69,9 +69,11 @@ class _Rig:
             if name.endswith("epipose/calibration"):
                 self.diagnostics.append(values)
 
-    def publish(self, cameras: list[Camera], points2d, confidence, frame: int) -> None:
+    def publish(self, cameras: list[Camera], points2d, confidence, frame: int, silent=()) -> None:
         header = conversions.header(STAMP0 + frame * PERIOD, "")
         for index, name in enumerate(NAMES):
+            if index in silent:
+                continue
             header.frame_id = f"{name}_optical_frame"
             self.infos[name].publish(conversions.camera_to_camera_info(cameras[index], header))
             self.poses[name].publish(
@@ -148,3 +150,48 @@ def test_a_rolled_camera_is_named_re_estimated_and_published_while_the_others_la
     assert wait_for(lambda: rig.diagnostics and rig.diagnostics[-1].get("bumps/cam2") == "1")
     assert rig.diagnostics[-1]["drift/state"] == "watching"
     assert rig.diagnostics[-1]["bumps/cam0"] == "0"
+
+
+@pytest.mark.parametrize("turned_deg", [0.0, 8.0])
+def test_a_camera_that_falls_silent_comes_back_and_is_re_estimated_if_it_moved(
+    ros, tmp_path, turned_deg
+):
+    """cam2 stops for 40 frames (the others label on), then comes back as it was, or rolled
+    8 deg (moved while it was off): labelled again at once, or named and re-estimated."""
+    silent, back = range(30, 70), 70
+    scene = make_scene(n_cameras=4, n_frames=N_FRAMES, noise_px=1.0, seed=3)
+    moved = rolled(scene.cameras[BUMPED], turned_deg)
+    points2d, confidence = scene.points2d.copy(), scene.confidence.copy()
+    later, weights, _ = observe([moved], scene.points3d[back:], 1.0, seed=7)
+    points2d[BUMPED, back:], confidence[BUMPED, back:] = later[0], weights[0]
+    known = tmp_path / "known.json"
+    save_calibration(known, list(scene.cameras))
+    overrides = [
+        Parameter("cameras", value=NAMES),
+        Parameter("extrinsics_file", value=str(known)),
+        Parameter("publish_markers", value=False),
+        Parameter("diagnostics_period_s", value=0.2),
+    ]
+    node = ros.add(CalibrationNode(context=ros.context, parameter_overrides=overrides))
+    rig = _Rig(ros)
+    assert wait_for(lambda: all(p.get_subscription_count() for p in rig.poses.values()))
+    assert wait_for(lambda: len(rig.extrinsics) == 1)
+    for frame in range(N_FRAMES):
+        off = (BUMPED,) if frame in silent else ()
+        rig.publish(scene.cameras, points2d, confidence, frame, silent=off)
+        time.sleep(0.01)
+    node.finish()
+    assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2)
+    assert set(silent) <= set(rig.labels["cam1"])  # the others labelled on without it
+    cam2 = set(rig.labels["cam2"])
+    assert not cam2 & set(silent)
+    assert wait_for(lambda: rig.diagnostics and "bumps/cam2" in rig.diagnostics[-1])
+    if turned_deg == 0:  # as it was: labelled again from its first frame back, nobody named
+        assert len(cam2 & set(range(back, N_FRAMES))) >= N_FRAMES - back - 2
+        assert rig.diagnostics[-1]["bumps/cam2"] == "0" and len(rig.extrinsics) == 1
+        return
+    assert wait_for(lambda: len(rig.extrinsics) == 2, 30), "the moved camera was not re-estimated"
+    published = [R for R, _ in conversions.pose_array_to_extrinsics(rig.extrinsics[-1])]
+    truth = moved.R @ scene.cameras[0].R.T
+    assert rotation_angle_deg(published[BUMPED] @ truth.T) < 0.2
+    assert rig.diagnostics[-1]["bumps/cam2"] == "1"
