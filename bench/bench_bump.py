@@ -50,6 +50,7 @@ N_SETS = 200
 PERIOD_NS = 33_333_333
 EPIPOSE = ROOT / ".venv" / "bin" / "epipose"
 WORK = CACHE / "bump"
+FIRST_PASS_FRAMES = 90  # of Demo_SinglePerson's 100, as a single pass of it calibrates
 
 
 # --- (a) synthetic ---------------------------------------------------------------------------
@@ -259,8 +260,14 @@ def report_real(rerun: bool) -> None:
           "the other way)")  # fmt: skip
     if rerun or not out.exists():
         started = time.perf_counter()
+        # The pipeline fits min_frames to 90 % of the bag (180 here), which would calibrate
+        # from both passes, the bumped one included: the rig calibrates from the first.
+        params = WORK / "first_pass.yaml"
+        params.write_text(
+            f"calibration:\n  ros__parameters:\n    min_frames: {FIRST_PASS_FRAMES}\n"
+        )
         command = [str(EPIPOSE), "pipeline", str(bag), "--out", str(out),
-                   "--detector", "mediapipe", "--no-learn"]  # fmt: skip
+                   "--detector", "mediapipe", "--no-learn", "--params", str(params)]  # fmt: skip
         run = subprocess.run(command, capture_output=True, text=True)
         (WORK / "pipeline.log").write_text(run.stdout + run.stderr)
         if run.returncode != 0:

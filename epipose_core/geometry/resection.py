@@ -28,6 +28,11 @@ LOSS_SCALE_PX = 2.0
 # Rounds of (select the points within the threshold, refit): the first selection comes from
 # RANSAC's pose, fitted to a minimal sample's consensus; the refit pose selects better.
 _REFINEMENT_ROUNDS = 2
+# A bumped camera mostly turns on its mount. The pose turned about the old centre is kept when
+# it reprojects the inliers within this share of the free pose's median error: from 30 sets of
+# one person with a detector's 6 px the free pose moved the centre of a camera that only
+# turned 26 cm (Demo_SinglePerson, bench_bump).
+CENTRE_TOLERANCE = 0.1
 
 
 @dataclass(frozen=True)
@@ -44,6 +49,8 @@ class Resection:
         translation_change_m: how far the camera centre moved, in the world's units (metres for
             a rig with a metric scale).
         inliers: (*,) True where a correspondence is an inlier, in the input's leading shape.
+        kept_centre: the camera turned about its old centre (the free pose explained the
+            inliers no better than ``CENTRE_TOLERANCE``).
     """
 
     camera: Camera
@@ -53,6 +60,7 @@ class Resection:
     rotation_change_deg: float
     translation_change_m: float
     inliers: np.ndarray
+    kept_centre: bool = False
 
 
 def resect_camera(
@@ -133,6 +141,18 @@ def resect_camera(
         )
     errors = _errors_px(rotation, translation, world, observed, focal)
     within = errors <= threshold_px
+    kept_centre = False
+    if within.sum() >= min_points:
+        turned = _refine_rotation(
+            rotation, camera.center, world[within], observed[within], weights[within], focal
+        )
+        in_place = -turned @ camera.center
+        turned_errors = _errors_px(turned, in_place, world, observed, focal)
+        free_median = np.median(errors[within])
+        if np.median(turned_errors[within]) <= (1 + CENTRE_TOLERANCE) * free_median:
+            rotation, translation, kept_centre = turned, in_place, True
+            errors = turned_errors
+            within = errors <= threshold_px
     if within.sum() < min_points:
         raise InsufficientDataError(
             f"{name}: {int(within.sum())} of {n_points} correspondences reproject within "
@@ -149,6 +169,7 @@ def resect_camera(
         rotation_change_deg=float(rotation_angle_deg(rotation @ camera.R.T)),
         translation_change_m=float(np.linalg.norm(resected.center - camera.center)),
         inliers=inliers.reshape(leading),
+        kept_centre=kept_centre,
     )
 
 
@@ -214,3 +235,27 @@ def _refine_pose(
     )  # fmt: skip
     refined = Rotation.from_rotvec(solution.x[:3]).as_matrix() @ rotation
     return refined, translation + solution.x[3:]
+
+
+def _refine_rotation(
+    rotation: np.ndarray,
+    centre: np.ndarray,
+    world: np.ndarray,
+    observed: np.ndarray,
+    weights: np.ndarray,
+    focal: float,
+) -> np.ndarray:
+    """R (3, 3) of a camera at ``centre`` (3,), from ``rotation``, refined as
+    :func:`_refine_pose` refines the whole pose."""
+    scale = focal * np.sqrt(weights)[:, None]
+    relative = world - centre
+
+    def residuals(params: np.ndarray) -> np.ndarray:
+        in_camera = relative @ (Rotation.from_rotvec(params).as_matrix() @ rotation).T
+        return ((in_camera[:, :2] / in_camera[:, 2:] - observed) * scale).ravel()
+
+    solution = least_squares(
+        residuals, np.zeros(3), loss="soft_l1", f_scale=LOSS_SCALE_PX, x_scale="jac",
+        tr_solver="lsmr",
+    )  # fmt: skip
+    return Rotation.from_rotvec(solution.x).as_matrix() @ rotation

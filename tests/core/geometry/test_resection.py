@@ -43,8 +43,9 @@ def test_a_rolled_camera_is_found_where_it_turned(scene, by_the_others, bumped):
     # measured: 0.014 deg from the bumped pose, 7.991 deg from the installed one, 0.6 mm
     assert rotation_error_deg(result.camera.R, truth.R) < 0.2
     assert result.rotation_change_deg == pytest.approx(ROLL_DEG, abs=0.2)
-    assert result.translation_change_m < 0.01  # a roll keeps the centre
-    assert np.linalg.norm(result.camera.center - truth.center) < 0.01
+    # a roll keeps the centre, and the pose turned in place explains it as well as a free one
+    assert result.kept_centre and result.translation_change_m < 1e-9
+    assert np.linalg.norm(result.camera.center - truth.center) < 1e-9
     assert result.n_inliers >= 0.98 * result.n_points
     assert result.median_error_px < 2.5  # 1 px of noise in each of four views
     assert result.inliers.shape == points2d.shape[:-1]
@@ -78,6 +79,7 @@ def test_gross_outliers_and_a_far_starting_pose_do_not_mislead_it(scene, by_the_
     assert np.linalg.norm(result.camera.center - truth.center) < 0.02
     assert result.rotation_change_deg == pytest.approx(48.0, abs=0.3)
     assert result.translation_change_m == pytest.approx(0.5, abs=0.02)
+    assert not result.kept_centre  # turned in place it would miss them by far more
     assert not result.inliers[wrong & (confidence > 0)].mean() > 0.05
     assert result.n_inliers < 0.8 * result.n_points
 
