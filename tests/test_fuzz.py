@@ -199,8 +199,11 @@ def _camera_info_cases(
     """Broken camera_info for ``node``: ``camera``'s with one thing wrong, sent through the
     rig's ``publisher(rig)``; ``picked`` chooses some of the kinds."""
     k = [float(value) for value in camera.K.reshape(-1)]
+    # A K of zeros is ROS's uncalibrated camera: the calibration node takes it (and would find
+    # its focal length); it must still go on working after it, but nothing is refused
+    zero_k_cause = None if node == "calibration" else "camera_info"
     kinds = [
-        ("zero K", "camera_info", lambda m: setattr(m, "k", [0.0] * 9)),
+        ("zero K", zero_k_cause, lambda m: setattr(m, "k", [0.0] * 9)),
         ("NaN K", "camera_info", lambda m: setattr(m, "k", [float("nan")] * 9)),
         ("K with a wrong last row", "camera_info", lambda m: setattr(m, "k", k[:6] + [1.0] * 3)),
         ("negative fx", "camera_info", lambda m: setattr(m, "k", [-k[0]] + k[1:])),
