@@ -57,21 +57,32 @@ FIRST_PASS_FRAMES = 90  # of Demo_SinglePerson's 100, as a single pass of it cal
 
 
 def _through_session(cameras, points2d, confidence, names, **settings) -> list[SetLabels]:
-    """Every frame of (C, F, J, 2) detections through a session calibrated with ``cameras``."""
+    """Every frame of (C, F, J, 2) detections through a session calibrated with ``cameras``, as
+    the node labels them (``label_and_hold``): each set's labels as made (for its bump event)
+    and the labels that went out, in set order."""
     session = RigSession.from_settings(RigSettings(cameras=names, **settings), LabelingOptions())
     labeler = session.install(list(cameras), None)
     session.calibrated = labeler.cameras
-    found = []
+    found, published = [], []
+
+    def label(synced) -> None:
+        made, released = session.label_and_hold(labeler, synced)
+        found.append(made)
+        published.extend(released)
+
     for frame in range(points2d.shape[1]):
         for index, name in enumerate(names):
             item = (frame * PERIOD_NS, points2d[index, frame][None],
                     confidence[index, frame][None], np.array([0]), "")  # fmt: skip
-            found += [session.label(labeler, synced) for synced in session.add_pose(name, item)[0]]
-    return found + [session.label(labeler, synced) for synced in session.flush()]
+            for synced in session.add_pose(name, item)[0]:
+                label(synced)
+    for synced in session.flush():
+        label(synced)
+    return found, published + session.release_held()
 
 
-def synthetic(seed: int, drop_departed_views: bool = True) -> dict[str, float]:
-    """One scene: sets to the naming, the re-estimate's errors, stale labels before it."""
+def synthetic(seed: int, **settings) -> dict[str, float]:
+    """One scene: sets to the naming, the re-estimate's errors, stale labels that went out."""
     scene = make_scene(n_cameras=4, n_frames=N_SETS, noise_px=1.0, seed=seed)
     names = [f"cam{index}" for index in range(4)]
     bumped = rolled(scene.cameras[BUMPED], ROLL_DEG)
@@ -79,13 +90,12 @@ def synthetic(seed: int, drop_departed_views: bool = True) -> dict[str, float]:
     later, weights, _ = observe([bumped], scene.points3d[BUMP_AT:], 1.0, seed=seed + 100)
     points2d[BUMPED, BUMP_AT:], confidence[BUMPED, BUMP_AT:] = later[0], weights[0]
     started = time.perf_counter()
-    found = _through_session(scene.cameras, points2d, confidence, names,
-                             drop_departed_views=drop_departed_views)  # fmt: skip
+    found, published = _through_session(scene.cameras, points2d, confidence, names, **settings)
     seconds = time.perf_counter() - started
     events = {s.bump.kind: (i, s.bump) for i, s in enumerate(found) if s.bump is not None}
     named_at = events["named"][0] if "named" in events else len(found)
-    stale = [(i, p) for i, s in enumerate(found[BUMP_AT:named_at], BUMP_AT) for p in s.people
-             if BUMPED in p.detections]  # fmt: skip
+    stale = [(i, p) for i, s in enumerate(published[BUMP_AT:named_at], BUMP_AT)
+             for p in s.people if BUMPED in p.detections]  # fmt: skip
     stale_error_mm = [
         1e3 * np.nanmean(np.linalg.norm(p.label.points3d - scene.points3d[i], axis=-1))
         for i, p in stale
@@ -105,23 +115,25 @@ def synthetic(seed: int, drop_departed_views: bool = True) -> dict[str, float]:
 
 def report_synthetic() -> None:
     print(f"(a) synthetic: 4 cameras, 1 px noise, cam{BUMPED} rolled {ROLL_DEG:g} deg after "
-          f"{BUMP_AT} sets, {N_SETS} sets, through RigSession.label")  # fmt: skip
+          f"{BUMP_AT} sets, {N_SETS} sets, through RigSession.label_and_hold "
+          "(the node's labelling)")  # fmt: skip
     for seed in range(5):
-        row, kept = synthetic(seed), synthetic(seed, drop_departed_views=False)
+        row, unheld = synthetic(seed), synthetic(seed, label_hold_sets=0)
+        kept = synthetic(seed, label_hold_sets=0, drop_departed_views=False)
         print(
             f"  scene {seed}: named {row['named_after']} sets after the bump, re-estimated "
             f"{row.get('installed_after', float('nan')):.0f} sets after it, "
             f"{row.get('rotation_error_deg', float('nan')):.3f} deg and "
             f"{row.get('centre_error_mm', float('nan')):.1f} mm from the rolled truth "
-            f"({row.get('inliers', float('nan')):.0%} inliers); labels with the stale cam{BUMPED}"
-            f" before it was named: {row['stale_labels']} of {row['sets_before_naming']} sets "
-            f"(worst {row['stale_error_mm']:.0f} mm from the truth), without the per-set check "
-            f"{kept['stale_labels']} of {kept['sets_before_naming']}; {row['ms_per_set']:.1f} ms "
-            "a set"
+            f"({row.get('inliers', float('nan')):.0%} inliers); labels out with the stale "
+            f"cam{BUMPED} before it was named: {row['stale_labels']} of "
+            f"{row['sets_before_naming']} sets; without the hold {unheld['stale_labels']} "
+            f"(worst {unheld['stale_error_mm']:.0f} mm from the truth), without the hold and "
+            f"the per-set check {kept['stale_labels']}; {row['ms_per_set']:.1f} ms a set"
         )
     clean = make_scene(n_cameras=4, n_frames=N_SETS, noise_px=1.0, seed=11)
-    found = _through_session(clean.cameras, clean.points2d, clean.confidence,
-                             [f"cam{index}" for index in range(4)])  # fmt: skip
+    found, _ = _through_session(clean.cameras, clean.points2d, clean.confidence,
+                                [f"cam{index}" for index in range(4)])  # fmt: skip
     named = sum(s.bump is not None for s in found)
     left_out = sum(len(s.stamps) < 4 for s in found)
     print(f"  un-bumped scene: {named} cameras named, {left_out} of {len(found)} sets with a view "

@@ -54,6 +54,7 @@ calibration:
     drift_min_error_px: 5.0     # ...and over this
     drift_patience: 3           # sets departed before the camera is named and left out
     drop_departed_views: true   # leave out of one set a view departed in that set alone
+    label_hold_sets: 30         # labels wait this many sets: a camera named bumped leaves them too
     resection_sets: 30          # sets of the named camera's detections it is re-estimated from
     resection_threshold_px: 20.0 # a detection this close to the re-estimate agrees with it
     resection_min_inliers: 0.5  # share of its detections that must agree, else refused

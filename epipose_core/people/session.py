@@ -10,9 +10,10 @@ self-calibration itself and the labels are :mod:`.everyone`'s.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -29,7 +30,7 @@ from ..geometry.floor import Floor, estimate_floor
 from ..skeleton import foot_columns
 from .bump import BumpEvent, BumpWatch
 from .everyone import PeopleCalibration, PeopleLabeler, PersonLabel, calibrate_people
-from .one_person import N_H36M, LabelingOptions
+from .one_person import N_H36M, LabelingOptions, label_frames
 from .settings import RigSettings
 from .sync import ApproximateTimeSync, SyncedSet
 from .tracks import TrackHistory
@@ -117,6 +118,8 @@ class RigSession:
         self.cameras = list(cameras)
         self.rig = rig  # its watch_cameras, drift_* and resection_* settings; None: no watch
         self.watch: BumpWatch | None = None  # the installed rig's watch for a bumped camera
+        self._held: deque = deque()  # (SetLabels, views) held back: label_hold_sets
+        self._held_lock = threading.Lock()
         self.known_offsets_s = known_offsets_s
         self.max_offset_s = max_offset_s
         self.association_px = association_px or RigSettings.association_px
@@ -287,8 +290,9 @@ class RigSession:
             self.resynchronise(offsets_ns)
         return self.labeler
 
-    def label(self, labeler: PeopleLabeler, synced: SyncedSet) -> SetLabels:
-        """Every person of one set (items as :meth:`add_pose` took them), by ``labeler``."""
+    def _views(self, synced: SyncedSet) -> tuple[dict, dict[int, int], dict[int, str | None]]:
+        """A set's views by camera index ((P, K, 2) points, (P, K) confidences, (P,) ids),
+        their stamps and frame ids."""
         views, stamps, frame_ids = {}, {}, {}
         for camera, (_, item) in synced.members.items():
             assert isinstance(item, tuple)  # the sets carry add_pose's items as they are
@@ -296,6 +300,70 @@ class RigSession:
             index = self.cameras.index(camera)
             views[index], stamps[index] = (points, confidence, ids), stamp_ns
             frame_ids[index] = frame_id or None
+        return views, stamps, frame_ids
+
+    def label_and_hold(
+        self, labeler: PeopleLabeler, synced: SyncedSet
+    ) -> tuple[SetLabels, list[SetLabels]]:
+        """:meth:`label` the set, then hold its labels back ``label_hold_sets`` sets (with a
+        watch). A camera the watch names in this set is taken out of every held set's labels
+        (each person triangulated again without it, ids kept), so that none goes out with its
+        pose in doubt. Returns this set's labels (for its ``bump``; not to publish yet) and the
+        sets released, oldest first, to publish."""
+        found = self.label(labeler, synced)
+        hold = self.rig.label_hold_sets if self.rig is not None and self.watch else 0
+        if hold == 0:
+            return found, [found]
+        with self._held_lock:  # the node's worker labels its backlog beside the executor
+            if found.bump is not None and found.bump.kind == "named":
+                camera = found.bump.camera
+                self._held = deque(
+                    (self._without(labeler, labels, views, camera), views)
+                    for labels, views in self._held
+                )
+            self._held.append((found, self._views(synced)[0]))
+            released = []
+            while len(self._held) > hold:
+                released.append(self._held.popleft()[0])
+        return found, released
+
+    def release_held(self) -> list[SetLabels]:
+        """Every held set's labels, oldest first (the input ended or paused)."""
+        with self._held_lock:
+            released = [labels for labels, _ in self._held]
+            self._held.clear()
+        return released
+
+    def _without(
+        self, labeler: PeopleLabeler, labels: SetLabels, views: dict, camera: int
+    ) -> SetLabels:
+        """A held set's labels with ``camera``'s view taken out: each person it saw is
+        triangulated again from the others (dropped, and counted rejected, if they no longer
+        make a label)."""
+        if camera not in labels.stamps:
+            return labels
+        people, rejected = [], labels.rejected
+        for person in labels.people:
+            rows = {c: row for c, row in person.detections.items() if c != camera}
+            if len(rows) == len(person.detections):
+                people.append(person)
+                continue
+            points = np.full((len(labeler.cameras), 1, N_H36M, 2), np.nan)
+            confidence = np.zeros((len(labeler.cameras), 1, N_H36M))
+            for other, row in rows.items():
+                points[other, 0] = views[other][0][row, :N_H36M]
+                confidence[other, 0] = views[other][1][row, :N_H36M]
+            label = label_frames(labeler.cameras, points, confidence, self.options)[0]
+            if label.accepted and len(rows) >= self.options.min_cameras:
+                people.append(PersonLabel(person.person_id, label, rows))
+            else:
+                rejected += 1
+        stamps = {c: stamp for c, stamp in labels.stamps.items() if c != camera}
+        return replace(labels, people=people, rejected=rejected, stamps=stamps)
+
+    def label(self, labeler: PeopleLabeler, synced: SyncedSet) -> SetLabels:
+        """Every person of one set (items as :meth:`add_pose` took them), by ``labeler``."""
+        views, stamps, frame_ids = self._views(synced)
         watch = self.watch
         if watch is None:
             people, rejected = labeler.label(synced.stamp_ns, views)

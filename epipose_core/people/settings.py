@@ -92,6 +92,12 @@ class RigSettings:
         "from the others' (drift_ratio, drift_min_error_px): fewer labels with a camera bumped "
         "but not yet named",
     )
+    label_hold_sets: int = setting(
+        30, "with watch_cameras, each set's labels are held back this many sets: when a camera "
+        "is named bumped, the held sets are labelled again without it, so that no label goes "
+        "out with a pose in doubt (the watch names one 14-17 sets after the bump); 0: at once",
+        minimum=0,
+    )  # fmt: skip
     resection_sets: int = setting(
         30, "sets of a named camera's detections with the others' labels it is re-estimated "
         "from", minimum=1,

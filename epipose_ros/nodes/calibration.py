@@ -25,7 +25,12 @@ from epipose_core.people import TrackHistory
 from epipose_core.people.bump import BumpEvent
 from epipose_core.people.everyone import PeopleLabeler
 from epipose_core.people.one_person import LabelingOptions
-from epipose_core.people.session import STAMP_REJECTIONS, RigSession, known_calibration
+from epipose_core.people.session import (
+    STAMP_REJECTIONS,
+    RigSession,
+    SetLabels,
+    known_calibration,
+)
 from epipose_core.people.settings import RigSettings
 from epipose_core.people.sync import SyncedSet
 
@@ -40,6 +45,8 @@ __all__ = ["CalibrationNode", "main"]
 
 # Spreads a backlog's labels out a little, so that subscribers' queues are not overrun.
 _BACKLOG_PAUSE_S = 0.002
+# Labels held back (label_hold_sets) go out once no set has come for this long (wall time).
+_HELD_IDLE_S = 1.0
 _COUNTS = (
     "poses", "bad_messages", "sets", "partial_sets", "multi_person", "labels", "rejected",
     "label_messages", "calibrations", "failed_calibrations", "backlog_dropped", "errors",
@@ -67,6 +74,7 @@ class CalibrationNode(Node):
         self._worker: threading.Thread | None = None
         self._stopping = threading.Event()  # destroy_node: the worker publishes no more
         self.counts = dict.fromkeys(_COUNTS, 0)
+        self._last_label_s = time.monotonic()  # held labels go out when none came for a while
         for camera in self.cameras:
             self.create_subscription(PointCloud2, f"{camera}/pose2d",
                                      partial(self._on_pose2d, camera), RESULT_QOS)  # fmt: skip
@@ -185,6 +193,8 @@ class CalibrationNode(Node):
         flushed = self.session.flush()
         for synced in flushed:
             self._on_set(synced)
+        with self._lock:
+            self._release_held()
         return len(flushed)
 
     def _on_recalibrate(self, request, response):
@@ -301,15 +311,26 @@ class CalibrationNode(Node):
 
     def _publish_labels(self, labeler: PeopleLabeler, synced: SyncedSet) -> None:
         floor = self.session.floor
-        found = self.session.label(labeler, synced)
+        found, released = self.session.label_and_hold(labeler, synced)
+        self._last_label_s = time.monotonic()
         if floor is None and self.session.floor is not None:  # up is known now: RViz's z
             self.outputs.camera_frames(labeler.cameras, self.session.floor)
             self.get_logger().info(f"{self.rig.rig_frame} on the floor: {self.quality['floor']}")
         if found.bump is not None:
             self._on_bump(found.bump, labeler.cameras)
-        self.counts["rejected"] += found.rejected
-        self.counts["labels"] += len(found.people)
-        self.counts["label_messages"] += self.outputs.labels(found, labeler.cameras)
+        self._publish_released(released, labeler.cameras)
+
+    def _publish_released(self, released: list[SetLabels], cameras: list[Camera]) -> None:
+        for labels in released:
+            self.counts["rejected"] += labels.rejected
+            self.counts["labels"] += len(labels.people)
+            self.counts["label_messages"] += self.outputs.labels(labels, cameras)
+
+    def _release_held(self) -> None:
+        """The labels held back (label_hold_sets) go out: the input ended or paused."""
+        labeler = self.session.labeler
+        if labeler is not None:
+            self._publish_released(self.session.release_held(), labeler.cameras)
 
     def _on_bump(self, event: BumpEvent, cameras: list[Camera]) -> None:
         """Say what the watch found of a bumped camera; publish and save its new pose."""
@@ -348,6 +369,9 @@ class CalibrationNode(Node):
     # ------------------------------------------------------------ status
 
     def _publish_diagnostics(self) -> None:
+        if time.monotonic() - self._last_label_s > _HELD_IDLE_S:  # the input paused
+            with self._lock:
+                self._release_held()
         values = {"busy": self.busy, **self.counts, **self._rejections.diagnostic_values()}
         self.outputs.diagnostics(self.session, values)
 

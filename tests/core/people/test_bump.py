@@ -116,3 +116,35 @@ def test_a_watch_needs_three_cameras(scene):
     session = RigSession.from_settings(rig, LabelingOptions())
     session.install(list(scene.cameras[:2]), None)
     assert session.watch is None and session.bump_values() == {}
+
+
+def test_held_labels_go_out_without_the_camera_once_it_is_named(scene):
+    """label_and_hold: the labels wait label_hold_sets sets, so the sets between the bump and
+    the naming are labelled again without the rolled view; none is lost."""
+    points2d, confidence = bumped_detections(scene)
+    rig = RigSettings(cameras=NAMES, drop_departed_views=False)  # the hold alone
+    session = RigSession.from_settings(rig, LabelingOptions())
+    labeler = session.install(list(scene.cameras), None)
+    session.calibrated = labeler.cameras
+    published, named_at = [], None
+    for frame in range(points2d.shape[1]):
+        for index, name in enumerate(NAMES):
+            item = (frame * PERIOD, points2d[index, frame][None],
+                    confidence[index, frame][None], np.array([0]), "")  # fmt: skip
+            for synced in session.add_pose(name, item)[0]:
+                found, released = session.label_and_hold(labeler, synced)
+                if found.bump is not None and found.bump.kind == "named":
+                    named_at = frame
+                # a set goes out label_hold_sets (30) sets after it came
+                assert len(released) == (1 if frame >= rig.label_hold_sets else 0)
+                published += released
+    published += session.release_held()
+    assert named_at is not None and BUMP_AT <= named_at < BUMP_AT + rig.label_hold_sets
+    assert len(published) == N_SETS  # every set, once
+    between = published[BUMP_AT:named_at]  # with the stale pose, were they not held
+    assert len(between) >= 10
+    assert not any(BUMPED in person.detections for s in between for person in s.people)
+    assert all(BUMPED not in s.stamps for s in between)
+    # the other cameras' labels of those sets stayed: one person, ids kept
+    assert all(len(s.people) == 1 for s in between)
+    assert {p.person_id for s in published for p in s.people} == {0}

@@ -126,10 +126,10 @@ def test_a_rolled_camera_is_named_re_estimated_and_published_while_the_others_la
     named_at, back_at = _longest_gap(cam2, BUMP_AT, N_FRAMES)
     assert BUMP_AT <= named_at < BUMP_AT + 30 and back_at - named_at >= 30
     assert {back_at, back_at + 1} <= cam2 and len(cam2 & set(range(back_at, N_FRAMES))) >= 25
-    # measured 1-4 of the ~17 frames between the bump and cam2 being named: labels with the
-    # stale cam2 that the per-set check did not leave out (without it, every one)
+    # no label with the stale cam2 between the bump and its naming: the labels wait
+    # label_hold_sets (30) sets, and the held ones were labelled again without it
     stale = len(cam2 & set(range(BUMP_AT, named_at)))
-    assert stale <= 5, stale
+    assert stale == 0, stale
     # the others labelled every frame meanwhile
     for name in ("cam0", "cam1", "cam3"):
         assert set(range(named_at, back_at)) <= set(rig.labels[name]), name
