@@ -29,13 +29,6 @@ STAMP0 = 1_800_000_000_000_000_000
 PERIOD = 33_333_333
 
 
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
-
-
 class _Rig:
     """Publishes the four cameras' camera_info and pose2d, and collects what the node says."""
 
@@ -83,6 +76,21 @@ class _Rig:
             )
 
 
+def _known_rig(ros, scene, tmp_path, **parameters) -> tuple[CalibrationNode, _Rig]:
+    """A calibration node given the scene's true rig (extrinsics_file), and the rig that feeds
+    it, matched and with the known extrinsics latched."""
+    known = tmp_path / "known.json"
+    save_calibration(known, list(scene.cameras))
+    values = {"cameras": NAMES, "extrinsics_file": str(known), "publish_markers": False,
+              "diagnostics_period_s": 0.2, **parameters}  # fmt: skip
+    overrides = [Parameter(name, value=value) for name, value in values.items()]
+    node = ros.add(CalibrationNode(context=ros.context, parameter_overrides=overrides))
+    rig = _Rig(ros)
+    assert wait_for(lambda: all(p.get_subscription_count() for p in rig.poses.values()))
+    assert wait_for(lambda: len(rig.extrinsics) == 1)  # the known rig, latched
+    return node, rig
+
+
 def _longest_gap(labelled: set[int], first: int, end: int) -> tuple[int, int]:
     """[start, stop) of the longest run of frames in [first, end) with no label."""
     best, start = (first, first), None
@@ -100,19 +108,8 @@ def test_a_rolled_camera_is_named_re_estimated_and_published_while_the_others_la
     points2d, confidence = scene.points2d.copy(), scene.confidence.copy()
     later, weights, _ = observe([bumped], scene.points3d[BUMP_AT:], 1.0, seed=7)
     points2d[BUMPED, BUMP_AT:], confidence[BUMPED, BUMP_AT:] = later[0], weights[0]
-    known, written = tmp_path / "known.json", tmp_path / "rig.json"
-    save_calibration(known, list(scene.cameras))
-    overrides = [
-        Parameter("cameras", value=NAMES),
-        Parameter("extrinsics_file", value=str(known)),
-        Parameter("calibration_file", value=str(written)),
-        Parameter("publish_markers", value=False),
-        Parameter("diagnostics_period_s", value=0.2),
-    ]
-    node = ros.add(CalibrationNode(context=ros.context, parameter_overrides=overrides))
-    rig = _Rig(ros)
-    assert wait_for(lambda: all(p.get_subscription_count() for p in rig.poses.values()))
-    assert wait_for(lambda: len(rig.extrinsics) == 1)  # the known rig, latched
+    written = tmp_path / "rig.json"
+    node, rig = _known_rig(ros, scene, tmp_path, calibration_file=str(written))
     for frame in range(N_FRAMES):
         # the camera_info stays the known one: only the detections say it moved
         rig.publish(scene.cameras, points2d, confidence, frame)
@@ -164,18 +161,7 @@ def test_a_camera_that_falls_silent_comes_back_and_is_re_estimated_if_it_moved(
     points2d, confidence = scene.points2d.copy(), scene.confidence.copy()
     later, weights, _ = observe([moved], scene.points3d[back:], 1.0, seed=7)
     points2d[BUMPED, back:], confidence[BUMPED, back:] = later[0], weights[0]
-    known = tmp_path / "known.json"
-    save_calibration(known, list(scene.cameras))
-    overrides = [
-        Parameter("cameras", value=NAMES),
-        Parameter("extrinsics_file", value=str(known)),
-        Parameter("publish_markers", value=False),
-        Parameter("diagnostics_period_s", value=0.2),
-    ]
-    node = ros.add(CalibrationNode(context=ros.context, parameter_overrides=overrides))
-    rig = _Rig(ros)
-    assert wait_for(lambda: all(p.get_subscription_count() for p in rig.poses.values()))
-    assert wait_for(lambda: len(rig.extrinsics) == 1)
+    node, rig = _known_rig(ros, scene, tmp_path)
     for frame in range(N_FRAMES):
         off = (BUMPED,) if frame in silent else ()
         rig.publish(scene.cameras, points2d, confidence, frame, silent=off)

@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 
 from helpers import facing  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from ros_fixtures import RosHarness, wait_for  # noqa: E402
+from ros_fixtures import wait_for  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
@@ -26,13 +26,6 @@ from epipose_ros.nodes.inference import InferenceNode  # noqa: E402
 from epipose_ros.topic_qos import RESULT_QOS  # noqa: E402
 
 CONFIG = ModelConfig(backbone=18, n_joints=17, depth_bins=8, input_size=64)
-
-
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
 
 
 def _model(seed: int) -> IntegralPoseNet:

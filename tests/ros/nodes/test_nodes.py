@@ -29,13 +29,6 @@ STAMP0 = 1_800_000_000_000_000_000
 PERIOD = 33_333_333
 
 
-@pytest.fixture
-def ros():
-    harness = RosHarness()
-    yield harness
-    harness.close()
-
-
 @pytest.fixture(scope="module")
 def scene():
     return make_scene(n_cameras=3, n_frames=120, noise_px=1.0)
