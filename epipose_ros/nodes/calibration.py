@@ -45,8 +45,10 @@ __all__ = ["CalibrationNode", "main"]
 
 # Spreads a backlog's labels out a little, so that subscribers' queues are not overrun.
 _BACKLOG_PAUSE_S = 0.002
-# Labels held back (label_hold_sets) go out once no set has come for this long (wall time).
-_HELD_IDLE_S = 1.0
+# Labels held back (label_hold_sets) go out once no set has come for this long (wall time),
+# checked this often.
+_HELD_IDLE_S = 0.3
+_HELD_CHECK_S = 0.1
 _COUNTS = (
     "poses", "bad_messages", "sets", "partial_sets", "multi_person", "labels", "rejected",
     "label_messages", "calibrations", "failed_calibrations", "backlog_dropped", "errors",
@@ -75,6 +77,7 @@ class CalibrationNode(Node):
         self._stopping = threading.Event()  # destroy_node: the worker publishes no more
         self.counts = dict.fromkeys(_COUNTS, 0)
         self._last_label_s = time.monotonic()  # held labels go out when none came for a while
+        self._input_ended = False  # epipose/flush said so, and no set came since
         for camera in self.cameras:
             self.create_subscription(PointCloud2, f"{camera}/pose2d",
                                      partial(self._on_pose2d, camera), RESULT_QOS)  # fmt: skip
@@ -85,6 +88,7 @@ class CalibrationNode(Node):
         self.create_service(Trigger, "epipose/recalibrate", self._on_recalibrate)
         self.create_service(Trigger, "epipose/flush", self._on_flush)
         self.create_timer(declare_diagnostics_period(self), self._publish_diagnostics)
+        self.create_timer(_HELD_CHECK_S, self._release_if_idle)
         if self.rig.extrinsics_file:
             found, offsets, quality = known_calibration(
                 self.rig.extrinsics_file, self.cameras, self.session.known_offsets_s
@@ -161,6 +165,7 @@ class CalibrationNode(Node):
             self._camera_info[camera] = message
 
     def _on_set(self, synced: SyncedSet) -> None:
+        self._input_ended = False
         self.counts["sets"] += 1
         self.counts["partial_sets"] += 0 if synced.complete else 1
         if any(_people_in(item) > 1 for _, item in synced.members.values()):
@@ -195,6 +200,7 @@ class CalibrationNode(Node):
             self._on_set(synced)
         with self._lock:
             self._release_held()
+            self._input_ended = True  # a calibration under way releases its own at the end
         return len(flushed)
 
     def _on_recalibrate(self, request, response):
@@ -304,6 +310,8 @@ class CalibrationNode(Node):
                 synced = self.session.next_held()
                 self.session.calibrated = cameras
                 if synced is None:
+                    if self._input_ended:  # the flush came while calibrating
+                        self._release_held()
                     self.session.calibrating = False
                     return
             self._publish_labels(labeler, synced)
@@ -368,10 +376,12 @@ class CalibrationNode(Node):
 
     # ------------------------------------------------------------ status
 
-    def _publish_diagnostics(self) -> None:
+    def _release_if_idle(self) -> None:
         if time.monotonic() - self._last_label_s > _HELD_IDLE_S:  # the input paused
             with self._lock:
                 self._release_held()
+
+    def _publish_diagnostics(self) -> None:
         values = {"busy": self.busy, **self.counts, **self._rejections.diagnostic_values()}
         self.outputs.diagnostics(self.session, values)
 
