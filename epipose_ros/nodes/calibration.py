@@ -45,9 +45,11 @@ __all__ = ["CalibrationNode", "main"]
 
 # Spreads a backlog's labels out a little, so that subscribers' queues are not overrun.
 _BACKLOG_PAUSE_S = 0.002
-# Labels held back (label_hold_sets) go out once no set has come for this long (wall time),
-# checked this often.
+# Labels held back (label_hold_sets) go out once no set has come for this long (wall time), or
+# for _HELD_IDLE_PERIODS of the recent time between sets if longer (a slow detector in an
+# offline pass delivers a set every half second), checked every _HELD_CHECK_S.
 _HELD_IDLE_S = 0.3
+_HELD_IDLE_PERIODS = 4
 _HELD_CHECK_S = 0.1
 _COUNTS = (
     "poses", "bad_messages", "sets", "partial_sets", "multi_person", "labels", "rejected",
@@ -77,6 +79,7 @@ class CalibrationNode(Node):
         self._stopping = threading.Event()  # destroy_node: the worker publishes no more
         self.counts = dict.fromkeys(_COUNTS, 0)
         self._last_label_s = time.monotonic()  # held labels go out when none came for a while
+        self._set_period_s = 0.0  # the recent time between labelled sets (smoothed)
         self._input_ended = False  # epipose/flush said so, and no set came since
         for camera in self.cameras:
             self.create_subscription(PointCloud2, f"{camera}/pose2d",
@@ -320,7 +323,10 @@ class CalibrationNode(Node):
     def _publish_labels(self, labeler: PeopleLabeler, synced: SyncedSet) -> None:
         floor = self.session.floor
         found, released = self.session.label_and_hold(labeler, synced)
-        self._last_label_s = time.monotonic()
+        now = time.monotonic()
+        since = min(now - self._last_label_s, 10.0)  # a pause is no set period
+        self._set_period_s += 0.1 * (since - self._set_period_s)
+        self._last_label_s = now
         if floor is None and self.session.floor is not None:  # up is known now: RViz's z
             self.outputs.camera_frames(labeler.cameras, self.session.floor)
             self.get_logger().info(f"{self.rig.rig_frame} on the floor: {self.quality['floor']}")
@@ -377,7 +383,8 @@ class CalibrationNode(Node):
     # ------------------------------------------------------------ status
 
     def _release_if_idle(self) -> None:
-        if time.monotonic() - self._last_label_s > _HELD_IDLE_S:  # the input paused
+        idle = max(_HELD_IDLE_S, _HELD_IDLE_PERIODS * self._set_period_s)
+        if time.monotonic() - self._last_label_s > idle:  # the input paused
             with self._lock:
                 self._release_held()
 

@@ -166,7 +166,10 @@ def test_a_replayed_recording_keeps_its_labels_coming(ros, scene, tmp_path):
     node.finish()
     # every frame of both passes is labelled in every camera (allowing for a set lost where
     # the cameras' first stamps of the second pass meet the first pass's last)
-    assert wait_for(lambda: min(len(labels) for labels in source.labels.values()) >= 78)
+    assert wait_for(lambda: min(len(labels) for labels in source.labels.values()) >= 78), (
+        {name: len(labels) for name, labels in source.labels.items()},
+        node.counts,
+    )
     statistics = node.session.sync.statistics
     assert node.counts["sets"] >= 78 and statistics.time_jumps == node.session.time_jumps == 1
     # the second pass's first pose2d waits for a second one to confirm the jump
