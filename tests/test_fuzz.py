@@ -732,6 +732,8 @@ def _start_nodes(ros: RosHarness, tmp_path) -> dict:
                     Parameter("cameras", value=CALIBRATION),
                     Parameter("extrinsics_file", value=str(tmp_path / "rig.json")),
                     Parameter("publish_markers", value=False),
+                    # each probe's label at once: held, one probe a second would wait 4 s each
+                    Parameter("label_hold_sets", value=0),
                     *fast,
                 ],
             )

@@ -47,9 +47,10 @@ __all__ = ["CalibrationNode", "main"]
 _BACKLOG_PAUSE_S = 0.002
 # Labels held back (label_hold_sets) go out once no set has come for this long (wall time), or
 # for _HELD_IDLE_PERIODS of the recent time between sets if longer (a slow detector in an
-# offline pass delivers a set every half second), checked every _HELD_CHECK_S.
+# offline pass delivers a set every half second), 2 s at most, checked every _HELD_CHECK_S.
 _HELD_IDLE_S = 0.3
 _HELD_IDLE_PERIODS = 4
+_HELD_IDLE_MAX_S = 2.0
 _HELD_CHECK_S = 0.1
 _COUNTS = (
     "poses", "bad_messages", "sets", "partial_sets", "multi_person", "labels", "rejected",
@@ -383,7 +384,7 @@ class CalibrationNode(Node):
     # ------------------------------------------------------------ status
 
     def _release_if_idle(self) -> None:
-        idle = max(_HELD_IDLE_S, _HELD_IDLE_PERIODS * self._set_period_s)
+        idle = min(max(_HELD_IDLE_S, _HELD_IDLE_PERIODS * self._set_period_s), _HELD_IDLE_MAX_S)
         if time.monotonic() - self._last_label_s > idle:  # the input paused
             with self._lock:
                 self._release_held()
