@@ -118,7 +118,9 @@ def test_live_agrees_with_the_pipeline_on_a_played_bag_and_exits_on_sigint(tmp_p
         # >= 90 % of the synchronised sets labelled. The sets themselves: 51-60 of the 60
         # frames measured here; the first images a played bag sends can be lost in the
         # live process's start-up (best-effort, keep-last 5), as on a real rig.
-        assert int(listener.status("epipose/calibration")["labels"]) >= 0.9 * sets
+        # (its count on /diagnostics, once a second, may lag the label messages it counts)
+        labelled = lambda: int(listener.status("epipose/calibration")["labels"])  # noqa: E731
+        assert wait_for(lambda: labelled() >= 0.9 * sets, 5), (labelled(), sets)
         assert sets >= 0.75 * FRAMES, status
         # the four nodes: the trainer learns from the live labels
         trained = lambda: listener.status("epipose/trainer").get("state") == "done"  # noqa: E731
