@@ -33,7 +33,7 @@ from .errors import (
     InputShapeError,
     InsufficientDataError,
 )
-from .focal_adjustment import FocalAdjustment, adjust_focal_lengths
+from .focal_adjustment import adjust_focal_lengths
 from .relative_pose import RelativePose, estimate_relative_pose
 from .triangulation import reprojection_errors, triangulate_robust
 from .validation import check_calibration_input, check_motion, connected_components
@@ -262,6 +262,15 @@ def _sample_points(points3d: np.ndarray, budget: int, seed: int) -> np.ndarray:
     return np.sort(np.random.default_rng(seed).choice(valid, budget, replace=False))
 
 
+def _disown_outliers(weights: np.ndarray, residuals_px: np.ndarray, options) -> float:
+    """Zero the (C, P) ``weights`` of observations whose (C, P) residuals lie beyond
+    ``outlier_factor`` robust sigmas (and ``threshold_px``), in place; returns that limit."""
+    residuals = residuals_px[np.isfinite(residuals_px)]
+    limit = max(options.threshold_px, options.outlier_factor * 1.4826 * np.median(residuals))
+    weights[~(residuals_px <= limit)] = 0.0
+    return limit
+
+
 def _refine(extrinsics, normalized, weights, focal_lengths, seed_pair, options):
     """Global robust bundle adjustment, outlier removal, and a second adjustment."""
     points3d, _ = triangulate_robust(
@@ -276,10 +285,7 @@ def _refine(extrinsics, normalized, weights, focal_lengths, seed_pair, options):
     adjusted = bundle_adjust(
         extrinsics, points3d[subset], normalized[:, subset], kept_weights, focal_lengths, **common
     )
-    residuals = adjusted.residuals_px[np.isfinite(adjusted.residuals_px)]
-    robust_sigma = 1.4826 * np.median(residuals)
-    limit = max(options.threshold_px, options.outlier_factor * robust_sigma)
-    kept_weights[~(adjusted.residuals_px <= limit)] = 0.0
+    limit = _disown_outliers(kept_weights, adjusted.residuals_px, options)
     adjusted = bundle_adjust(
         adjusted.extrinsics, adjusted.points3d, normalized[:, subset], kept_weights,
         focal_lengths, **common,
@@ -409,18 +415,15 @@ def _fit_focal_lengths(extrinsics, points3d, centred, weights, focal_lengths, fr
     again without the observations it disowns (as :func:`_refine` does for the poses)."""
     subset = _sample_points(points3d, settings.max_bundle_points, settings.seed)
     centred, weights = centred[:, subset], weights[:, subset].copy()
-    fit = FocalAdjustment(extrinsics, focal_lengths, np.zeros_like(focal_lengths),
-                          np.zeros_like(focal_lengths), points3d[subset], np.zeros(0))  # fmt: skip
-    for _ in range(2):
-        fit = adjust_focal_lengths(
-            fit.extrinsics, fit.points3d, centred, weights, fit.focal_lengths, free,
-            free_k1=free if settings.estimate_k1 else None,
-            loss_scale_px=settings.loss_scale_px, max_iterations=300,
-        )  # fmt: skip
-        residuals = fit.residuals_px[np.isfinite(fit.residuals_px)]
-        limit = max(settings.threshold_px, settings.outlier_factor * 1.4826 * np.median(residuals))
-        weights[~(fit.residuals_px <= limit)] = 0.0
-    return fit
+    options = dict(free_focal=free, free_k1=free if settings.estimate_k1 else None,
+                   loss_scale_px=settings.loss_scale_px, max_iterations=300)  # fmt: skip
+    fit = adjust_focal_lengths(
+        extrinsics, points3d[subset], centred, weights, focal_lengths=focal_lengths, **options
+    )
+    _disown_outliers(weights, fit.residuals_px, settings)
+    return adjust_focal_lengths(
+        fit.extrinsics, fit.points3d, centred, weights, focal_lengths=fit.focal_lengths, **options
+    )
 
 
 def _estimate_focal_lengths(points2d, weights, shared, cameras, estimate_focal, settings):
