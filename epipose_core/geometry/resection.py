@@ -143,10 +143,10 @@ def resect_camera(
     within = errors <= threshold_px
     kept_centre = False
     if within.sum() >= min_points:
-        turned = _refine_rotation(
-            rotation, camera.center, world[within], observed[within], weights[within], focal
-        )
-        in_place = -turned @ camera.center
+        turned, in_place = _refine_pose(
+            rotation, -rotation @ camera.center, world[within], observed[within],
+            weights[within], focal, keep_centre=True,
+        )  # fmt: skip
         turned_errors = _errors_px(turned, in_place, world, observed, focal)
         free_median = np.median(errors[within])
         if np.median(turned_errors[within]) <= (1 + CENTRE_TOLERANCE) * free_median:
@@ -214,48 +214,30 @@ def _refine_pose(
     observed: np.ndarray,
     weights: np.ndarray,
     focal: float,
+    keep_centre: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """R (3, 3), t (3,) refined by confidence-weighted soft-L1 least squares over world points
-    (N, 3), normalized observations (N, 2) and weights (N,)."""
+    (N, 3), normalized observations (N, 2) and weights (N,); with ``keep_centre`` the camera
+    only turns, about the centre the start puts it at."""
     scale = focal * np.sqrt(weights)[:, None]
+    centre = -rotation.T @ translation
 
-    def residuals(params: np.ndarray) -> np.ndarray:
+    def pose(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # an update about the start rather than the whole rotation as a vector: it stays
         # small, far from the vector's singularity at 180 degrees
-        candidate = Rotation.from_rotvec(params[:3]).as_matrix() @ rotation
-        in_camera = world @ candidate.T + translation + params[3:]
+        turned = Rotation.from_rotvec(params[:3]).as_matrix() @ rotation
+        return turned, (-turned @ centre if keep_centre else translation + params[3:])
+
+    def residuals(params: np.ndarray) -> np.ndarray:
+        turned, moved = pose(params)
+        in_camera = world @ turned.T + moved
         return ((in_camera[:, :2] / in_camera[:, 2:] - observed) * scale).ravel()
 
     # lsmr rather than an SVD of the (2N, 6) Jacobian each step, to the same pose: 40 against
     # 30 ms for 5000 points on one BLAS thread, but 40 against 300 ms where OpenBLAS splits
     # the SVD over the threads of a two-core machine
     solution = least_squares(
-        residuals, np.zeros(6), loss="soft_l1", f_scale=LOSS_SCALE_PX, x_scale="jac",
-        tr_solver="lsmr",
+        residuals, np.zeros(3 if keep_centre else 6), loss="soft_l1", f_scale=LOSS_SCALE_PX,
+        x_scale="jac", tr_solver="lsmr",
     )  # fmt: skip
-    refined = Rotation.from_rotvec(solution.x[:3]).as_matrix() @ rotation
-    return refined, translation + solution.x[3:]
-
-
-def _refine_rotation(
-    rotation: np.ndarray,
-    centre: np.ndarray,
-    world: np.ndarray,
-    observed: np.ndarray,
-    weights: np.ndarray,
-    focal: float,
-) -> np.ndarray:
-    """R (3, 3) of a camera at ``centre`` (3,), from ``rotation``, refined as
-    :func:`_refine_pose` refines the whole pose."""
-    scale = focal * np.sqrt(weights)[:, None]
-    relative = world - centre
-
-    def residuals(params: np.ndarray) -> np.ndarray:
-        in_camera = relative @ (Rotation.from_rotvec(params).as_matrix() @ rotation).T
-        return ((in_camera[:, :2] / in_camera[:, 2:] - observed) * scale).ravel()
-
-    solution = least_squares(
-        residuals, np.zeros(3), loss="soft_l1", f_scale=LOSS_SCALE_PX, x_scale="jac",
-        tr_solver="lsmr",
-    )  # fmt: skip
-    return Rotation.from_rotvec(solution.x).as_matrix() @ rotation
+    return pose(solution.x)
