@@ -55,6 +55,8 @@ STAMP_REJECTIONS = {
 _RESYNC_NS = 1_000_000
 # Labelled person-poses the floor is estimated from (a few seconds of one person at 30 Hz).
 FLOOR_POSES = 100
+# The H36M joints of a pose2d row (a detector's own keypoints follow them).
+_H36M_COLUMNS = list(range(N_H36M))
 # Sets the synchroniser keeps open per camera while it waits for the others.
 _SYNC_BUFFER = 32
 
@@ -310,7 +312,7 @@ class RigSession:
         (each person triangulated again without it, ids kept), so that none goes out with its
         pose in doubt. Returns this set's labels (for its ``bump``; not to publish yet) and the
         sets released, oldest first, to publish."""
-        found = self.label(labeler, synced)
+        found, views = self._label(labeler, synced)
         hold = self.rig.label_hold_sets if self.rig is not None and self.watch else 0
         if hold == 0:
             return found, [found]
@@ -321,7 +323,7 @@ class RigSession:
                     (self._without(labeler, labels, views, camera), views)
                     for labels, views in self._held
                 )
-            self._held.append((found, self._views(synced)[0]))
+            self._held.append((found, views))
             released = []
             while len(self._held) > hold:
                 released.append(self._held.popleft()[0])
@@ -348,12 +350,10 @@ class RigSession:
             if len(rows) == len(person.detections):
                 people.append(person)
                 continue
-            points = np.full((len(labeler.cameras), 1, N_H36M, 2), np.nan)
-            confidence = np.zeros((len(labeler.cameras), 1, N_H36M))
-            for other, row in rows.items():
-                points[other, 0] = views[other][0][row, :N_H36M]
-                confidence[other, 0] = views[other][1][row, :N_H36M]
-            label = label_frames(labeler.cameras, points, confidence, self.options)[0]
+            points, confidence = _person_views(views, rows, len(labeler.cameras), _H36M_COLUMNS)
+            label = label_frames(
+                labeler.cameras, points[:, None], confidence[:, None], self.options
+            )[0]
             if label.accepted and len(rows) >= self.options.min_cameras:
                 people.append(PersonLabel(person.person_id, label, rows))
             else:
@@ -363,12 +363,16 @@ class RigSession:
 
     def label(self, labeler: PeopleLabeler, synced: SyncedSet) -> SetLabels:
         """Every person of one set (items as :meth:`add_pose` took them), by ``labeler``."""
+        return self._label(labeler, synced)[0]
+
+    def _label(self, labeler: PeopleLabeler, synced: SyncedSet) -> tuple[SetLabels, dict]:
+        """:meth:`label`'s labels, and the views (:meth:`_views`) they were made from."""
         views, stamps, frame_ids = self._views(synced)
         watch = self.watch
         if watch is None:
             people, rejected = labeler.label(synced.stamp_ns, views)
             self._collect_floor(labeler, people, views)
-            return SetLabels(people, rejected, stamps, frame_ids)
+            return SetLabels(people, rejected, stamps, frame_ids), views
         suspended, event = watch.suspended, None
         if suspended is not None:  # named: its views wait for its new pose, off the labels
             held_out = views.pop(suspended, None)
@@ -389,7 +393,7 @@ class RigSession:
             if camera is not None:  # no label in its frame either
                 stamps.pop(camera, None)
         self._collect_floor(labeler, people, views)
-        return SetLabels(people, rejected, stamps, frame_ids, event)
+        return SetLabels(people, rejected, stamps, frame_ids, event), views
 
     @staticmethod
     def _pair(watch: BumpWatch, people: list[PersonLabel], view: tuple[np.ndarray, ...]) -> None:
@@ -467,11 +471,7 @@ class RigSession:
         columns = foot_columns(widths.pop()) if len(widths) == 1 else []
         if not columns:  # no feet, or cameras with different detectors
             return np.zeros((0, 3))
-        points = np.full((len(labeler.cameras), len(columns), 2), np.nan)
-        confidence = np.zeros((len(labeler.cameras), len(columns)))
-        for camera, row in person.detections.items():
-            points[camera] = views[camera][0][row, columns]
-            confidence[camera] = views[camera][1][row, columns]
+        points, confidence = _person_views(views, person.detections, len(labeler.cameras), columns)
         confidence[confidence < self.options.min_confidence] = 0.0
         points[confidence == 0] = np.nan
         return triangulate(
@@ -523,6 +523,19 @@ class RigSession:
             return True
         self.auto_calibrate = False
         return False
+
+
+def _person_views(
+    views: dict, rows: dict[int, int], n_cameras: int, columns: list[int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(C, K, 2) pixels and (C, K) confidences of one person's ``columns``: row ``rows[c]`` of
+    camera c's view (:meth:`RigSession._views`), NaN and 0 for a camera not in ``rows``."""
+    points = np.full((n_cameras, len(columns), 2), np.nan)
+    confidence = np.zeros((n_cameras, len(columns)))
+    for camera, row in rows.items():
+        points[camera] = views[camera][0][row, columns]
+        confidence[camera] = views[camera][1][row, columns]
+    return points, confidence
 
 
 def calibration_quality(found: PeopleCalibration, seconds: float, known_offsets: bool) -> dict:
