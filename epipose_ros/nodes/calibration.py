@@ -301,12 +301,7 @@ class CalibrationNode(Node):
         """Publish and save the calibration, then label the backlog with it."""
         self.outputs.extrinsics(cameras)
         self.outputs.intrinsics(cameras)
-        if self.rig.calibration_file:
-            try:
-                self.session.save(self.rig.calibration_file, cameras, offsets_s)
-                self.get_logger().info(f"wrote {self.rig.calibration_file}")
-            except (OSError, ValueError) as error:
-                self.get_logger().error(f"could not write {self.rig.calibration_file}: {error}")
+        self._save(cameras, offsets_s)
         with self._lock:
             labeler = self.session.install(cameras, offsets_s)
         while not self._stopping.is_set():
@@ -373,13 +368,17 @@ class CalibrationNode(Node):
             f"{100 * found.translation_change_m:.1f} cm{fit}"
         )
         self.outputs.extrinsics(cameras, self.session.floor)
-        if self.rig.calibration_file:
-            offsets_s = self.session.offsets_ns / 1e9
-            try:
-                self.session.save(self.rig.calibration_file, cameras, offsets_s)
-                logger.info(f"wrote {self.rig.calibration_file}")
-            except (OSError, ValueError) as error:
-                logger.error(f"could not write {self.rig.calibration_file}: {error}")
+        self._save(cameras, self.session.offsets_ns / 1e9)
+
+    def _save(self, cameras: list[Camera], offsets_s: np.ndarray | None) -> None:
+        """The rig into ``calibration_file``, when one is set; a failed write is logged."""
+        if not self.rig.calibration_file:
+            return
+        try:
+            self.session.save(self.rig.calibration_file, cameras, offsets_s)
+            self.get_logger().info(f"wrote {self.rig.calibration_file}")
+        except (OSError, ValueError) as error:
+            self.get_logger().error(f"could not write {self.rig.calibration_file}: {error}")
 
     # ------------------------------------------------------------ status
 
