@@ -71,6 +71,7 @@ def resect_camera(
     threshold_px: float = 8.0,
     min_points: int = 30,
     seed: int = 0,
+    try_old_centre: bool = True,
 ) -> Resection:
     """Re-estimate ``camera``'s pose from world points and its detections of the same points.
 
@@ -89,6 +90,8 @@ def resect_camera(
             an outlier.
         min_points: usable correspondences, and inliers, below which there is no answer.
         seed: seeds OpenCV's RANSAC sampling.
+        try_old_centre: keep ``camera``'s centre when turning about it explains the
+            detections as well (a bumped camera); False for a camera with no pose yet.
 
     Returns:
         The :class:`Resection`.
@@ -142,7 +145,7 @@ def resect_camera(
     errors = _errors_px(rotation, translation, world, observed, focal)
     within = errors <= threshold_px
     kept_centre = False
-    if within.sum() >= min_points:
+    if try_old_centre and within.sum() >= min_points:
         turned, in_place = _refine_pose(
             rotation, -rotation @ camera.center, world[within], observed[within],
             weights[within], focal, keep_centre=True,

@@ -14,21 +14,17 @@ very set is over the monitor's threshold against the other views' is left out of
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..cameras.camera import Camera
-from ..geometry.errors import InsufficientDataError
-from ..geometry.resection import Resection, resect_camera
+from ..geometry.resection import Resection
 from .drift import DriftMonitor, leave_one_out_errors
+from .placement import CameraPlacement
 from .settings import RigSettings
 
 __all__ = ["BumpEvent", "BumpWatch"]
-
-# A refused re-estimate is tried again after this many more sets, not on every set.
-_RETRY_SETS = 5
 
 
 @dataclass(frozen=True)
@@ -38,9 +34,11 @@ class BumpEvent:
     Attributes:
         camera: the camera's index.
         kind: 'named' (the monitor found it departed: no more labels with it),
-            're-estimated' (its new pose is installed) or 'refused' (the re-estimate did not
-            pass the checks; collection goes on).
-        resection: the re-estimate, for 're-estimated' and a refused one that got that far.
+            're-estimated' (its new pose is installed), 'joined' (a camera new to the rig was
+            placed against the others and labels from now on) or 'refused' (the re-estimate
+            or placement did not pass the checks; collection goes on).
+        resection: the pose found, for 're-estimated', 'joined' and a refused one that got
+            that far.
         reason: why a re-estimate was refused, else ''.
     """
 
@@ -68,9 +66,7 @@ class BumpWatch:
         self.rig = rig
         self.min_confidence = min_confidence
         self.suspended: int | None = None  # the camera being re-estimated
-        # (J, 3) world joints of the others, (J, 2) and (J,) the suspended camera's detections
-        self._pairs: deque = deque(maxlen=3 * rig.resection_sets)
-        self._next_try = rig.resection_sets
+        self._placement: CameraPlacement | None = None  # its detections paired, while suspended
         self.bumps = np.zeros(n_cameras, dtype=np.int64)
         self.refused = np.zeros(n_cameras, dtype=np.int64)
         self.dropped_views = np.zeros(n_cameras, dtype=np.int64)
@@ -135,53 +131,40 @@ class BumpWatch:
         if named is None:
             return None
         self.suspended = named
-        self._pairs.clear()
-        self._next_try = self.rig.resection_sets
+        self._placement = CameraPlacement(named, self.rig, self.min_confidence)
         return BumpEvent(named, "named")
 
     def collect(self, points3d: np.ndarray, points2d: np.ndarray, confidence: np.ndarray):
         """One pairing of the suspended camera's detections (J, 2), (J,) with the world joints
         (J, 3) the other cameras triangulated (NaN where not)."""
-        weights = np.where(confidence >= self.min_confidence, confidence, 0.0)
-        self._pairs.append((points3d, points2d, weights))
+        if self._placement is not None:
+            self._placement.collect(points3d, points2d, confidence)
 
     def try_resection(self, camera: Camera) -> BumpEvent | None:
         """Re-estimate the suspended ``camera`` (as installed) once enough sets are paired:
         're-estimated' (it is no longer suspended; install ``event.resection.camera``),
         'refused' (collection goes on) or None (not yet)."""
-        index = self.suspended
-        if index is None or len(self._pairs) < self._next_try:
+        index, placement = self.suspended, self._placement
+        if index is None or placement is None or not placement.due:
             return None
-        world, pixels, weights = (np.stack(column) for column in zip(*self._pairs, strict=True))
-        try:
-            found = resect_camera(
-                camera, world, pixels, weights, self.rig.resection_threshold_px, seed=index
-            )
-        except InsufficientDataError as error:
-            return self._refuse(index, None, str(error))
-        fraction = found.n_inliers / found.n_points
-        if fraction < self.rig.resection_min_inliers:
-            return self._refuse(
-                index, found, f"{fraction:.0%} of {found.n_points} detections agree with it, "
-                f"{self.rig.resection_min_inliers:.0%} needed"
-            )  # fmt: skip
-        if found.median_error_px > self.rig.resection_max_error_px:
-            return self._refuse(
-                index, found, f"its median reprojection error is {found.median_error_px:.1f} "
-                f"px, over {self.rig.resection_max_error_px:g}"
-            )  # fmt: skip
+        found, reason = placement.attempt(camera)
+        if reason:
+            self.refused[index] += 1
+            return BumpEvent(index, "refused", found, reason)
         self.bumps[index] += 1
-        self.suspended = None
-        self._pairs.clear()
+        self.suspended, self._placement = None, None
         # every camera's window: the others' errors were made with the stale camera
         for other in range(self.monitor.n_cameras):
             self.monitor.reset(other)
         return BumpEvent(index, "re-estimated", found)
 
-    def _refuse(self, index: int, found: Resection | None, reason: str) -> BumpEvent:
-        self.refused[index] += 1
-        self._next_try = len(self._pairs) + _RETRY_SETS
-        return BumpEvent(index, "refused", found, reason)
+    def add_camera(self) -> int:
+        """Watch one more camera (one that joined the rig); returns its index."""
+        index = self.monitor.add_camera()
+        self.bumps, self.refused = np.append(self.bumps, 0), np.append(self.refused, 0)
+        self.dropped_views = np.append(self.dropped_views, 0)
+        self.last_errors = np.append(self.last_errors, np.nan)
+        return index
 
     def values(self, names: list[str]) -> dict[str, object]:
         """Diagnostics: the watch's state, per camera its window's error, bumps re-estimated,
@@ -190,8 +173,10 @@ class BumpWatch:
         if self.suspended is None:
             status = "watching"
         else:
-            needed = max(self._next_try, len(self._pairs))
-            status = f"re-estimating {names[self.suspended]} ({len(self._pairs)}/{needed} sets)"
+            placement = self._placement
+            assert placement is not None  # made with suspended
+            status = (f"re-estimating {names[self.suspended]} "
+                      f"({placement.paired}/{placement.needed} sets)")  # fmt: skip
         values: dict[str, object] = {"drift/state": status}
         for index, name in enumerate(names):
             median = state.window_median_px[index]

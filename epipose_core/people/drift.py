@@ -225,6 +225,14 @@ class DriftMonitor:
         self._errors[:, camera] = np.nan
         self._streak[camera] = 0
 
+    def add_camera(self) -> int:
+        """Watch one more camera (one that joined the rig), judged once its window holds
+        ``min_frames`` errors; returns its index."""
+        self._errors = np.hstack([self._errors, np.full((self.window, 1), np.nan)])
+        self._streak = np.append(self._streak, 0)
+        self.n_cameras += 1
+        return self.n_cameras - 1
+
     @property
     def state(self) -> DriftState:
         """A copy of the monitor's current judgement (see :class:`DriftState`)."""
