@@ -219,9 +219,17 @@ class PeopleLabeler:
         """Label with ``camera`` as camera ``index`` from now on (a camera re-estimated alone),
         keeping the people's ids."""
         cameras = list(self.cameras)
-        cameras[index] = camera
+        cameras[index : index + 1] = [camera]  # index == len: appended (add_camera)
         self.cameras = cameras
         self._essentials = essential_table(cameras)
+
+    def add_camera(self, camera: Camera) -> int:
+        """Label with ``camera`` too from now on (one that joined the rig and was placed
+        against the others), keeping the people's ids; returns its index."""
+        self.replace_camera(len(self.cameras), camera)
+        self.left_right_repairs = np.append(self.left_right_repairs, 0)
+        self.unconfirmed_parts = np.append(self.unconfirmed_parts, 0)
+        return len(self.cameras) - 1
 
     def label(
         self,

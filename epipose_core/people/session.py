@@ -31,12 +31,14 @@ from ..skeleton import foot_columns
 from .bump import BumpEvent, BumpWatch
 from .everyone import PeopleCalibration, PeopleLabeler, PersonLabel, calibrate_people
 from .one_person import N_H36M, LabelingOptions, label_frames
+from .placement import CameraPlacement
 from .settings import RigSettings
 from .sync import ApproximateTimeSync, SyncedSet
 from .tracks import TrackHistory
 
 __all__ = [
     "FLOOR_POSES",
+    "CameraChange",
     "STAMP_REJECTIONS",
     "RigSession",
     "SetLabels",
@@ -82,8 +84,9 @@ class SetLabels:
 
     ``people`` are in id order; ``stamps`` and ``frame_ids`` map each camera index of the set
     to its pose2d's stamp (its own clock) and frame id (None: the camera's default frame); a
-    camera left out of the set's labels (bumped) has no stamp: no label goes to it. ``bump`` is
-    what the set changed of a bumped camera, if anything.
+    camera left out of the set's labels (bumped, or joining) has no stamp: no label goes to it.
+    ``bump`` is what the set changed of a bumped camera, if anything, and ``joined`` of a
+    camera joining the rig ('joined' or 'refused').
     """
 
     people: list[PersonLabel]
@@ -91,6 +94,25 @@ class SetLabels:
     stamps: dict[int, int]
     frame_ids: dict[int, str | None]
     bump: BumpEvent | None = None
+    joined: BumpEvent | None = None
+
+
+@dataclass(frozen=True)
+class CameraChange:
+    """What a new camera list changed (:meth:`RigSession.set_cameras`), by name.
+
+    Attributes:
+        added: new to the rig. Before the calibration they are simply part of it; after,
+            each is placed against the others (its intrinsics needed) and then labels.
+        removed: neither waited for nor labelled any more; a calibrated rig keeps their
+            poses (camera 0's frame stays the rig's) for when they come back.
+        returned: cameras of the calibrated rig that were removed and are back: labelled
+            with their old poses, which the watch for a bumped camera checks.
+    """
+
+    added: list[str]
+    removed: list[str]
+    returned: list[str]
 
 
 class RigSession:
@@ -117,7 +139,10 @@ class RigSession:
         history_frames: int | None = None,
         rig: RigSettings | None = None,
     ):
-        self.cameras = list(cameras)
+        self.cameras = list(cameras)  # after the calibration only appended to: indices stay
+        self.inactive: set[str] = set()  # removed from a calibrated rig (set_cameras)
+        # cameras that joined a calibrated rig, by index: their placement and intrinsics
+        self.joining: dict[int, tuple[CameraPlacement, Camera | None]] = {}
         self.rig = rig  # its watch_cameras, drift_* and resection_* settings; None: no watch
         self.watch: BumpWatch | None = None  # the installed rig's watch for a bumped camera
         self._held: deque = deque()  # (SetLabels, views) held back: label_hold_sets
@@ -137,7 +162,7 @@ class RigSession:
         self._floor_poses: list[np.ndarray] = []
         self._floor_feet: list[np.ndarray] = []  # (F, 3) per pose, F = 0 without foot keypoints
         self._sync_settings = dict(sync_settings)
-        self.sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
+        self.sync = ApproximateTimeSync(self.active_cameras, **self._sync_settings)
         # what the synchroniser subtracts from each camera's stamps (camera 0's clock)
         self.offsets_ns = np.zeros(len(self.cameras), dtype=np.int64)
         if known_offsets_s is not None:
@@ -177,6 +202,8 @@ class RigSession:
             item: (stamp_ns, (P, K, 2) points, (P, K) confidences, (P,) track ids, frame_id),
                 the stamp in that camera's clock; the sets carry the item as it is.
         """
+        if camera not in self.active_cameras:
+            raise ValueError(f"{camera} is not one of the rig's cameras {self.active_cameras}")
         index = self.cameras.index(camera)
         stamp_ns, points, confidence, ids = item[:4]
         jumps = self.sync.statistics.time_jumps
@@ -196,7 +223,7 @@ class RigSession:
 
     def frames_collected(self) -> int:
         """Frames with people of the camera ranked ``min_cameras`` by that count."""
-        seen = sorted(self.history.frames_with_people(c) for c in range(len(self.cameras)))
+        seen = sorted(self.history.frames_with_people(c) for c in range(self.history.n_cameras))
         return seen[-self.options.min_cameras]
 
     def ready(self) -> bool:
@@ -242,12 +269,86 @@ class RigSession:
             (item[0] - int(offsets_ns[self.cameras.index(camera)]), camera, item)
             for synced in held
             for camera, (_, item) in synced.members.items()
+            if camera in self.active_cameras  # a camera removed since: its views go
         )
         self.offsets_ns = np.asarray(offsets_ns, dtype=np.int64)
-        self.sync = ApproximateTimeSync(self.cameras, **self._sync_settings)
+        self.sync = ApproximateTimeSync(self.active_cameras, **self._sync_settings)
         self.backlog.clear()
         for corrected, camera, item in messages:
             self.backlog.extend(self.sync.add(camera, corrected, item))
+
+    @property
+    def active_cameras(self) -> list[str]:
+        """The cameras the rig listens to, in index order (removed ones left out)."""
+        return [camera for camera in self.cameras if camera not in self.inactive]
+
+    def set_cameras(self, names: list[str]) -> CameraChange:
+        """Listen to the cameras ``names`` from now on (call :meth:`flush` first: the sets
+        the synchroniser holds are made with the old list).
+
+        Before the calibration the rig becomes ``names`` in that order, the tracks of the
+        cameras that stay kept; after it, camera indices stay: a new camera is appended and
+        placed against the others before it labels (:meth:`set_intrinsics` gives it its
+        intrinsics), a removed one is kept, unheard, with its pose.
+
+        Raises:
+            ValueError: fewer than two or repeated names, or a calibration under way.
+        """
+        names = list(names)
+        if len(names) < 2 or len(set(names)) != len(names):
+            raise ValueError(f"a rig needs two or more different cameras, got {names}")
+        if self.calibrating:
+            raise ValueError("a calibration is under way: change the cameras once it is done")
+        active = self.active_cameras
+        added = [name for name in names if name not in self.cameras]
+        removed = [name for name in active if name not in names]
+        returned = [name for name in names if name in self.inactive]
+        if self.calibrated is None:
+            self._restart_collection(names)
+        else:
+            for name in added:
+                self._add_to_calibrated_rig(name)
+            self.inactive = (self.inactive | set(removed)) - set(returned)
+            for name in removed + returned:  # an unplaced camera starts its placement over
+                index = self.cameras.index(name)
+                if index in self.joining:
+                    self._start_placement(index)
+        self.sync = ApproximateTimeSync(self.active_cameras, **self._sync_settings)
+        return CameraChange(added, removed, returned)
+
+    def _restart_collection(self, names: list[str]) -> None:
+        """Before a calibration: the rig is ``names``, the tracks of the cameras that stay
+        kept (clock offsets known for them too, against the new camera 0)."""
+        columns = [self.cameras.index(n) if n in self.cameras else None for n in names]
+        self.history = self.history.select(columns)
+        offsets = np.array([self.offsets_ns[c] if c is not None else 0 for c in columns])
+        self.offsets_ns = (offsets - offsets[0]).astype(np.int64)
+        if self.known_offsets_s is not None:
+            self.known_offsets_s = self.offsets_ns / 1e9
+        self.cameras[:] = names  # in place: the node's outputs share the list
+
+    def _add_to_calibrated_rig(self, name: str) -> None:
+        self.cameras.append(name)
+        index = len(self.cameras) - 1
+        self.offsets_ns = np.append(self.offsets_ns, 0)  # its clock: camera 0's until known
+        if self.known_offsets_s is not None:
+            self.known_offsets_s = np.append(self.known_offsets_s, 0.0)
+        self.history = self.history.select([*range(self.history.n_cameras), None])
+        self._start_placement(index)
+
+    def _start_placement(self, index: int) -> None:
+        assert self.rig is not None, "a rig's settings are needed to place a camera"
+        _, intrinsics = self.joining.get(index, (None, None))
+        placement = CameraPlacement(index, self.rig, self.options.min_confidence, False)
+        self.joining[index] = (placement, intrinsics)
+
+    def set_intrinsics(self, name: str, camera: Camera) -> None:
+        """The intrinsics of ``name``, a camera joining the calibrated rig (its pose is found
+        from the people); ignored for any other camera."""
+        index = self.cameras.index(name) if name in self.cameras else None
+        if index in self.joining:
+            placement, _ = self.joining[index]
+            self.joining[index] = (placement, camera)
 
     def calibrate(
         self,
@@ -298,6 +399,8 @@ class RigSession:
         views, stamps, frame_ids = {}, {}, {}
         for camera, (_, item) in synced.members.items():
             assert isinstance(item, tuple)  # the sets carry add_pose's items as they are
+            if camera not in self.cameras:  # held from before the camera list changed
+                continue
             stamp_ns, points, confidence, ids, frame_id = item
             index = self.cameras.index(camera)
             views[index], stamps[index] = (points, confidence, ids), stamp_ns
@@ -368,11 +471,16 @@ class RigSession:
     def _label(self, labeler: PeopleLabeler, synced: SyncedSet) -> tuple[SetLabels, dict]:
         """:meth:`label`'s labels, and the views (:meth:`_views`) they were made from."""
         views, stamps, frame_ids = self._views(synced)
+        # a joining camera has no pose to label with: its views are paired with the labels
+        placing = {index: views.pop(index) for index in list(views) if index in self.joining}
+        for index in self.joining:
+            stamps.pop(index, None)
         watch = self.watch
         if watch is None:
             people, rejected = labeler.label(synced.stamp_ns, views)
             self._collect_floor(labeler, people, views)
-            return SetLabels(people, rejected, stamps, frame_ids), views
+            joined = self._place(labeler, people, placing)
+            return SetLabels(people, rejected, stamps, frame_ids, joined=joined), views
         suspended, event = watch.suspended, None
         if suspended is not None:  # named: its views wait for its new pose, off the labels
             held_out = views.pop(suspended, None)
@@ -393,19 +501,49 @@ class RigSession:
             if camera is not None:  # no label in its frame either
                 stamps.pop(camera, None)
         self._collect_floor(labeler, people, views)
-        return SetLabels(people, rejected, stamps, frame_ids, event), views
+        joined = self._place(labeler, people, placing)
+        return SetLabels(people, rejected, stamps, frame_ids, event, joined), views
 
     @staticmethod
-    def _pair(watch: BumpWatch, people: list[PersonLabel], view: tuple[np.ndarray, ...]) -> None:
-        """Pair the suspended camera's detections with the joints the others triangulated,
-        where the set holds one person in its view and one label: with several, which of its
-        detections is whom would need its pose, the one in doubt."""
+    def _pair(
+        placement: BumpWatch | CameraPlacement,
+        people: list[PersonLabel],
+        view: tuple[np.ndarray, ...],
+    ) -> None:
+        """Pair a camera's detections (suspended, or joining) with the joints the others
+        triangulated, where the set holds one person in its view and one label: with several,
+        which of its detections is whom would need its pose, the one unknown or in doubt."""
         points, confidence = view[0], view[1]
         if len(points) != 1 or len(people) != 1:
             return
         label = people[0].label
         world = np.where(label.confidence[:, None] > 0, label.points3d, np.nan)
-        watch.collect(world, points[0, :N_H36M], confidence[0, :N_H36M])
+        placement.collect(world, points[0, :N_H36M], confidence[0, :N_H36M])
+
+    def _place(
+        self, labeler: PeopleLabeler, people: list[PersonLabel], placing: dict
+    ) -> BumpEvent | None:
+        """Pair each joining camera's views of this set, and place the next one in line once
+        it has enough (cameras join the labels in index order): 'joined' (it labels from the
+        next set on), 'refused' or None."""
+        for index, view in placing.items():
+            self._pair(self.joining[index][0], people, view)
+        index = len(labeler.cameras)
+        placement, intrinsics = self.joining.get(index, (None, None))
+        if placement is None or intrinsics is None or not placement.due:
+            return None
+        found, reason = placement.attempt(intrinsics)
+        if reason:
+            return BumpEvent(index, "refused", found, reason)
+        assert found is not None
+        labeler.add_camera(found.camera)
+        del self.joining[index]
+        self.calibrated = labeler.cameras
+        if self.watch is not None:
+            self.watch.add_camera()
+        elif self.rig is not None and self.rig.watch_cameras and len(labeler.cameras) >= 3:
+            self.watch = BumpWatch(len(labeler.cameras), self.rig, self.options.min_confidence)
+        return BumpEvent(index, "joined", found)
 
     def _try_resection(self, watch: BumpWatch, labeler: PeopleLabeler) -> BumpEvent | None:
         """Re-estimate the suspended camera when it is due; install it if it passes."""
@@ -421,11 +559,33 @@ class RigSession:
         """(C,) each camera's windowed leave-one-out error (pixels), NaN where unknown."""
         if self.watch is None:
             return np.full(len(self.cameras), np.nan)
-        return self.watch.monitor.state.window_median_px
+        errors = np.full(len(self.cameras), np.nan)
+        watched = self.watch.monitor.state.window_median_px
+        errors[: len(watched)] = watched  # a camera still joining has none
+        return errors
 
     def bump_values(self) -> dict[str, object]:
         """The watch for a bumped camera's diagnostics (:meth:`BumpWatch.values`), or {}."""
-        return {} if self.watch is None else self.watch.values(self.cameras)
+        if self.watch is None:
+            return {}
+        return self.watch.values(self.cameras[: self.watch.monitor.n_cameras])
+
+    def camera_values(self) -> dict[str, object]:
+        """Diagnostics of a changed camera list: each joining camera's placement, the cameras
+        removed; {} for a rig as it started."""
+        values: dict[str, object] = {}
+        for index, (placement, intrinsics) in self.joining.items():
+            name = self.cameras[index]
+            if name in self.inactive:
+                continue
+            values[f"joining/{name}"] = (
+                f"placing ({placement.paired}/{placement.needed} sets)"
+                if intrinsics is not None
+                else "waiting for a camera_info with its K"
+            )
+        if self.inactive:
+            values["cameras_removed"] = sorted(self.inactive)
+        return values
 
     def _collect_floor(
         self,
@@ -511,7 +671,7 @@ class RigSession:
         return {
             f"{name}/{camera}": int(count)
             for name, per_camera in counts.items()
-            for camera, count in zip(self.cameras, per_camera, strict=True)
+            for camera, count in zip(self.cameras, per_camera, strict=False)  # joining: none
         }
 
     def failed(self, frames: int) -> bool:

@@ -161,6 +161,22 @@ class TrackHistory:
         copy._frames = [deque(frames, maxlen=frames.maxlen) for frames in self._frames]
         return copy
 
+    def select(self, columns: list[int | None]) -> TrackHistory:
+        """A history of ``len(columns)`` cameras: camera i is this history's camera
+        ``columns[i]`` (its frames shared, never modified), or starts empty where None (a
+        camera that joined)."""
+        if len(columns) < 2:
+            raise ValueError(f"need >= 2 cameras, got {len(columns)}")
+        chosen = TrackHistory.__new__(TrackHistory)
+        chosen.n_cameras, chosen.n_keypoints = len(columns), self.n_keypoints
+        chosen.max_frames = self.max_frames
+        chosen._frames = [
+            deque(maxlen=self.max_frames) if c is None else deque(self._frames[c], self.max_frames)
+            for c in columns
+        ]
+        chosen._with_people = [0 if c is None else self._with_people[c] for c in columns]
+        return chosen
+
     def stamps(self, camera: int) -> np.ndarray:
         """(T,) int64 stamps of every frame kept from ``camera``, people or not."""
         return np.array([frame[0] for frame in self._frames[camera]], dtype=np.int64)
