@@ -17,7 +17,12 @@ DEFAULT_BACKLOG = 3000  # sets kept until the calibration is done
 class RigSettings:
     """What the calibration node is told about its rig (``config/epipose.yaml``, calibration)."""
 
-    cameras: list = setting([], "camera names, camera 0 defines the frame")
+    cameras: list = setting(
+        [],
+        "camera names, camera 0 defines the frame; set at run time, a new camera is placed "
+        "against the calibrated others and a removed one is no longer waited for",
+        writable=True,
+    )
     rig_frame: str = setting(
         "epipose_rig",
         "the TF frame of the rig on /tf_static: camera 0's optical frame under this name, the "

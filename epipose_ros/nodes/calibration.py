@@ -15,11 +15,16 @@ import time
 from functools import partial
 
 import numpy as np
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.exceptions import InvalidTopicNameException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from std_srvs.srv import Trigger
 
 from epipose_core.cameras.camera import Camera
+from epipose_core.cameras.epipose_json import describe_scale
 from epipose_core.geometry.focal_adjustment import guessed_camera
 from epipose_core.people import TrackHistory
 from epipose_core.people.bump import BumpEvent
@@ -27,6 +32,7 @@ from epipose_core.people.everyone import PeopleLabeler
 from epipose_core.people.one_person import LabelingOptions
 from epipose_core.people.session import (
     STAMP_REJECTIONS,
+    CameraChange,
     RigSession,
     SetLabels,
     known_calibration,
@@ -71,7 +77,6 @@ class CalibrationNode(Node):
         super().__init__("calibration", **node_options)
         self.options = declare_config(self, LabelingOptions)
         self.rig = declare_config(self, RigSettings)
-        self.cameras = list(self.rig.cameras)
         self.session = RigSession.from_settings(self.rig, self.options)
         self._lock = threading.RLock()  # the calibration worker swaps the synchroniser
         self._camera_info: dict[str, CameraInfo] = {}
@@ -82,13 +87,11 @@ class CalibrationNode(Node):
         self._last_label_s = time.monotonic()  # held labels go out when none came for a while
         self._set_period_s = 0.0  # the recent time between labelled sets (smoothed)
         self._input_ended = False  # epipose/flush said so, and no set came since
+        self._camera_subscriptions: dict[str, tuple] = {}  # per camera: pose2d, camera_info
         for camera in self.cameras:
-            self.create_subscription(PointCloud2, f"{camera}/pose2d",
-                                     partial(self._on_pose2d, camera), RESULT_QOS)  # fmt: skip
-            self.create_subscription(CameraInfo, f"{camera}/camera_info",
-                                     partial(self._on_camera_info, camera),
-                                     SENSOR_QOS)  # fmt: skip
+            self._subscribe(camera)
         self.outputs = RigOutputs(self, self.cameras, self._camera_info, self.rig)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_service(Trigger, "epipose/recalibrate", self._on_recalibrate)
         self.create_service(Trigger, "epipose/flush", self._on_flush)
         self.create_timer(declare_diagnostics_period(self), self._publish_diagnostics)
@@ -99,6 +102,11 @@ class CalibrationNode(Node):
             )
             self.session.quality = quality
             self._install(found, offsets)
+
+    @property
+    def cameras(self) -> list[str]:
+        """Every camera of the rig, by index (a removed one stays: see ``session.inactive``)."""
+        return self.session.cameras
 
     @property
     def quality(self) -> dict[str, object]:
@@ -116,6 +124,85 @@ class CalibrationNode(Node):
         with self._lock:
             session = self.session
             return session.calibrating or bool(session.backlog) and session.calibrated is not None
+
+    # ------------------------------------------------------------ cameras
+
+    def _subscribe(self, camera: str) -> None:
+        self._camera_subscriptions[camera] = (
+            self.create_subscription(PointCloud2, f"{camera}/pose2d",
+                                     partial(self._on_pose2d, camera), RESULT_QOS),
+            self.create_subscription(CameraInfo, f"{camera}/camera_info",
+                                     partial(self._on_camera_info, camera), SENSOR_QOS),
+        )  # fmt: skip
+
+    def _on_set_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        """A new ``cameras`` list is applied here, so that a refusal reaches the caller."""
+        for parameter in parameters:
+            if parameter.name != "cameras":
+                continue
+            names = list(parameter.value or [])
+            try:
+                for name in names:
+                    validate_topic_name(f"{name}/pose2d")
+                self._change_cameras(names)
+            except (ValueError, InvalidTopicNameException) as error:
+                return SetParametersResult(successful=False, reason=f"cameras: {error}")
+        return SetParametersResult(successful=True)
+
+    def _change_cameras(self, names: list[str]) -> None:
+        """Listen to ``names`` from now on (:meth:`RigSession.set_cameras`): the sets the
+        synchroniser holds go out first, subscriptions follow the list.
+
+        Raises:
+            ValueError: the session refused the list (why is in the message).
+        """
+        if names == self.session.active_cameras:
+            return
+        for synced in self.session.flush():
+            self._on_set(synced)
+        with self._lock:
+            change = self.session.set_cameras(names)
+            for camera in change.removed:
+                for subscription in self._camera_subscriptions.pop(camera):
+                    self.destroy_subscription(subscription)
+            for camera in change.added + change.returned:
+                self._subscribe(camera)
+                info = self._camera_info.get(camera)
+                if info is not None:
+                    self._give_intrinsics(camera, info)
+            self.outputs.add_cameras(change.added)
+        self._log_change(change)
+
+    def _log_change(self, change: CameraChange) -> None:
+        placed = self.session.calibrated is not None
+        parts = []
+        if change.added:
+            then = "collected for the calibration"
+            if placed:
+                sets = self.rig.resection_sets
+                then = f"each is placed against the others from {sets} sets, then labels"
+            parts.append(f"{change.added} joined ({then})")
+        if change.removed:
+            kept = "; their poses are kept for when they return" if placed else ""
+            parts.append(f"{change.removed} left (no longer waited for{kept})")
+        if change.returned:
+            parts.append(f"{change.returned} returned with their poses (the watch checks them)")
+        self.get_logger().info(f"cameras now {self.session.active_cameras}: " + "; ".join(parts))
+
+    def _give_intrinsics(self, camera: str, message: CameraInfo) -> None:
+        """A joining camera's intrinsics for its placement; a K of zeros cannot place it."""
+        if conversions.has_no_intrinsics(message):
+            self.get_logger().warning(
+                f"{camera} joined with a camera_info K of zeros: a camera joining a calibrated "
+                "rig is placed with its own intrinsics; calibrate it, or restart the node with "
+                "it in 'cameras' to find its focal length with the others'",
+                throttle_duration_sec=30,
+            )
+            return
+        try:
+            self.session.set_intrinsics(camera, conversions.camera_info_to_camera(message, camera))
+        except conversions.MessageError:
+            pass  # refused and counted by _on_camera_info
 
     # ------------------------------------------------------------ input
 
@@ -163,10 +250,18 @@ class CalibrationNode(Node):
         previous = self._camera_info.get(camera)
         if previous is not None and conversions.same_camera_info(previous, message):
             self._camera_info[camera] = message
-        elif conversions.has_no_intrinsics(message) and message.width and message.height:
+            return
+        if conversions.has_no_intrinsics(message) and message.width and message.height:
             self._camera_info[camera] = message  # uncalibrated: its focal length is found
         elif self._rejections.camera_info(camera, message) is not None:
             self._camera_info[camera] = message
+        else:
+            return
+        if camera in self.session.cameras and self.session.cameras.index(camera) in (
+            self.session.joining
+        ):
+            with self._lock:
+                self._give_intrinsics(camera, message)
 
     def _on_set(self, synced: SyncedSet) -> None:
         self._input_ended = False
@@ -210,8 +305,19 @@ class CalibrationNode(Node):
     def _on_recalibrate(self, request, response):
         with self._lock:
             frames = self.session.frames_collected()
+            changed = sorted(self.session.inactive) + [
+                self.cameras[index] for index in self.session.joining
+            ]
             if self.session.calibrating:
                 response.success, response.message = False, "a calibration is already running"
+            elif changed:
+                response.success, response.message = (
+                    False,
+                    (
+                        f"cameras {changed} left or are joining the calibrated rig: a "
+                        "recalibration of a changed rig needs a restart with the new 'cameras'"
+                    ),
+                )
             elif frames < 2:
                 response.success, response.message = False, f"only {frames} frames collected"
             else:
@@ -328,6 +434,8 @@ class CalibrationNode(Node):
             self.get_logger().info(f"{self.rig.rig_frame} on the floor: {self.quality['floor']}")
         if found.bump is not None:
             self._on_bump(found.bump, labeler.cameras)
+        if found.joined is not None:
+            self._on_joined(found.joined, labeler.cameras)
         self._publish_released(released, labeler.cameras)
 
     def _publish_released(self, released: list[SetLabels], cameras: list[Camera]) -> None:
@@ -368,6 +476,32 @@ class CalibrationNode(Node):
             f"{100 * found.translation_change_m:.1f} cm{fit}"
         )
         self.outputs.extrinsics(cameras, self.session.floor)
+        self._save(cameras, self.session.offsets_ns / 1e9)
+
+    def _on_joined(self, event: BumpEvent, cameras: list[Camera]) -> None:
+        """Say where a joining camera was placed; publish and save the rig with it."""
+        name, found = self.cameras[event.camera], event.resection
+        fit = "" if found is None else (
+            f"{found.n_inliers} of {found.n_points} detections within "
+            f"{self.rig.resection_threshold_px:g} px, median {found.median_error_px:.1f} px"
+        )  # fmt: skip
+        if event.kind == "refused":
+            self.get_logger().warning(
+                f"{name} not placed yet: {event.reason}{f' ({fit})' if fit else ''}; collecting "
+                "more", throttle_duration_sec=5,
+            )  # fmt: skip
+            return
+        assert found is not None
+        distance = np.linalg.norm(found.camera.center - cameras[0].center)
+        scale, units = self.quality.get("scale"), self.quality.get("units")
+        units, _ = describe_scale(None if scale is None else str(scale),
+                                  None if units is None else str(units))  # fmt: skip
+        self.get_logger().info(
+            f"{name} joined the rig: placed {distance:.2f} {units} from {self.cameras[0]} "
+            f"({fit}); it labels from now on"
+        )
+        self.outputs.extrinsics(cameras, self.session.floor)
+        self.outputs.intrinsics(cameras)
         self._save(cameras, self.session.offsets_ns / 1e9)
 
     def _save(self, cameras: list[Camera], offsets_s: np.ndarray | None) -> None:

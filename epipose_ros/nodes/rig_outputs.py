@@ -10,6 +10,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from sensor_msgs.msg import CameraInfo, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
@@ -39,18 +40,26 @@ class RigOutputs:
         self, node: Node, cameras: list[str], camera_info: dict[str, CameraInfo], rig: RigSettings
     ):
         self._node, self._cameras, self._camera_info, self._rig = node, cameras, camera_info, rig
-        self._labels = {
-            camera: node.create_publisher(PointCloud2, f"{camera}/pose3d_label", RESULT_QOS)
-            for camera in cameras
-        }
+        self._labels: dict[str, Publisher] = {}
+        self._intrinsics: dict[str, Publisher] = {}  # the rig's own view of each camera
+        self.add_cameras(cameras)
         self._extrinsics = node.create_publisher(PoseArray, "epipose/extrinsics", LATCHED_QOS)
-        self._intrinsics = {  # the rig's own view of each camera, focal lengths it found included
-            camera: node.create_publisher(CameraInfo, f"epipose/{camera}/camera_info", LATCHED_QOS)
-            for camera in cameras
-        }
         self._tf_static = self._tf_static_publisher()
         self._markers = node.create_publisher(MarkerArray, "epipose/skeleton", 10)
         self._diagnostics = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def add_cameras(self, cameras: list[str]) -> None:
+        """Each camera's ``pose3d_label`` and ``epipose/<cam>/camera_info`` publishers (a camera
+        that joined the rig at run time; one that left keeps its own)."""
+        node = self._node
+        for camera in cameras:
+            if camera not in self._labels:
+                self._labels[camera] = node.create_publisher(
+                    PointCloud2, f"{camera}/pose3d_label", RESULT_QOS
+                )
+                self._intrinsics[camera] = node.create_publisher(
+                    CameraInfo, f"epipose/{camera}/camera_info", LATCHED_QOS
+                )
 
     def _tf_static_publisher(self):
         """/tf_static, latched as tf2_ros' static broadcaster offers it; None without tf2_msgs."""
@@ -79,9 +88,10 @@ class RigOutputs:
         """Each installed camera's intrinsics on ``epipose/<cam>/camera_info`` (latched), in its
         optical frame: a camera_info of zeros answered with the focal length found."""
         now_ns = self._node.get_clock().now().nanoseconds
-        for index, (name, camera) in enumerate(zip(self._cameras, cameras, strict=True)):
+        for index, camera in enumerate(cameras):  # the placed cameras: a joining one is not
             header = conversions.header(now_ns, self.frame_id(index))
-            self._intrinsics[name].publish(conversions.camera_to_camera_info(camera, header))
+            message = conversions.camera_to_camera_info(camera, header)
+            self._intrinsics[self._cameras[index]].publish(message)
 
     def camera_frames(self, cameras: list[Camera], floor: Floor | None) -> None:
         """``/tf_static``: ``rig_frame`` -> each camera's optical frame; with ``floor``, the
@@ -89,7 +99,7 @@ class RigOutputs:
         if self._tf_static is None:
             return
         now_ns = self._node.get_clock().now().nanoseconds
-        frames = [self.frame_id(index) for index in range(len(self._cameras))]
+        frames = [self.frame_id(index) for index in range(len(cameras))]
         posed = cameras if floor is None else floor.posed(cameras)
         message = conversions.extrinsics_to_tf(
             posed, frames, self._rig.rig_frame, now_ns, relative_to_first=floor is None
@@ -134,6 +144,7 @@ class RigOutputs:
             **{f"sync/{k}": v for k, v in vars(session.sync.statistics).items()},
             **session.view_repairs(),
             **session.bump_values(),
+            **session.camera_values(),
         }
         publish_status(self._node, self._diagnostics, "epipose/calibration", session.state(),
                        values, warn=not calibrated)  # fmt: skip

@@ -1,15 +1,19 @@
-"""A bumped camera through the calibration node over DDS: a known 4-camera rig, then camera 2
-rolled 8 degrees about its optical axis. The node names it, labels with the other three
-meanwhile, re-estimates it and publishes the new extrinsics."""
+"""A rig that changes under the calibration node, over DDS: a known 4-camera rig, then camera
+2 rolled 8 degrees about its optical axis (the node names it, labels with the other three
+meanwhile, re-estimates it and publishes the new extrinsics); a camera that falls silent and
+comes back; and cameras that join or leave through the ``cameras`` parameter, set as ``ros2
+param set`` does."""
 
 from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseArray
 from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
 from ros_fixtures import RosHarness, wait_for
 from sensor_msgs.msg import CameraInfo, PointCloud2
 
@@ -86,7 +90,7 @@ def _known_rig(ros, scene, tmp_path, **parameters) -> tuple[CalibrationNode, _Ri
     overrides = [Parameter(name, value=value) for name, value in values.items()]
     node = ros.add(CalibrationNode(context=ros.context, parameter_overrides=overrides))
     rig = _Rig(ros)
-    assert wait_for(lambda: all(p.get_subscription_count() for p in rig.poses.values()))
+    assert wait_for(lambda: all(rig.poses[n].get_subscription_count() for n in node.cameras))
     assert wait_for(lambda: len(rig.extrinsics) == 1)  # the known rig, latched
     return node, rig
 
@@ -181,3 +185,62 @@ def test_a_camera_that_falls_silent_comes_back_and_is_re_estimated_if_it_moved(
     truth = moved.R @ scene.cameras[0].R.T
     assert rotation_angle_deg(published[BUMPED] @ truth.T) < 0.2
     assert rig.diagnostics[-1]["bumps/cam2"] == "1"
+
+
+def _set_cameras(rig: _Rig, names: list[str]):
+    """Set the node's ``cameras`` through its parameter service: the SetParametersResult."""
+    client = AsyncParameterClient(rig.node, "calibration")
+    assert client.wait_for_services(10.0)
+    future = client.set_parameters([Parameter("cameras", value=names)])
+    assert wait_for(future.done, 10)
+    return future.result().results[0]
+
+
+def test_a_camera_that_joins_at_run_time_is_placed_published_and_labels(ros, tmp_path):
+    joins_at, joining = 20, 3
+    scene = make_scene(n_cameras=4, n_frames=N_FRAMES, noise_px=1.0, seed=5)
+    written = tmp_path / "rig.json"
+    node, rig = _known_rig(ros, scene, tmp_path, cameras=NAMES[:3],
+                           calibration_file=str(written))  # fmt: skip
+    refused = _set_cameras(rig, ["cam0", "cam 3"])
+    assert not refused.successful and "cam 3" in refused.reason
+    for frame in range(N_FRAMES):
+        if frame == joins_at:
+            assert _set_cameras(rig, NAMES).successful
+        rig.publish(scene.cameras, scene.points2d, scene.confidence, frame)
+        time.sleep(0.01)
+    node.finish()
+    assert wait_for(lambda: len(rig.extrinsics) == 2, 30), "the joining camera was not placed"
+    assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2)
+    # placed against the others from its first resection_sets (30) sets, then labelled
+    cam3 = set(rig.labels["cam3"])
+    assert cam3 and joins_at + 29 <= min(cam3) <= joins_at + 32
+    assert len(cam3) >= N_FRAMES - min(cam3) - 2
+    placed = conversions.pose_array_to_extrinsics(rig.extrinsics[-1])
+    assert len(placed) == 4 and len(conversions.pose_array_to_extrinsics(rig.extrinsics[0])) == 3
+    truth = scene.cameras[joining].R @ scene.cameras[0].R.T
+    assert rotation_angle_deg(placed[joining][0] @ truth.T) < 0.3
+    from epipose_core.cameras.calibration_files import load_calibration
+
+    saved = {camera.name: camera for camera in load_calibration(written)}
+    assert set(saved) == set(NAMES)
+    assert np.linalg.norm(saved["cam3"].center - scene.cameras[3].center) < 0.02
+    assert wait_for(lambda: rig.diagnostics and "bumps/cam3" in rig.diagnostics[-1])
+    assert not any(key.startswith("joining/") for key in rig.diagnostics[-1])
+
+
+def test_a_camera_removed_at_run_time_labels_no_more_and_the_others_go_on(ros, tmp_path):
+    leaves_at = 40
+    scene = make_scene(n_cameras=4, n_frames=80, noise_px=1.0, seed=6)
+    node, rig = _known_rig(ros, scene, tmp_path)
+    for frame in range(80):
+        if frame == leaves_at:
+            assert _set_cameras(rig, ["cam0", "cam1", "cam3"]).successful
+        rig.publish(scene.cameras, scene.points2d, scene.confidence, frame)  # cam2 still talks
+        time.sleep(0.01)
+    node.finish()
+    assert wait_for(lambda: len(rig.labels["cam0"]) >= 78)
+    assert max(rig.labels["cam2"]) < leaves_at
+    assert set(range(leaves_at, 78)) <= set(rig.labels["cam1"])
+    assert wait_for(lambda: rig.diagnostics and "cameras_removed" in rig.diagnostics[-1])
+    assert "cam2" in rig.diagnostics[-1]["cameras_removed"]
