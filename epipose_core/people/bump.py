@@ -27,6 +27,22 @@ from .settings import RigSettings
 __all__ = ["BumpEvent", "BumpWatch"]
 
 
+# A re-estimate is installed only when the installed pose's median error on its agreeing
+# detections is more than this many times its own: a camera rolled 8 deg has its installed
+# pose tens of pixels off (Demo_SinglePerson), one that never moved about the same.
+_MOVED_RATIO = 1.5
+
+
+def _median_error_px(
+    camera: Camera, world: np.ndarray, pixels: np.ndarray, weights: np.ndarray, use: np.ndarray
+) -> float:
+    """Median reprojection error (pixels) of ``camera`` over the pairs selected by ``use``:
+    (S, J, 3) world joints, (S, J, 2) detections, (S, J) weights and (S, J) mask."""
+    errors = np.linalg.norm(camera.project(world[use]) - pixels[use], axis=-1)
+    errors[~np.isfinite(errors)] = np.inf  # behind the installed camera: as bad as can be
+    return float(np.median(errors)) if len(errors) else float("inf")
+
+
 @dataclass(frozen=True)
 class BumpEvent:
     """What happened to one camera in one set.
@@ -35,8 +51,10 @@ class BumpEvent:
         camera: the camera's index.
         kind: 'named' (the monitor found it departed: no more labels with it),
             're-estimated' (its new pose is installed), 'joined' (a camera new to the rig was
-            placed against the others and labels from now on) or 'refused' (the re-estimate
-            or placement did not pass the checks; collection goes on).
+            placed against the others and labels from now on), 'kept' (the installed pose
+            explains the detections about as well as a re-estimate: the camera had not moved,
+            and labels again with it) or 'refused' (the re-estimate or placement did not pass
+            the checks; collection goes on).
         resection: the pose found, for 're-estimated', 'joined' and a refused one that got
             that far.
         reason: why a re-estimate was refused, else ''.
@@ -147,10 +165,24 @@ class BumpWatch:
         index, placement = self.suspended, self._placement
         if index is None or placement is None or not placement.due:
             return None
+        pairs = placement.pairs()  # attempt() starts them over once a pose passes
         found, reason = placement.attempt(camera)
         if reason:
             self.refused[index] += 1
             return BumpEvent(index, "refused", found, reason)
+        assert found is not None
+        installed_px = _median_error_px(camera, *pairs, found.inliers)
+        if installed_px <= _MOVED_RATIO * found.median_error_px:
+            # Noisy detections can make a camera look departed (a 3-camera rig's leave-one-out
+            # triangulates from two): a "re-estimate" then fits the same noise no better, and
+            # installing it would move a camera that never moved.
+            self.suspended, self._placement = None, None
+            for other in range(self.monitor.n_cameras):
+                self.monitor.reset(other)
+            new_px = found.median_error_px
+            reason = (f"its installed pose explains the same detections about as well (median "
+                      f"{installed_px:.1f} px against {new_px:.1f} px)")  # fmt: skip
+            return BumpEvent(index, "kept", found, reason)
         self.bumps[index] += 1
         self.suspended, self._placement = None, None
         # every camera's window: the others' errors were made with the stale camera

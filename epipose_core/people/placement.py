@@ -60,6 +60,11 @@ class CameraPlacement:
         """Whether enough sets are paired to try."""
         return len(self._pairs) >= self._next_try
 
+    def pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pairings as (S, J, 3) world joints, (S, J, 2) detections and (S, J) weights."""
+        world, pixels, weights = (np.stack(column) for column in zip(*self._pairs, strict=True))
+        return world, pixels, weights
+
     def collect(self, points3d: np.ndarray, points2d: np.ndarray, confidence: np.ndarray) -> None:
         """One pairing of this camera's detections (J, 2), (J,) with the world joints (J, 3)
         the other cameras triangulated (NaN where not)."""
@@ -71,7 +76,7 @@ class CameraPlacement:
         (the resection, '') when it passes the checks, and the pairs start over; else (the
         resection if one was found, None if not; why it was refused), tried again after a
         few more sets."""
-        world, pixels, weights = (np.stack(column) for column in zip(*self._pairs, strict=True))
+        world, pixels, weights = self.pairs()
         rig = self.rig
         try:
             found = resect_camera(camera, world, pixels, weights, rig.resection_threshold_px,
