@@ -337,9 +337,10 @@ def _gated(points3d, reprojected, masked, confidence, views, options) -> PseudoL
     errors = np.linalg.norm(reprojected - masked, axis=-1)  # (C, J), NaN where unseen
     per_joint = masked_median(errors.T, (confidence > 0).T)
     good = np.isfinite(points3d).all(-1) & (per_joint <= 2 * options.max_reprojection_px)
-    weight = np.where(confidence > 0, confidence, np.nan)
-    with np.errstate(all="ignore"):
-        joint_confidence = np.where(good, np.nanmean(weight, axis=0), 0.0)
+    # the mean confidence of the views that saw each joint (nanmean warns on a joint none saw)
+    seen = (confidence > 0).sum(axis=0)
+    mean_seen = np.where(confidence > 0, confidence, 0.0).sum(axis=0) / np.maximum(seen, 1)
+    joint_confidence = np.where(good & (seen > 0), mean_seen, 0.0)
     # The robust method leaves out disagreeing views, so its kept joints reproject well by
     # construction; most of the seen joints must survive too, or two views of garbage that
     # agree at a joint or two by chance would make a label.
