@@ -12,6 +12,7 @@
       parameter service, as ``ros2 param set /calibration cameras "[...]"`` does. cam04 is
       placed against the three from the labels (resection), published, and labels from then
       on;
+    - then ``epipose/recalibrate``: the changed rig calibrated again, all four together;
     - third pass: cam02 is removed (it still publishes): its labels stop, the others' go on.
     Scored against Qualisys's calibration (independent of the detections): every camera
     pair's relative rotation in the three-camera rig and in the four after the join, and the
@@ -167,7 +168,10 @@ def run_passes(recording: Path, params: dict) -> dict:
         )
     wait_until(lambda: all(poses[n].get_subscription_count() for n in first), 10)
 
+    sent = [0]
+
     def play(pass_index: int, cameras: list[str]) -> None:
+        """One pass of ``cameras``' messages, then wait until the node has read them all."""
         for stamp in stamps:
             shifted = stamp + pass_index * span
             for name in cameras:
@@ -178,7 +182,9 @@ def run_passes(recording: Path, params: dict) -> dict:
                 pose.header.stamp = info.header.stamp = ns_to_stamp(shifted)
                 infos[name].publish(info)
                 poses[name].publish(pose)
+                sent[0] += name in node.session.active_cameras
             time.sleep(0.03)
+        wait_until(lambda: node.counts["poses"] + node.counts["bad_messages"] >= sent[0], 60)
 
     started = time.perf_counter()
     play(0, first)
@@ -188,6 +194,10 @@ def run_passes(recording: Path, params: dict) -> dict:
     play(1, list(DEMO_NAMES))
     wait_until(lambda: len(node.calibrated_cameras or []) == 4, 30)
     four = list(node.calibrated_cameras or [])
+    calibrations = node.counts["calibrations"]
+    monitor.call("epipose/recalibrate")  # the changed rig, calibrated together
+    wait_until(lambda: node.counts["calibrations"] > calibrations and not node.busy, 300)
+    recalibrated = list(node.calibrated_cameras or [])
     remaining = [n for n in DEMO_NAMES if n != LEAVING]
     monitor.set_parameter("calibration", "cameras", remaining)
     play(2, list(DEMO_NAMES))  # cam02 still publishes: nobody listens
@@ -195,8 +205,9 @@ def run_passes(recording: Path, params: dict) -> dict:
     wait_until(lambda: not node.busy, 30)
     time.sleep(1.0)
     seconds = time.perf_counter() - started
-    result = {"three": three, "four": four, "labels": labels, "span": span, "t0": stamps[0],
-              "n_frames": len(stamps), "seconds": seconds}  # fmt: skip
+    result = {"three": three, "four": four, "recalibrated": recalibrated, "labels": labels,
+              "span": span, "t0": stamps[0], "n_frames": len(stamps),
+              "seconds": seconds}  # fmt: skip
     session.close()
     return result
 
@@ -246,6 +257,9 @@ def main() -> None:
         f"median {np.median(list(errors.values())):.2f}, max {max(errors.values()):.2f} deg; "
         f"the pairs with {JOINING} median {np.median(with_new):.2f}, max {max(with_new):.2f}"
     )
+    again = pair_errors(found["recalibrated"], reference)
+    print(f"  then epipose/recalibrate, the four from their tracks: all pairs median "
+          f"{np.median(list(again.values())):.2f}, max {max(again.values()):.2f} deg")  # fmt: skip
     print(
         f"  (the four calibrated together from the start, the pipeline's own figure: "
         f"median {together['median_deg']:.2f}, max {together['max_deg']:.2f} deg)"

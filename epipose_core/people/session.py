@@ -316,6 +316,16 @@ class RigSession:
         self.sync = ApproximateTimeSync(self.active_cameras, **self._sync_settings)
         return CameraChange(added, removed, returned)
 
+    def forget_calibration(self) -> None:
+        """Make the rig uncalibrated, with the cameras it listens to now in index order and
+        their tracks kept: a recalibration of a rig whose cameras changed starts from these
+        (call :meth:`flush` and release the held labels first: their indices are the old)."""
+        active = self.active_cameras
+        self._restart_collection(active)
+        self.inactive, self.joining = set(), {}
+        self.calibrated, self.labeler, self.watch = None, None, None
+        self.sync = ApproximateTimeSync(self.active_cameras, **self._sync_settings)
+
     def _restart_collection(self, names: list[str]) -> None:
         """Before a calibration: the rig is ``names``, the tracks of the cameras that stay
         kept (clock offsets known for them too, against the new camera 0)."""

@@ -303,27 +303,34 @@ class CalibrationNode(Node):
         return len(flushed)
 
     def _on_recalibrate(self, request, response):
+        changed = self.session.inactive or self.session.joining
+        if changed and not self.session.calibrating:
+            self._forget_changed_rig()
         with self._lock:
             frames = self.session.frames_collected()
-            changed = sorted(self.session.inactive) + [
-                self.cameras[index] for index in self.session.joining
-            ]
             if self.session.calibrating:
                 response.success, response.message = False, "a calibration is already running"
-            elif changed:
-                response.success, response.message = (
-                    False,
-                    (
-                        f"cameras {changed} left or are joining the calibrated rig: a "
-                        "recalibration of a changed rig needs a restart with the new 'cameras'"
-                    ),
-                )
             elif frames < 2:
                 response.success, response.message = False, f"only {frames} frames collected"
             else:
                 self._start_calibration()
                 response.success, response.message = True, f"calibrating from {frames} frames"
         return response
+
+    def _forget_changed_rig(self) -> None:
+        """Before recalibrating a rig whose cameras changed: what is held goes out with the
+        old rig, then the rig starts over with the cameras it has now (labels wait in the
+        backlog until the new calibration is installed)."""
+        for synced in self.session.flush():
+            self._on_set(synced)
+        with self._lock:
+            self._release_held()
+            removed = sorted(self.session.inactive)
+            self.session.forget_calibration()
+        left = f" ({removed} left for good)" if removed else ""
+        self.get_logger().info(
+            f"recalibrating the changed rig {self.session.active_cameras} from its tracks{left}"
+        )
 
     def _intrinsics(self) -> tuple[list[Camera], np.ndarray] | None:
         """Every camera's intrinsics and (C,) whether its focal length is to be found (a K of
@@ -469,6 +476,9 @@ class CalibrationNode(Node):
         if event.kind == "refused":
             logger.warning(f"{name}'s re-estimate refused: {event.reason}{fit}; collecting more",
                            throttle_duration_sec=5)  # fmt: skip
+            return
+        if event.kind == "kept":
+            logger.info(f"{name} kept as installed: {event.reason}; it labels again")
             return
         assert found is not None
         logger.info(

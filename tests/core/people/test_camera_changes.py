@@ -121,3 +121,19 @@ def test_a_rig_of_fewer_than_two_different_cameras_is_refused(scene, names):
     session = calibrated_session(scene, NAMES)
     with pytest.raises(ValueError, match="two or more different cameras"):
         session.set_cameras(names)
+
+
+def test_forgetting_a_changed_rig_leaves_its_cameras_now_with_their_tracks(scene):
+    session = calibrated_session(scene, NAMES[:3])
+    labeler = session.labeler
+    session.set_cameras(NAMES)
+    feed(session, labeler, scene, range(0, 20), NAMES)
+    session.flush()
+    session.set_cameras(["cam0", "cam2", "cam3"])
+    session.forget_calibration()
+    assert (
+        session.cameras == ["cam0", "cam2", "cam3"] and session.active_cameras == session.cameras
+    )
+    assert session.calibrated is None and session.labeler is None and not session.joining
+    assert [session.history.frames_with_people(c) for c in range(3)] == [20, 20, 20]
+    assert session.must_hold()

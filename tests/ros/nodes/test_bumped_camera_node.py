@@ -16,6 +16,7 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from ros_fixtures import RosHarness, wait_for
 from sensor_msgs.msg import CameraInfo, PointCloud2
+from std_srvs.srv import Trigger
 
 from epipose_core.cameras.calibration_files import save_calibration
 from epipose_core.cameras.camera import Camera
@@ -244,3 +245,13 @@ def test_a_camera_removed_at_run_time_labels_no_more_and_the_others_go_on(ros, t
     assert set(range(leaves_at, 78)) <= set(rig.labels["cam1"])
     assert wait_for(lambda: rig.diagnostics and "cameras_removed" in rig.diagnostics[-1])
     assert "cam2" in rig.diagnostics[-1]["cameras_removed"]
+    # recalibrating the changed rig: the three cameras it has now, from their tracks
+    client = rig.node.create_client(Trigger, "epipose/recalibrate")
+    assert client.wait_for_service(timeout_sec=10)
+    future = client.call_async(Trigger.Request())
+    assert wait_for(future.done, 10) and future.result().success, future.result()
+    assert wait_for(lambda: len(rig.extrinsics) == 2, 60), "the changed rig did not calibrate"
+    assert node.cameras == ["cam0", "cam1", "cam3"]
+    recalibrated = [R for R, _ in conversions.pose_array_to_extrinsics(rig.extrinsics[-1])]
+    truth = [scene.cameras[i].R @ scene.cameras[0].R.T for i in (0, 1, 3)]
+    assert max(rotation_angle_deg(R @ T.T) for R, T in zip(recalibrated, truth)) < 0.5
