@@ -71,6 +71,9 @@ __all__ = ["PipelineError", "PipelineOptions", "PipelineSummary", "run_pipeline"
 _STEP_TIMEOUT_S = 120.0  # one training step on a slow CPU, with room
 _CALIBRATION_TIMEOUT_S = 600.0
 _DIAGNOSTICS_PERIOD_S = 1.0  # how often the nodes publish /diagnostics
+# DDS discovery between the run's nodes: a second when quiet, over 30 s seen with two cores
+# shared by four busy processes (the image model's inference pass, a fresh-clone suite).
+_DISCOVERY_S = 120.0
 
 
 def _recorded_topics(rig: BagRig, record_images: bool) -> list[str]:
@@ -244,10 +247,12 @@ def _first_pass(
     recorded = set(_recorded_topics(rig, options.record_images))
     wanted = {topic for topic in recorded if topic in set(player.topics) or "/pose2d" in topic}
     wanted |= {topic for topic in recorded if "/pose3d_label" in topic}
-    await_or_fail(lambda: wanted <= set(recorder.recorded_topics), "the recorder's subscriptions")
+    await_or_fail(lambda: wanted <= set(recorder.recorded_topics), "the recorder's subscriptions",
+                  _DISCOVERY_S)  # fmt: skip
     await_or_fail(
         lambda: all(player.count_subscribers(topic) > 0 for topic in player.topics),
         "subscribers of every played topic",
+        _DISCOVERY_S,
     )
     player.play()  # returns at the bag's end
     sent = rig.frames * len(cameras)
@@ -434,11 +439,12 @@ def _inference_pass(
             context=session.context,
         )
     )
-    # discovery: seconds on a busy machine
-    await_or_fail(lambda: f"/{camera}/pose3d" in recorder.recorded_topics, "the recorder")
+    await_or_fail(lambda: f"/{camera}/pose3d" in recorder.recorded_topics, "the recorder",
+                  _DISCOVERY_S)  # fmt: skip
     await_or_fail(
         lambda: all(player.count_subscribers(topic) > 0 for topic in played),
         f"subscribers of {played}",
+        _DISCOVERY_S,
     )
     player.play()  # returns at the bag's end
     await_or_fail(
