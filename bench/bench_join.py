@@ -12,7 +12,8 @@
       parameter service, as ``ros2 param set /calibration cameras "[...]"`` does. cam04 is
       placed against the three from the labels (resection), published, and labels from then
       on;
-    - then ``epipose/recalibrate``: the changed rig calibrated again, all four together;
+    - once cam04 has seen the person in min_frames (90) frames, the node calibrates the four
+      together from their tracks (``refine_after_join``; ``epipose/recalibrate`` if not);
     - third pass: cam02 is removed (it still publishes): its labels stop, the others' go on.
     Scored against Qualisys's calibration (independent of the detections): every camera
     pair's relative rotation in the three-camera rig and in the four after the join, and the
@@ -132,15 +133,17 @@ def frames(recording: Path) -> tuple[list[int], dict[str, dict[int, tuple]]]:
 
 def run_passes(recording: Path, params: dict) -> dict:
     """Three passes through a calibration node; what the monitor saw."""
+    from geometry_msgs.msg import PoseArray
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import CameraInfo, PointCloud2
 
+    from epipose_ros import conversions
     from epipose_ros.commands.node_session import Monitor, NodeSession, wait_until
     from epipose_ros.conversions import ns_to_stamp, stamp_to_ns
     from epipose_ros.dds import open_context
     from epipose_ros.nodes.calibration import CalibrationNode
-    from epipose_ros.topic_qos import RESULT_QOS, SENSOR_QOS
+    from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS, SENSOR_QOS
 
     stamps, messages = frames(recording)
     period = int(np.median(np.diff(stamps)))
@@ -158,6 +161,8 @@ def run_passes(recording: Path, params: dict) -> dict:
     infos = {n: player.create_publisher(CameraInfo, f"{n}/camera_info", SENSOR_QOS)
              for n in DEMO_NAMES}  # fmt: skip
     labels: dict[str, list[int]] = {n: [] for n in DEMO_NAMES}
+    extrinsics: list[PoseArray] = []  # every rig the node published, in order
+    player.create_subscription(PoseArray, "epipose/extrinsics", extrinsics.append, LATCHED_QOS)
 
     def on_label(camera: str, message: PointCloud2) -> None:
         labels[camera].append(stamp_to_ns(message.header.stamp))
@@ -189,15 +194,15 @@ def run_passes(recording: Path, params: dict) -> dict:
     started = time.perf_counter()
     play(0, first)
     wait_until(lambda: node.calibrated_cameras is not None and not node.busy, 300)
-    three = list(node.calibrated_cameras or [])
     monitor.set_parameter("calibration", "cameras", list(DEMO_NAMES))
     play(1, list(DEMO_NAMES))
-    wait_until(lambda: len(node.calibrated_cameras or []) == 4, 30)
-    four = list(node.calibrated_cameras or [])
-    calibrations = node.counts["calibrations"]
-    monitor.call("epipose/recalibrate")  # the changed rig, calibrated together
-    wait_until(lambda: node.counts["calibrations"] > calibrations and not node.busy, 300)
-    recalibrated = list(node.calibrated_cameras or [])
+    # refine_after_join: once cam04 has seen the person in min_frames frames, the four are
+    # calibrated together; epipose/recalibrate if it saw fewer
+    refined_by = "refine_after_join"
+    if not wait_until(lambda: node.counts["calibrations"] > 1 or node.session.calibrating, 10):
+        refined_by = "epipose/recalibrate"
+        monitor.call("epipose/recalibrate")
+    wait_until(lambda: node.counts["calibrations"] > 1 and not node.busy, 300)
     remaining = [n for n in DEMO_NAMES if n != LEAVING]
     monitor.set_parameter("calibration", "cameras", remaining)
     play(2, list(DEMO_NAMES))  # cam02 still publishes: nobody listens
@@ -205,18 +210,24 @@ def run_passes(recording: Path, params: dict) -> dict:
     wait_until(lambda: not node.busy, 30)
     time.sleep(1.0)
     seconds = time.perf_counter() - started
-    result = {"three": three, "four": four, "recalibrated": recalibrated, "labels": labels,
+    rigs = [conversions.pose_array_to_extrinsics(m) for m in extrinsics]
+    placed = [rig for rig in rigs if len(rig) == 4]
+    result = {"three": rigs[0], "four": placed[0] if placed else [],
+              "recalibrated": placed[-1] if len(placed) > 1 else [], "refined_by": refined_by,
+              "labels": labels,
               "span": span, "t0": stamps[0], "n_frames": len(stamps),
               "seconds": seconds}  # fmt: skip
     session.close()
     return result
 
 
-def pair_errors(cameras, reference) -> dict[tuple[str, str], float]:
-    names = [camera.name for camera in cameras]
+def pair_errors(rig: list[tuple], reference) -> dict[tuple[str, str], float]:
+    """Every camera pair's relative rotation error (deg) of a published rig, (R, t) per camera
+    in the node's order (the demo's: cam04 joined last), against ``reference``."""
+    names = [name for name in DEMO_NAMES if len(rig) == 4 or name != JOINING]
     by_name = {camera.name: camera for camera in reference}
     found = relative_rotation_errors_deg(
-        np.stack([c.R for c in cameras]), np.stack([by_name[n].R for n in names])
+        np.stack([R for R, _ in rig]), np.stack([by_name[n].R for n in names])
     )
     return {(names[i], names[j]): value for (i, j), value in found.items()}
 
@@ -243,7 +254,7 @@ def main() -> None:
           f"calibration node over DDS ({found['seconds']:.0f} s):")  # fmt: skip
     three = pair_errors(found["three"], reference)
     print(
-        f"  pass 1, {[c.name for c in found['three']]} self-calibrated: pairs vs Qualisys "
+        f"  pass 1, {[n for n in DEMO_NAMES if n != JOINING]} self-calibrated: pairs vs Qualisys "
         f"median {np.median(list(three.values())):.2f}, max {max(three.values()):.2f} deg"
     )
     four = found["four"]
@@ -257,8 +268,11 @@ def main() -> None:
         f"median {np.median(list(errors.values())):.2f}, max {max(errors.values()):.2f} deg; "
         f"the pairs with {JOINING} median {np.median(with_new):.2f}, max {max(with_new):.2f}"
     )
-    again = pair_errors(found["recalibrated"], reference)
-    print(f"  then epipose/recalibrate, the four from their tracks: all pairs median "
+    again = pair_errors(found["recalibrated"], reference) if found["recalibrated"] else {}
+    if not again:
+        print("  the four were NOT calibrated together after the join")
+        return
+    print(f"  then the four calibrated together ({found['refined_by']}): all pairs median "
           f"{np.median(list(again.values())):.2f}, max {max(again.values()):.2f} deg")  # fmt: skip
     print(
         f"  (the four calibrated together from the start, the pipeline's own figure: "
@@ -281,8 +295,13 @@ def main() -> None:
         f"  pass 3, {LEAVING} removed: {LEAVING} labelled {len(in_pass(LEAVING, 2))} frames, "
         + ", ".join(f"{c} {len(in_pass(c, 2))}" for c in DEMO_NAMES if c != LEAVING)
     )
-    held = max(with_new) <= 3.0 and np.median(list(errors.values())) <= 1.5
-    print(f"  the rig after the join {'within' if held else 'NOT within'} 1.5 / 3 deg of Qualisys")
+
+    def within(pairs: dict) -> str:  # a bumped camera's target (issue 23), for comparison
+        held = np.median(list(pairs.values())) <= 1.5 and max(pairs.values()) <= 3.0
+        return "within" if held else "NOT within"
+
+    print(f"  against 1.5 / 3 deg: the rig with {JOINING} placed {within(errors)}, calibrated "
+          f"together {within(again)}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -48,6 +48,7 @@ calibration:
     time_offsets_ms: []         # known clock offsets vs camera 0, one float per camera; []: estimated
     max_time_offset_ms: 200.0   # offsets are searched within +-this
     association_px: 20.0        # one person's detections lie this close to each other's epipolar lines
+    refine_after_join: true     # a camera joined at run time: the whole rig recalibrated once it saw min_frames
     watch_cameras: true         # once calibrated, re-estimate alone a camera that departs (bumped)
     drift_window: 30            # labelled sets each camera's leave-one-out error is judged over
     drift_ratio: 2.0            # departed: this many times the other cameras' error...

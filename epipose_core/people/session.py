@@ -143,6 +143,7 @@ class RigSession:
         self.inactive: set[str] = set()  # removed from a calibrated rig (set_cameras)
         # cameras that joined a calibrated rig, by index: their placement and intrinsics
         self.joining: dict[int, tuple[CameraPlacement, Camera | None]] = {}
+        self.joined: list[int] = []  # placed since the last calibration (refine_after_join)
         self.rig = rig  # its watch_cameras, drift_* and resection_* settings; None: no watch
         self.watch: BumpWatch | None = None  # the installed rig's watch for a bumped camera
         self._held: deque = deque()  # (SetLabels, views) held back: label_hold_sets
@@ -240,6 +241,21 @@ class RigSession:
             and self.ready()
         )
 
+    def should_refine(self) -> bool:
+        """Whether to calibrate the rig again now that cameras joined it (``refine_after_join``):
+        each has seen people in ``min_frames`` frames, no camera is removed, and no calibration
+        runs (the labels go on with the rig as placed meanwhile)."""
+        return (
+            self.rig is not None
+            and self.rig.refine_after_join
+            and bool(self.joined)
+            and not self.inactive
+            and not self.joining
+            and not self.calibrating
+            and self.auto_calibrate
+            and all(self.history.frames_with_people(c) >= self.min_frames for c in self.joined)
+        )
+
     def must_hold(self) -> bool:
         """Whether a new set waits in the backlog: the rig is not calibrated yet, or a
         recalibration runs while older sets still wait (so that they keep their order)."""
@@ -322,7 +338,7 @@ class RigSession:
         (call :meth:`flush` and release the held labels first: their indices are the old)."""
         active = self.active_cameras
         self._restart_collection(active)
-        self.inactive, self.joining = set(), {}
+        self.inactive, self.joining, self.joined = set(), {}, []
         self.calibrated, self.labeler, self.watch = None, None, None
         self.sync = ApproximateTimeSync(self.active_cameras, **self._sync_settings)
 
@@ -386,6 +402,7 @@ class RigSession:
         """Label with ``cameras`` from now on, synchronising by ``offsets_s`` (C,) when given;
         the caller then labels the backlog (:meth:`next_held`) and sets :attr:`calibrated`."""
         self.labeler = PeopleLabeler(cameras, self.options, self.association_px)
+        self.joined = []  # calibrated with the rest now
         self.floor, self._floor_poses, self._floor_feet = None, [], []  # a new rig: its floor
         watched = self.rig is not None and self.rig.watch_cameras and len(cameras) >= 3
         self.watch = (
@@ -548,6 +565,7 @@ class RigSession:
         assert found is not None
         labeler.add_camera(found.camera)
         del self.joining[index]
+        self.joined.append(index)
         self.calibrated = labeler.cameras
         if self.watch is not None:
             self.watch.add_camera()

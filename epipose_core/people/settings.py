@@ -75,6 +75,12 @@ class RigSettings:
         minimum=0.1,
     )
 
+    refine_after_join: bool = setting(
+        True,
+        "once a camera that joined at run time has seen people in min_frames frames, calibrate "
+        "the whole rig again from its tracks (labels go on with the placed pose meanwhile); "
+        "not while a removed camera is remembered (epipose/recalibrate then)",
+    )
     watch_cameras: bool = setting(
         True,
         "once calibrated, watch each camera's leave-one-out reprojection error and re-estimate "

@@ -272,6 +272,13 @@ class CalibrationNode(Node):
         with self._lock:
             if self.session.should_calibrate():
                 self._start_calibration()
+            elif self.session.should_refine():
+                joined = [self.cameras[index] for index in self.session.joined]
+                self.get_logger().info(
+                    f"{joined} joined and saw people in {self.session.min_frames} frames: "
+                    "calibrating the whole rig again (refine_after_join)"
+                )
+                self._start_calibration()
             if self.session.must_hold():
                 if self.session.hold(synced):
                     self.counts["backlog_dropped"] += 1

@@ -201,7 +201,7 @@ def test_a_camera_that_joins_at_run_time_is_placed_published_and_labels(ros, tmp
     joins_at, joining = 20, 3
     scene = make_scene(n_cameras=4, n_frames=N_FRAMES, noise_px=1.0, seed=5)
     written = tmp_path / "rig.json"
-    node, rig = _known_rig(ros, scene, tmp_path, cameras=NAMES[:3],
+    node, rig = _known_rig(ros, scene, tmp_path, cameras=NAMES[:3], refine_after_join=False,
                            calibration_file=str(written))  # fmt: skip
     refused = _set_cameras(rig, ["cam0", "cam 3"])
     assert not refused.successful and "cam 3" in refused.reason
@@ -228,6 +228,26 @@ def test_a_camera_that_joins_at_run_time_is_placed_published_and_labels(ros, tmp
     assert np.linalg.norm(saved["cam3"].center - scene.cameras[3].center) < 0.02
     assert wait_for(lambda: rig.diagnostics and "bumps/cam3" in rig.diagnostics[-1])
     assert not any(key.startswith("joining/") for key in rig.diagnostics[-1])
+
+
+def test_a_rig_that_grew_is_calibrated_again_once_the_new_camera_has_seen_enough(ros, tmp_path):
+    """refine_after_join: cam3 joins at frame 20 and is placed; once it has seen the person in
+    min_frames (50) frames the four are self-calibrated together, the labels going on."""
+    scene = make_scene(n_cameras=4, n_frames=N_FRAMES, noise_px=1.0, seed=8)
+    node, rig = _known_rig(ros, scene, tmp_path, cameras=NAMES[:3], min_frames=50)
+    for frame in range(N_FRAMES):
+        if frame == 20:
+            assert _set_cameras(rig, NAMES).successful
+        rig.publish(scene.cameras, scene.points2d, scene.confidence, frame)
+        time.sleep(0.01)
+    assert wait_for(lambda: len(rig.extrinsics) == 3, 60), "no calibration after the join"
+    node.finish()
+    assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2)
+    assert node.counts["calibrations"] == 1 and not node.session.joined
+    found = conversions.pose_array_to_extrinsics(rig.extrinsics[-1])
+    truth = [camera.R @ scene.cameras[0].R.T for camera in scene.cameras]
+    assert len(found) == 4
+    assert max(rotation_angle_deg(R @ T.T) for (R, _), T in zip(found, truth)) < 0.5
 
 
 def test_a_camera_removed_at_run_time_labels_no_more_and_the_others_go_on(ros, tmp_path):
