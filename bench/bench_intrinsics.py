@@ -41,6 +41,7 @@ from epipose_core.geometry import calibrate, relative_rotation_errors_deg  # noq
 from epipose_core.geometry.focal_adjustment import guessed_camera  # noqa: E402
 from epipose_core.synthetic import make_scene, ring_of_cameras  # noqa: E402
 from epipose_ros.bag import BagReader  # noqa: E402
+from epipose_ros.commands.offline import read_rig  # noqa: E402
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 SYNTHETIC_FOCAL = np.array([600.0, 850.0, 1100.0, 1400.0])
@@ -49,6 +50,8 @@ calibration:
   ros__parameters:
     estimate_intrinsics: true
 """
+# The pipeline calibrates once 90 % of a short bag is in; this run waits for all of it.
+EVERY_FRAME_PARAMS = ESTIMATE_PARAMS + "    min_frames: {frames}\n"
 
 
 def _pair_errors(found, truth) -> np.ndarray:
@@ -79,6 +82,7 @@ def synthetic() -> bool:
     rotations = _pair_errors(result.cameras, truth)
     print(f"synthetic, 4 cameras, 300 frames, 1 px noise, all guessed at 1280 px "
           f"({seconds:.0f} s):")  # fmt: skip
+    assert result.focal_std is not None  # estimate_focal was given
     for camera, focal, error, std in zip(truth, found, errors, result.focal_std, strict=True):
         print(f"  {camera.name}: {focal:7.1f} px (true {camera.focal_length:6.1f}), "
               f"{error:+.2f} %, stated std {std:.2f} px")  # fmt: skip
@@ -103,7 +107,9 @@ def _published_focal_lengths(recording: Path) -> dict[str, float]:
     return focal
 
 
-def real(work: Path) -> bool | None:
+def real(work: Path, every_frame: bool = False) -> bool | None:
+    """The pipeline with every K guessed: the node calibrates at the pipeline's default (90 % of
+    the bag's frames), or (``every_frame``) once all of them are in."""
     demo = pose2sim_demo()
     if demo is None:
         print("real: skipped (the pose2sim wheel could not be fetched from PyPI)")
@@ -114,9 +120,12 @@ def real(work: Path) -> bool | None:
         print("real: skipped (mediapipe is not installed: pip install -e '.[mediapipe]')")
         return None
     calibration = demo / "calibration" / "Calib.qca.txt"
-    params, out = work / "estimate.yaml", work / "single.mcap"
-    params.write_text(ESTIMATE_PARAMS)
-    command = [str(EPIPOSE), "pipeline", str(full_bag(demo, "SinglePerson")), "--out", str(out),
+    bag = full_bag(demo, "SinglePerson")
+    tag = "every_frame" if every_frame else "default"
+    params, out = work / f"estimate_{tag}.yaml", work / f"single_{tag}.mcap"
+    frames = read_rig(bag).frames
+    params.write_text(EVERY_FRAME_PARAMS.format(frames=frames) if every_frame else ESTIMATE_PARAMS)
+    command = [str(EPIPOSE), "pipeline", str(bag), "--out", str(out),
                "--detector", "mediapipe", "--no-learn", "--params", str(params),
                "--reference-calibration", str(calibration)]  # fmt: skip
     started = time.perf_counter()
@@ -128,8 +137,9 @@ def real(work: Path) -> bool | None:
     extrinsics = summary["evaluation"]["extrinsics"]
     quality = summary.get("calibration", {})
     focal = _published_focal_lengths(out)
-    print(f"real, Demo_SinglePerson through the nodes, every K guessed at 1920 px "
-          f"({seconds:.0f} s; {out}):")  # fmt: skip
+    when = f"from all {frames} frames (min_frames: {frames})" if every_frame else "from 90 %"
+    print(f"real, Demo_SinglePerson through the nodes, every K guessed at 1920 px, calibrated "
+          f"{when} ({seconds:.0f} s; {out}):")  # fmt: skip
     errors = []
     stds = dict(zip(focal, quality.get("focal_std_px", [np.nan] * len(focal)), strict=False))
     for reference in load_calibration(calibration):
@@ -159,6 +169,7 @@ def main() -> None:
         synthetic()
     if "real" in arguments.sections:
         real(work)
+        real(work, every_frame=True)
 
 
 if __name__ == "__main__":
