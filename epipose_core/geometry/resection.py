@@ -8,7 +8,7 @@ camera's intrinsics and the rig's world frame and scale.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -33,6 +33,10 @@ _REFINEMENT_ROUNDS = 2
 # one person with a detector's 6 px the free pose moved the centre of a camera that only
 # turned 26 cm (Demo_SinglePerson, bench_bump).
 CENTRE_TOLERANCE = 0.1
+# A camera of unknown focal length (find_focal) is first tried at these multiples of its guess,
+# the one under which most detections agree with one pose kept: a webcam's 60-78 deg and a
+# phone's 65 lie well inside half to twice the guess (the image's long side, 53 deg).
+_FOCAL_FACTORS = 2.0 ** np.linspace(-1.0, 1.0, 17)
 
 
 @dataclass(frozen=True)
@@ -72,6 +76,7 @@ def resect_camera(
     min_points: int = 30,
     seed: int = 0,
     try_old_centre: bool = True,
+    find_focal: bool = False,
 ) -> Resection:
     """Re-estimate ``camera``'s pose from world points and its detections of the same points.
 
@@ -92,6 +97,8 @@ def resect_camera(
         seed: seeds OpenCV's RANSAC sampling.
         try_old_centre: keep ``camera``'s centre when turning about it explains the
             detections as well (a bumped camera); False for a camera with no pose yet.
+        find_focal: ``camera``'s focal length is a guess (a camera_info K of zeros): it is
+            found with the pose, and the resection's camera carries it.
 
     Returns:
         The :class:`Resection`.
@@ -126,6 +133,8 @@ def resect_camera(
             f"{min_points} needed to re-estimate its pose"
         )
     world, weights = world[usable], weights[usable]
+    if find_focal:
+        camera = _likeliest_focal(camera, world, pixels[usable], threshold_px, seed)
     observed = camera.undistort(pixels[usable])  # normalized, where PnP needs no K
     focal = camera.focal_length
     rotation, translation, n_ransac = _ransac_pose(world, observed, threshold_px / focal, seed)
@@ -144,6 +153,14 @@ def resect_camera(
         )
     errors = _errors_px(rotation, translation, world, observed, focal)
     within = errors <= threshold_px
+    if find_focal and within.sum() >= min_points:
+        rotation, translation, camera = _refine_pose_and_focal(
+            rotation, translation, camera, world[within], pixels[usable][within],
+            weights[within],
+        )  # fmt: skip
+        observed, focal = camera.undistort(pixels[usable]), camera.focal_length
+        errors = _errors_px(rotation, translation, world, observed, focal)
+        within = errors <= threshold_px
     kept_centre = False
     if try_old_centre and within.sum() >= min_points:
         turned, in_place = _refine_pose(
@@ -174,6 +191,60 @@ def resect_camera(
         inliers=inliers.reshape(leading),
         kept_centre=kept_centre,
     )
+
+
+def _with_focal(camera: Camera, focal: float) -> Camera:
+    """``camera`` with both focal lengths ``focal`` (pixels), the rest as it was."""
+    intrinsics = camera.K.copy()
+    intrinsics[0, 0] = intrinsics[1, 1] = focal
+    return replace(camera, K=intrinsics)
+
+
+def _likeliest_focal(
+    camera: Camera, world: np.ndarray, pixels: np.ndarray, threshold_px: float, seed: int
+) -> Camera:
+    """``camera`` at the multiple of its focal length (``_FOCAL_FACTORS``) under which RANSAC
+    finds the most of the (N, 2) detections in agreement with one pose of (N, 3) points."""
+    best, best_count = camera, -1
+    for factor in _FOCAL_FACTORS:
+        trial = _with_focal(camera, factor * camera.focal_length)
+        focal = trial.focal_length
+        _, _, count = _ransac_pose(world, trial.undistort(pixels), threshold_px / focal, seed)
+        if count > best_count:
+            best, best_count = trial, count
+    return best
+
+
+def _refine_pose_and_focal(
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    camera: Camera,
+    world: np.ndarray,
+    pixels: np.ndarray,
+    weights: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, Camera]:
+    """R, t and the focal length (both axes, as a log update) refined together by weighted
+    soft-L1 least squares in pixels over world points (N, 3) and detections (N, 2) of a camera
+    without distortion (its focal length a guess, its principal point the image centre)."""
+    centre_px, focal0 = camera.K[:2, 2], camera.focal_length
+    scale = np.sqrt(weights)[:, None]
+
+    def unpack(params: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        turned = Rotation.from_rotvec(params[:3]).as_matrix() @ rotation
+        return turned, translation + params[3:6], focal0 * float(np.exp(params[6]))
+
+    def residuals(params: np.ndarray) -> np.ndarray:
+        turned, moved, focal = unpack(params)
+        in_camera = world @ turned.T + moved
+        projected = focal * in_camera[:, :2] / in_camera[:, 2:] + centre_px
+        return ((projected - pixels) * scale).ravel()
+
+    solution = least_squares(
+        residuals, np.zeros(7), loss="soft_l1", f_scale=LOSS_SCALE_PX, x_scale="jac",
+        tr_solver="lsmr",
+    )  # fmt: skip
+    turned, moved, focal = unpack(solution.x)
+    return turned, moved, _with_focal(camera, focal)
 
 
 def _ransac_pose(
