@@ -32,6 +32,10 @@ class CameraPlacement:
         min_confidence: detections below this are not used (the labels' own threshold).
         try_old_centre: a bumped camera keeps its centre when turning explains it as well;
             False for a camera that has no pose yet.
+
+    Attributes:
+        find_focal: the camera's focal length is a guess, found with its pose (a joining
+            camera whose camera_info K is zeros).
     """
 
     def __init__(
@@ -41,6 +45,7 @@ class CameraPlacement:
         self.rig = rig
         self.min_confidence = min_confidence
         self.try_old_centre = try_old_centre
+        self.find_focal = False
         # (J, 3) world joints of the others, (J, 2) and (J,) this camera's detections
         self._pairs: deque = deque(maxlen=3 * rig.resection_sets)
         self._next_try = rig.resection_sets
@@ -80,7 +85,8 @@ class CameraPlacement:
         rig = self.rig
         try:
             found = resect_camera(camera, world, pixels, weights, rig.resection_threshold_px,
-                                  seed=self.index, try_old_centre=self.try_old_centre)  # fmt: skip
+                                  seed=self.index, try_old_centre=self.try_old_centre,
+                                  find_focal=self.find_focal)  # fmt: skip
         except InsufficientDataError as error:
             return self._refuse(None, str(error))
         fraction = found.n_inliers / found.n_points

@@ -368,12 +368,14 @@ class RigSession:
         placement = CameraPlacement(index, self.rig, self.options.min_confidence, False)
         self.joining[index] = (placement, intrinsics)
 
-    def set_intrinsics(self, name: str, camera: Camera) -> None:
+    def set_intrinsics(self, name: str, camera: Camera, guessed: bool = False) -> None:
         """The intrinsics of ``name``, a camera joining the calibrated rig (its pose is found
-        from the people); ignored for any other camera."""
+        from the people; with ``guessed``, its focal length too: ``camera`` is
+        ``guessed_camera``'s); ignored for any other camera."""
         index = self.cameras.index(name) if name in self.cameras else None
         if index in self.joining:
             placement, _ = self.joining[index]
+            placement.find_focal = guessed
             self.joining[index] = (placement, camera)
 
     def calibrate(

@@ -190,18 +190,17 @@ class CalibrationNode(Node):
         self.get_logger().info(f"cameras now {self.session.active_cameras}: " + "; ".join(parts))
 
     def _give_intrinsics(self, camera: str, message: CameraInfo) -> None:
-        """A joining camera's intrinsics for its placement; a K of zeros cannot place it."""
-        if conversions.has_no_intrinsics(message):
-            self.get_logger().warning(
-                f"{camera} joined with a camera_info K of zeros: a camera joining a calibrated "
-                "rig is placed with its own intrinsics; calibrate it, or restart the node with "
-                "it in 'cameras' to find its focal length with the others'",
-                throttle_duration_sec=30,
-            )
-            return
+        """A joining camera's intrinsics for its placement: a K of zeros (or
+        ``estimate_intrinsics``) gives the guess from the image size, whose focal length the
+        placement finds."""
         try:
-            self.session.set_intrinsics(camera, conversions.camera_info_to_camera(message, camera))
-        except conversions.MessageError:
+            if self.rig.estimate_intrinsics or conversions.has_no_intrinsics(message):
+                guess = guessed_camera(message.width, message.height, camera)
+                self.session.set_intrinsics(camera, guess, guessed=True)
+            else:
+                intrinsics = conversions.camera_info_to_camera(message, camera)
+                self.session.set_intrinsics(camera, intrinsics)
+        except (conversions.MessageError, ValueError):
             pass  # refused and counted by _on_camera_info
 
     # ------------------------------------------------------------ input
@@ -513,9 +512,14 @@ class CalibrationNode(Node):
         scale, units = self.quality.get("scale"), self.quality.get("units")
         units, _ = describe_scale(None if scale is None else str(scale),
                                   None if units is None else str(units))  # fmt: skip
+        info = self._camera_info.get(name)
+        guessed = self.rig.estimate_intrinsics or (
+            info is not None and conversions.has_no_intrinsics(info)
+        )
+        focal = f", focal length {found.camera.focal_length:.0f} px found" if guessed else ""
         self.get_logger().info(
             f"{name} joined the rig: placed {distance:.2f} {units} from {self.cameras[0]} "
-            f"({fit}); it labels from now on"
+            f"({fit}{focal}); it labels from now on"
         )
         self.outputs.extrinsics(cameras, self.session.floor)
         self.outputs.intrinsics(cameras)

@@ -5,14 +5,17 @@ removed one is neither waited for nor labelled."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from epipose_core.geometry import rotation_angle_deg
+from epipose_core.geometry.focal_adjustment import guessed_camera
 from epipose_core.people.one_person import LabelingOptions
 from epipose_core.people.session import RigSession, SetLabels
 from epipose_core.people.settings import RigSettings
-from epipose_core.synthetic import make_scene
+from epipose_core.synthetic import make_scene, observe
 
 NAMES = ["cam0", "cam1", "cam2", "cam3"]
 PERIOD = 33_333_333
@@ -67,6 +70,25 @@ def test_a_camera_that_joins_is_placed_from_the_labels_and_then_labels(scene):
     assert all(3 not in s.stamps for s in found[: at + 1])  # no label before it was placed
     assert all(3 in s.stamps and s.people for s in found[at + 1 :])
     assert session.watch is not None and session.watch.monitor.n_cameras == 4
+
+
+def test_a_joining_camera_of_unknown_focal_length_is_placed_with_it(scene):
+    """A camera_info K of zeros: the guess from the image size (f = 640 px for a true 800, no
+    distortion), the focal length found with the pose."""
+    intrinsics = scene.cameras[3].K.copy()
+    intrinsics[0, 0] = intrinsics[1, 1] = 800.0
+    truth = replace(scene.cameras[3], K=intrinsics, dist=np.zeros(0))
+    points2d, confidence, _ = observe([truth], scene.points3d, 1.0, seed=4)
+    joining = replace(scene, points2d=scene.points2d.copy(), confidence=scene.confidence.copy())
+    joining.points2d[3], joining.confidence[3] = points2d[0], confidence[0]
+    session = calibrated_session(scene, NAMES[:3])
+    session.set_cameras(NAMES)
+    session.set_intrinsics("cam3", guessed_camera(truth.width, truth.height, "cam3"), guessed=True)
+    found = feed(session, session.labeler, joining, range(0, 60), NAMES)
+    assert [s.joined.kind for s in found if s.joined is not None] == ["joined"]
+    placed = session.labeler.cameras[3]
+    assert placed.focal_length == pytest.approx(800.0, rel=0.01), placed.focal_length
+    assert rotation_angle_deg(placed.R @ truth.R.T) < 0.3
 
 
 def test_a_joining_camera_without_intrinsics_waits(scene):

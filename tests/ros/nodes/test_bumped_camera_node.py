@@ -7,6 +7,7 @@ param set`` does."""
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -228,6 +229,39 @@ def test_a_camera_that_joins_at_run_time_is_placed_published_and_labels(ros, tmp
     assert np.linalg.norm(saved["cam3"].center - scene.cameras[3].center) < 0.02
     assert wait_for(lambda: rig.diagnostics and "bumps/cam3" in rig.diagnostics[-1])
     assert not any(key.startswith("joining/") for key in rig.diagnostics[-1])
+
+
+def test_a_camera_joining_with_a_k_of_zeros_is_placed_with_its_focal_length(ros, tmp_path):
+    """cam3's camera_info says K = 0 (uncalibrated, ROS's convention): placed with the focal
+    length found from the labels, published on epipose/cam3/camera_info."""
+    scene = make_scene(n_cameras=4, n_frames=80, noise_px=1.0, seed=9)
+    intrinsics = scene.cameras[3].K.copy()
+    intrinsics[0, 0] = intrinsics[1, 1] = 800.0
+    truth = replace(scene.cameras[3], K=intrinsics, dist=np.zeros(0))
+    later, weights, _ = observe([truth], scene.points3d, 1.0, seed=4)
+    node, rig = _known_rig(ros, scene, tmp_path, cameras=NAMES[:3], refine_after_join=False)
+    published: list[CameraInfo] = []
+    rig.node.create_subscription(
+        CameraInfo, "epipose/cam3/camera_info", published.append, LATCHED_QOS
+    )
+    assert _set_cameras(rig, NAMES).successful
+    for frame in range(80):
+        rig.publish(scene.cameras, scene.points2d, scene.confidence, frame, silent=(3,))
+        header = conversions.header(STAMP0 + frame * PERIOD, "cam3_optical_frame")
+        info = conversions.camera_to_camera_info(truth, header)
+        info.k, info.p = [0.0] * 9, [0.0] * 12  # uncalibrated
+        rig.infos["cam3"].publish(info)
+        rig.poses["cam3"].publish(
+            conversions.pose2d_to_cloud(later[0, frame][None], weights[0, frame][None], header)
+        )
+        time.sleep(0.01)
+    node.finish()
+    assert wait_for(lambda: published, 30), "cam3 was not placed"
+    # 30 sets of one person, some 4 m away: its distance and focal length trade off (834 px
+    # measured); refine_after_join (off here) then fits them with the others'
+    assert published[-1].k[0] == pytest.approx(800.0, rel=0.06)
+    placed = conversions.pose_array_to_extrinsics(rig.extrinsics[-1])[3][0]
+    assert rotation_angle_deg(placed @ (truth.R @ scene.cameras[0].R.T).T) < 0.5  # 0.30
 
 
 def test_a_rig_that_grew_is_calibrated_again_once_the_new_camera_has_seen_enough(ros, tmp_path):
