@@ -27,17 +27,17 @@ from .settings import RigSettings
 __all__ = ["BumpEvent", "BumpWatch"]
 
 
-# A re-estimate is installed only when the installed pose's median error on its agreeing
+# A re-estimate is installed only when the installed pose's median error over the paired
 # detections is more than this many times its own: a camera rolled 8 deg has its installed
 # pose tens of pixels off (Demo_SinglePerson), one that never moved about the same.
 _MOVED_RATIO = 1.5
 
 
 def _median_error_px(
-    camera: Camera, world: np.ndarray, pixels: np.ndarray, weights: np.ndarray, use: np.ndarray
+    camera: Camera, world: np.ndarray, pixels: np.ndarray, use: np.ndarray
 ) -> float:
     """Median reprojection error (pixels) of ``camera`` over the pairs selected by ``use``:
-    (S, J, 3) world joints, (S, J, 2) detections, (S, J) weights and (S, J) mask."""
+    (S, J, 3) world joints, (S, J, 2) detections and (S, J) mask."""
     errors = np.linalg.norm(camera.project(world[use]) - pixels[use], axis=-1)
     errors[~np.isfinite(errors)] = np.inf  # behind the installed camera: as bad as can be
     return float(np.median(errors)) if len(errors) else float("inf")
@@ -171,15 +171,20 @@ class BumpWatch:
             self.refused[index] += 1
             return BumpEvent(index, "refused", found, reason)
         assert found is not None
-        installed_px = _median_error_px(camera, *pairs, found.inliers)
-        if installed_px <= _MOVED_RATIO * found.median_error_px:
+        # Both poses over every paired detection: on the new pose's own inliers the installed
+        # one looked 1.6x worse after a false alarm (13.0 against 8.3 px), on all of them
+        # 1.3x (16.3 against 12.4), with as many detections within 20 px under each (64 %).
+        world, pixels, weights = pairs
+        usable = np.isfinite(world).all(-1) & np.isfinite(pixels).all(-1) & (weights > 0)
+        installed_px = _median_error_px(camera, world, pixels, usable)
+        new_px = _median_error_px(found.camera, world, pixels, usable)
+        if installed_px <= _MOVED_RATIO * new_px:
             # Noisy detections can make a camera look departed (a 3-camera rig's leave-one-out
             # triangulates from two): a "re-estimate" then fits the same noise no better, and
             # installing it would move a camera that never moved.
             self.suspended, self._placement = None, None
             for other in range(self.monitor.n_cameras):
                 self.monitor.reset(other)
-            new_px = found.median_error_px
             reason = (f"its installed pose explains the same detections about as well (median "
                       f"{installed_px:.1f} px against {new_px:.1f} px)")  # fmt: skip
             return BumpEvent(index, "kept", found, reason)

@@ -111,6 +111,21 @@ def test_a_re_estimate_that_does_not_fit_is_refused_and_collection_goes_on(scene
     assert all(BUMPED not in s.stamps for s in found[events(found)[0][0] :])
 
 
+def test_a_camera_that_only_got_noisy_is_kept_as_installed(scene):
+    """A detector gone noisy on one camera (6 px) makes it look departed; its re-estimate fits
+    that noise no better than the installed pose, which stays, and it labels again."""
+    points2d, confidence = scene.points2d.copy(), scene.confidence.copy()
+    rng = np.random.default_rng(3)
+    points2d[BUMPED, BUMP_AT:] += rng.normal(scale=6.0, size=points2d[BUMPED, BUMP_AT:].shape)
+    session, found = run(scene.cameras, points2d, confidence)
+    kinds = [kind for _, kind, _ in events(found)]
+    assert kinds[:2] == ["named", "kept"], kinds
+    assert "re-estimated" not in kinds
+    installed = session.calibrated[BUMPED]
+    assert rotation_angle_deg(installed.R @ scene.cameras[BUMPED].R.T) < 1e-9
+    assert "explains the same detections about as well" in found[events(found)[1][0]].bump.reason
+
+
 def test_a_watch_needs_three_cameras(scene):
     rig = RigSettings(cameras=NAMES[:2])
     session = RigSession.from_settings(rig, LabelingOptions())
