@@ -131,8 +131,9 @@ def frames(recording: Path) -> tuple[list[int], dict[str, dict[int, tuple]]]:
     return sorted(paired[DEMO_NAMES[0]]), paired
 
 
-def run_passes(recording: Path, params: dict) -> dict:
-    """Three passes through a calibration node; what the monitor saw."""
+def run_passes(recording: Path, params: dict, uncalibrated: tuple[str, ...] = ()) -> dict:
+    """Three passes through a calibration node, the cameras ``uncalibrated`` sending a
+    camera_info K of zeros; what came out."""
     from geometry_msgs.msg import PoseArray
     from rclpy.node import Node
     from rclpy.parameter import Parameter
@@ -163,6 +164,12 @@ def run_passes(recording: Path, params: dict) -> dict:
     labels: dict[str, list[int]] = {n: [] for n in DEMO_NAMES}
     extrinsics: list[PoseArray] = []  # every rig the node published, in order
     player.create_subscription(PoseArray, "epipose/extrinsics", extrinsics.append, LATCHED_QOS)
+    focal: list[float] = []  # the joining camera's focal length as the rig published it
+
+    def on_focal(message: CameraInfo) -> None:
+        focal.append(float(message.k[0]))
+
+    player.create_subscription(CameraInfo, f"epipose/{JOINING}/camera_info", on_focal, LATCHED_QOS)
 
     def on_label(camera: str, message: PointCloud2) -> None:
         labels[camera].append(stamp_to_ns(message.header.stamp))
@@ -185,6 +192,8 @@ def run_passes(recording: Path, params: dict) -> dict:
                     continue
                 pose, info = found
                 pose.header.stamp = info.header.stamp = ns_to_stamp(shifted)
+                if name in uncalibrated:
+                    info.k, info.p = [0.0] * 9, [0.0] * 12
                 infos[name].publish(info)
                 poses[name].publish(pose)
                 sent[0] += name in node.session.active_cameras
@@ -203,6 +212,7 @@ def run_passes(recording: Path, params: dict) -> dict:
         refined_by = "epipose/recalibrate"
         monitor.call("epipose/recalibrate")
     wait_until(lambda: node.counts["calibrations"] > 1 and not node.busy, 300)
+    refined_at = len(extrinsics)  # what came after: a bump watch's re-estimates in pass 3
     remaining = [n for n in DEMO_NAMES if n != LEAVING]
     monitor.set_parameter("calibration", "cameras", remaining)
     play(2, list(DEMO_NAMES))  # cam02 still publishes: nobody listens
@@ -211,10 +221,12 @@ def run_passes(recording: Path, params: dict) -> dict:
     time.sleep(1.0)
     seconds = time.perf_counter() - started
     rigs = [conversions.pose_array_to_extrinsics(m) for m in extrinsics]
-    placed = [rig for rig in rigs if len(rig) == 4]
+    placed = [rig for rig in rigs[:refined_at] if len(rig) == 4]
+    later = [rig for rig in rigs[refined_at:] if len(rig) == 4]
     result = {"three": rigs[0], "four": placed[0] if placed else [],
               "recalibrated": placed[-1] if len(placed) > 1 else [], "refined_by": refined_by,
-              "labels": labels,
+              "after_pass_3": later[-1] if later else [],
+              "labels": labels, "focal": focal,
               "span": span, "t0": stamps[0], "n_frames": len(stamps),
               "seconds": seconds}  # fmt: skip
     session.close()
@@ -249,9 +261,22 @@ def main() -> None:
     summary = strict_json.loads(recording.with_suffix(".summary.json").read_text())
     together = summary["evaluation"]["extrinsics"]
     params = {"min_frames": 90, "publish_markers": False}
-    found = run_passes(recording, params)
+    report_real(run_passes(recording, params), reference, together, "its recorded K")
+    joining_focal = {c.name: c.focal_length for c in reference}[JOINING]
+    found = run_passes(recording, params, uncalibrated=(JOINING,))
+    report_real(found, reference, together, f"a K of zeros (Qualisys: {joining_focal:.0f} px)")
+    if found["focal"]:
+        placed, refined = found["focal"][0], found["focal"][-1]
+        print(f"  {JOINING}'s focal length: {placed:.0f} px placed "
+              f"({100 * (placed / joining_focal - 1):+.1f} %), {refined:.0f} px calibrated "
+              f"with the others ({100 * (refined / joining_focal - 1):+.1f} %)")  # fmt: skip
+
+
+def report_real(found: dict, reference, together: dict, joining_k: str) -> None:
+    """What one :func:`run_passes` measured, against Qualisys."""
     print(f"Demo_SinglePerson, BlazePose, three passes of {found['n_frames']} frames through the "
-          f"calibration node over DDS ({found['seconds']:.0f} s):")  # fmt: skip
+          f"calibration node over DDS, {JOINING} joining with {joining_k} "
+          f"({found['seconds']:.0f} s):")  # fmt: skip
     three = pair_errors(found["three"], reference)
     print(
         f"  pass 1, {[n for n in DEMO_NAMES if n != JOINING]} self-calibrated: pairs vs Qualisys "
@@ -295,6 +320,12 @@ def main() -> None:
         f"  pass 3, {LEAVING} removed: {LEAVING} labelled {len(in_pass(LEAVING, 2))} frames, "
         + ", ".join(f"{c} {len(in_pass(c, 2))}" for c in DEMO_NAMES if c != LEAVING)
     )
+
+    if found["after_pass_3"]:  # the bump watch re-estimated a camera with three left
+        final = pair_errors(found["after_pass_3"], reference)
+        median, worst = np.median(list(final.values())), max(final.values())
+        print(f"  pass 3 ended with a camera re-estimated by the bump watch: all pairs median "
+              f"{median:.2f}, max {worst:.2f} deg")  # fmt: skip
 
     def within(pairs: dict) -> str:  # a bumped camera's target (issue 23), for comparison
         held = np.median(list(pairs.values())) <= 1.5 and max(pairs.values()) <= 3.0
