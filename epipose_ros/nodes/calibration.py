@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import Counter
 from functools import partial
 
 import numpy as np
@@ -84,6 +85,7 @@ class CalibrationNode(Node):
         self._worker: threading.Thread | None = None
         self._stopping = threading.Event()  # destroy_node: the worker publishes no more
         self.counts = dict.fromkeys(_COUNTS, 0)
+        self.poses_by_camera: Counter[str] = Counter()  # valid pose2d read, per camera
         self._last_label_s = time.monotonic()  # held labels go out when none came for a while
         self._set_period_s = 0.0  # the recent time between labelled sets (smoothed)
         self._input_ended = False  # epipose/flush said so, and no set came since
@@ -158,9 +160,9 @@ class CalibrationNode(Node):
         """
         if names == self.session.active_cameras:
             return
-        for synced in self.session.flush():
-            self._on_set(synced)
         with self._lock:
+            for synced in self.session.flush():
+                self._on_set(synced)
             change = self.session.set_cameras(names)
             for camera in change.removed:
                 for subscription in self._camera_subscriptions.pop(camera):
@@ -214,6 +216,7 @@ class CalibrationNode(Node):
             return
         stamp_ns, reading = read
         self.counts["poses"] += 1
+        self.poses_by_camera[camera] += 1
         item = (stamp_ns, reading.points, reading.confidence, reading.ids, message.header.frame_id)
         try:
             with self._lock:
@@ -300,10 +303,12 @@ class CalibrationNode(Node):
         return response
 
     def _flush(self) -> int:
-        flushed = self.session.flush()
-        for synced in flushed:
-            self._on_set(synced)
+        # Under the lock, as a pose2d is: a flush from another thread (a service callback
+        # of a multi-threaded executor, finish()) raced one and lost the sets it held.
         with self._lock:
+            flushed = self.session.flush()
+            for synced in flushed:
+                self._on_set(synced)
             self._release_held()
             self._input_ended = True  # a calibration under way releases its own at the end
         return len(flushed)
@@ -327,9 +332,9 @@ class CalibrationNode(Node):
         """Before recalibrating a rig whose cameras changed: what is held goes out with the
         old rig, then the rig starts over with the cameras it has now (labels wait in the
         backlog until the new calibration is installed)."""
-        for synced in self.session.flush():
-            self._on_set(synced)
         with self._lock:
+            for synced in self.session.flush():
+                self._on_set(synced)
             self._release_held()
             removed = sorted(self.session.inactive)
             self.session.forget_calibration()

@@ -7,6 +7,7 @@ param set`` does."""
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import replace
 
 import numpy as np
@@ -46,6 +47,7 @@ class _Rig:
         self.infos = {
             n: self.node.create_publisher(CameraInfo, f"{n}/camera_info", 10) for n in NAMES
         }
+        self.sent: Counter[str] = Counter()  # pose2d published to a matched subscriber
         self.labels: dict[str, list[int]] = {n: [] for n in NAMES}  # frames labelled
         self.extrinsics: list[PoseArray] = []
         self.diagnostics: list[dict] = []
@@ -75,11 +77,24 @@ class _Rig:
                 continue
             header.frame_id = f"{name}_optical_frame"
             self.infos[name].publish(conversions.camera_to_camera_info(cameras[index], header))
+            self.sent[name] += self.poses[name].get_subscription_count() > 0
             self.poses[name].publish(
                 conversions.pose2d_to_cloud(
                     points2d[index, frame][None], confidence[index, frame][None], header
                 )
             )
+
+
+def _finish(node: CalibrationNode, rig: _Rig) -> None:
+    """The node's flush, once it has read every pose2d the rig sent its cameras: on a busy
+    machine its executor lags the publisher, and sets that arrive after the flush stay held."""
+
+    def all_read() -> bool:
+        listening = node.session.active_cameras
+        return all(node.poses_by_camera[name] >= rig.sent[name] for name in listening)
+
+    assert wait_for(all_read, 60), (dict(node.poses_by_camera), dict(rig.sent))
+    node.finish()
 
 
 def _known_rig(ros, scene, tmp_path, **parameters) -> tuple[CalibrationNode, _Rig]:
@@ -120,7 +135,7 @@ def test_a_rolled_camera_is_named_re_estimated_and_published_while_the_others_la
         # the camera_info stays the known one: only the detections say it moved
         rig.publish(scene.cameras, points2d, confidence, frame)
         time.sleep(0.01)
-    node.finish()
+    _finish(node, rig)
     assert wait_for(lambda: len(rig.extrinsics) == 2, 30), "no new extrinsics"
     assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2)
     # cam2's labels stop within 30 sets of the bump (its longest gap: left out while it is
@@ -172,8 +187,11 @@ def test_a_camera_that_falls_silent_comes_back_and_is_re_estimated_if_it_moved(
         off = (BUMPED,) if frame in silent else ()
         rig.publish(scene.cameras, points2d, confidence, frame, silent=off)
         time.sleep(0.01)
-    node.finish()
-    assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2)
+    _finish(node, rig)
+    assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2), (
+        {n: sorted(set(range(N_FRAMES)) - set(f)) for n, f in rig.labels.items()},
+        node.counts,
+    )
     assert set(silent) <= set(rig.labels["cam1"])  # the others labelled on without it
     cam2 = set(rig.labels["cam2"])
     assert not cam2 & set(silent)
@@ -211,7 +229,7 @@ def test_a_camera_that_joins_at_run_time_is_placed_published_and_labels(ros, tmp
             assert _set_cameras(rig, NAMES).successful
         rig.publish(scene.cameras, scene.points2d, scene.confidence, frame)
         time.sleep(0.01)
-    node.finish()
+    _finish(node, rig)
     assert wait_for(lambda: len(rig.extrinsics) == 2, 30), "the joining camera was not placed"
     assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2)
     # placed against the others from its first resection_sets (30) sets, then labelled
@@ -251,11 +269,12 @@ def test_a_camera_joining_with_a_k_of_zeros_is_placed_with_its_focal_length(ros,
         info = conversions.camera_to_camera_info(truth, header)
         info.k, info.p = [0.0] * 9, [0.0] * 12  # uncalibrated
         rig.infos["cam3"].publish(info)
+        rig.sent["cam3"] += 1
         rig.poses["cam3"].publish(
             conversions.pose2d_to_cloud(later[0, frame][None], weights[0, frame][None], header)
         )
         time.sleep(0.01)
-    node.finish()
+    _finish(node, rig)
     assert wait_for(lambda: published, 30), "cam3 was not placed"
     # 30 sets of one person, some 4 m away: its distance and focal length trade off (834 px
     # measured); refine_after_join (off here) then fits them with the others'
@@ -275,7 +294,7 @@ def test_a_rig_that_grew_is_calibrated_again_once_the_new_camera_has_seen_enough
         rig.publish(scene.cameras, scene.points2d, scene.confidence, frame)
         time.sleep(0.01)
     assert wait_for(lambda: len(rig.extrinsics) == 3, 60), "no calibration after the join"
-    node.finish()
+    _finish(node, rig)
     assert wait_for(lambda: len(rig.labels["cam0"]) >= N_FRAMES - 2)
     assert node.counts["calibrations"] == 1 and not node.session.joined
     found = conversions.pose_array_to_extrinsics(rig.extrinsics[-1])
@@ -293,7 +312,7 @@ def test_a_camera_removed_at_run_time_labels_no_more_and_the_others_go_on(ros, t
             assert _set_cameras(rig, ["cam0", "cam1", "cam3"]).successful
         rig.publish(scene.cameras, scene.points2d, scene.confidence, frame)  # cam2 still talks
         time.sleep(0.01)
-    node.finish()
+    _finish(node, rig)
     assert wait_for(lambda: len(rig.labels["cam0"]) >= 78)
     assert max(rig.labels["cam2"]) < leaves_at
     assert set(range(leaves_at, 78)) <= set(rig.labels["cam1"])

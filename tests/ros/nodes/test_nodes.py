@@ -163,6 +163,8 @@ def test_a_replayed_recording_keeps_its_labels_coming(ros, scene, tmp_path):
         for frame in range(40):
             source.publish(scene, frame)
             time.sleep(0.005)
+    # the flush once every pose2d is read: on a busy machine the node lags the publisher
+    assert wait_for(lambda: node.counts["poses"] >= 2 * 40 * len(NAMES), 60)
     node.finish()
     # every frame of both passes is labelled in every camera (allowing for a set lost where
     # the cameras' first stamps of the second pass meet the first pass's last)
