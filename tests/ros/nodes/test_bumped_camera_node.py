@@ -48,6 +48,7 @@ class _Rig:
             n: self.node.create_publisher(CameraInfo, f"{n}/camera_info", 10) for n in NAMES
         }
         self.sent: Counter[str] = Counter()  # pose2d published to a matched subscriber
+        self.reader: CalibrationNode | None = None  # the node under test, once it is up
         self.labels: dict[str, list[int]] = {n: [] for n in NAMES}  # frames labelled
         self.extrinsics: list[PoseArray] = []
         self.diagnostics: list[dict] = []
@@ -83,17 +84,28 @@ class _Rig:
                     points2d[index, frame][None], confidence[index, frame][None], header
                 )
             )
+        self.wait_until_read()
+
+    def wait_until_read(self) -> None:
+        """Until the node has read every pose2d sent to the cameras it listens to. On a busy
+        machine DDS can hand one camera's backlog over seconds of stamps ahead of another's,
+        further apart than the synchroniser waits (100 ms), and the late camera's poses are
+        refused as late: these tests judge what the node does with a changed rig, not that."""
+        node = self.reader
+        if node is None:
+            return
+
+        def all_read() -> bool:
+            listening = node.session.active_cameras
+            return all(node.poses_by_camera[name] >= self.sent[name] for name in listening)
+
+        assert wait_for(all_read, 60), (dict(node.poses_by_camera), dict(self.sent))
 
 
 def _finish(node: CalibrationNode, rig: _Rig) -> None:
-    """The node's flush, once it has read every pose2d the rig sent its cameras: on a busy
-    machine its executor lags the publisher, and sets that arrive after the flush stay held."""
-
-    def all_read() -> bool:
-        listening = node.session.active_cameras
-        return all(node.poses_by_camera[name] >= rig.sent[name] for name in listening)
-
-    assert wait_for(all_read, 60), (dict(node.poses_by_camera), dict(rig.sent))
+    """The node's flush, once it has read every pose2d sent (sets that arrive after the
+    flush stay held back)."""
+    rig.wait_until_read()
     node.finish()
 
 
@@ -107,6 +119,7 @@ def _known_rig(ros, scene, tmp_path, **parameters) -> tuple[CalibrationNode, _Ri
     overrides = [Parameter(name, value=value) for name, value in values.items()]
     node = ros.add(CalibrationNode(context=ros.context, parameter_overrides=overrides))
     rig = _Rig(ros)
+    rig.reader = node
     assert wait_for(lambda: all(rig.poses[n].get_subscription_count() for n in node.cameras))
     assert wait_for(lambda: len(rig.extrinsics) == 1)  # the known rig, latched
     return node, rig
@@ -197,7 +210,9 @@ def test_a_camera_that_falls_silent_comes_back_and_is_re_estimated_if_it_moved(
     assert not cam2 & set(silent)
     assert wait_for(lambda: rig.diagnostics and "bumps/cam2" in rig.diagnostics[-1])
     if turned_deg == 0:  # as it was: labelled again from its first frame back, nobody named
-        assert len(cam2 & set(range(back, N_FRAMES))) >= N_FRAMES - back - 2
+        assert len(cam2 & set(range(back, N_FRAMES))) >= N_FRAMES - back - 2, sorted(
+            set(range(back, N_FRAMES)) - cam2
+        )
         assert rig.diagnostics[-1]["bumps/cam2"] == "0" and len(rig.extrinsics) == 1
         return
     assert wait_for(lambda: len(rig.extrinsics) == 2, 30), "the moved camera was not re-estimated"
@@ -235,7 +250,10 @@ def test_a_camera_that_joins_at_run_time_is_placed_published_and_labels(ros, tmp
     # placed against the others from its first resection_sets (30) sets, then labelled
     cam3 = set(rig.labels["cam3"])
     assert cam3 and joins_at + 29 <= min(cam3) <= joins_at + 32
-    assert len(cam3) >= N_FRAMES - min(cam3) - 2
+    assert len(cam3) >= N_FRAMES - min(cam3) - 2, (
+        sorted(set(range(min(cam3), N_FRAMES)) - cam3),
+        node.session.bump_values(),
+    )
     placed = conversions.pose_array_to_extrinsics(rig.extrinsics[-1])
     assert len(placed) == 4 and len(conversions.pose_array_to_extrinsics(rig.extrinsics[0])) == 3
     truth = scene.cameras[joining].R @ scene.cameras[0].R.T
