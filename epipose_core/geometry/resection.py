@@ -148,22 +148,23 @@ def resect_camera(
         selected = errors <= threshold_px
         if selected.sum() < min_points:
             break
-        rotation, translation = _refine_pose(
+        rotation, translation, _ = _refine_pose(
             rotation, translation, world[selected], observed[selected], weights[selected], focal
         )
     errors = _errors_px(rotation, translation, world, observed, focal)
     within = errors <= threshold_px
     if find_focal and within.sum() >= min_points:
-        rotation, translation, camera = _refine_pose_and_focal(
-            rotation, translation, camera, world[within], pixels[usable][within],
-            weights[within],
+        rotation, translation, focal = _refine_pose(
+            rotation, translation, world[within], observed[within], weights[within], focal,
+            free_focal=True,
         )  # fmt: skip
-        observed, focal = camera.undistort(pixels[usable]), camera.focal_length
+        camera = _with_focal(camera, focal)
+        observed = camera.undistort(pixels[usable])
         errors = _errors_px(rotation, translation, world, observed, focal)
         within = errors <= threshold_px
     kept_centre = False
     if try_old_centre and within.sum() >= min_points:
-        turned, in_place = _refine_pose(
+        turned, in_place, _ = _refine_pose(
             rotation, -rotation @ camera.center, world[within], observed[within],
             weights[within], focal, keep_centre=True,
         )  # fmt: skip
@@ -215,38 +216,6 @@ def _likeliest_focal(
     return best
 
 
-def _refine_pose_and_focal(
-    rotation: np.ndarray,
-    translation: np.ndarray,
-    camera: Camera,
-    world: np.ndarray,
-    pixels: np.ndarray,
-    weights: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, Camera]:
-    """R, t and the focal length (both axes, as a log update) refined together by weighted
-    soft-L1 least squares in pixels over world points (N, 3) and detections (N, 2) of a camera
-    without distortion (its focal length a guess, its principal point the image centre)."""
-    centre_px, focal0 = camera.K[:2, 2], camera.focal_length
-    scale = np.sqrt(weights)[:, None]
-
-    def unpack(params: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        turned = Rotation.from_rotvec(params[:3]).as_matrix() @ rotation
-        return turned, translation + params[3:6], focal0 * float(np.exp(params[6]))
-
-    def residuals(params: np.ndarray) -> np.ndarray:
-        turned, moved, focal = unpack(params)
-        in_camera = world @ turned.T + moved
-        projected = focal * in_camera[:, :2] / in_camera[:, 2:] + centre_px
-        return ((projected - pixels) * scale).ravel()
-
-    solution = least_squares(
-        residuals, np.zeros(7), loss="soft_l1", f_scale=LOSS_SCALE_PX, x_scale="jac",
-        tr_solver="lsmr",
-    )  # fmt: skip
-    turned, moved, focal = unpack(solution.x)
-    return turned, moved, _with_focal(camera, focal)
-
-
 def _ransac_pose(
     world: np.ndarray, observed: np.ndarray, threshold: float, seed: int
 ) -> tuple[np.ndarray, np.ndarray, int]:
@@ -289,29 +258,37 @@ def _refine_pose(
     weights: np.ndarray,
     focal: float,
     keep_centre: bool = False,
-) -> tuple[np.ndarray, np.ndarray]:
-    """R (3, 3), t (3,) refined by confidence-weighted soft-L1 least squares over world points
-    (N, 3), normalized observations (N, 2) and weights (N,); with ``keep_centre`` the camera
-    only turns, about the centre the start puts it at."""
+    free_focal: bool = False,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """R (3, 3), t (3,) and the focal length refined by confidence-weighted soft-L1 least
+    squares in pixels over world points (N, 3), observations (N, 2) normalized by ``focal``
+    and weights (N,); with ``keep_centre`` the camera only turns, about the centre the start
+    puts it at; with ``free_focal`` (a camera without distortion whose focal length is a
+    guess) the focal length moves too, as a log update, else it stays ``focal``."""
     scale = focal * np.sqrt(weights)[:, None]
     centre = -rotation.T @ translation
+    n_pose = 3 if keep_centre else 6
 
-    def pose(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def pose(params: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         # an update about the start rather than the whole rotation as a vector: it stays
         # small, far from the vector's singularity at 180 degrees
         turned = Rotation.from_rotvec(params[:3]).as_matrix() @ rotation
-        return turned, (-turned @ centre if keep_centre else translation + params[3:])
+        moved = -turned @ centre if keep_centre else translation + params[3:6]
+        return turned, moved, focal * float(np.exp(params[n_pose])) if free_focal else focal
 
     def residuals(params: np.ndarray) -> np.ndarray:
-        turned, moved = pose(params)
+        turned, moved, found_focal = pose(params)
         in_camera = world @ turned.T + moved
-        return ((in_camera[:, :2] / in_camera[:, 2:] - observed) * scale).ravel()
+        projected = in_camera[:, :2] / in_camera[:, 2:]
+        if free_focal:  # the projection at the new focal length, in the guess's units
+            projected = projected * (found_focal / focal)
+        return ((projected - observed) * scale).ravel()
 
     # lsmr rather than an SVD of the (2N, 6) Jacobian each step, to the same pose: 40 against
     # 30 ms for 5000 points on one BLAS thread, but 40 against 300 ms where OpenBLAS splits
     # the SVD over the threads of a two-core machine
     solution = least_squares(
-        residuals, np.zeros(3 if keep_centre else 6), loss="soft_l1", f_scale=LOSS_SCALE_PX,
+        residuals, np.zeros(n_pose + free_focal), loss="soft_l1", f_scale=LOSS_SCALE_PX,
         x_scale="jac", tr_solver="lsmr",
     )  # fmt: skip
     return pose(solution.x)
