@@ -182,18 +182,20 @@ class BumpWatch:
             # Noisy detections can make a camera look departed (a 3-camera rig's leave-one-out
             # triangulates from two): a "re-estimate" then fits the same noise no better, and
             # installing it would move a camera that never moved.
-            self.suspended, self._placement = None, None
-            for other in range(self.monitor.n_cameras):
-                self.monitor.reset(other)
+            self._watch_again()
             reason = (f"its installed pose explains the same detections about as well (median "
                       f"{installed_px:.1f} px against {new_px:.1f} px)")  # fmt: skip
             return BumpEvent(index, "kept", found, reason)
         self.bumps[index] += 1
+        self._watch_again()
+        return BumpEvent(index, "re-estimated", found)
+
+    def _watch_again(self) -> None:
+        """The suspended camera is settled: every camera's window starts over (the others'
+        errors were made while it was judged departed)."""
         self.suspended, self._placement = None, None
-        # every camera's window: the others' errors were made with the stale camera
         for other in range(self.monitor.n_cameras):
             self.monitor.reset(other)
-        return BumpEvent(index, "re-estimated", found)
 
     def add_camera(self) -> int:
         """Watch one more camera (one that joined the rig); returns its index."""
