@@ -165,8 +165,8 @@ class BumpWatch:
         index, placement = self.suspended, self._placement
         if index is None or placement is None or not placement.due:
             return None
-        pairs = placement.pairs()  # attempt() starts them over once a pose passes
-        found, reason = placement.attempt(camera)
+        pairs = placement.pairs()  # the installed pose is judged on them too
+        found, reason = placement.attempt(camera, pairs)
         if reason:
             self.refused[index] += 1
             return BumpEvent(index, "refused", found, reason)

@@ -76,12 +76,14 @@ class CameraPlacement:
         weights = np.where(confidence >= self.min_confidence, confidence, 0.0)
         self._pairs.append((points3d, points2d, weights))
 
-    def attempt(self, camera: Camera) -> tuple[Resection | None, str]:
-        """Resect ``camera`` (its intrinsics; its pose as installed, if any) from the pairs:
-        (the resection, '') when it passes the checks, and the pairs start over; else (the
-        resection if one was found, None if not; why it was refused), tried again after a
-        few more sets."""
-        world, pixels, weights = self.pairs()
+    def attempt(
+        self, camera: Camera, pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    ) -> tuple[Resection | None, str]:
+        """Resect ``camera`` (its intrinsics; its pose as installed, if any) from the pairs
+        (``pairs`` when the caller stacked them already): (the resection, '') when it passes
+        the checks, and the pairs start over; else (the resection if one was found, None if
+        not; why it was refused), tried again after a few more sets."""
+        world, pixels, weights = self.pairs() if pairs is None else pairs
         rig = self.rig
         try:
             found = resect_camera(camera, world, pixels, weights, rig.resection_threshold_px,
