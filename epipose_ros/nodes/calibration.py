@@ -196,14 +196,18 @@ class CalibrationNode(Node):
         ``estimate_intrinsics``) gives the guess from the image size, whose focal length the
         placement finds."""
         try:
-            if self.rig.estimate_intrinsics or conversions.has_no_intrinsics(message):
-                guess = guessed_camera(message.width, message.height, camera)
-                self.session.set_intrinsics(camera, guess, guessed=True)
-            else:
-                intrinsics = conversions.camera_info_to_camera(message, camera)
-                self.session.set_intrinsics(camera, intrinsics)
+            intrinsics, guessed = self._camera_from_info(camera, message)
         except (conversions.MessageError, ValueError):
-            pass  # refused and counted by _on_camera_info
+            return  # refused and counted by _on_camera_info
+        self.session.set_intrinsics(camera, intrinsics, guessed=guessed)
+
+    def _camera_from_info(self, camera: str, message: CameraInfo) -> tuple[Camera, bool]:
+        """``camera``'s intrinsics from its camera_info, and whether they are a guess from
+        the image size whose focal length is to be found (a K of zeros, or
+        ``estimate_intrinsics``); raises what ``camera_info_to_camera`` raises."""
+        if self.rig.estimate_intrinsics or conversions.has_no_intrinsics(message):
+            return guessed_camera(message.width, message.height, camera), True
+        return conversions.camera_info_to_camera(message, camera), False
 
     # ------------------------------------------------------------ input
 
@@ -353,21 +357,13 @@ class CalibrationNode(Node):
                 f"cannot calibrate yet: no camera_info from {missing}", throttle_duration_sec=5
             )
             return None
-        infos = [self._camera_info[camera] for camera in self.cameras]
-        unknown = np.array([
-            self.rig.estimate_intrinsics or conversions.has_no_intrinsics(info) for info in infos
-        ])  # fmt: skip
         try:
-            cameras = [
-                guessed_camera(info.width, info.height, name)
-                if guess
-                else conversions.camera_info_to_camera(info, name)
-                for name, info, guess in zip(self.cameras, infos, unknown, strict=True)
-            ]
+            infos = self._camera_info
+            found = [self._camera_from_info(name, infos[name]) for name in self.cameras]
         except (conversions.MessageError, ValueError) as error:
             self.get_logger().error(f"cannot calibrate: {error}", throttle_duration_sec=5)
             return None
-        return cameras, unknown
+        return [camera for camera, _ in found], np.array([guessed for _, guessed in found])
 
     def _start_calibration(self) -> None:
         intrinsics = self._intrinsics()
