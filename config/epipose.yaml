@@ -38,6 +38,7 @@ calibration:
     slop_ms: 15.0
     partial_timeout_ms: 100.0
     camera_stopped_ms: 100.0
+    arrival_grace_ms: 500.0     # a camera still delivering (wall clock) is waited for, late or not
     calibration_file: ""        # e.g. rig.json, written after each calibration
     estimate_intrinsics: false  # find every focal length from the people (a K of zeros: always)
     extrinsics_file: ""         # a known calibration: skips self-calibration

@@ -59,8 +59,9 @@ _RESYNC_NS = 1_000_000
 FLOOR_POSES = 100
 # The H36M joints of a pose2d row (a detector's own keypoints follow them).
 _H36M_COLUMNS = list(range(N_H36M))
-# Sets the synchroniser keeps open per camera while it waits for the others.
-_SYNC_BUFFER = 32
+# Poses the synchroniser keeps per camera while it waits for the others: 10 s at 30 Hz, the
+# most one camera may fall behind the others while it is still arriving (arrival_grace_ms).
+_SYNC_BUFFER = 300
 
 
 def sync_settings(rig: RigSettings, min_cameras: int) -> dict:
@@ -75,6 +76,7 @@ def sync_settings(rig: RigSettings, min_cameras: int) -> dict:
         stopped_after_ns=int(rig.camera_stopped_ms * 1e6),
         max_lead_ns=int(max(lead_ms, timeout_ms, slop_ms) * 1e6) if lead_ms > 0 else None,
         jump_back_ns=int(rig.time_jump_back_ms * 1e6) if rig.time_jump_back_ms > 0 else None,
+        arrival_grace_ns=int(rig.arrival_grace_ms * 1e6) if rig.arrival_grace_ms > 0 else None,
     )
 
 
@@ -274,6 +276,11 @@ class RigSession:
     def flush(self) -> list[SyncedSet]:
         """The sets the synchroniser still holds (the input has ended)."""
         return list(self.sync.flush())
+
+    def poll(self) -> list[SyncedSet]:
+        """The sets the synchroniser held for a camera's late poses that may go now: that
+        camera has been silent for ``arrival_grace_ms`` (the input paused)."""
+        return list(self.sync.poll())
 
     def resynchronise(self, offsets_ns: np.ndarray) -> None:
         """Use new clock offsets from now on: the backlog's sets, and what the synchroniser

@@ -35,6 +35,13 @@ class RigSettings:
     camera_stopped_ms: float = setting(
         100.0, "a camera silent this long (stamp time) is not waited for", minimum=1.0
     )
+    arrival_grace_ms: float = setting(
+        500.0,
+        "a camera whose pose2d still came within this (wall clock) is waited for past "
+        "partial_timeout_ms: its poses are late, not gone (a busy node, a slow link); 0: the "
+        "stamps alone decide",
+        minimum=0.0,
+    )
     calibration_file: str = setting("", "write the result here")
     estimate_intrinsics: bool = setting(
         False,

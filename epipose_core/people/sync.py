@@ -41,6 +41,17 @@ Semantics (``slop`` is ``slop_ns``, ``timeout`` is ``timeout_ns``):
   (:meth:`ApproximateTimeSync.reset`), counts it in ``time_jumps`` and takes the confirming
   message, instead of refusing the rest of the recording. One stray stamp in the past moves
   nothing.
+- With ``arrival_grace_ns`` set, a missing source that is still arriving holds the candidate
+  past ``timeout``: its latest message came less than ``arrival_grace_ns`` ago by ``clock``
+  (the host's monotonic clock, not the stamps), so it is behind, not gone. A camera whose
+  messages are delivered late (a busy node, a slow link, DDS handing over one camera's backlog
+  seconds of stamps after another's) then joins its sets instead of being refused as late. The
+  hold ends when that source moves past the window, falls silent for the grace, or any source's
+  buffer is full (from then on ``timeout`` decides, as without the grace): so memory stays
+  bounded, and a camera that stops delays its next sets by the grace at most (none once it is
+  presumed stopped). Delivered in stamp order, a recording gives the same sets with the grace
+  as without, some of them later. When the input pauses, :meth:`ApproximateTimeSync.poll`
+  decides the sets whose grace has run out.
 
 Choosing the parameters: ``slop`` must cover the spread of one frame's stamps (about twice the
 jitter's amplitude) and stay below half the shortest frame period, so that neighbouring frames
@@ -57,8 +68,9 @@ Cost: ``add`` is O(number of sources) plus O(number of sources) per set it decid
 from __future__ import annotations
 
 import operator
+import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 __all__ = ["SyncedSet", "SyncStatistics", "ApproximateTimeSync", "synchronise_recording"]
@@ -136,6 +148,10 @@ class ApproximateTimeSync:
         jump_back_ns: when set, how far a stamp may fall behind its source's newest before it
             is taken as a jump back in time and the synchroniser starts over; > 0. None (the
             default) rejects every such stamp as out of order.
+        arrival_grace_ns: when set, how recently (by ``clock``) a missing source must have
+            delivered a message for a set to wait for it beyond ``timeout_ns``; > 0. None (the
+            default) waits by the stamps alone.
+        clock: the time of arrival in integer nanoseconds, for ``arrival_grace_ns``.
 
     Attributes:
         last_rejection: why the latest :meth:`add` rejected its message ('out_of_order',
@@ -155,6 +171,8 @@ class ApproximateTimeSync:
         stopped_after_ns: int | None = None,
         max_lead_ns: int | None = None,
         jump_back_ns: int | None = None,
+        arrival_grace_ns: int | None = None,
+        clock: Callable[[], int] = time.monotonic_ns,
     ):
         names = tuple(sources)
         if not names:
@@ -194,6 +212,10 @@ class ApproximateTimeSync:
             jump_back_ns = operator.index(jump_back_ns)
             if jump_back_ns <= 0:
                 raise ValueError(f"jump_back_ns must be > 0 or None, got {jump_back_ns}")
+        if arrival_grace_ns is not None:
+            arrival_grace_ns = operator.index(arrival_grace_ns)
+            if arrival_grace_ns <= 0:
+                raise ValueError(f"arrival_grace_ns must be > 0 or None, got {arrival_grace_ns}")
 
         self.sources: tuple[str, ...] = names
         self.slop_ns: int = slop_ns
@@ -203,6 +225,8 @@ class ApproximateTimeSync:
         self.stopped_after_ns: int | None = stopped_after_ns
         self.max_lead_ns: int | None = max_lead_ns
         self.jump_back_ns: int | None = jump_back_ns
+        self.arrival_grace_ns: int | None = arrival_grace_ns
+        self._clock = clock
         self.last_rejection: str | None = None
         self.statistics = SyncStatistics(missing_by_source=dict.fromkeys(names, 0))
 
@@ -220,6 +244,8 @@ class ApproximateTimeSync:
         # Per source, the stamp of its latest message far behind its newest (jump_back_ns): a
         # second message near it confirms that time went back.
         self._jumped_back: list[int | None] = [None] * len(self.sources)
+        # Per source, when (by the clock) its latest message in order arrived.
+        self._arrived: list[int | None] = [None] * len(self.sources)
         self._newest_accepted: int | None = None
         # Sources never heard from count as silent since the first stamp, so that a camera that
         # never comes up can be presumed stopped too.
@@ -269,6 +295,8 @@ class ApproximateTimeSync:
             self.last_rejection = "implausible"
             return []
         self._newest[index] = stamp
+        if self.arrival_grace_ns is not None:
+            self._arrived[index] = self._clock()
 
         decided = self._decided_stamp
         if decided is not None and (
@@ -326,6 +354,12 @@ class ApproximateTimeSync:
         self._implausible[index] = stamp
         return True
 
+    def poll(self) -> list[SyncedSet]:
+        """The sets that may be decided now: with ``arrival_grace_ns``, a set held for a
+        source that has since fallen silent leaves once the grace is over, which no later
+        ``add`` may come to tell (the input paused). Call it now and then (a timer)."""
+        return self._decide(force=False)
+
     def flush(self) -> list[SyncedSet]:
         """Decide every buffered message now, as if all missing sources had timed out.
 
@@ -369,7 +403,7 @@ class ApproximateTimeSync:
                 quiet_before = anchor - self.stopped_after_ns
 
             present: list[int] = []
-            waiting = False
+            waiting = arriving = False
             for index, buffer in enumerate(buffers):
                 if buffer and buffer[0][0] <= window_end:
                     present.append(index)
@@ -382,12 +416,23 @@ class ApproximateTimeSync:
                     if heard < quiet_before:
                         continue  # presumed stopped
                 waiting = True
+                arriving = arriving or self._still_arriving(index)
 
-            if waiting and not force and newest_accepted <= anchor + self.timeout_ns:
+            timed_out = newest_accepted > anchor + self.timeout_ns
+            if waiting and not force and (not timed_out or (arriving and not self._any_full())):
                 return emitted
             emitted_set = self._take(anchor, present)
             if emitted_set is not None:
                 emitted.append(emitted_set)
+
+    def _still_arriving(self, index: int) -> bool:
+        """Whether source ``index`` delivered a message within the arrival grace."""
+        arrived = self._arrived[index]
+        grace = self.arrival_grace_ns
+        return grace is not None and arrived is not None and self._clock() - arrived <= grace
+
+    def _any_full(self) -> bool:
+        return any(len(buffer) >= self.max_buffer for buffer in self._buffers)
 
     def _take(self, anchor: int, present: list[int]) -> SyncedSet | None:
         """Use up the messages of one decided window; the set if it has enough members."""

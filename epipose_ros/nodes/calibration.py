@@ -98,6 +98,7 @@ class CalibrationNode(Node):
         self.create_service(Trigger, "epipose/flush", self._on_flush)
         self.create_timer(declare_diagnostics_period(self), self._publish_diagnostics)
         self.create_timer(_HELD_CHECK_S, self._release_if_idle)
+        self.create_timer(_HELD_CHECK_S, self._decide_held_sets)
         if self.rig.extrinsics_file:
             found, offsets, quality = known_calibration(
                 self.rig.extrinsics_file, self.cameras, self.session.known_offsets_s
@@ -537,6 +538,13 @@ class CalibrationNode(Node):
             self.get_logger().error(f"could not write {self.rig.calibration_file}: {error}")
 
     # ------------------------------------------------------------ status
+
+    def _decide_held_sets(self) -> None:
+        # A set held for a camera whose poses were late leaves once that camera has been
+        # silent for arrival_grace_ms; with no pose2d coming, nothing else would decide it.
+        with self._lock:
+            for synced in self.session.poll():
+                self._on_set(synced)
 
     def _release_if_idle(self) -> None:
         idle = min(max(_HELD_IDLE_S, _HELD_IDLE_PERIODS * self._set_period_s), _HELD_IDLE_MAX_S)

@@ -291,6 +291,125 @@ def test_a_jump_of_the_whole_rigs_clock_is_accepted_once_two_cameras_agree():
     assert sum(synced.complete for synced in sets) == 14
 
 
+class _Clock:
+    """The arrivals' clock, moved by hand: nanoseconds."""
+
+    def __init__(self):
+        self.now = 0
+
+    def __call__(self) -> int:
+        return self.now
+
+
+def _lagging_delivery(frames, lagging: str, lag_frames: int):
+    """Per instant, the (source, stamp, item) the node gets when ``lagging``'s messages fall
+    behind the others' (one every other frame, until ``lag_frames`` frames behind: a backlog
+    handed over late), keep that lag, and the rest come at the end."""
+    on_time = [[m for m in frame if m[0] != lagging] for frame in frames]
+    late = [m for frame in frames for m in frame if m[0] == lagging]
+    deliveries, sent = [], 0
+    for number, messages in enumerate(on_time):
+        if number >= 2 * lag_frames or number % 2 == 0:
+            messages = messages + late[sent : sent + 1]
+            sent += 1
+        deliveries.append(messages)
+    deliveries.append(late[sent:])
+    return deliveries
+
+
+def _feed_in_time(sync, deliveries, clock: _Clock, period_ns: int = PERIOD_30HZ):
+    """Each delivery's messages at one instant, ``period_ns`` of the clock apart."""
+    sets = []
+    for messages in deliveries:
+        clock.now += period_ns
+        for source, stamp, item in messages:
+            sets += sync.add(source, stamp, item)
+    return sets
+
+
+@pytest.mark.parametrize("grace_ms", [None, 500])
+def test_a_camera_delivered_a_second_late_joins_its_sets_within_the_arrival_grace(grace_ms):
+    """cam3's pose2d fall 30 frames (1 s of stamps) behind the others' and stay so: by the
+    stamps alone its sets time out and its messages are refused as late; with the grace every
+    set is complete."""
+    clock = _Clock()
+    sync = ApproximateTimeSync(
+        CAMERAS,
+        slop_ns=15 * MS,
+        timeout_ns=100 * MS,
+        stopped_after_ns=100 * MS,
+        max_buffer=64,
+        arrival_grace_ns=None if grace_ms is None else grace_ms * MS,
+        clock=clock,
+    )
+    frames = _frames(CAMERAS, 90, jitter_ns=2 * MS, seed=7)
+    sets = _feed_in_time(sync, frames[:10], clock)  # all in step at first
+    sets += _feed_in_time(sync, _lagging_delivery(frames[10:], "cam3", 30), clock)
+    assert [_frame_of(synced) for synced in sets] == list(range(90))
+    if grace_ms is None:
+        assert sync.statistics.rejected_late > 40
+    else:
+        assert all(synced.complete for synced in sets)
+        assert sync.statistics.rejected_late == 0
+    assert _accounted(sync, sets) == sync.statistics.received
+
+
+def test_a_camera_that_stops_holds_its_sets_for_the_arrival_grace_only():
+    clock = _Clock()
+    grace = 200 * MS
+    sync = ApproximateTimeSync(CAMERAS, slop_ns=5 * MS, arrival_grace_ns=grace, clock=clock)
+    frames = _frames(CAMERAS, 40, jitter_ns=2 * MS, seed=8)
+    stopped = [[m for m in frame if m[0] != "cam3" or number < 10] for number, frame in
+               enumerate(frames)]  # fmt: skip
+    released_at = {}
+    for messages in stopped:
+        clock.now += PERIOD_30HZ
+        for source, stamp, item in messages:
+            for synced in sync.add(source, stamp, item):
+                released_at[_frame_of(synced)] = clock.now
+    last_cam3 = 10 * PERIOD_30HZ  # the clock at cam3's last message
+    assert sorted(released_at)[:30] == list(range(30))
+    # by the stamps alone frame 10 would have left at frame 14 (100 ms of stamps later); the
+    # grace holds it until cam3 has been silent for 200 ms, then the stamps decide again
+    assert released_at[10] == last_cam3 + 7 * PERIOD_30HZ  # the first instant past the grace
+    assert {released_at[frame] for frame in range(10, 16)} == {released_at[10]}
+    # then each frame leaves with the next frame's first message, as by the stamps alone
+    assert all(released_at[frame] == (frame + 2) * PERIOD_30HZ for frame in range(16, 39))
+    assert sync.statistics.missing_by_source["cam3"] >= 25
+
+
+def test_poll_decides_the_sets_held_for_a_camera_once_the_input_paused_past_the_grace():
+    clock = _Clock()
+    sync = ApproximateTimeSync(
+        ("a", "b"), slop_ns=5 * MS, min_sources=1, arrival_grace_ns=200 * MS, clock=clock
+    )
+    sync.add("a", START, "a0")
+    sync.add("b", START + MS, "b0")
+    assert sync.add("a", START + PERIOD_30HZ, "a1") == []  # b's frame 1 may still come
+    assert sync.add("a", START + 2 * PERIOD_30HZ, "a2") == []
+    clock.now += 200 * MS
+    assert sync.poll() == []  # within the grace
+    clock.now += 1
+    [first] = sync.poll()
+    assert first.members == {"a": (START + PERIOD_30HZ, "a1")} and not first.complete
+    assert sync.pending() == {"a": 1, "b": 0}  # a2 waits for the stamps' timeout, as ever
+
+
+def test_a_full_buffer_ends_the_arrival_grace():
+    """A replay faster than the grace (the clock stands still): a stopped camera is waited for
+    until a buffer fills, then the sets leave by the stamps, and no message overflows."""
+    clock = _Clock()
+    sync = ApproximateTimeSync(
+        CAMERAS, slop_ns=5 * MS, max_buffer=16, arrival_grace_ns=10**12, clock=clock
+    )
+    frames = _frames(CAMERAS, 60, jitter_ns=2 * MS, seed=9)
+    messages = [m for i, frame in enumerate(frames) for m in frame if m[0] != "cam3" or i < 10]
+    sets = [synced for _, synced in _feed(sync, messages)] + sync.flush()
+    assert [_frame_of(synced) for synced in sets] == list(range(60))
+    assert sync.statistics.dropped_overflow == 0
+    assert _accounted(sync, sets) == sync.statistics.received
+
+
 def test_a_flooding_source_keeps_its_buffer_bounded():
     sync = ApproximateTimeSync(("flood", "quiet"), slop_ns=MS, max_buffer=8, timeout_ns=10**9)
     for step in range(100):
@@ -353,12 +472,14 @@ _SOURCES = ("a", "b", "c", "d")
     max_buffer=st.integers(1, 6),
     stopped_after=st.one_of(st.none(), st.integers(1, 200)),
     lead_extra=st.one_of(st.none(), st.integers(0, 100)),
+    grace=st.one_of(st.none(), st.integers(1, 100)),
 )
 def test_invariants_hold_for_any_sequence(
-    steps, slop, timeout_extra, min_sources, max_buffer, stopped_after, lead_extra
+    steps, slop, timeout_extra, min_sources, max_buffer, stopped_after, lead_extra, grace
 ):
     """Each step advances a shared clock and adds a message stamped near it (repeated or older
-    stamps included), or flushes (one step in 16)."""
+    stamps included), or flushes (one step in 16); the clock is the arrivals' clock too."""
+    clock = 0
     sync = ApproximateTimeSync(
         _SOURCES,
         slop_ns=slop,
@@ -367,8 +488,9 @@ def test_invariants_hold_for_any_sequence(
         timeout_ns=slop + timeout_extra,
         stopped_after_ns=stopped_after,
         max_lead_ns=None if lead_extra is None else slop + timeout_extra + lead_extra,
+        arrival_grace_ns=grace,
+        clock=lambda: clock,
     )
-    clock = 0
     received = 0
     sets: list[SyncedSet] = []
     for number, (source_index, advance, jitter, flush) in enumerate(steps):

@@ -72,25 +72,29 @@ class _Rig:
                 self.diagnostics.append(values)
 
     def publish(self, cameras: list[Camera], points2d, confidence, frame: int, silent=()) -> None:
-        header = conversions.header(STAMP0 + frame * PERIOD, "")
-        for index, name in enumerate(NAMES):
-            if index in silent:
-                continue
-            header.frame_id = f"{name}_optical_frame"
-            self.infos[name].publish(conversions.camera_to_camera_info(cameras[index], header))
-            self.sent[name] += self.poses[name].get_subscription_count() > 0
-            self.poses[name].publish(
-                conversions.pose2d_to_cloud(
-                    points2d[index, frame][None], confidence[index, frame][None], header
-                )
-            )
+        """Every camera's frame ``frame`` but the ``silent``, then wait until the node read it."""
+        for index in range(len(NAMES)):
+            if index not in silent:
+                self.publish_one(cameras, points2d, confidence, index, frame)
         self.wait_until_read()
 
+    def publish_one(self, cameras: list[Camera], points2d, confidence, index: int, frame: int):
+        """Camera ``index``'s camera_info and pose2d of ``frame``."""
+        name = NAMES[index]
+        header = conversions.header(STAMP0 + frame * PERIOD, f"{name}_optical_frame")
+        self.infos[name].publish(conversions.camera_to_camera_info(cameras[index], header))
+        self.sent[name] += self.poses[name].get_subscription_count() > 0
+        self.poses[name].publish(
+            conversions.pose2d_to_cloud(
+                points2d[index, frame][None], confidence[index, frame][None], header
+            )
+        )
+
     def wait_until_read(self) -> None:
-        """Until the node has read every pose2d sent to the cameras it listens to. On a busy
-        machine DDS can hand one camera's backlog over seconds of stamps ahead of another's,
-        further apart than the synchroniser waits (100 ms), and the late camera's poses are
-        refused as late: these tests judge what the node does with a changed rig, not that."""
+        """Until the node has read every pose2d sent to the cameras it listens to: these tests
+        judge what the node does with a changed rig, and a camera that stops is told from one
+        whose poses are late by the wall clock (``arrival_grace_ms``), which a busy machine
+        can stretch; late poses have a test of their own."""
         node = self.reader
         if node is None:
             return
@@ -220,6 +224,37 @@ def test_a_camera_that_falls_silent_comes_back_and_is_re_estimated_if_it_moved(
     truth = moved.R @ scene.cameras[0].R.T
     assert rotation_angle_deg(published[BUMPED] @ truth.T) < 0.2
     assert rig.diagnostics[-1]["bumps/cam2"] == "1"
+
+
+@pytest.mark.parametrize("grace_ms", [0.0, 3000.0])
+def test_a_camera_whose_poses_come_a_second_late_keeps_its_labels(ros, tmp_path, grace_ms):
+    """cam3's pose2d fall 30 frames (1 s of stamps) behind the other cameras' and catch up at
+    the end, as a busy node or a slow link delivers them: with the arrival grace every frame
+    is labelled in all four cameras; by the stamps alone (grace 0) cam3 loses its labels."""
+    frames, lag, late = 100, 30, 3
+    scene = make_scene(n_cameras=4, n_frames=frames, noise_px=1.0, seed=5)
+    node, rig = _known_rig(ros, scene, tmp_path, arrival_grace_ms=grace_ms)
+    points2d, confidence = scene.points2d, scene.confidence
+    sent = 0
+    for frame in range(frames):
+        for index in range(late):
+            rig.publish_one(scene.cameras, points2d, confidence, index, frame)
+        if frame < 10 or frame >= 10 + 2 * lag or frame % 2 == 0:  # falls behind, then keeps up
+            rig.publish_one(scene.cameras, points2d, confidence, late, sent)
+            sent += 1
+        time.sleep(0.01)
+    for frame in range(sent, frames):  # the backlog's rest
+        rig.publish_one(scene.cameras, points2d, confidence, late, frame)
+    _finish(node, rig)
+    assert wait_for(lambda: len(rig.labels["cam0"]) >= frames), node.counts
+    cam3 = set(rig.labels["cam3"])
+    statistics = node.session.sync.statistics
+    if grace_ms:
+        assert cam3 == set(range(frames)), sorted(set(range(frames)) - cam3)
+        assert statistics.rejected_late == 0
+    else:  # the test can fail: without the grace the late camera's poses are refused
+        assert len(cam3) < frames - lag, len(cam3)
+        assert statistics.rejected_late >= lag
 
 
 def _set_cameras(rig: _Rig, names: list[str]):
