@@ -17,7 +17,7 @@ DEMO_BAG ?= bags/real.mcap
 DEMO_REFERENCE ?= bags/real_Calib.qca.txt
 DEMO_OUT ?= out/demo
 # More pipeline options for the demo, e.g. DEMO_OPTIONS="--train-steps 4000" (quicker, a weaker
-# lifter than the default 16000 steps).
+# lifter than the default 28000 steps).
 DEMO_OPTIONS ?=
 SYNTHETIC_BAG ?= bags/demo.mcap
 SYNTHETIC_OUT ?= out/demo_synthetic

@@ -171,7 +171,7 @@ def main() -> None:
     parser.add_argument("--sections", nargs="+", default=["holdout", "new_people"],
                         choices=["holdout", "new_people", "image", "labels"])  # fmt: skip
     parser.add_argument("--cameras", nargs="+", default=list(DEMO_NAMES), help="held out")
-    parser.add_argument("--lifter-steps", type=int, default=16000, help="the pipeline default")
+    parser.add_argument("--lifter-steps", type=int, default=28000, help="the pipeline default")
     parser.add_argument("--image-steps", type=int, default=350, help="~1.5 s each here")
     parser.add_argument("--init-checkpoint", help="the image network's start (sim-to-real)")
     parser.add_argument("--work", help="keep the outputs here (default: a temporary folder)")

@@ -418,7 +418,7 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline.add_argument(
         "--train-steps",
         type=int,
-        help="training steps before inference (default: 16000 for the lifter, 40 for the "
+        help="training steps before inference (default: 28000 for the lifter, 40 for the "
         "image network)",
     )
     pipeline.add_argument(

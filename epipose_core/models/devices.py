@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["DEVICE_CHOICES", "check_device"]
+__all__ = ["DEVICE_CHOICES", "check_device", "multiplies_bfloat16"]
 
 DEVICE_CHOICES = ("cpu", "cuda", "cuda:N", "mps")
 _DEVICE = re.compile(r"(cpu|cuda|cuda:(\d+)|mps)")
@@ -51,3 +51,18 @@ def check_device(device: str, require_available: bool = True) -> str:
             f"(cuda:0 to cuda:{count - 1})"
         )
     return device
+
+
+def multiplies_bfloat16(device) -> bool:
+    """Whether matrix products in bfloat16 are native, so faster than float32, on the torch
+    ``device``: a CPU with AVX512-BF16 (AMD Zen 4 and later, Intel Cooper Lake and later), or a
+    CUDA GPU that supports it. Elsewhere bfloat16 is emulated and slower."""
+    import torch
+
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return False
+    supported = getattr(torch.cpu, "_is_avx512_bf16_supported", None)  # no public API yet
+    return bool(supported is not None and supported())

@@ -38,7 +38,9 @@ class LifterConfig:
         n_joints: J, in and out (H36M's 17).
         hidden: width of the linear layers.
         blocks: residual blocks.
-        dropout: dropout probability in training.
+        dropout: dropout probability in training. None by default: the virtual views already
+            vary every pair, and without it the lifter held out from Pose2Sim's cam03 was at
+            37.8 mm instead of 42.5 (28000 steps, consistent reference); Martinez et al. used 0.5.
         upright: turn each input in the image so that the person stands upright (hips below
             shoulders) before the network sees it, and the output back: a camera's roll about
             its optical axis then changes nothing.
@@ -47,7 +49,7 @@ class LifterConfig:
     n_joints: int = 17
     hidden: int = 512
     blocks: int = 2
-    dropout: float = 0.25
+    dropout: float = 0.0
     upright: bool = True
 
     def __post_init__(self):
@@ -64,9 +66,14 @@ class LifterConfig:
         return asdict(self)
 
 
+def _dropout(probability: float) -> nn.Module:
+    # none at all when 0: nn.Dropout(0) still draws its mask in training
+    return nn.Dropout(probability) if probability > 0 else nn.Identity()
+
+
 def _layer(width: int, dropout: float) -> nn.Sequential:
     return nn.Sequential(
-        nn.Linear(width, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True), nn.Dropout(dropout)
+        nn.Linear(width, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True), _dropout(dropout)
     )
 
 
@@ -92,12 +99,17 @@ class KeypointLifter(nn.Module):
             nn.Linear(joints * 3, width),
             nn.BatchNorm1d(width),
             nn.ReLU(inplace=True),
-            nn.Dropout(config.dropout),
+            _dropout(config.dropout),
         )
         self.blocks = nn.Sequential(
             *[_ResidualBlock(width, config.dropout) for _ in range(config.blocks)]
         )
         self.head = nn.Linear(width, joints * 3)
+        # The trainer sets it where the device multiplies bfloat16 natively
+        # (models.devices.multiplies_bfloat16): in training the hidden layers then run in
+        # bfloat16, a step 1.4x faster on a Zen 4 core. The geometry, the head and inference
+        # stay in float32.
+        self.bfloat16_hidden = False
 
     def forward(self, keypoints: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
         """(N, J, 2) keypoints and (N, J) confidences as :func:`lifter_inputs` makes them ->
@@ -126,7 +138,10 @@ class KeypointLifter(nn.Module):
                 f"{tuple(confidence.shape)}"
             )
         inputs = torch.cat([keypoints, confidence[..., None]], dim=-1).flatten(1)
-        offsets = self.head(self.blocks(self.stem(inputs))).view(-1, self.config.n_joints, 3)
+        low_precision = self.training and self.bfloat16_hidden
+        with torch.autocast(inputs.device.type, torch.bfloat16, enabled=low_precision):
+            features = self.blocks(self.stem(inputs))
+        offsets = self.head(features.float()).view(-1, self.config.n_joints, 3)
         # x, y start from the keypoint itself: the network learns the depth and corrections
         seen = (confidence > 0).to(keypoints.dtype)[..., None]
         base = torch.cat([keypoints * seen, torch.zeros_like(keypoints[..., :1])], dim=-1)

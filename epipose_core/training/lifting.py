@@ -30,6 +30,7 @@ import torch
 from tqdm import tqdm
 
 from ..models import KeypointLifter, LifterConfig
+from ..models.devices import multiplies_bfloat16
 from ..models.lifter import MIN_CONFIDENCE, lifter_inputs
 from ..skeleton import H36M_FLIP_PERMUTATION
 from .online import StepwiseTrainer
@@ -311,6 +312,7 @@ class LifterTrainer(StepwiseTrainer):
     ):
         torch.manual_seed(seed)
         model = KeypointLifter(config).to(torch.device(device))
+        model.bfloat16_hidden = multiplies_bfloat16(device)
         super().__init__(model, run_folder, batch_size, learning_rate, seed)
         self.learning_rate, self.total_steps = learning_rate, total_steps
         self.augmentation = augmentation

@@ -37,7 +37,7 @@ __all__ = [
     "training_cameras",
 ]
 
-DEFAULT_TRAIN_STEPS = {"lifter": 16000, "image": 40}
+DEFAULT_TRAIN_STEPS = {"lifter": 28000, "image": 40}
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class PipelineOptions:
         learn: run the trainer and inference nodes (False: detect and calibrate only).
         model_kind: 'lifter' or 'image' (None: the params file's trainer.model_kind, else the
             trainer node's default, the lifter).
-        train_steps: the trainer's steps before the inference pass (None: 16000 for the lifter,
+        train_steps: the trainer's steps before the inference pass (None: 28000 for the lifter,
             whose steps take milliseconds, 40 for the image network).
         init_checkpoint: the image network's starting weights (the trainer's init_checkpoint).
         model_checkpoint: a trained monocular model (``last.pt`` of another run): no trainer;

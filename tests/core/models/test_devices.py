@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -13,7 +15,7 @@ from epipose_core.models import (  # noqa: E402
     load_checkpoint,
     save_checkpoint,
 )
-from epipose_core.models.devices import check_device  # noqa: E402
+from epipose_core.models.devices import check_device, multiplies_bfloat16  # noqa: E402
 
 
 def test_names_are_checked_without_a_gpu():
@@ -40,3 +42,11 @@ def test_an_index_past_the_gpus_is_named():
     assert check_device("cuda:0") == "cuda:0"
     with pytest.raises(ValueError, match=f"has {count} CUDA device"):
         check_device(f"cuda:{count}")
+
+
+def test_bfloat16_is_native_where_the_cpu_says_so():
+    flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else None
+    if flags is None:
+        pytest.skip("no /proc/cpuinfo to read the CPU's flags from")
+    assert multiplies_bfloat16("cpu") == (" avx512_bf16" in flags)
+    assert multiplies_bfloat16(torch.device("meta")) is False

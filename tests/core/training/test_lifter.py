@@ -72,6 +72,24 @@ def test_lifter_shapes_and_its_check():
         model(torch.zeros(3, 16, 2), torch.ones(3, 16))
 
 
+def test_bfloat16_hidden_layers_change_training_a_little_and_inference_not_at_all():
+    torch.manual_seed(0)
+    model = KeypointLifter(LifterConfig(hidden=256, blocks=2, dropout=0.0))
+    assert not any(isinstance(module, torch.nn.Dropout) for module in model.modules())
+    inputs = (torch.rand(64, 17, 2) - 0.5, torch.rand(64, 17) + 0.1)
+    full = model.train()(*inputs)
+    model.bfloat16_hidden = True
+    half = model(*inputs)
+    assert half.dtype == torch.float32
+    scale = full.abs().mean()
+    assert 0 < (half - full).abs().mean() < 0.02 * scale  # bfloat16's 8 bits, not garbage
+    model.eval()
+    model.bfloat16_hidden = False
+    reference = model(*inputs)
+    model.bfloat16_hidden = True
+    assert torch.equal(model(*inputs), reference)  # inference stays float32
+
+
 def test_both_kinds_round_trip_through_checkpoints(tmp_path):
     lifter = KeypointLifter(SMALL)
     path = save_checkpoint(tmp_path / "lifter.pt", lifter)
