@@ -38,7 +38,7 @@ class LifterConfig:
         n_joints: J, in and out (H36M's 17).
         hidden: width of the linear layers.
         blocks: residual blocks.
-        dropout: dropout probability in training. None by default: the virtual views already
+        dropout: dropout probability in training. 0 by default (none): the virtual views already
             vary every pair, and without it the lifter held out from Pose2Sim's cam03 was at
             37.8 mm instead of 42.5 (28000 steps, consistent reference); Martinez et al. used 0.5.
         upright: turn each input in the image so that the person stands upright (hips below
@@ -105,10 +105,10 @@ class KeypointLifter(nn.Module):
             *[_ResidualBlock(width, config.dropout) for _ in range(config.blocks)]
         )
         self.head = nn.Linear(width, joints * 3)
-        # The trainer sets it where the device multiplies bfloat16 natively
+        # The trainer sets it on a CPU that multiplies bfloat16 natively
         # (models.devices.multiplies_bfloat16): in training the hidden layers then run in
-        # bfloat16, a step 1.4x faster on a Zen 4 core. The geometry, the head and inference
-        # stay in float32.
+        # bfloat16, a step 10-25 % faster on a Zen 4 core. The geometry, the head and
+        # inference stay in float32.
         self.bfloat16_hidden = False
 
     def forward(self, keypoints: torch.Tensor, confidence: torch.Tensor) -> torch.Tensor:
