@@ -97,8 +97,7 @@ class CalibrationNode(Node):
         self.create_service(Trigger, "epipose/recalibrate", self._on_recalibrate)
         self.create_service(Trigger, "epipose/flush", self._on_flush)
         self.create_timer(declare_diagnostics_period(self), self._publish_diagnostics)
-        self.create_timer(_HELD_CHECK_S, self._release_if_idle)
-        self.create_timer(_HELD_CHECK_S, self._decide_held_sets)
+        self.create_timer(_HELD_CHECK_S, self._on_held_check)
         if self.rig.extrinsics_file:
             found, offsets, quality = known_calibration(
                 self.rig.extrinsics_file, self.cameras, self.session.known_offsets_s
@@ -538,6 +537,12 @@ class CalibrationNode(Node):
             self.get_logger().error(f"could not write {self.rig.calibration_file}: {error}")
 
     # ------------------------------------------------------------ status
+
+    def _on_held_check(self) -> None:
+        # one timer for both: each wake-up of a composed executor (epipose pipeline) costs the
+        # trainer's thread the GIL while the executor rebuilds its wait set
+        self._decide_held_sets()
+        self._release_if_idle()
 
     def _decide_held_sets(self) -> None:
         # A set held for a camera whose poses were late leaves once that camera has been
