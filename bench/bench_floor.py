@@ -11,7 +11,10 @@ scale nor its heading enters. Then, in the reference's world:
 - floor: the height of the rig's z = 0 plane under each labelled person's ankles (0 is right);
 - ankles: the labelled ankles' height above the reference floor, and the height of the same
   detections' ankles triangulated through the reference calibration alone (eval's consistent
-  reference). With BlazePose the rig takes the floor's height from the heels and toes
+  reference);
+- the people's own up: the rig's estimator (``estimate_floor``) on those detections
+  triangulated through the reference (eval's robust reference), against the reference's z: how
+  far from vertical the people put up when the calibration is exact, what no calibration fixes. With BlazePose the rig takes the floor's height from the heels and toes
   (``epipose_core.geometry.floor``); with a detector without feet it puts it an ankle's height
   and a shoe, about 10 cm, below the standing ankles, so where the detector's ankles stand
   higher above the reference's floor than that, the floor follows them.
@@ -32,6 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from epipose_core.cameras.calibration_files import load_calibration  # noqa: E402
+from epipose_core.geometry.floor import estimate_floor  # noqa: E402
 from epipose_core.geometry.rotations import similarity_transform  # noqa: E402
 from epipose_core.skeleton import H36M_JOINTS  # noqa: E402
 from epipose_ros.bag import BagReader  # noqa: E402
@@ -78,9 +82,10 @@ def measure(recording: Path, reference_file: Path) -> dict[str, float]:
         )
         / up[2]
     )
-    _, consistent = reference_truths(
+    robust, consistent = reference_truths(
         read_recorded_run(recording, with_detections=True), reference_file
     )
+    people_up = estimate_floor(np.concatenate(list(robust.ground_truth.values()))).rotation[2]
     triangulated = np.concatenate(
         [p[:, ANKLES].reshape(-1, 3) for p in consistent.ground_truth.values()]
     )
@@ -88,6 +93,7 @@ def measure(recording: Path, reference_file: Path) -> dict[str, float]:
     return {
         "reference_ankles_cm": float(np.median(triangulated[:, 2]) * 100),
         "up_deg": float(np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0)))),
+        "people_up_deg": float(np.degrees(np.arccos(np.clip(people_up[2], -1.0, 1.0)))),
         "floor_cm": float(np.median(below[:, 2]) * 100),
         "within_target": float(np.mean(np.abs(below[:, 2]) <= TARGET_CM / 100)),
         "floor_spread_cm": float(
@@ -115,7 +121,8 @@ def main() -> None:
             f"above the reference floor ({figures['ankle_rows']:.0f} ankles, "
             f"{figures['tf_static']:.0f} /tf_static messages); the detections triangulated "
             f"through the reference alone put the ankles {figures['reference_ankles_cm']:.1f} cm "
-            "above its floor"
+            "above its floor; the people's own up, through the reference, "
+            f"{figures['people_up_deg']:.1f} deg from its vertical"
         )
     verdict = "within" if worst <= TARGET_CM else "NOT within"
     print(f"worst floor {worst:.1f} cm: {verdict} {TARGET_CM:g} cm")
