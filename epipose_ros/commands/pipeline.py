@@ -317,7 +317,9 @@ def _first_pass(
     )
 
 
-_LABEL_COUNTS = ("sets", "labels", "rejected", "partial_sets", "bad_messages", "label_messages")
+_LABEL_COUNTS = (
+    "sets", "labelled_sets", "labels", "rejected", "partial_sets", "bad_messages", "label_messages",
+)  # fmt: skip
 _QUALITY_KEYS = ("frames", "seconds", "reprojection_px", "inlier_fraction", "scale", "source",
                  "focal_lengths_px", "focal_std_px")  # fmt: skip
 

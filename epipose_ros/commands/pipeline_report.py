@@ -77,8 +77,9 @@ class PipelineSummary:
             f"{self.detector}, {self.detector_stats.get('published', 0)} 2D poses, "
             f"{self.detector_stats.get('dropped_oldest', 0)} frames dropped, DDS: {self.dds}",
             f"  calibration: {self._calibration_text()}",
-            f"  labels: {self.labels.get('labels', 0)} of {self.labels.get('sets', 0)} "
-            f"synchronised sets ({self.labels.get('label_messages', 0)} messages), "
+            f"  labels: {self.labels.get('labelled_sets', 0)} of {self.labels.get('sets', 0)} "
+            f"synchronised sets, {self.labels.get('labels', 0)} people "
+            f"({self.labels.get('label_messages', 0)} messages), "
             f"{self.labels.get('rejected', 0)} rejected by the reprojection gate, "
             f"{self.labels.get('partial_sets', 0)} sets without every camera, "
             f"{self.labels.get('bad_messages', 0)} bad messages",

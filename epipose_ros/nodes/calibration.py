@@ -60,8 +60,8 @@ _HELD_IDLE_PERIODS = 4
 _HELD_IDLE_MAX_S = 2.0
 _HELD_CHECK_S = 0.1
 _COUNTS = (
-    "poses", "bad_messages", "sets", "partial_sets", "multi_person", "labels", "rejected",
-    "label_messages", "calibrations", "failed_calibrations", "backlog_dropped", "errors",
+    "poses", "bad_messages", "sets", "partial_sets", "multi_person", "labelled_sets", "labels",
+    "rejected", "label_messages", "calibrations", "failed_calibrations", "backlog_dropped", "errors",
 )  # fmt: skip
 
 
@@ -455,7 +455,8 @@ class CalibrationNode(Node):
     def _publish_released(self, released: list[SetLabels], cameras: list[Camera]) -> None:
         for labels in released:
             self.counts["rejected"] += labels.rejected
-            self.counts["labels"] += len(labels.people)
+            self.counts["labelled_sets"] += bool(labels.people)
+            self.counts["labels"] += len(labels.people)  # one per person
             self.counts["label_messages"] += self.outputs.labels(labels, cameras)
 
     def _release_held(self) -> None:

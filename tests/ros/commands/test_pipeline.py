@@ -302,6 +302,11 @@ def test_pipeline_labels_every_person_with_stable_ids_on_cameras_whose_clocks_di
     labels_of_cam1 = BagReader(tmp_path / "out.mcap").messages(topics=["/cam1/pose3d_label"])
     rows = [len(conversions.read_pose3d(item.message).points) for item in labels_of_cam1]
     assert len(rows) >= 0.9 * 90 and np.mean(np.array(rows) == 2) >= 0.9
+    # the summary counts the sets labelled and the people in them apart (two per set here)
+    counted = summary.labels
+    assert counted["labelled_sets"] <= counted["sets"] <= 90, counted
+    assert counted["labels"] >= 1.8 * counted["labelled_sets"] >= 1.8 * 0.9 * 90, counted
+    assert f"{counted['labelled_sets']} of {counted['sets']} synchronised sets, " in summary.text()
     labels = summary.evaluation["sets"]["labels"]
     assert labels["identity_switches"] == 0
     assert labels["protocols"]["h36m17"]["pmpjpe_mm"] < 40
