@@ -18,8 +18,9 @@ Measured on Pose2Sim's demos, the Qualisys-triangulated detections (whose z is t
 vertical): the legs' direction is 0.9 deg (Demo_SinglePerson) and 3.1 deg (Demo_MultiPerson)
 from vertical, the torsos' (hip to thorax) 20.9 and 10.8 deg on average; those people turn and
 bend in place, so their ankles define no plane. Through the rigs our nodes found there
-(``bench/bench_floor.py``), the floor from the feet lies +4.1 cm (Demo_SinglePerson) and +1.2 cm
-(Demo_MultiPerson) from Qualisys's under the people, from the ankles +9.3 and +12.8 cm.
+(``bench/bench_floor.py``), up is 0.3 and 4.5 deg from Qualisys's, and the floor from the feet
+lies +3.7 cm (Demo_SinglePerson) and -2.9 cm (Demo_MultiPerson) from Qualisys's under the
+people, from the ankles +9.3 and +12.8 cm.
 """
 
 from __future__ import annotations
