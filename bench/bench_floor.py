@@ -14,10 +14,12 @@ scale nor its heading enters. Then, in the reference's world:
   reference);
 - the people's own up: the rig's estimator (``estimate_floor``) on those detections
   triangulated through the reference (eval's robust reference), against the reference's z: how
-  far from vertical the people put up when the calibration is exact, what no calibration fixes. With BlazePose the rig takes the floor's height from the heels and toes
-  (``epipose_core.geometry.floor``); with a detector without feet it puts it an ankle's height
-  and a shoe, about 10 cm, below the standing ankles, so where the detector's ankles stand
-  higher above the reference's floor than that, the floor follows them.
+  far from vertical the people put up when the calibration is exact, what no calibration fixes.
+
+With BlazePose the rig takes the floor's height from the heels and toes
+(``epipose_core.geometry.floor``); with a detector without feet it puts it an ankle's height and a
+shoe, about 10 cm, below the standing ankles, so where the detector's ankles stand higher above
+the reference's floor than that, the floor follows them.
 
     .venv/bin/python bench/bench_floor.py OUT.mcap Calib.qca.txt [OUT2.mcap Calib2.qca.txt ...]
 

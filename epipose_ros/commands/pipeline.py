@@ -318,7 +318,8 @@ def _first_pass(
 
 
 _LABEL_COUNTS = (
-    "sets", "labelled_sets", "labels", "rejected", "partial_sets", "bad_messages", "label_messages",
+    "sets", "labelled_sets", "labels", "rejected", "partial_sets", "bad_messages",
+    "label_messages",
 )  # fmt: skip
 _QUALITY_KEYS = ("frames", "seconds", "reprojection_px", "inlier_fraction", "scale", "source",
                  "focal_lengths_px", "focal_std_px")  # fmt: skip

@@ -61,7 +61,8 @@ _HELD_IDLE_MAX_S = 2.0
 _HELD_CHECK_S = 0.1
 _COUNTS = (
     "poses", "bad_messages", "sets", "partial_sets", "multi_person", "labelled_sets", "labels",
-    "rejected", "label_messages", "calibrations", "failed_calibrations", "backlog_dropped", "errors",
+    "rejected", "label_messages", "calibrations", "failed_calibrations", "backlog_dropped",
+    "errors",
 )  # fmt: skip
 
 
