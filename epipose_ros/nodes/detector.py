@@ -59,6 +59,9 @@ __all__ = ["DetectorNode", "main"]
 _TRUTH_WAIT_S = 0.5
 _TRUTH_KEPT = 600
 _JUMP_BACK_NS = 250_000_000  # a few frames out of order are not a restart
+# A camera's first images may come before its camera_info (two topics, no order between them):
+# only this many without one are worth a warning.
+_IMAGES_BEFORE_INFO_WARNING = 30
 
 
 class DetectorNode(Node):
@@ -88,6 +91,7 @@ class DetectorNode(Node):
         self._reference_poses: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._reference_by_frame: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
         self._published = dict.fromkeys(self.cameras, 0)
+        self._images_without_info = dict.fromkeys(self.cameras, 0)
         self._errors = 0
         self._processing_s = 0.0
         self._pose_publishers = {}
@@ -219,10 +223,13 @@ class DetectorNode(Node):
     def _detect(self, camera: str, message) -> None:
         info = self._camera_info.get(camera)
         if info is None:
-            self.get_logger().warning(
-                f"{camera}: no camera_info received yet; image size is not checked",
-                throttle_duration_sec=10,
-            )
+            self._images_without_info[camera] += 1
+            if self._images_without_info[camera] == _IMAGES_BEFORE_INFO_WARNING:
+                self.get_logger().warning(
+                    f"{camera}: {_IMAGES_BEFORE_INFO_WARNING} images and no {camera}/camera_info "
+                    "yet: their size is not checked against it (is the camera driver "
+                    "publishing camera_info?)"
+                )
         pixels = conversions.image_message_to_array(message, info, self._max_pixels)
         stamp_ns = conversions.stamp_to_ns(message.header.stamp)
         self._restart_after_a_jump_back(camera, stamp_ns)

@@ -295,6 +295,44 @@ def test_detector_node_reports_bad_images_and_keeps_running(ros):
     assert poses[1].header.stamp == message_header.stamp
 
 
+def test_the_detector_warns_of_a_missing_camera_info_only_once_it_stays_missing(ros):
+    """A camera's first image may come before its camera_info (no order between two topics):
+    no warning for that; 30 images without one are worth one, and only one."""
+    pytest.importorskip("mediapipe")
+    from rcl_interfaces.msg import Log
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    warnings: list[str] = []
+
+    def heard(log: Log) -> None:
+        if log.name == "detector" and log.level == Log.WARN:
+            warnings.append(log.msg)
+
+    listener = ros.node("rosout_listener").create_subscription(
+        Log, "/rosout", heard, QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+    )
+    node, images, _, poses = _detector_with_a_feeder(ros, "cam0", "test_images")
+    assert wait_for(lambda: listener.get_publisher_count() >= 3)  # the listener, feeder, detector
+    pixels = np.full((120, 160, 3), 90, np.uint8)
+
+    def publish(count: int) -> None:
+        for _ in range(count):
+            stamp = STAMP0 + 33_000_000 * len(poses)
+            images.publish(conversions.array_to_image(pixels, conversions.header(stamp, "cam0")))
+            wanted = len(poses) + 1
+            assert wait_for(lambda wanted=wanted: len(poses) == wanted, 30)
+
+    publish(29)
+    time.sleep(0.5)  # what /rosout had to say of them has arrived
+    assert not any("camera_info" in text for text in warnings), warnings
+    publish(11)
+    assert wait_for(lambda: any("camera_info" in text for text in warnings))
+    time.sleep(0.5)
+    missing = [text for text in warnings if "camera_info" in text]
+    assert len(missing) == 1 and missing[0].startswith("cam0: 30 images and no"), missing
+    assert node.stats()["published"] == 40
+
+
 def test_a_replayed_recording_is_detected_as_the_first_time(ros):
     """Real footage played twice into the mediapipe detector: after the jump back in time the
     camera's detector starts afresh, so the second pass gives the first pass's poses (followed
