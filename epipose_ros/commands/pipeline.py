@@ -146,8 +146,11 @@ def run_pipeline(bag: str | Path, out: str | Path, options: PipelineOptions) -> 
         )  # fmt: skip
         if trainer is not None:
             assert inference_camera is not None  # chosen with the training folder (learn)
-            summary.training = _train(monitor, training_cameras(rig, inference_camera), options)
+            cameras = training_cameras(rig, inference_camera)
+            _await_labels_taken(monitor, cameras)
+            # its part is done: its timers' wake-ups would take the GIL from the training
             session.remove(calibration)
+            summary.training = _train(monitor, cameras, options)
             session.remove(trainer)
         elif given is not None:  # learn is set (_given_model checked), so is the camera
             session.remove(calibration)
@@ -317,6 +320,7 @@ def _first_pass(
     )
 
 
+_TRAINER = "epipose/trainer"  # its /diagnostics status
 _LABEL_COUNTS = (
     "sets", "labelled_sets", "labels", "rejected", "partial_sets", "bad_messages",
     "label_messages",
@@ -339,15 +343,19 @@ def _quality(status: dict[str, str]) -> dict:
     return {key: _value(status[key]) for key in _QUALITY_KEYS if key in status}
 
 
-def _train(monitor: Monitor, cameras: list[str], options: PipelineOptions) -> dict:
-    """Let the trainer learn ``train_steps`` from what it stored; what it did, or 'error'."""
-    name = "epipose/trainer"
-    # It hears the labels of its cameras that the monitor heard (one DDS graph).
+def _await_labels_taken(monitor: Monitor, cameras: list[str]) -> None:
+    """Wait until the trainer has taken every label of ``cameras`` the monitor heard (one DDS
+    graph: it hears what the monitor heard)."""
     labels = sum(monitor.count(f"/{camera}/pose3d_label") for camera in cameras)
     await_or_fail(
-        _fresh(monitor, name, lambda s: float(s.get("received_label", -1)) >= labels),
+        _fresh(monitor, _TRAINER, lambda s: float(s.get("received_label", -1)) >= labels),
         f"the trainer to take {labels} labels (epipose/trainer diagnostics)",
     )
+
+
+def _train(monitor: Monitor, cameras: list[str], options: PipelineOptions) -> dict:
+    """Let the trainer learn ``train_steps`` from what it stored; what it did, or 'error'."""
+    name = _TRAINER
     status = monitor.status(name)
     samples, needed = int(status["samples"]), int(status["samples_needed"])
     if samples < needed:
