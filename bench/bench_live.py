@@ -1,7 +1,9 @@
 """``epipose live`` keeping up with a played bag (issue 22, part 0): the four nodes on a 4-camera
 synthetic bag (400 frames) played at rate 0.25 with the mediapipe detector; how many labels of
 the 1,600 possible (400 frames x 4 cameras) reach a subscriber, and how many cores the nodes kept
-busy (their CPU time over the wall time, from the kernel's accounting of the finished processes).
+busy (their CPU time over the wall time, from the kernel's accounting of the finished processes),
+and how far the last published extrinsics are from the bag's true ones (relative rotations of
+every camera pair), and what the bump watch did meanwhile.
 
     .venv/bin/python bench/bench_live.py                       # the issue's case
     .venv/bin/python bench/bench_live.py --rate 0.5 --frames 200
@@ -25,13 +27,17 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 from cpu_load import busy_cores  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseArray  # noqa: E402
 from sensor_msgs.msg import PointCloud2  # noqa: E402
 
+from epipose_core.geometry import relative_rotation_errors_deg  # noqa: E402
 from epipose_ros import conversions  # noqa: E402
-from epipose_ros.topic_qos import RESULT_QOS  # noqa: E402
+from epipose_ros.bag import BagReader  # noqa: E402
+from epipose_ros.topic_qos import LATCHED_QOS, RESULT_QOS  # noqa: E402
 
 EPIPOSE = Path(sys.executable).parent / "epipose"
 CACHE = ROOT / "bench" / ".cache"
@@ -69,12 +75,16 @@ class LabelCounter:
         self.labels = {camera: 0 for camera in cameras}
         self.last_label = time.monotonic()
         self.statuses: dict[str, dict[str, str]] = {}
+        self.extrinsics: list[PoseArray] = []
         self._lock = threading.Lock()
         for camera in cameras:
             self.node.create_subscription(
                 PointCloud2, f"/{camera}/pose3d_label", self._label(camera), RESULT_QOS
             )
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._diagnostics, 50)
+        self.node.create_subscription(
+            PoseArray, "/epipose/extrinsics", self.extrinsics.append, LATCHED_QOS
+        )
 
     def _label(self, camera: str):
         def count(message: PointCloud2) -> None:
@@ -87,6 +97,24 @@ class LabelCounter:
     def _diagnostics(self, message: DiagnosticArray) -> None:
         with self._lock:
             self.statuses.update(conversions.diagnostic_values(message))
+
+
+def _rotation_errors(published: PoseArray, bag: Path) -> str:
+    """The published extrinsics' relative rotations against the bag's true ones."""
+    truth = next(BagReader(bag).messages(topics=["/epipose/reference_extrinsics"])).message
+    rotations = [
+        np.stack([rotation for rotation, _ in conversions.pose_array_to_extrinsics(message)])
+        for message in (published, truth)
+    ]
+    errors = list(relative_rotation_errors_deg(*rotations).values())
+    return f"median {np.median(errors):.2f} deg, max {np.max(errors):.2f} deg"
+
+
+def _bump_values(status: dict[str, str]) -> str:
+    """The calibration node's bump counters from its last /diagnostics status."""
+    counters = ("bumps/", "resections_refused/")
+    shown = {key: value for key, value in status.items() if key.startswith(counters)}
+    return str(shown) if shown else "nothing on /diagnostics"
 
 
 def _spin_until(counter: LabelCounter, condition, timeout_s: float) -> bool:
@@ -155,6 +183,10 @@ def main() -> None:
     print(f"CPU: {cpu_s:.0f} s over {wall_s:.0f} s wall = {cpu_s / wall_s:.2f} cores busy on "
           f"average (the nodes and the player), of {os.cpu_count()} cores; {arguments.load} "
           f"CPU-bound processes beside them, load average {load:.1f} at the end")  # fmt: skip
+    if counter.extrinsics:
+        print(f"extrinsics: {len(counter.extrinsics)} published; the last against the bag's "
+              f"truth, per camera pair: {_rotation_errors(counter.extrinsics[-1], bag)}; "
+              f"bump watch: {_bump_values(calibration)}")  # fmt: skip
     print(f"live exited with {live.returncode}")
 
 
