@@ -320,7 +320,6 @@ def _first_pass(
     )
 
 
-_TRAINER = "epipose/trainer"  # its /diagnostics status
 _LABEL_COUNTS = (
     "sets", "labelled_sets", "labels", "rejected", "partial_sets", "bad_messages",
     "label_messages",
@@ -348,14 +347,14 @@ def _await_labels_taken(monitor: Monitor, cameras: list[str]) -> None:
     graph: it hears what the monitor heard)."""
     labels = sum(monitor.count(f"/{camera}/pose3d_label") for camera in cameras)
     await_or_fail(
-        _fresh(monitor, _TRAINER, lambda s: float(s.get("received_label", -1)) >= labels),
+        _fresh(monitor, "epipose/trainer", lambda s: float(s.get("received_label", -1)) >= labels),
         f"the trainer to take {labels} labels (epipose/trainer diagnostics)",
     )
 
 
 def _train(monitor: Monitor, cameras: list[str], options: PipelineOptions) -> dict:
     """Let the trainer learn ``train_steps`` from what it stored; what it did, or 'error'."""
-    name = _TRAINER
+    name = "epipose/trainer"
     status = monitor.status(name)
     samples, needed = int(status["samples"]), int(status["samples_needed"])
     if samples < needed:
