@@ -54,15 +54,13 @@ def check_device(device: str, require_available: bool = True) -> str:
 
 
 def multiplies_bfloat16(device) -> bool:
-    """Whether matrix products in bfloat16 are native, so faster than float32, on the torch
-    ``device``: a CPU with AVX512-BF16 (AMD Zen 4 and later, Intel Cooper Lake and later), or a
-    CUDA GPU that supports it. Elsewhere bfloat16 is emulated and slower."""
+    """Whether the torch ``device`` is a CPU that multiplies bfloat16 natively, so faster than
+    float32: AVX512-BF16 (AMD Zen 4 and later, Intel Cooper Lake and later); elsewhere bfloat16
+    is emulated and slower. Any other device: False, since its speed-up was measured on a CPU
+    only (on a GPU the lifter's small matrices do not wait on precision)."""
     import torch
 
-    device = torch.device(device)
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    if device.type != "cpu":
+    if torch.device(device).type != "cpu":
         return False
     supported = getattr(torch.cpu, "_is_avx512_bf16_supported", None)  # no public API yet
     return bool(supported is not None and supported())

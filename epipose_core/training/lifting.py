@@ -312,9 +312,7 @@ class LifterTrainer(StepwiseTrainer):
     ):
         torch.manual_seed(seed)
         model = KeypointLifter(config).to(torch.device(device))
-        # measured on a CPU only; on a GPU the lifter's small matrices do not wait on precision
-        on_cpu = torch.device(device).type == "cpu"
-        model.bfloat16_hidden = on_cpu and multiplies_bfloat16(device)
+        model.bfloat16_hidden = multiplies_bfloat16(device)
         super().__init__(model, run_folder, batch_size, learning_rate, seed)
         self.learning_rate, self.total_steps = learning_rate, total_steps
         self.augmentation = augmentation

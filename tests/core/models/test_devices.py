@@ -50,3 +50,4 @@ def test_bfloat16_is_native_where_the_cpu_says_so():
         pytest.skip("no /proc/cpuinfo to read the CPU's flags from")
     assert multiplies_bfloat16("cpu") == (" avx512_bf16" in flags)
     assert multiplies_bfloat16(torch.device("meta")) is False
+    assert multiplies_bfloat16("cuda") is False  # measured on a CPU only
